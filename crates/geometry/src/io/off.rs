@@ -1,0 +1,98 @@
+//! OFF meshes (ModelNet). Polygons are triangulated as fans. Tolerates the header glued to
+//! the counts (`OFF490 518 0`), as some ModelNet files have it.
+
+use super::bytes::{count, number, utf8};
+use crate::error::ParseError;
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Mesh {
+    pub vertices: Vec<[f32; 3]>,
+    pub triangles: Vec<[u32; 3]>,
+}
+
+pub fn parse(bytes: &[u8]) -> Result<Mesh, ParseError> {
+    let text = utf8(bytes)?;
+    let mut lines = text
+        .lines()
+        .enumerate()
+        .map(|(i, l)| (i + 1, l.split('#').next().unwrap_or("").trim()))
+        .filter(|(_, l)| !l.is_empty());
+    let (ln, first) = lines.next().ok_or_else(|| ParseError::whole("empty file: expected an OFF header"))?;
+    let rest = first
+        .strip_prefix("OFF")
+        .ok_or_else(|| ParseError::line(ln, "not an OFF file: the first line must start with `OFF`"))?
+        .trim();
+    let (cln, counts_line) = if rest.is_empty() {
+        lines.next().ok_or_else(|| ParseError::line(ln, "the file ends before the vertex/face counts"))?
+    } else {
+        (ln, rest)
+    };
+    let counts: Vec<&str> = counts_line.split_whitespace().collect();
+    if counts.len() < 2 {
+        return Err(ParseError::line(cln, "expected `vertices faces edges` counts"));
+    }
+    let nv = count(counts[0], cln, "vertex count")?;
+    let nf = count(counts[1], cln, "face count")?;
+    // Each vertex line holds at least 6 bytes ("0 0 0\n"); bound lying headers.
+    if nv > text.len() / 6 + 1 || nf > text.len() / 6 + 1 {
+        return Err(ParseError::line(cln, format!("{nv} vertices and {nf} faces cannot fit in {} bytes", text.len())));
+    }
+    let mut vertices = Vec::with_capacity(nv);
+    for k in 0..nv {
+        let (l, line) = lines
+            .next()
+            .ok_or_else(|| ParseError::line(text.lines().count(), format!("the file ends after {k} of {nv} vertices")))?;
+        let t: Vec<&str> = line.split_whitespace().collect();
+        if t.len() < 3 {
+            return Err(ParseError::line(l, format!("a vertex needs 3 coordinates, found {}", t.len())));
+        }
+        vertices.push([number(t[0], l, "x")? as f32, number(t[1], l, "y")? as f32, number(t[2], l, "z")? as f32]);
+    }
+    let mut triangles = Vec::with_capacity(nf);
+    for k in 0..nf {
+        let (l, line) = lines
+            .next()
+            .ok_or_else(|| ParseError::line(text.lines().count(), format!("the file ends after {k} of {nf} faces")))?;
+        let t: Vec<&str> = line.split_whitespace().collect();
+        let n = count(t.first().copied().unwrap_or(""), l, "face size")?;
+        if n < 3 || t.len() < n + 1 {
+            return Err(ParseError::line(l, format!("a face of {n} vertices needs {n} indices (at least 3)")));
+        }
+        let idx = (1..=n)
+            .map(|i| {
+                let v = count(t[i], l, "vertex index")?;
+                if v >= nv {
+                    return Err(ParseError::line(l, format!("vertex index {v} out of range (the mesh has {nv})")));
+                }
+                Ok(v as u32)
+            })
+            .collect::<Result<Vec<u32>, _>>()?;
+        for i in 1..n - 1 {
+            triangles.push([idx[0], idx[i], idx[i + 1]]);
+        }
+    }
+    Ok(Mesh { vertices, triangles })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn glued_header_and_quads() {
+        let m = parse(b"OFF4 1 0\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n4 0 1 2 3\n").unwrap();
+        assert_eq!(m.vertices.len(), 4);
+        assert_eq!(m.triangles, vec![[0, 1, 2], [0, 2, 3]]);
+        let m2 = parse(b"OFF\n# c\n4 1 0\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n4 0 1 2 3\n").unwrap();
+        assert_eq!(m, m2);
+    }
+
+    #[test]
+    fn bad_meshes() {
+        assert!(parse(b"OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 5\n").unwrap_err().message.contains("out of range"));
+        assert!(parse(b"OFF\n3 1 0\n0 0 0\n1 0 0\n").unwrap_err().message.contains("ends after 2 of 3"));
+        assert!(parse(b"OFF\n99999999 1 0\n").is_err());
+        assert!(parse(b"PLY\n").is_err());
+        assert!(parse(b"OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n2 0 1\n").is_err());
+    }
+}

@@ -1,0 +1,139 @@
+//! XYZ / CSV text: header detection (a first line that is not all numbers names the columns),
+//! delimiter detection (comma, semicolon, else whitespace), extra columns ignored.
+
+use super::bytes::{number, utf8};
+use crate::cloud::PointCloud;
+use crate::error::ParseError;
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Delim {
+    Comma,
+    Semicolon,
+    Whitespace,
+}
+
+fn split(line: &str, d: Delim) -> Vec<&str> {
+    match d {
+        Delim::Comma => line.split(',').map(str::trim).collect(),
+        Delim::Semicolon => line.split(';').map(str::trim).collect(),
+        Delim::Whitespace => line.split_whitespace().collect(),
+    }
+}
+
+struct Columns {
+    xyz: [usize; 3],
+    normals: Option<[usize; 3]>,
+    intensity: Option<usize>,
+}
+
+fn columns_from_header(names: &[&str], line: usize) -> Result<Columns, ParseError> {
+    let norm: Vec<String> = names
+        .iter()
+        .map(|n| n.trim_matches(|c| c == '"' || c == '\'' || c == '/' || c == '#').trim().to_ascii_lowercase())
+        .collect();
+    let find = |cands: &[&str]| norm.iter().position(|n| cands.contains(&n.as_str()));
+    let xyz = match (find(&["x", "//x"]), find(&["y"]), find(&["z"])) {
+        (Some(x), Some(y), Some(z)) => [x, y, z],
+        _ => return Err(ParseError::line(line, format!("header `{}` has no x, y and z columns", names.join(" ")))),
+    };
+    let normals = match (find(&["nx", "normal_x"]), find(&["ny", "normal_y"]), find(&["nz", "normal_z"])) {
+        (Some(a), Some(b), Some(c)) => Some([a, b, c]),
+        _ => None,
+    };
+    Ok(Columns {
+        xyz,
+        normals,
+        intensity: find(&["intensity", "i", "reflectance", "scalar_intensity"]),
+    })
+}
+
+/// Parses text point data. Lines starting with `#` or `//` and blank lines are skipped.
+/// Without a header the first three columns are x, y, z.
+pub fn parse(bytes: &[u8]) -> Result<PointCloud, ParseError> {
+    let text = utf8(bytes)?;
+    let mut rows = text
+        .lines()
+        .enumerate()
+        .map(|(i, l)| (i + 1, l.trim()))
+        .filter(|(_, l)| !l.is_empty() && !l.starts_with('#') && !l.starts_with("//"))
+        .peekable();
+    let Some(&(first_ln, first)) = rows.peek() else {
+        return Err(ParseError::whole("no data lines"));
+    };
+    let delim = if first.contains(',') {
+        Delim::Comma
+    } else if first.contains(';') {
+        Delim::Semicolon
+    } else {
+        Delim::Whitespace
+    };
+    let head = split(first, delim);
+    let cols = if head.iter().any(|t| t.parse::<f64>().is_err()) {
+        rows.next();
+        columns_from_header(&head, first_ln)?
+    } else {
+        Columns {
+            xyz: [0, 1, 2],
+            normals: None,
+            intensity: None,
+        }
+    };
+    let needed = 1 + cols
+        .xyz
+        .iter()
+        .chain(cols.normals.iter().flatten())
+        .chain(cols.intensity.iter())
+        .max()
+        .copied()
+        .unwrap_or(2);
+    let mut cloud = PointCloud {
+        points: Vec::with_capacity(text.len() / 16),
+        normals: cols.normals.map(|_| Vec::new()),
+        intensity: cols.intensity.map(|_| Vec::new()),
+    };
+    for (ln, line) in rows {
+        let toks = split(line, delim);
+        if toks.len() < needed {
+            return Err(ParseError::line(ln, format!("expected at least {needed} columns, found {}", toks.len())));
+        }
+        let get = |i: usize| number(toks[i], ln, &format!("column {}", i + 1)).map(|v| v as f32);
+        cloud.points.push([get(cols.xyz[0])?, get(cols.xyz[1])?, get(cols.xyz[2])?]);
+        if let (Some(n), Some(c)) = (cloud.normals.as_mut(), cols.normals) {
+            n.push([get(c[0])?, get(c[1])?, get(c[2])?]);
+        }
+        if let (Some(v), Some(c)) = (cloud.intensity.as_mut(), cols.intensity) {
+            v.push(get(c)?);
+        }
+    }
+    if cloud.is_empty() {
+        return Err(ParseError::whole("a header but no data lines"));
+    }
+    Ok(cloud)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn headers_delimiters_and_extra_columns() {
+        let c = parse(b"# comment\n1 2 3 9 9\n4\t5\t6\n").unwrap();
+        assert_eq!(c.points, vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]);
+        let c = parse(b"id,X,Y,Z,intensity\n7,1,2,3,0.5\n8,4,5,6,0.25\n").unwrap();
+        assert_eq!(c.points, vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]);
+        assert_eq!(c.intensity, Some(vec![0.5, 0.25]));
+        let c = parse(b"x;y;z;nx;ny;nz\n1;2;3;0;0;1\n").unwrap();
+        assert_eq!(c.normals, Some(vec![[0.0, 0.0, 1.0]]));
+    }
+
+    #[test]
+    fn bad_lines_name_their_line() {
+        let e = parse(b"1 2 3\n4 5\n").unwrap_err();
+        assert_eq!(e.location, crate::error::Location::Line(2));
+        let e = parse(b"1 2 3\n4 5 x6\n").unwrap_err();
+        assert!(e.message.contains("x6"), "{e}");
+        assert!(parse(b"a,b,c\n1,2,3\n").is_err());
+        assert!(parse(b"\n# only\n").is_err());
+        assert!(parse(&[0xff, 0xfe, 0x00]).is_err());
+    }
+}

@@ -1,0 +1,184 @@
+//! Voxel-grid subsampling: every occupied `floor(p / dl)` voxel becomes the barycentre of its
+//! points. Output is ordered by voxel coordinate (x, then y, then z), so it does not depend on
+//! the order of the input points.
+
+use rayon::prelude::*;
+
+use crate::cloud::{PointCloud, is_finite};
+
+/// For each output voxel, the input indices it averages (a CSR layout).
+#[derive(Debug, Clone, PartialEq)]
+pub struct VoxelGroups {
+    /// Input indices, grouped by voxel.
+    pub members: Vec<u32>,
+    /// `offsets[v]..offsets[v + 1]` indexes `members` for voxel `v`.
+    pub offsets: Vec<u32>,
+}
+
+impl VoxelGroups {
+    pub fn len(&self) -> usize {
+        self.offsets.len().saturating_sub(1)
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    pub fn group(&self, v: usize) -> &[u32] {
+        &self.members[self.offsets[v] as usize..self.offsets[v + 1] as usize]
+    }
+}
+
+fn voxel_key(p: &[f32; 3], inv: f64) -> [i64; 3] {
+    p.map(|v| (v as f64 * inv).floor() as i64)
+}
+
+/// Groups the finite points by voxel; non-finite points are dropped.
+///
+/// # Panics
+/// Never for finite inputs; `dl` must be positive and finite (checked by callers that read it
+/// from a config, see [`check_voxel_size`]).
+pub fn voxel_groups(points: &[[f32; 3]], dl: f32) -> VoxelGroups {
+    let inv = 1.0 / dl as f64;
+    let mut keyed: Vec<([i64; 3], u32)> = points
+        .par_iter()
+        .enumerate()
+        .filter(|(_, p)| is_finite(p))
+        .map(|(i, p)| (voxel_key(p, inv), i as u32))
+        .collect();
+    // Sorting by (key, index) keeps the summation order inside a voxel fixed.
+    keyed.par_sort_unstable();
+    let mut offsets = Vec::with_capacity(keyed.len() / 4 + 2);
+    offsets.push(0u32);
+    for i in 1..keyed.len() {
+        if keyed[i].0 != keyed[i - 1].0 {
+            offsets.push(i as u32);
+        }
+    }
+    if !keyed.is_empty() {
+        offsets.push(keyed.len() as u32);
+    }
+    VoxelGroups {
+        members: keyed.into_iter().map(|(_, i)| i).collect(),
+        offsets,
+    }
+}
+
+/// A voxel size is usable when it is positive and finite.
+pub fn check_voxel_size(dl: f32) -> Result<(), String> {
+    if dl.is_finite() && dl > 0.0 {
+        Ok(())
+    } else {
+        Err(format!("voxel size must be a positive number, got {dl}"))
+    }
+}
+
+/// Barycentres of the occupied voxels.
+pub fn voxel_subsample(points: &[[f32; 3]], dl: f32) -> Vec<[f32; 3]> {
+    let groups = voxel_groups(points, dl);
+    mean_per_group(points, &groups)
+}
+
+/// Mean of `values` over each group, accumulated in f64.
+pub fn mean_per_group(values: &[[f32; 3]], groups: &VoxelGroups) -> Vec<[f32; 3]> {
+    (0..groups.len())
+        .into_par_iter()
+        .map(|v| {
+            let g = groups.group(v);
+            let mut s = [0.0f64; 3];
+            for &i in g {
+                let p = values[i as usize];
+                for k in 0..3 {
+                    s[k] += p[k] as f64;
+                }
+            }
+            s.map(|x| (x / g.len() as f64) as f32)
+        })
+        .collect()
+}
+
+/// Voxel subsampling of a whole cloud: normals are averaged and renormalised, intensity averaged.
+pub fn voxel_subsample_cloud(cloud: &PointCloud, dl: f32) -> PointCloud {
+    let groups = voxel_groups(&cloud.points, dl);
+    let normals = cloud.normals.as_ref().map(|n| {
+        mean_per_group(n, &groups)
+            .into_iter()
+            .map(|v| {
+                let len = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+                if len > 0.0 { v.map(|x| x / len) } else { v }
+            })
+            .collect()
+    });
+    let intensity = cloud.intensity.as_ref().map(|vals| {
+        (0..groups.len())
+            .map(|v| {
+                let g = groups.group(v);
+                let s: f64 = g.iter().map(|&i| vals[i as usize] as f64).sum();
+                (s / g.len() as f64) as f32
+            })
+            .collect()
+    });
+    PointCloud {
+        points: mean_per_group(&cloud.points, &groups),
+        normals,
+        intensity,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn barycentres_by_voxel() {
+        let pts = vec![
+            [0.1, 0.1, 0.1],
+            [0.3, 0.3, 0.3],
+            [1.5, 0.2, 0.2],
+            [-0.2, 0.0, 0.0],
+            [f32::NAN, 0.0, 0.0],
+        ];
+        let out = voxel_subsample(&pts, 1.0);
+        // Voxels (-1,0,0), (0,0,0), (1,0,0) in that order.
+        assert_eq!(out.len(), 3);
+        assert_eq!(out[0], [-0.2, 0.0, 0.0]);
+        assert!((out[1][0] - 0.2).abs() < 1e-7);
+        assert_eq!(out[2], [1.5, 0.2, 0.2]);
+    }
+
+    #[test]
+    fn order_independent_of_input_order() {
+        let pts: Vec<[f32; 3]> = (0..500)
+            .map(|i| {
+                let f = i as f32;
+                [(f * 0.37).sin() * 3.0, (f * 0.11).cos() * 2.0, (f * 0.07).sin()]
+            })
+            .collect();
+        let mut rev = pts.clone();
+        rev.reverse();
+        let a = voxel_subsample(&pts, 0.25);
+        let b = voxel_subsample(&rev, 0.25);
+        assert_eq!(a.len(), b.len());
+        for (p, q) in a.iter().zip(&b) {
+            for k in 0..3 {
+                assert!((p[k] - q[k]).abs() < 1e-6);
+            }
+        }
+        // Every output voxel holds one barycentre, so no two outputs share a voxel.
+        let keys: std::collections::HashSet<_> = a.iter().map(|p| voxel_key(p, 4.0)).collect();
+        assert_eq!(keys.len(), a.len());
+    }
+
+    #[test]
+    fn cloud_attributes_follow() {
+        let c = PointCloud {
+            points: vec![[0.1, 0.0, 0.0], [0.2, 0.0, 0.0]],
+            normals: Some(vec![[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]),
+            intensity: Some(vec![1.0, 3.0]),
+        };
+        let v = voxel_subsample_cloud(&c, 1.0);
+        assert_eq!(v.len(), 1);
+        let n = v.normals.unwrap()[0];
+        assert!((n[0] - std::f32::consts::FRAC_1_SQRT_2).abs() < 1e-6);
+        assert_eq!(v.intensity.unwrap()[0], 2.0);
+        assert!(check_voxel_size(0.0).is_err());
+    }
+}
