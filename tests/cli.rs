@@ -1,1 +1,252 @@
-fn main() {}
+//! End-to-end tests of the binaries on the real samples of the shared data folder.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use serde_json::Value;
+
+fn run(bin: &str, args: &[&str]) -> Output {
+    let exe = match bin {
+        "inspect" => env!("CARGO_BIN_EXE_inspect"),
+        "eval" => env!("CARGO_BIN_EXE_eval"),
+        other => panic!("unknown binary {other}"),
+    };
+    Command::new(exe).args(args).output().unwrap()
+}
+
+fn ok(out: &Output) -> String {
+    assert!(out.status.success(), "failed: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8(out.stdout.clone()).unwrap()
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+#[test]
+fn inspect_reports_every_real_sample() {
+    let Some(root) = common::shared_data() else { return };
+    let files: Vec<(PathBuf, &str, usize)> = vec![
+        (
+            root.join("3dmatch/fragments/7-scenes-redkitchen_cloud_bin_0.pth"),
+            "pth",
+            18_977,
+        ),
+        (root.join("kitti/sequences_unknown/000000.bin"), "bin", 0),
+        (root.join("kitti/sequences_unknown/000001.bin"), "bin", 0),
+        (root.join("modelnet/ModelNet40/desk/test/desk_0201.off"), "off", 0),
+    ];
+    let mut args: Vec<&str> = files.iter().map(|(p, _, _)| s(p)).collect();
+    args.extend([
+        "--json",
+        "--config",
+        concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/3dmatch.toml"),
+    ]);
+    let json: Value = serde_json::from_str(&ok(&run("inspect", &args))).unwrap();
+    let reports = json.as_array().unwrap();
+    assert_eq!(reports.len(), files.len());
+    for ((path, format, points), r) in files.iter().zip(reports) {
+        let cloud = superreg_geometry::io::read_cloud(path, None).unwrap();
+        assert_eq!(r["path"], s(path));
+        assert_eq!(r["format"], *format);
+        if *points > 0 {
+            assert_eq!(r["points"], *points);
+        }
+        assert_eq!(r["points"].as_u64().unwrap() as usize, cloud.len());
+        assert_eq!(r["non_finite"], 0);
+        let extent = cloud.bounds().unwrap().extent();
+        for k in 0..3 {
+            assert!((r["extent"][k].as_f64().unwrap() - extent[k]).abs() < 1e-9);
+        }
+        let spacing = r["spacing"].as_f64().unwrap();
+        assert!(spacing > 0.0 && spacing < 1.0, "{spacing}");
+        assert!(r["hint"].as_str().unwrap().contains("config"));
+    }
+    // The fragment is at the 3DMatch config's density; the KITTI scan is denser than the
+    // KITTI config's 0.2 m grid.
+    assert!(reports[0]["suggested_voxel"].is_null());
+    let kitti = ok(&run(
+        "inspect",
+        &[
+            args[1],
+            "--json",
+            "--config",
+            concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/kitti.toml"),
+        ],
+    ));
+    let kitti: Value = serde_json::from_str(&kitti).unwrap();
+    assert_eq!(kitti[0]["suggested_voxel"], 0.2);
+    // Plain text output names the same numbers.
+    let text = ok(&run("inspect", &[args[0]]));
+    assert!(text.contains("18977 (0 non-finite)"), "{text}");
+}
+
+#[test]
+fn inspect_errors_name_the_file() {
+    let dir = common::temp_dir("inspect-errors");
+    let bad = dir.join("broken.ply");
+    std::fs::write(&bad, "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n1 2 3\n").unwrap();
+    let out = run("inspect", &[s(&bad)]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("broken.ply") && err.contains("line"), "{err}");
+    let out = run("inspect", &[s(&dir.join("cloud.unknown"))]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--format"));
+    let cfg = dir.join("bad.toml");
+    std::fs::write(&cfg, "[preprocessing]\nfirst_subsampling_dl = 0.025\nbogus = 1\n").unwrap();
+    let out = run("inspect", &[s(&bad), "--config", s(&cfg)]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("bogus"));
+}
+
+/// Writes `<dir>/<scene>/est.log` for every scene from the ground truth, changed by `edit`
+/// (which may drop a pair by returning `None`).
+fn write_estimates(
+    bench: &Path,
+    dir: &Path,
+    edit: impl Fn(usize, &superreg_geometry::io::threedmatch::LogEntry) -> Option<superreg_geometry::Rigid>,
+) {
+    use superreg_geometry::io::threedmatch::{LogEntry, read_log, write_log};
+    for scene in common::SCENES {
+        let gt = read_log(&bench.join(scene).join("gt.log")).unwrap();
+        let est: Vec<LogEntry> = gt
+            .iter()
+            .enumerate()
+            .filter_map(|(k, g)| edit(k, g).map(|pose| LogEntry { pose, ..g.clone() }))
+            .collect();
+        write_log(&dir.join(scene).join("est.log"), &est).unwrap();
+    }
+}
+
+fn eval_json(bench: &Path, est: &Path, out: &Path) -> Value {
+    ok(&run(
+        "eval",
+        &[
+            "--protocol",
+            "3dmatch",
+            "--benchmark",
+            s(bench),
+            "--estimates",
+            s(est),
+            "--json",
+            s(out),
+        ],
+    ));
+    serde_json::from_str(&std::fs::read_to_string(out).unwrap()).unwrap()
+}
+
+#[test]
+fn eval_of_ground_truth_is_perfect() {
+    let Some(root) = common::shared_data() else { return };
+    let bench = root.join("3dmatch/benchmarks/3DMatch");
+    let dir = common::temp_dir("eval-gt");
+    write_estimates(&bench, &dir, |_, g| Some(g.pose));
+    let j = eval_json(&bench, &dir, &dir.join("r.json"));
+    assert_eq!(j["scenes"].as_array().unwrap().len(), 8);
+    assert_eq!(
+        j["scenes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|s| s["pairs"].as_u64().unwrap())
+            .sum::<u64>(),
+        1279
+    );
+    assert_eq!(j["mean"]["rr"], 1.0);
+    assert!(j["mean"]["rre"].as_f64().unwrap() < 1e-3);
+    assert!(j["mean"]["rte"].as_f64().unwrap() < 1e-9);
+}
+
+#[test]
+fn eval_of_perturbed_estimates_matches_a_hand_count() {
+    use superreg_geometry::Rigid;
+    let Some(root) = common::shared_data() else { return };
+    let bench = root.join("3dmatch/benchmarks/3DMatch");
+    let dir = common::temp_dir("eval-perturbed");
+    // In the ground-truth frame a translation d gives p = |d|^2 whatever gt.info says:
+    // k % 4 == 0: 0.3 m (p = 0.09, failure); k % 4 == 1: 0.1 m (p = 0.01, success, RTE 0.1);
+    // k % 4 == 2: dropped (failure); otherwise exact.
+    write_estimates(&bench, &dir, |k, g| match k % 4 {
+        0 => Some(g.pose.compose(&Rigid::from_translation([0.3, 0.0, 0.0]))),
+        1 => Some(g.pose.compose(&Rigid::from_translation([0.1, 0.0, 0.0]))),
+        2 => None,
+        _ => Some(g.pose),
+    });
+    let j = eval_json(&bench, &dir, &dir.join("r.json"));
+    let mut recalls = Vec::new();
+    for (scene, row) in common::SCENES.iter().zip(j["scenes"].as_array().unwrap()) {
+        let gt = superreg_geometry::io::threedmatch::read_log(&bench.join(scene).join("gt.log")).unwrap();
+        let counted: Vec<usize> = (0..gt.len()).filter(|&k| gt[k].j > gt[k].i + 1).collect();
+        let ok: Vec<usize> = counted.iter().copied().filter(|k| k % 4 == 1 || k % 4 == 3).collect();
+        let want = ok.len() as f64 / counted.len() as f64;
+        assert_eq!(row["pairs"].as_u64().unwrap() as usize, counted.len());
+        assert!((row["rr"].as_f64().unwrap() - want).abs() < 1e-12, "{scene}");
+        // Median RTE over successes: 0.1 for the k % 4 == 1 pairs, 0 for the exact ones.
+        let mut rtes: Vec<f64> = ok.iter().map(|k| if k % 4 == 1 { 0.1 } else { 0.0 }).collect();
+        rtes.sort_by(f64::total_cmp);
+        let n = rtes.len();
+        let median = if n % 2 == 1 {
+            rtes[n / 2]
+        } else {
+            0.5 * (rtes[n / 2 - 1] + rtes[n / 2])
+        };
+        assert!((row["rte"].as_f64().unwrap() - median).abs() < 1e-6, "{scene}");
+        recalls.push(want);
+    }
+    let mean = recalls.iter().sum::<f64>() / 8.0;
+    assert!((j["mean"]["rr"].as_f64().unwrap() - mean).abs() < 1e-12);
+}
+
+#[test]
+fn lomatch_counts_the_all_zero_information_pair_as_a_failure() {
+    let Some(root) = common::shared_data() else { return };
+    let bench = root.join("3dmatch/benchmarks/3DLoMatch");
+    let dir = common::temp_dir("eval-lomatch");
+    write_estimates(&bench, &dir, |_, g| Some(g.pose));
+    let j = eval_json(&bench, &dir, &dir.join("r.json"));
+    for row in j["scenes"].as_array().unwrap() {
+        let want = if row["name"] == "sun3d-home_md-home_md_scan9_2012_sep_30" {
+            221.0 / 222.0
+        } else {
+            1.0
+        };
+        assert!((row["rr"].as_f64().unwrap() - want).abs() < 1e-12, "{row}");
+    }
+    assert_eq!(
+        j["scenes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|s| s["pairs"].as_u64().unwrap())
+            .sum::<u64>(),
+        1726
+    );
+}
+
+#[test]
+fn eval_errors_name_the_file_and_line() {
+    let Some(root) = common::shared_data() else { return };
+    let bench = root.join("3dmatch/benchmarks/3DMatch");
+    let dir = common::temp_dir("eval-bad");
+    write_estimates(&bench, &dir, |_, g| Some(g.pose));
+    let bad = dir.join(common::SCENES[0]).join("est.log");
+    std::fs::write(&bad, "0 1 -1\n1 0 0 0\n0 1 0 0\n0 0 1 oops\n0 0 0 1\n").unwrap();
+    let out = run(
+        "eval",
+        &[
+            "--protocol",
+            "3dmatch",
+            "--benchmark",
+            s(&bench),
+            "--estimates",
+            s(&dir),
+        ],
+    );
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("est.log") && err.contains("line 4") && err.contains("oops"),
+        "{err}"
+    );
+}

@@ -88,22 +88,14 @@ impl PointCloud {
     pub fn select(&self, indices: &[usize]) -> PointCloud {
         PointCloud {
             points: indices.iter().map(|&i| self.points[i]).collect(),
-            normals: self
-                .normals
-                .as_ref()
-                .map(|n| indices.iter().map(|&i| n[i]).collect()),
-            intensity: self
-                .intensity
-                .as_ref()
-                .map(|v| indices.iter().map(|&i| v[i]).collect()),
+            normals: self.normals.as_ref().map(|n| indices.iter().map(|&i| n[i]).collect()),
+            intensity: self.intensity.as_ref().map(|v| indices.iter().map(|&i| v[i]).collect()),
         }
     }
 
     /// Drops points with non-finite coordinates, keeping attributes aligned.
     pub fn finite_only(&self) -> PointCloud {
-        let keep: Vec<usize> = (0..self.len())
-            .filter(|&i| is_finite(&self.points[i]))
-            .collect();
+        let keep: Vec<usize> = (0..self.len()).filter(|&i| is_finite(&self.points[i])).collect();
         if keep.len() == self.len() {
             self.clone()
         } else {
@@ -125,15 +117,15 @@ impl PointCloud {
 
     /// Checks that the attribute arrays have one entry per point.
     pub fn check_consistent(&self) -> Result<(), String> {
-        if let Some(n) = &self.normals {
-            if n.len() != self.points.len() {
-                return Err(format!("{} normals for {} points", n.len(), self.points.len()));
-            }
+        if let Some(n) = &self.normals
+            && n.len() != self.points.len()
+        {
+            return Err(format!("{} normals for {} points", n.len(), self.points.len()));
         }
-        if let Some(v) = &self.intensity {
-            if v.len() != self.points.len() {
-                return Err(format!("{} intensities for {} points", v.len(), self.points.len()));
-            }
+        if let Some(v) = &self.intensity
+            && v.len() != self.points.len()
+        {
+            return Err(format!("{} intensities for {} points", v.len(), self.points.len()));
         }
         Ok(())
     }

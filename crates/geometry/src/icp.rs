@@ -47,16 +47,20 @@ pub fn icp_point_to_point(src: &[[f32; 3]], tgt: &[[f32; 3]], init: Rigid, cfg: 
         let mut b = Vec::new();
         let mut sq = 0.0;
         for (p, hit) in moved.iter().zip(hits) {
-            if let Some((j, d2)) = hit {
-                if (d2 as f64) <= max_d2 {
-                    a.push(p.map(f64::from));
-                    b.push(tgt[j as usize].map(f64::from));
-                    sq += d2 as f64;
-                }
+            if let Some((j, d2)) = hit
+                && (d2 as f64) <= max_d2
+            {
+                a.push(p.map(f64::from));
+                b.push(tgt[j as usize].map(f64::from));
+                sq += d2 as f64;
             }
         }
         let n = a.len();
-        let fitness = if src.is_empty() { 0.0 } else { n as f64 / src.len() as f64 };
+        let fitness = if src.is_empty() {
+            0.0
+        } else {
+            n as f64 / src.len() as f64
+        };
         let rmse = if n > 0 { (sq / n as f64).sqrt() } else { 0.0 };
         (a, b, fitness, rmse)
     };
@@ -110,11 +114,18 @@ mod tests {
             .collect();
         let truth = Rigid::from_euler_xyz(0.01, -0.008, 0.015).compose(&Rigid::from_translation([0.02, -0.01, 0.01]));
         let src: Vec<[f32; 3]> = tgt[..800].iter().map(|p| truth.inverse().apply_f32(p)).collect();
-        let cfg = IcpConfig { max_correspondence_distance: 0.5, ..Default::default() };
+        let cfg = IcpConfig {
+            max_correspondence_distance: 0.5,
+            ..Default::default()
+        };
         let res = icp_point_to_point(&src, &tgt, Rigid::identity(), &cfg);
         assert!(res.converged);
         assert!(res.fitness > 0.99);
         assert!(res.inlier_rmse < 1e-4);
-        assert!((res.pose.to_matrix4() - truth.to_matrix4()).norm() < 1e-3, "{:?}", res.pose);
+        assert!(
+            (res.pose.to_matrix4() - truth.to_matrix4()).norm() < 1e-3,
+            "{:?}",
+            res.pose
+        );
     }
 }

@@ -13,7 +13,11 @@ fn sub(a: [f32; 3], b: [f32; 3]) -> [f64; 3] {
 }
 
 fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
 }
 
 /// `n` points uniformly distributed over the surface, each with its face's unit normal.
@@ -30,10 +34,16 @@ pub fn sample_surface(mesh: &Mesh, n: usize, seed: u64) -> Result<PointCloud, Er
             total += 0.5 * len;
         }
         cumulative.push(total);
-        normals.push(if len > 0.0 { nrm.map(|v| (v / len) as f32) } else { [0.0; 3] });
+        normals.push(if len > 0.0 {
+            nrm.map(|v| (v / len) as f32)
+        } else {
+            [0.0; 3]
+        });
     }
     if !(total > 0.0 && total.is_finite()) {
-        return Err(Error::Invalid("mesh has no triangle with a positive finite area to sample".into()));
+        return Err(Error::Invalid(
+            "mesh has no triangle with a positive finite area to sample".into(),
+        ));
     }
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut points = Vec::with_capacity(n);
@@ -45,7 +55,9 @@ pub fn sample_surface(mesh: &Mesh, n: usize, seed: u64) -> Result<PointCloud, Er
         let (r1, r2): (f64, f64) = (rng.random(), rng.random());
         let s = r1.sqrt();
         let (wa, wb, wc) = (1.0 - s, s * (1.0 - r2), s * r2);
-        points.push(std::array::from_fn(|k| (wa * a[k] as f64 + wb * b[k] as f64 + wc * c[k] as f64) as f32));
+        points.push(std::array::from_fn(|k| {
+            (wa * a[k] as f64 + wb * b[k] as f64 + wc * c[k] as f64) as f32
+        }));
         out_normals.push(normals[f]);
     }
     Ok(PointCloud {
@@ -63,7 +75,14 @@ mod tests {
     fn samples_lie_on_faces_by_area() {
         // Two unit-square-ish triangles in z = 0 (area 0.5) and one in x = 5 (area 1.5).
         let mesh = Mesh {
-            vertices: vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [5.0, 0.0, 0.0], [5.0, 3.0, 0.0], [5.0, 0.0, 1.0]],
+            vertices: vec![
+                [0.0, 0.0, 0.0],
+                [1.0, 0.0, 0.0],
+                [0.0, 1.0, 0.0],
+                [5.0, 0.0, 0.0],
+                [5.0, 3.0, 0.0],
+                [5.0, 0.0, 1.0],
+            ],
             triangles: vec![[0, 1, 2], [3, 4, 5]],
         };
         let c = sample_surface(&mesh, 4000, 7).unwrap();
@@ -77,8 +96,14 @@ mod tests {
                 assert_eq!(n, &[0.0, 0.0, 1.0]);
             }
         }
-        assert_eq!(sample_surface(&mesh, 10, 7).unwrap(), sample_surface(&mesh, 10, 7).unwrap());
-        let flat = Mesh { vertices: vec![[0.0; 3]; 3], triangles: vec![[0, 1, 2]] };
+        assert_eq!(
+            sample_surface(&mesh, 10, 7).unwrap(),
+            sample_surface(&mesh, 10, 7).unwrap()
+        );
+        let flat = Mesh {
+            vertices: vec![[0.0; 3]; 3],
+            triangles: vec![[0, 1, 2]],
+        };
         assert!(sample_surface(&flat, 1, 0).is_err());
     }
 }

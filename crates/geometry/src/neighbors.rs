@@ -99,10 +99,7 @@ impl KdIndex {
     /// The nearest support and its squared distance, if any.
     pub fn nearest_one(&self, q: &[f32; 3]) -> Option<(u32, f32)> {
         let tree = self.tree.as_ref().filter(|_| is_finite(q))?;
-        let r = tree
-            .query(q)
-            .nearest_one::<SquaredEuclidean<f32>>()
-            .execute();
+        let r = tree.query(q).nearest_one::<SquaredEuclidean<f32>>().execute();
         Some((self.support(r.item), r.distance))
     }
 

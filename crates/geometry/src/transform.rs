@@ -24,10 +24,7 @@ impl Rigid {
     }
 
     pub fn new(rotation: Matrix3<f64>, translation: Vector3<f64>) -> Self {
-        Self {
-            rotation,
-            translation,
-        }
+        Self { rotation, translation }
     }
 
     pub fn from_translation(t: [f64; 3]) -> Self {
@@ -37,10 +34,7 @@ impl Rigid {
     /// Rotation by `angle` radians about `axis` (need not be unit length).
     pub fn from_axis_angle(axis: [f64; 3], angle: f64) -> Self {
         let axis = nalgebra::Unit::new_normalize(Vector3::from(axis));
-        Self::new(
-            *Rotation3::from_axis_angle(&axis, angle).matrix(),
-            Vector3::zeros(),
-        )
+        Self::new(*Rotation3::from_axis_angle(&axis, angle).matrix(), Vector3::zeros())
     }
 
     /// Extrinsic x, then y, then z rotations (radians): `R = Rz(c) Ry(b) Rx(a)`.
@@ -116,11 +110,7 @@ impl Rigid {
         let rot = Rotation3::from_matrix(&self.rotation);
         let q = UnitQuaternion::from_rotation_matrix(&rot);
         let (w, x, y, z) = (q.w, q.i, q.j, q.k);
-        if w < 0.0 {
-            [-w, -x, -y, -z]
-        } else {
-            [w, x, y, z]
-        }
+        if w < 0.0 { [-w, -x, -y, -z] } else { [w, x, y, z] }
     }
 
     pub fn is_finite(&self) -> bool {

@@ -97,7 +97,11 @@ impl Scalar {
         macro_rules! get {
             ($t:ty) => {{
                 let a = b.try_into().expect("slice of the scalar's size");
-                (if big_endian { <$t>::from_be_bytes(a) } else { <$t>::from_le_bytes(a) }) as f64
+                (if big_endian {
+                    <$t>::from_be_bytes(a)
+                } else {
+                    <$t>::from_le_bytes(a)
+                }) as f64
             }};
         }
         match self {

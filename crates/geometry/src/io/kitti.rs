@@ -5,9 +5,11 @@ use crate::error::ParseError;
 
 pub fn parse(bytes: &[u8]) -> Result<PointCloud, ParseError> {
     if bytes.is_empty() {
-        return Err(ParseError::whole("empty file: expected float32 x y z reflectance records"));
+        return Err(ParseError::whole(
+            "empty file: expected float32 x y z reflectance records",
+        ));
     }
-    if bytes.len() % 16 != 0 {
+    if !bytes.len().is_multiple_of(16) {
         return Err(ParseError::whole(format!(
             "size {} bytes is not a multiple of 16 (float32 x y z reflectance records); truncated?",
             bytes.len()

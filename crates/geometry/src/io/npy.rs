@@ -21,7 +21,10 @@ impl Array {
                 .chunks_exact(*c)
                 .map(|r| [r[0] as f32, r[1] as f32, r[2] as f32])
                 .collect()),
-            s => Err(ParseError::field("shape", format!("expected an (N, 3) array of points, found shape {s:?}"))),
+            s => Err(ParseError::field(
+                "shape",
+                format!("expected an (N, 3) array of points, found shape {s:?}"),
+            )),
         }
     }
 }
@@ -65,14 +68,22 @@ pub fn decode(raw: &[u8], ty: Dtype, big: bool) -> Vec<f64> {
             .chunks_exact(4)
             .map(|c| {
                 let a = c.try_into().expect("4 bytes");
-                (if big { f32::from_be_bytes(a) } else { f32::from_le_bytes(a) }) as f64
+                (if big {
+                    f32::from_be_bytes(a)
+                } else {
+                    f32::from_le_bytes(a)
+                }) as f64
             })
             .collect(),
         Dtype::F64 => raw
             .chunks_exact(8)
             .map(|c| {
                 let a = c.try_into().expect("8 bytes");
-                if big { f64::from_be_bytes(a) } else { f64::from_le_bytes(a) }
+                if big {
+                    f64::from_be_bytes(a)
+                } else {
+                    f64::from_le_bytes(a)
+                }
             })
             .collect(),
     }
@@ -106,7 +117,9 @@ pub fn fortran_to_c(values: Vec<f64>, shape: &[usize]) -> Vec<f64> {
 }
 
 fn dict_value<'a>(header: &'a str, key: &str) -> Option<&'a str> {
-    let at = header.find(&format!("'{key}'")).or_else(|| header.find(&format!("\"{key}\"")))?;
+    let at = header
+        .find(&format!("'{key}'"))
+        .or_else(|| header.find(&format!("\"{key}\"")))?;
     let rest = &header[at + key.len() + 2..];
     let rest = rest.trim_start().strip_prefix(':')?.trim_start();
     Some(rest)
@@ -128,19 +141,24 @@ pub fn parse_array(bytes: &[u8]) -> Result<Array, ParseError> {
     let hstart = cur.pos;
     let header = std::str::from_utf8(cur.take(header_len)?)
         .map_err(|_| ParseError::offset(hstart, "the .npy header is not text"))?;
-    let descr = dict_value(header, "descr").ok_or_else(|| ParseError::field("descr", "missing from the .npy header"))?;
+    let descr =
+        dict_value(header, "descr").ok_or_else(|| ParseError::field("descr", "missing from the .npy header"))?;
     let descr = descr
         .trim_start_matches(['\'', '"'])
         .split(['\'', '"'])
         .next()
         .unwrap_or_default();
     let (ty, big) = parse_descr(descr).ok_or_else(|| {
-        ParseError::field("descr", format!("unsupported dtype `{descr}`; expected float32 or float64 (<f4, >f4, <f8, >f8)"))
+        ParseError::field(
+            "descr",
+            format!("unsupported dtype `{descr}`; expected float32 or float64 (<f4, >f4, <f8, >f8)"),
+        )
     })?;
     let fortran = dict_value(header, "fortran_order")
         .ok_or_else(|| ParseError::field("fortran_order", "missing from the .npy header"))?
         .starts_with("True");
-    let shape_txt = dict_value(header, "shape").ok_or_else(|| ParseError::field("shape", "missing from the .npy header"))?;
+    let shape_txt =
+        dict_value(header, "shape").ok_or_else(|| ParseError::field("shape", "missing from the .npy header"))?;
     let inner = shape_txt
         .strip_prefix('(')
         .and_then(|s| s.split(')').next())
@@ -149,7 +167,10 @@ pub fn parse_array(bytes: &[u8]) -> Result<Array, ParseError> {
         .split(',')
         .map(str::trim)
         .filter(|s| !s.is_empty())
-        .map(|s| s.parse::<usize>().map_err(|_| ParseError::field("shape", format!("`{s}` is not a dimension"))))
+        .map(|s| {
+            s.parse::<usize>()
+                .map_err(|_| ParseError::field("shape", format!("`{s}` is not a dimension")))
+        })
         .collect::<Result<_, _>>()?;
     let count = shape
         .iter()
@@ -161,7 +182,10 @@ pub fn parse_array(bytes: &[u8]) -> Result<Array, ParseError> {
     if nbytes > cur.remaining() {
         return Err(ParseError::offset(
             cur.pos,
-            format!("shape {shape:?} needs {nbytes} bytes of data, but only {} follow", cur.remaining()),
+            format!(
+                "shape {shape:?} needs {nbytes} bytes of data, but only {} follow",
+                cur.remaining()
+            ),
         ));
     }
     let values = decode(cur.take(nbytes)?, ty, big);
@@ -177,7 +201,11 @@ pub fn parse_cloud(bytes: &[u8]) -> Result<PointCloud, ParseError> {
 /// Serialises a C-order array as `.npy` version 1.0 (`<f4` or `<f8`).
 pub fn to_bytes(shape: &[usize], data: &[f64], dtype: Dtype) -> Vec<u8> {
     let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
-    let shape_txt = if dims.len() == 1 { format!("({},)", dims[0]) } else { format!("({})", dims.join(", ")) };
+    let shape_txt = if dims.len() == 1 {
+        format!("({},)", dims[0])
+    } else {
+        format!("({})", dims.join(", "))
+    };
     let descr = match dtype {
         Dtype::F32 => "<f4",
         Dtype::F64 => "<f8",
@@ -209,7 +237,10 @@ mod tests {
     use super::*;
 
     fn hand_made(descr: &str, fortran: bool, shape: &str, payload: &[u8]) -> Vec<u8> {
-        let h = format!("{{'descr': '{descr}', 'fortran_order': {}, 'shape': {shape}, }}\n", if fortran { "True" } else { "False" });
+        let h = format!(
+            "{{'descr': '{descr}', 'fortran_order': {}, 'shape': {shape}, }}\n",
+            if fortran { "True" } else { "False" }
+        );
         let mut b = b"\x93NUMPY\x01\x00".to_vec();
         b.extend_from_slice(&(h.len() as u16).to_le_bytes());
         b.extend_from_slice(h.as_bytes());
@@ -242,7 +273,12 @@ mod tests {
 
     #[test]
     fn bad_arrays() {
-        assert!(parse_array(&hand_made("<i4", false, "(1, 3)", &[0; 12])).unwrap_err().message.contains("unsupported dtype"));
+        assert!(
+            parse_array(&hand_made("<i4", false, "(1, 3)", &[0; 12]))
+                .unwrap_err()
+                .message
+                .contains("unsupported dtype")
+        );
         assert!(parse_array(&hand_made("<f8", false, "(1000000000000, 3)", &[0; 8])).is_err());
         assert!(parse_array(&hand_made("<f8", false, "(99999999999999999999, 3)", &[])).is_err());
         assert!(parse_cloud(&hand_made("<f8", false, "(3,)", &[0; 24])).is_err());

@@ -17,13 +17,17 @@ pub fn parse(bytes: &[u8]) -> Result<Mesh, ParseError> {
         .enumerate()
         .map(|(i, l)| (i + 1, l.split('#').next().unwrap_or("").trim()))
         .filter(|(_, l)| !l.is_empty());
-    let (ln, first) = lines.next().ok_or_else(|| ParseError::whole("empty file: expected an OFF header"))?;
+    let (ln, first) = lines
+        .next()
+        .ok_or_else(|| ParseError::whole("empty file: expected an OFF header"))?;
     let rest = first
         .strip_prefix("OFF")
         .ok_or_else(|| ParseError::line(ln, "not an OFF file: the first line must start with `OFF`"))?
         .trim();
     let (cln, counts_line) = if rest.is_empty() {
-        lines.next().ok_or_else(|| ParseError::line(ln, "the file ends before the vertex/face counts"))?
+        lines
+            .next()
+            .ok_or_else(|| ParseError::line(ln, "the file ends before the vertex/face counts"))?
     } else {
         (ln, rest)
     };
@@ -35,18 +39,31 @@ pub fn parse(bytes: &[u8]) -> Result<Mesh, ParseError> {
     let nf = count(counts[1], cln, "face count")?;
     // Each vertex line holds at least 6 bytes ("0 0 0\n"); bound lying headers.
     if nv > text.len() / 6 + 1 || nf > text.len() / 6 + 1 {
-        return Err(ParseError::line(cln, format!("{nv} vertices and {nf} faces cannot fit in {} bytes", text.len())));
+        return Err(ParseError::line(
+            cln,
+            format!("{nv} vertices and {nf} faces cannot fit in {} bytes", text.len()),
+        ));
     }
     let mut vertices = Vec::with_capacity(nv);
     for k in 0..nv {
-        let (l, line) = lines
-            .next()
-            .ok_or_else(|| ParseError::line(text.lines().count(), format!("the file ends after {k} of {nv} vertices")))?;
+        let (l, line) = lines.next().ok_or_else(|| {
+            ParseError::line(
+                text.lines().count(),
+                format!("the file ends after {k} of {nv} vertices"),
+            )
+        })?;
         let t: Vec<&str> = line.split_whitespace().collect();
         if t.len() < 3 {
-            return Err(ParseError::line(l, format!("a vertex needs 3 coordinates, found {}", t.len())));
+            return Err(ParseError::line(
+                l,
+                format!("a vertex needs 3 coordinates, found {}", t.len()),
+            ));
         }
-        vertices.push([number(t[0], l, "x")? as f32, number(t[1], l, "y")? as f32, number(t[2], l, "z")? as f32]);
+        vertices.push([
+            number(t[0], l, "x")? as f32,
+            number(t[1], l, "y")? as f32,
+            number(t[2], l, "z")? as f32,
+        ]);
     }
     let mut triangles = Vec::with_capacity(nf);
     for k in 0..nf {
@@ -56,13 +73,19 @@ pub fn parse(bytes: &[u8]) -> Result<Mesh, ParseError> {
         let t: Vec<&str> = line.split_whitespace().collect();
         let n = count(t.first().copied().unwrap_or(""), l, "face size")?;
         if n < 3 || t.len() < n + 1 {
-            return Err(ParseError::line(l, format!("a face of {n} vertices needs {n} indices (at least 3)")));
+            return Err(ParseError::line(
+                l,
+                format!("a face of {n} vertices needs {n} indices (at least 3)"),
+            ));
         }
         let idx = (1..=n)
             .map(|i| {
                 let v = count(t[i], l, "vertex index")?;
                 if v >= nv {
-                    return Err(ParseError::line(l, format!("vertex index {v} out of range (the mesh has {nv})")));
+                    return Err(ParseError::line(
+                        l,
+                        format!("vertex index {v} out of range (the mesh has {nv})"),
+                    ));
                 }
                 Ok(v as u32)
             })
@@ -89,8 +112,18 @@ mod tests {
 
     #[test]
     fn bad_meshes() {
-        assert!(parse(b"OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 5\n").unwrap_err().message.contains("out of range"));
-        assert!(parse(b"OFF\n3 1 0\n0 0 0\n1 0 0\n").unwrap_err().message.contains("ends after 2 of 3"));
+        assert!(
+            parse(b"OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 5\n")
+                .unwrap_err()
+                .message
+                .contains("out of range")
+        );
+        assert!(
+            parse(b"OFF\n3 1 0\n0 0 0\n1 0 0\n")
+                .unwrap_err()
+                .message
+                .contains("ends after 2 of 3")
+        );
         assert!(parse(b"OFF\n99999999 1 0\n").is_err());
         assert!(parse(b"PLY\n").is_err());
         assert!(parse(b"OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n2 0 1\n").is_err());

@@ -31,7 +31,12 @@ fn field_type(ty: &str, size: usize, line: usize) -> Result<Scalar, ParseError> 
         ("U", 8) => Scalar::U64,
         ("F", 4) => Scalar::F32,
         ("F", 8) => Scalar::F64,
-        _ => return Err(ParseError::line(line, format!("unsupported PCD field type {ty} of size {size}"))),
+        _ => {
+            return Err(ParseError::line(
+                line,
+                format!("unsupported PCD field type {ty} of size {size}"),
+            ));
+        }
     })
 }
 
@@ -42,7 +47,9 @@ pub fn parse(bytes: &[u8]) -> Result<PointCloud, ParseError> {
     let (mut width, mut height, mut points) = (None, None, None);
     let mut line_no = 0;
     let data = loop {
-        let raw = cur.line().map_err(|_| ParseError::line(line_no + 1, "the PCD header has no DATA line"))?;
+        let raw = cur
+            .line()
+            .map_err(|_| ParseError::line(line_no + 1, "the PCD header has no DATA line"))?;
         line_no += 1;
         let text = std::str::from_utf8(raw).map_err(|_| ParseError::line(line_no, "PCD header line is not text"))?;
         let text = text.trim();
@@ -61,9 +68,21 @@ pub fn parse(bytes: &[u8]) -> Result<PointCloud, ParseError> {
         match key.as_str() {
             "VERSION" | "VIEWPOINT" => {}
             "FIELDS" => names = Some(rest.clone()),
-            "SIZE" => sizes = Some(rest.iter().map(|t| count(t, ln, "SIZE")).collect::<Result<Vec<_>, _>>()?),
+            "SIZE" => {
+                sizes = Some(
+                    rest.iter()
+                        .map(|t| count(t, ln, "SIZE"))
+                        .collect::<Result<Vec<_>, _>>()?,
+                )
+            }
             "TYPE" => types = Some(rest.clone()),
-            "COUNT" => counts = Some(rest.iter().map(|t| count(t, ln, "COUNT")).collect::<Result<Vec<_>, _>>()?),
+            "COUNT" => {
+                counts = Some(
+                    rest.iter()
+                        .map(|t| count(t, ln, "COUNT"))
+                        .collect::<Result<Vec<_>, _>>()?,
+                )
+            }
             "WIDTH" => width = Some(one("WIDTH")?),
             "HEIGHT" => height = Some(one("HEIGHT")?),
             "POINTS" => points = Some(one("POINTS")?),
@@ -73,7 +92,10 @@ pub fn parse(bytes: &[u8]) -> Result<PointCloud, ParseError> {
                     Some("binary") => Data::Binary,
                     Some("binary_compressed") => Data::Compressed,
                     other => {
-                        return Err(ParseError::line(ln, format!("unknown PCD DATA kind `{}`", other.unwrap_or(""))));
+                        return Err(ParseError::line(
+                            ln,
+                            format!("unknown PCD DATA kind `{}`", other.unwrap_or("")),
+                        ));
                     }
                 };
             }
@@ -107,13 +129,21 @@ pub fn parse(bytes: &[u8]) -> Result<PointCloud, ParseError> {
         .collect::<Result<_, ParseError>>()?;
     let n = match (points, width, height) {
         (Some(p), Some(w), Some(h)) if w.checked_mul(h) != Some(p) => {
-            return Err(ParseError::field("POINTS", format!("POINTS {p} disagrees with WIDTH {w} x HEIGHT {h}")));
+            return Err(ParseError::field(
+                "POINTS",
+                format!("POINTS {p} disagrees with WIDTH {w} x HEIGHT {h}"),
+            ));
         }
         (Some(p), _, _) => p,
         (None, Some(w), Some(h)) => w
             .checked_mul(h)
             .ok_or_else(|| ParseError::field("WIDTH", "WIDTH x HEIGHT overflows"))?,
-        _ => return Err(ParseError::field("POINTS", "the PCD header gives neither POINTS nor WIDTH and HEIGHT")),
+        _ => {
+            return Err(ParseError::field(
+                "POINTS",
+                "the PCD header gives neither POINTS nor WIDTH and HEIGHT",
+            ));
+        }
     };
     let find = |name: &str| fields.iter().position(|f| f.name == name);
     let xyz = match (find("x"), find("y"), find("z")) {
@@ -154,12 +184,18 @@ pub fn parse(bytes: &[u8]) -> Result<PointCloud, ParseError> {
             let mut lines = body.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
             for k in 0..n {
                 let Some((i, line)) = lines.next() else {
-                    return Err(ParseError::line(line_no + body.lines().count(), format!("the file ends after {k} of {n} points")));
+                    return Err(ParseError::line(
+                        line_no + body.lines().count(),
+                        format!("the file ends after {k} of {n} points"),
+                    ));
                 };
                 let ln = line_no + i + 1;
                 let toks: Vec<&str> = line.split_whitespace().collect();
                 if toks.len() < per_point {
-                    return Err(ParseError::line(ln, format!("expected {per_point} values, found {}", toks.len())));
+                    return Err(ParseError::line(
+                        ln,
+                        format!("expected {per_point} values, found {}", toks.len()),
+                    ));
                 }
                 for (v, t) in vals.iter_mut().zip(&toks) {
                     *v = number(t, ln, "PCD value")?;
@@ -171,7 +207,10 @@ pub fn parse(bytes: &[u8]) -> Result<PointCloud, ParseError> {
             if n.checked_mul(record).is_none_or(|b| b > cur.remaining()) {
                 return Err(ParseError::offset(
                     cur.pos,
-                    format!("{n} points of {record} bytes declared, but only {} bytes follow", cur.remaining()),
+                    format!(
+                        "{n} points of {record} bytes declared, but only {} bytes follow",
+                        cur.remaining()
+                    ),
                 ));
             }
             for _ in 0..n {
@@ -192,12 +231,18 @@ pub fn parse(bytes: &[u8]) -> Result<PointCloud, ParseError> {
             if n.checked_mul(record) != Some(uncompressed) {
                 return Err(ParseError::offset(
                     at,
-                    format!("compressed block holds {uncompressed} bytes, but {n} points of {record} bytes need {}", n.saturating_mul(record)),
+                    format!(
+                        "compressed block holds {uncompressed} bytes, but {n} points of {record} bytes need {}",
+                        n.saturating_mul(record)
+                    ),
                 ));
             }
             // LZF expands at most ~33x per back-reference byte pair: bound lying headers.
             if uncompressed > compressed.saturating_mul(300) + 1024 {
-                return Err(ParseError::offset(at, format!("implausible compression ratio: {compressed} -> {uncompressed} bytes")));
+                return Err(ParseError::offset(
+                    at,
+                    format!("implausible compression ratio: {compressed} -> {uncompressed} bytes"),
+                ));
             }
             let block_at = cur.pos;
             let block = cur.take(compressed)?;
@@ -261,7 +306,9 @@ pub(crate) mod tests {
         // Truncations and lies.
         assert!(parse(&bin[..bin.len() - 1]).is_err());
         assert!(parse(&comp[..comp.len() - 2]).is_err());
-        let lie = String::from_utf8_lossy(&bin).replace("POINTS 2", "POINTS 3").into_bytes();
+        let lie = String::from_utf8_lossy(&bin)
+            .replace("POINTS 2", "POINTS 3")
+            .into_bytes();
         assert!(parse(&lie).unwrap_err().message.contains("disagrees"));
         assert!(parse(b"VERSION 0.7\nFIELDS a b\nSIZE 4 4\nTYPE F F\nPOINTS 1\nDATA ascii\n1 2\n").is_err());
     }

@@ -24,7 +24,10 @@ pub enum Value {
     Tuple(Vec<Value>),
     Dict(Vec<(Value, Value)>),
     Set(Vec<Value>),
-    Global { module: String, name: String },
+    Global {
+        module: String,
+        name: String,
+    },
     /// An instance of a class this reader does not model.
     Object {
         class: Box<Value>,
@@ -107,13 +110,23 @@ enum Node {
     Tuple(Vec<usize>),
     Dict(Vec<(usize, usize)>),
     Set(Vec<usize>),
-    Object { class: usize, args: usize, state: Option<usize> },
+    Object {
+        class: usize,
+        args: usize,
+        state: Option<usize>,
+    },
     /// `numpy.dtype(descr, ...)`; the byte order arrives with BUILD.
-    Dtype { descr: String, big: Option<bool> },
+    Dtype {
+        descr: String,
+        big: Option<bool>,
+    },
     /// `ndarray` awaiting its BUILD state.
     PendingArray,
     /// A numpy scalar: dtype node and raw bytes node.
-    Scalar { dtype: usize, data: usize },
+    Scalar {
+        dtype: usize,
+        data: usize,
+    },
 }
 
 const MAX_DEPTH: usize = 512;
@@ -150,7 +163,10 @@ impl<'a> Machine<'a> {
     }
 
     fn top(&self, at: usize) -> Result<usize, ParseError> {
-        self.stack.last().copied().ok_or_else(|| self.err(at, "stack underflow"))
+        self.stack
+            .last()
+            .copied()
+            .ok_or_else(|| self.err(at, "stack underflow"))
     }
 
     fn pop_mark(&mut self, at: usize) -> Result<Vec<usize>, ParseError> {
@@ -189,7 +205,10 @@ impl<'a> Machine<'a> {
     }
 
     fn memo_get(&mut self, key: u64, at: usize) -> Result<(), ParseError> {
-        let id = *self.memo.get(&key).ok_or_else(|| self.err(at, format!("memo key {key} was never stored")))?;
+        let id = *self
+            .memo
+            .get(&key)
+            .ok_or_else(|| self.err(at, format!("memo key {key} was never stored")))?;
         self.stack.push(id);
         Ok(())
     }
@@ -214,13 +233,17 @@ impl<'a> Machine<'a> {
                 let text = arg_ids.first().and_then(|&i| self.leaf(i)).and_then(Value::as_str);
                 let text = text.ok_or_else(|| self.err(at, "_codecs.encode expects a string"))?;
                 let bytes: Option<Vec<u8>> = text.chars().map(|c| u8::try_from(c as u32).ok()).collect();
-                Node::Leaf(Value::Bytes(bytes.ok_or_else(|| self.err(at, "_codecs.encode text is not latin-1"))?))
+                Node::Leaf(Value::Bytes(
+                    bytes.ok_or_else(|| self.err(at, "_codecs.encode text is not latin-1"))?,
+                ))
             }
             "numpy.core.multiarray._reconstruct" | "numpy._core.multiarray._reconstruct" => Node::PendingArray,
             "numpy.dtype" => {
                 let descr = arg_ids.first().and_then(|&i| self.leaf(i)).and_then(Value::as_str);
                 Node::Dtype {
-                    descr: descr.ok_or_else(|| self.err(at, "numpy.dtype expects a type string"))?.to_string(),
+                    descr: descr
+                        .ok_or_else(|| self.err(at, "numpy.dtype expects a type string"))?
+                        .to_string(),
                     big: None,
                 }
             }
@@ -244,7 +267,11 @@ impl<'a> Machine<'a> {
             Node::Dtype { descr, .. } => {
                 // State: (version, byteorder, ...).
                 let order = match &self.nodes[state] {
-                    Node::Tuple(items) => items.get(1).and_then(|&i| self.leaf(i)).and_then(Value::as_str).map(str::to_string),
+                    Node::Tuple(items) => items
+                        .get(1)
+                        .and_then(|&i| self.leaf(i))
+                        .and_then(Value::as_str)
+                        .map(str::to_string),
                     _ => None,
                 };
                 self.nodes[target] = Node::Dtype {
@@ -271,8 +298,12 @@ impl<'a> Machine<'a> {
     fn dtype_of(&self, id: usize, at: usize) -> Result<(Dtype, bool), ParseError> {
         match &self.nodes[id] {
             Node::Dtype { descr, big } => {
-                let (ty, b) = npy::parse_descr(descr)
-                    .ok_or_else(|| self.err(at, format!("numpy dtype `{descr}` is not supported (float32 or float64 expected)")))?;
+                let (ty, b) = npy::parse_descr(descr).ok_or_else(|| {
+                    self.err(
+                        at,
+                        format!("numpy dtype `{descr}` is not supported (float32 or float64 expected)"),
+                    )
+                })?;
                 Ok((ty, big.unwrap_or(b)))
             }
             _ => Err(self.err(at, "expected a numpy dtype")),
@@ -289,7 +320,11 @@ impl<'a> Machine<'a> {
         let shape: Vec<usize> = match &self.nodes[*shape] {
             Node::Tuple(dims) => dims
                 .iter()
-                .map(|&d| self.leaf(d).and_then(Value::as_i64).and_then(|v| usize::try_from(v).ok()))
+                .map(|&d| {
+                    self.leaf(d)
+                        .and_then(Value::as_i64)
+                        .and_then(|v| usize::try_from(v).ok())
+                })
                 .collect::<Option<_>>()
                 .ok_or_else(|| self.err(at, "ndarray shape is not a tuple of sizes"))?,
             _ => return Err(self.err(at, "ndarray shape is not a tuple")),
@@ -298,21 +333,36 @@ impl<'a> Machine<'a> {
         let fortran = matches!(self.leaf(*fortran), Some(Value::Bool(true)));
         let raw = match self.leaf(*data) {
             Some(Value::Bytes(b)) => b,
-            _ => return Err(self.err(at, "ndarray data is not a bytes object (object arrays are not supported)")),
+            _ => {
+                return Err(self.err(
+                    at,
+                    "ndarray data is not a bytes object (object arrays are not supported)",
+                ));
+            }
         };
         let count = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
         if count.and_then(|c| c.checked_mul(ty.size())) != Some(raw.len()) {
-            return Err(self.err(at, format!("ndarray of shape {shape:?} does not match its {} data bytes", raw.len())));
+            return Err(self.err(
+                at,
+                format!("ndarray of shape {shape:?} does not match its {} data bytes", raw.len()),
+            ));
         }
         let values = npy::decode(raw, ty, big);
-        let data = if fortran { npy::fortran_to_c(values, &shape) } else { values };
+        let data = if fortran {
+            npy::fortran_to_c(values, &shape)
+        } else {
+            values
+        };
         Ok(npy::Array { shape, data })
     }
 
     fn run(&mut self) -> Result<usize, ParseError> {
         loop {
             let at = self.cur.pos;
-            let op = self.cur.u8().map_err(|_| self.err(at, "the pickle ends without a STOP opcode"))?;
+            let op = self
+                .cur
+                .u8()
+                .map_err(|_| self.err(at, "the pickle ends without a STOP opcode"))?;
             match op {
                 0x80 => {
                     let v = self.cur.u8()?;
@@ -368,14 +418,25 @@ impl<'a> Machine<'a> {
                 b'L' => {
                     let t = self.text_line()?;
                     let t = t.trim_end_matches('L');
-                    let v = t.parse::<i64>().map(Value::Int).unwrap_or_else(|_| Value::BigInt(t.as_bytes().to_vec()));
+                    let v = t
+                        .parse::<i64>()
+                        .map(Value::Int)
+                        .unwrap_or_else(|_| Value::BigInt(t.as_bytes().to_vec()));
                     self.push(Node::Leaf(v));
                 }
                 0x8a | 0x8b => {
-                    let n = if op == 0x8a { self.cur.u8()? as u64 } else { self.cur.u32_le()? as u64 };
+                    let n = if op == 0x8a {
+                        self.cur.u8()? as u64
+                    } else {
+                        self.cur.u32_le()? as u64
+                    };
                     let b = self.sized(n)?;
                     let v = if b.len() <= 8 {
-                        let fill = if b.last().is_some_and(|&x| x & 0x80 != 0) { 0xff } else { 0 };
+                        let fill = if b.last().is_some_and(|&x| x & 0x80 != 0) {
+                            0xff
+                        } else {
+                            0
+                        };
                         let mut buf = [fill; 8];
                         buf[..b.len()].copy_from_slice(b);
                         Value::Int(i64::from_le_bytes(buf))
@@ -464,7 +525,7 @@ impl<'a> Machine<'a> {
                 }
                 b'd' => {
                     let items = self.pop_mark(at)?;
-                    if items.len() % 2 != 0 {
+                    if !items.len().is_multiple_of(2) {
                         return Err(self.err(at, "DICT with an odd number of items"));
                     }
                     let pairs = items.chunks(2).map(|c| (c[0], c[1])).collect();
@@ -507,7 +568,9 @@ impl<'a> Machine<'a> {
                 0x93 => {
                     let name = self.pop(at)?;
                     let module = self.pop(at)?;
-                    let (Some(Value::Str(m)), Some(Value::Str(n))) = (self.leaf(module).cloned(), self.leaf(name).cloned()) else {
+                    let (Some(Value::Str(m)), Some(Value::Str(n))) =
+                        (self.leaf(module).cloned(), self.leaf(name).cloned())
+                    else {
                         return Err(self.err(at, "STACK_GLOBAL needs two strings"));
                     };
                     self.global(m, n);
@@ -585,7 +648,7 @@ impl<'a> Machine<'a> {
     }
 
     fn set_items(&mut self, dict: usize, items: Vec<usize>, at: usize) -> Result<(), ParseError> {
-        if items.len() % 2 != 0 {
+        if !items.len().is_multiple_of(2) {
             return Err(self.err(at, "SETITEMS with an odd number of items"));
         }
         match &mut self.nodes[dict] {
@@ -607,7 +670,11 @@ impl<'a> Machine<'a> {
             Node::List(v) => Value::List(v.iter().map(|&i| r(i)).collect::<Result<_, _>>()?),
             Node::Tuple(v) => Value::Tuple(v.iter().map(|&i| r(i)).collect::<Result<_, _>>()?),
             Node::Set(v) => Value::Set(v.iter().map(|&i| r(i)).collect::<Result<_, _>>()?),
-            Node::Dict(v) => Value::Dict(v.iter().map(|&(k, x)| Ok((r(k)?, r(x)?))).collect::<Result<_, ParseError>>()?),
+            Node::Dict(v) => Value::Dict(
+                v.iter()
+                    .map(|&(k, x)| Ok((r(k)?, r(x)?)))
+                    .collect::<Result<_, ParseError>>()?,
+            ),
             Node::Object { class, args, state } => Value::Object {
                 class: Box::new(r(*class)?),
                 args: Box::new(r(*args)?),
@@ -653,11 +720,15 @@ mod tests {
     #[test]
     fn protocol_2_dict_with_shared_memo() {
         // {'a': [1, -2, 3.5], 'b': 'hi', 'c': (True, None)} with the list referenced twice.
-        let mut p = vec![0x80, 2, b'}', b'q', 0, b'(', b'X', 1, 0, 0, 0, b'a', b']', b'q', 1, b'(', b'K', 1, b'J'];
+        let mut p = vec![
+            0x80, 2, b'}', b'q', 0, b'(', b'X', 1, 0, 0, 0, b'a', b']', b'q', 1, b'(', b'K', 1, b'J',
+        ];
         p.extend_from_slice(&(-2i32).to_le_bytes());
         p.push(b'G');
         p.extend_from_slice(&3.5f64.to_be_bytes());
-        p.extend_from_slice(&[b'e', b'X', 1, 0, 0, 0, b'b', 0x8c, 2, b'h', b'i', b'X', 1, 0, 0, 0, b'c', 0x88, b'N', 0x86]);
+        p.extend_from_slice(&[
+            b'e', b'X', 1, 0, 0, 0, b'b', 0x8c, 2, b'h', b'i', b'X', 1, 0, 0, 0, b'c', 0x88, b'N', 0x86,
+        ]);
         p.extend_from_slice(&[b'X', 1, 0, 0, 0, b'd', b'h', 1, b'u', b'.']);
         let v = parse(&p).unwrap();
         let a = v.get("a").unwrap().as_seq().unwrap();
@@ -674,7 +745,12 @@ mod tests {
         assert!(parse(&[0x80, 2, b'h', 7, b'.']).is_err());
         assert!(parse(&[0x80, 2, b'X', 0xff, 0xff, 0xff, 0x7f]).is_err());
         assert!(parse(&[0x80, 9]).is_err());
-        assert!(parse(&[0x80, 2, b'N', b'Q', b'.']).unwrap_err().message.contains("persistent"));
+        assert!(
+            parse(&[0x80, 2, b'N', b'Q', b'.'])
+                .unwrap_err()
+                .message
+                .contains("persistent")
+        );
         assert!(parse(&[]).is_err());
         assert!(parse(&[0x80, 2, b'(', b'0', b'.']).is_err());
     }

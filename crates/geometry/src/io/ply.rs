@@ -65,7 +65,9 @@ fn parse_header(bytes: &[u8]) -> Result<Header, ParseError> {
         if cur.pos > 1 << 20 {
             return Err(ParseError::line(line_no, "no `end_header` in the first MiB"));
         }
-        let raw = cur.line().map_err(|_| ParseError::line(line_no + 1, "the header has no `end_header` line"))?;
+        let raw = cur
+            .line()
+            .map_err(|_| ParseError::line(line_no + 1, "the header has no `end_header` line"))?;
         line_no += 1;
         let text = std::str::from_utf8(raw)
             .map_err(|_| ParseError::line(line_no, "header line is not text"))?
@@ -85,7 +87,10 @@ fn parse_header(bytes: &[u8]) -> Result<Header, ParseError> {
                     Some("binary_little_endian") => Encoding::BinaryLe,
                     Some("binary_big_endian") => Encoding::BinaryBe,
                     other => {
-                        return Err(ParseError::line(line_no, format!("unknown PLY format `{}`", other.unwrap_or(""))));
+                        return Err(ParseError::line(
+                            line_no,
+                            format!("unknown PLY format `{}`", other.unwrap_or("")),
+                        ));
                     }
                 })
             }
@@ -118,12 +123,22 @@ fn parse_header(bytes: &[u8]) -> Result<Header, ParseError> {
                         name: name.to_string(),
                         kind: Kind::Scalar(scalar(ty, line_no)?),
                     },
-                    _ => return Err(ParseError::line(line_no, "expected `property TYPE NAME` or `property list T T NAME`")),
+                    _ => {
+                        return Err(ParseError::line(
+                            line_no,
+                            "expected `property TYPE NAME` or `property list T T NAME`",
+                        ));
+                    }
                 };
                 el.props.push(prop);
             }
             "end_header" => break,
-            other => return Err(ParseError::line(line_no, format!("unknown PLY header keyword `{other}`"))),
+            other => {
+                return Err(ParseError::line(
+                    line_no,
+                    format!("unknown PLY header keyword `{other}`"),
+                ));
+            }
         }
     }
     let encoding = encoding.ok_or_else(|| ParseError::field("format", "the PLY header has no `format` line"))?;
@@ -144,20 +159,33 @@ struct Layout {
 
 fn layout(el: &Element) -> Result<Layout, ParseError> {
     let find = |names: &[&str]| -> Option<usize> {
-        el.props.iter().position(|p| names.contains(&p.name.as_str()) && matches!(p.kind, Kind::Scalar(_)))
+        el.props
+            .iter()
+            .position(|p| names.contains(&p.name.as_str()) && matches!(p.kind, Kind::Scalar(_)))
     };
     let xyz = match (find(&["x"]), find(&["y"]), find(&["z"])) {
         (Some(x), Some(y), Some(z)) => [x, y, z],
         _ => {
-            return Err(ParseError::line(el.line, "the `vertex` element needs scalar properties x, y and z"));
+            return Err(ParseError::line(
+                el.line,
+                "the `vertex` element needs scalar properties x, y and z",
+            ));
         }
     };
-    let normals = match (find(&["nx", "normal_x"]), find(&["ny", "normal_y"]), find(&["nz", "normal_z"])) {
+    let normals = match (
+        find(&["nx", "normal_x"]),
+        find(&["ny", "normal_y"]),
+        find(&["nz", "normal_z"]),
+    ) {
         (Some(a), Some(b), Some(c)) => Some([a, b, c]),
         _ => None,
     };
     let intensity = find(&["intensity", "scalar_intensity", "reflectance", "scalar_Intensity"]);
-    Ok(Layout { xyz, normals, intensity })
+    Ok(Layout {
+        xyz,
+        normals,
+        intensity,
+    })
 }
 
 fn min_item_size(el: &Element) -> usize {
@@ -244,9 +272,12 @@ fn parse_binary(bytes: &[u8], h: &Header, vi: usize, lay: &Layout) -> Result<Poi
                         let at = cur.pos;
                         let n = len.decode(cur.take(len.size())?, big);
                         if !(n >= 0.0 && n.fract() == 0.0) {
-                            return Err(ParseError::offset(at, format!("list `{}` has an invalid length {n}", p.name)));
+                            return Err(ParseError::offset(
+                                at,
+                                format!("list `{}` has an invalid length {n}", p.name),
+                            ));
                         }
-                        let bytes_needed = (n as usize).checked_mul(item.size()).unwrap_or(usize::MAX);
+                        let bytes_needed = (n as usize).saturating_mul(item.size());
                         cur.take(bytes_needed)?;
                         vals.push(0.0);
                     }
@@ -268,7 +299,11 @@ fn parse_ascii(bytes: &[u8], h: &Header, vi: usize, lay: &Layout) -> Result<Poin
         crate::error::Location::Line(l) => ParseError::line(l + h.lines, e.message),
         _ => e,
     })?;
-    let mut lines = text.lines().enumerate().map(|(i, l)| (i + 1 + h.lines, l)).filter(|(_, l)| !l.trim().is_empty());
+    let mut lines = text
+        .lines()
+        .enumerate()
+        .map(|(i, l)| (i + 1 + h.lines, l))
+        .filter(|(_, l)| !l.trim().is_empty());
     let mut vals = Vec::new();
     for el in &h.elements[..=vi] {
         let is_vertex = std::ptr::eq(el, &h.elements[vi]);
@@ -287,7 +322,8 @@ fn parse_ascii(bytes: &[u8], h: &Header, vi: usize, lay: &Layout) -> Result<Poin
             vals.clear();
             for p in &el.props {
                 let mut next = || {
-                    tok.next().ok_or_else(|| ParseError::line(ln, format!("too few values for property `{}`", p.name)))
+                    tok.next()
+                        .ok_or_else(|| ParseError::line(ln, format!("too few values for property `{}`", p.name)))
                 };
                 match p.kind {
                     Kind::Scalar(_) => vals.push(number(next()?, ln, &p.name)?),
@@ -388,7 +424,9 @@ mod tests {
         let cut = &ok[..ok.len() - 3];
         let e = parse(cut).unwrap_err();
         assert!(e.message.contains("only"), "{e}");
-        let lying = String::from_utf8_lossy(&ok).replace("vertex 2", "vertex 99999999999").into_bytes();
+        let lying = String::from_utf8_lossy(&ok)
+            .replace("vertex 2", "vertex 99999999999")
+            .into_bytes();
         assert!(parse(&lying).is_err());
         assert!(parse(b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nend_header\n1\n").is_err());
         assert!(parse(b"plx\n").is_err());

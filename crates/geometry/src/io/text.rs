@@ -29,14 +29,27 @@ struct Columns {
 fn columns_from_header(names: &[&str], line: usize) -> Result<Columns, ParseError> {
     let norm: Vec<String> = names
         .iter()
-        .map(|n| n.trim_matches(|c| c == '"' || c == '\'' || c == '/' || c == '#').trim().to_ascii_lowercase())
+        .map(|n| {
+            n.trim_matches(|c| c == '"' || c == '\'' || c == '/' || c == '#')
+                .trim()
+                .to_ascii_lowercase()
+        })
         .collect();
     let find = |cands: &[&str]| norm.iter().position(|n| cands.contains(&n.as_str()));
     let xyz = match (find(&["x", "//x"]), find(&["y"]), find(&["z"])) {
         (Some(x), Some(y), Some(z)) => [x, y, z],
-        _ => return Err(ParseError::line(line, format!("header `{}` has no x, y and z columns", names.join(" ")))),
+        _ => {
+            return Err(ParseError::line(
+                line,
+                format!("header `{}` has no x, y and z columns", names.join(" ")),
+            ));
+        }
     };
-    let normals = match (find(&["nx", "normal_x"]), find(&["ny", "normal_y"]), find(&["nz", "normal_z"])) {
+    let normals = match (
+        find(&["nx", "normal_x"]),
+        find(&["ny", "normal_y"]),
+        find(&["nz", "normal_z"]),
+    ) {
         (Some(a), Some(b), Some(c)) => Some([a, b, c]),
         _ => None,
     };
@@ -94,10 +107,15 @@ pub fn parse(bytes: &[u8]) -> Result<PointCloud, ParseError> {
     for (ln, line) in rows {
         let toks = split(line, delim);
         if toks.len() < needed {
-            return Err(ParseError::line(ln, format!("expected at least {needed} columns, found {}", toks.len())));
+            return Err(ParseError::line(
+                ln,
+                format!("expected at least {needed} columns, found {}", toks.len()),
+            ));
         }
         let get = |i: usize| number(toks[i], ln, &format!("column {}", i + 1)).map(|v| v as f32);
-        cloud.points.push([get(cols.xyz[0])?, get(cols.xyz[1])?, get(cols.xyz[2])?]);
+        cloud
+            .points
+            .push([get(cols.xyz[0])?, get(cols.xyz[1])?, get(cols.xyz[2])?]);
         if let (Some(n), Some(c)) = (cloud.normals.as_mut(), cols.normals) {
             n.push([get(c[0])?, get(c[1])?, get(c[2])?]);
         }

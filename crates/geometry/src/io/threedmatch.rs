@@ -48,26 +48,37 @@ fn data_lines(text: &str) -> impl Iterator<Item = (usize, Vec<&str>)> {
         .filter(|(_, t)| !t.is_empty())
 }
 
+/// A block header `(i, j, n)` and its matrix.
+type Block<const R: usize, const C: usize> = (usize, usize, usize, [[f64; C]; R]);
+
 /// Reads blocks of a header `i j n` and `rows` rows of `cols` numbers.
-fn blocks<const R: usize, const C: usize>(bytes: &[u8]) -> Result<Vec<(usize, usize, usize, [[f64; C]; R])>, ParseError> {
+fn blocks<const R: usize, const C: usize>(bytes: &[u8]) -> Result<Vec<Block<R, C>>, ParseError> {
     let text = utf8(bytes)?;
     let mut lines = data_lines(text);
     let mut out = Vec::new();
     while let Some((ln, head)) = lines.next() {
         if head.len() != 3 {
-            return Err(ParseError::line(ln, format!("expected a header `i j n`, found {} values", head.len())));
+            return Err(ParseError::line(
+                ln,
+                format!("expected a header `i j n`, found {} values", head.len()),
+            ));
         }
         let i = count(head[0], ln, "fragment index i")?;
         let j = count(head[1], ln, "fragment index j")?;
         // est.log writes -1 for the frame count.
-        let n = head[2].parse::<i64>().map_err(|_| ParseError::line(ln, format!("`{}` is not an integer", head[2])))?;
+        let n = head[2]
+            .parse::<i64>()
+            .map_err(|_| ParseError::line(ln, format!("`{}` is not an integer", head[2])))?;
         let mut m = [[0.0; C]; R];
         for (r, row) in m.iter_mut().enumerate() {
-            let (l, vals) = lines
-                .next()
-                .ok_or_else(|| ParseError::line(ln, format!("the block for pair ({i}, {j}) ends after {r} of {R} rows")))?;
+            let (l, vals) = lines.next().ok_or_else(|| {
+                ParseError::line(ln, format!("the block for pair ({i}, {j}) ends after {r} of {R} rows"))
+            })?;
             if vals.len() != C {
-                return Err(ParseError::line(l, format!("expected {C} numbers in a matrix row, found {}", vals.len())));
+                return Err(ParseError::line(
+                    l,
+                    format!("expected {C} numbers in a matrix row, found {}", vals.len()),
+                ));
             }
             for (c, v) in vals.iter().enumerate() {
                 row[c] = number(v, l, "matrix entry")?;
@@ -109,7 +120,10 @@ pub fn parse_overlap(bytes: &[u8]) -> Result<Vec<OverlapEntry>, ParseError> {
             let ln = k + 1;
             let t: Vec<&str> = l.split([',', ' ', '\t']).filter(|s| !s.is_empty()).collect();
             if t.len() != 3 {
-                return Err(ParseError::line(ln, format!("expected `i,j,overlap`, found {} values", t.len())));
+                return Err(ParseError::line(
+                    ln,
+                    format!("expected `i,j,overlap`, found {} values", t.len()),
+                ));
             }
             Ok(OverlapEntry {
                 i: count(t[0], ln, "i")?,
@@ -171,7 +185,11 @@ pub fn read_benchmark(dir: &Path) -> Result<Vec<BenchmarkScene>, Error> {
             Ok(BenchmarkScene {
                 gt: read_with(&sd.join("gt.log"), parse_log)?,
                 info: read_with(&sd.join("gt.info"), parse_info)?,
-                overlap: if overlap_path.is_file() { Some(read_with(&overlap_path, parse_overlap)?) } else { None },
+                overlap: if overlap_path.is_file() {
+                    Some(read_with(&overlap_path, parse_overlap)?)
+                } else {
+                    None
+                },
                 name,
             })
         })
@@ -185,8 +203,18 @@ mod tests {
     #[test]
     fn log_round_trip_and_errors() {
         let e = vec![
-            LogEntry { i: 0, j: 2, n_frames: 60, pose: Rigid::from_euler_xyz(0.1, 0.2, 0.3).compose(&Rigid::from_translation([1.0, -2.0, 0.5])) },
-            LogEntry { i: 3, j: 7, n_frames: 0, pose: Rigid::identity() },
+            LogEntry {
+                i: 0,
+                j: 2,
+                n_frames: 60,
+                pose: Rigid::from_euler_xyz(0.1, 0.2, 0.3).compose(&Rigid::from_translation([1.0, -2.0, 0.5])),
+            },
+            LogEntry {
+                i: 3,
+                j: 7,
+                n_frames: 0,
+                pose: Rigid::identity(),
+            },
         ];
         let back = parse_log(format_log(&e).as_bytes()).unwrap();
         assert_eq!(back.len(), 2);

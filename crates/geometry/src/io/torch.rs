@@ -26,11 +26,17 @@ pub fn parse_object(bytes: &[u8]) -> Result<Value, ParseError> {
         _ => false,
     };
     if !magic_ok {
-        return Err(ParseError::offset(0, "not a legacy torch.save stream (wrong magic number)"));
+        return Err(ParseError::offset(
+            0,
+            "not a legacy torch.save stream (wrong magic number)",
+        ));
     }
     let (proto, pos2) = pickle::parse_at(bytes, pos)?;
     if proto.as_i64() != Some(PROTOCOL) {
-        return Err(ParseError::offset(pos, format!("unsupported torch protocol {proto:?}, expected {PROTOCOL}")));
+        return Err(ParseError::offset(
+            pos,
+            format!("unsupported torch protocol {proto:?}, expected {PROTOCOL}"),
+        ));
     }
     let (info, pos3) = pickle::parse_at(bytes, pos2)?;
     if info.get("little_endian") == Some(&Value::Bool(false)) {
@@ -39,7 +45,10 @@ pub fn parse_object(bytes: &[u8]) -> Result<Value, ParseError> {
     let (object, pos4) = pickle::parse_at(bytes, pos3)?;
     let (keys, _) = pickle::parse_at(bytes, pos4)?;
     if keys.as_seq().is_some_and(|k| !k.is_empty()) {
-        return Err(ParseError::offset(pos4, "the file holds torch tensors; superreg reads numpy arrays saved with torch.save"));
+        return Err(ParseError::offset(
+            pos4,
+            "the file holds torch tensors; superreg reads numpy arrays saved with torch.save",
+        ));
     }
     Ok(object)
 }
@@ -56,7 +65,10 @@ fn point_array(v: &Value) -> Option<&Array> {
 pub fn parse_cloud(bytes: &[u8]) -> Result<PointCloud, ParseError> {
     let obj = parse_object(bytes)?;
     let array = point_array(&obj).ok_or_else(|| {
-        ParseError::whole(format!("expected a numpy (N, 3) array (or a dict with `points`), found a {}", obj.kind()))
+        ParseError::whole(format!(
+            "expected a numpy (N, 3) array (or a dict with `points`), found a {}",
+            obj.kind()
+        ))
     })?;
     Ok(PointCloud::from_points(array.to_points()?))
 }

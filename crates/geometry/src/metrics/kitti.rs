@@ -39,7 +39,11 @@ pub fn kitti_summary(pairs: &[KittiPair]) -> KittiSummary {
     let ok: Vec<&KittiPair> = pairs.iter().filter(|p| p.success).collect();
     KittiSummary {
         pairs: pairs.len(),
-        recall: if pairs.is_empty() { 0.0 } else { ok.len() as f64 / pairs.len() as f64 },
+        recall: if pairs.is_empty() {
+            0.0
+        } else {
+            ok.len() as f64 / pairs.len() as f64
+        },
         rre_deg: mean(&ok.iter().map(|p| p.rre_deg).collect::<Vec<_>>()),
         rte_m: mean(&ok.iter().map(|p| p.rte_m).collect::<Vec<_>>()),
     }
@@ -59,7 +63,10 @@ mod tests {
             ..Rigid::from_axis_angle([0.0, 0.0, 1.0], 6f64.to_radians())
         };
         let res: Vec<KittiPair> = [good, far, twisted].iter().map(|e| kitti_pair(e, &gt)).collect();
-        assert_eq!(res.iter().map(|r| r.success).collect::<Vec<_>>(), vec![true, false, false]);
+        assert_eq!(
+            res.iter().map(|r| r.success).collect::<Vec<_>>(),
+            vec![true, false, false]
+        );
         let s = kitti_summary(&res);
         assert!((s.recall - 1.0 / 3.0).abs() < 1e-12);
         assert!((s.rte_m.unwrap() - 1.0).abs() < 1e-12);

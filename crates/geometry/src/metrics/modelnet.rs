@@ -99,7 +99,9 @@ pub fn modelnet_summary(pairs: &[ModelNetPair]) -> ModelNetSummary {
         r_mae: avg(&|p| p.r_mae),
         t_rmse: avg(&|p| p.t_mse).sqrt(),
         t_mae: avg(&|p| p.t_mae),
-        chamfer_dist: chamfer.filter(|c| !c.is_empty()).map(|c| c.iter().sum::<f64>() / c.len() as f64),
+        chamfer_dist: chamfer
+            .filter(|c| !c.is_empty())
+            .map(|c| c.iter().sum::<f64>() / c.len() as f64),
     }
 }
 

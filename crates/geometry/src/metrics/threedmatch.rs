@@ -20,7 +20,14 @@ pub const MAX_P: f64 = 0.04;
 pub fn transformation_error_p(est: &Rigid, gt: &Rigid, info: &[[f64; 6]; 6]) -> Option<f64> {
     let delta = gt.inverse().compose(est);
     let q = delta.quaternion_wxyz();
-    let xi = [delta.translation.x, delta.translation.y, delta.translation.z, q[1], q[2], q[3]];
+    let xi = [
+        delta.translation.x,
+        delta.translation.y,
+        delta.translation.z,
+        q[1],
+        q[2],
+        q[3],
+    ];
     let s00 = info[0][0];
     if !(s00.is_finite() && s00 > 0.0) {
         return None;
@@ -96,7 +103,11 @@ pub fn scene_recall(scene: &BenchmarkScene, estimates: &[LogEntry]) -> SceneReca
         name: scene.name.clone(),
         pairs,
         successes: ok.len(),
-        recall: if pairs == 0 { 0.0 } else { ok.len() as f64 / pairs as f64 },
+        recall: if pairs == 0 {
+            0.0
+        } else {
+            ok.len() as f64 / pairs as f64
+        },
         rre_deg: median(&ok.iter().filter_map(|o| o.rre_deg).collect::<Vec<_>>()),
         rte_m: median(&ok.iter().filter_map(|o| o.rte_m).collect::<Vec<_>>()),
         outcomes,
@@ -105,11 +116,7 @@ pub fn scene_recall(scene: &BenchmarkScene, estimates: &[LogEntry]) -> SceneReca
 
 /// Evaluates all scenes; `estimates[k]` belongs to `scenes[k]`.
 pub fn registration_recall(scenes: &[BenchmarkScene], estimates: &[Vec<LogEntry>]) -> RecallSummary {
-    let results: Vec<SceneRecall> = scenes
-        .iter()
-        .zip(estimates)
-        .map(|(s, e)| scene_recall(s, e))
-        .collect();
+    let results: Vec<SceneRecall> = scenes.iter().zip(estimates).map(|(s, e)| scene_recall(s, e)).collect();
     RecallSummary {
         recall: mean(&results.iter().map(|s| s.recall).collect::<Vec<_>>()).unwrap_or(0.0),
         rre_deg: mean(&results.iter().filter_map(|s| s.rre_deg).collect::<Vec<_>>()),
@@ -144,7 +151,12 @@ mod tests {
 
     #[test]
     fn recall_counts_only_non_consecutive_pairs_and_missing_fail() {
-        let entry = |i, j, pose| LogEntry { i, j, n_frames: 50, pose };
+        let entry = |i, j, pose| LogEntry {
+            i,
+            j,
+            n_frames: 50,
+            pose,
+        };
         let scene = BenchmarkScene {
             name: "s".into(),
             gt: vec![
@@ -155,14 +167,19 @@ mod tests {
             ],
             info: [(0, 1), (0, 2), (0, 3), (1, 5)]
                 .iter()
-                .map(|&(i, j)| InfoEntry { i, j, n: 50, info: diag_info([1.0; 6]) })
+                .map(|&(i, j)| InfoEntry {
+                    i,
+                    j,
+                    n: 50,
+                    info: diag_info([1.0; 6]),
+                })
                 .collect(),
             overlap: None,
         };
         let est = vec![
             entry(0, 2, Rigid::from_translation([0.1, 0.0, 0.0])), // p = 0.01: success
             entry(0, 3, Rigid::from_translation([0.3, 0.0, 0.0])), // p = 0.09: failure
-            // (1, 5) missing: failure. (0, 1) is consecutive and not counted.
+                                                                   // (1, 5) missing: failure. (0, 1) is consecutive and not counted.
         ];
         let r = scene_recall(&scene, &est);
         assert_eq!(r.pairs, 3);

@@ -1,0 +1,50 @@
+//! The one place the compute backend is chosen: cargo feature `ndarray` (default, CPU) or
+//! `wgpu` (GPU through Vulkan/Metal/DX12; wins when both are enabled).
+
+use burn::tensor::Device;
+
+#[cfg(not(any(feature = "ndarray", feature = "wgpu")))]
+compile_error!("superreg-model needs a backend: enable the `ndarray` or the `wgpu` feature");
+
+/// Name of the backend this build runs on.
+#[cfg(feature = "wgpu")]
+pub const BACKEND: &str = "wgpu";
+#[cfg(all(feature = "ndarray", not(feature = "wgpu")))]
+pub const BACKEND: &str = "ndarray";
+
+/// Device for inference (`eval`, `register`): no autodiff bookkeeping.
+#[cfg(feature = "wgpu")]
+pub fn inference_device() -> Device {
+    Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)
+}
+
+/// Device for inference (`eval`, `register`): no autodiff bookkeeping.
+#[cfg(all(feature = "ndarray", not(feature = "wgpu")))]
+#[allow(deprecated)] // burn-ndarray is deprecated upstream but faster than `flex` on our matmuls
+pub fn inference_device() -> Device {
+    Device::ndarray()
+}
+
+/// Device for training: the inference device with autodiff enabled.
+pub fn training_device() -> Device {
+    inference_device().autodiff()
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::Tensor;
+
+    #[test]
+    fn backend_computes_a_matmul_and_its_gradient() {
+        let device = super::training_device();
+        let a = Tensor::<2>::from_floats([[1.0, 2.0], [3.0, 4.0]], &device).require_grad();
+        let b = Tensor::<2>::from_floats([[5.0, 6.0], [7.0, 8.0]], &device);
+        let c = a.clone().matmul(b);
+        let got: Vec<f32> = c.clone().into_data().try_to_vec().unwrap();
+        assert_eq!(got, vec![19.0, 22.0, 43.0, 50.0]);
+        // d(sum(A B))/dA = 1 B^T: each row is the row sums of B.
+        let grads = c.sum().backward();
+        let g: Vec<f32> = a.grad(&grads).unwrap().into_data().try_to_vec().unwrap();
+        assert_eq!(g, vec![11.0, 15.0, 11.0, 15.0]);
+    }
+}
