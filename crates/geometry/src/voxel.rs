@@ -38,26 +38,49 @@ fn voxel_key(p: &[f32; 3], inv: f64) -> [i64; 3] {
 /// from a config, see [`check_voxel_size`]).
 pub fn voxel_groups(points: &[[f32; 3]], dl: f32) -> VoxelGroups {
     let inv = 1.0 / dl as f64;
-    let mut keyed: Vec<([i64; 3], u32)> = points
+    let keyed: Vec<([i64; 3], u32)> = points
         .par_iter()
         .enumerate()
         .filter(|(_, p)| is_finite(p))
         .map(|(i, p)| (voxel_key(p, inv), i as u32))
         .collect();
-    // Sorting by (key, index) keeps the summation order inside a voxel fixed.
-    keyed.par_sort_unstable();
-    let mut offsets = Vec::with_capacity(keyed.len() / 4 + 2);
+    let (lo, hi) = keyed.iter().fold(([i64::MAX; 3], [i64::MIN; 3]), |(lo, hi), (k, _)| {
+        (std::array::from_fn(|a| lo[a].min(k[a])), std::array::from_fn(|a| hi[a].max(k[a])))
+    });
+    // Sorting by (key, index) keeps the summation order inside a voxel fixed. When every
+    // axis spans fewer than 2^21 voxels the key packs into one u64 with the same order,
+    // which sorts several times faster.
+    if (0..3).all(|a| hi[a].saturating_sub(lo[a]) < 1 << 21) {
+        let mut packed: Vec<(u64, u32)> = keyed
+            .iter()
+            .map(|(k, i)| {
+                let o = |a: usize| (k[a] - lo[a]) as u64;
+                ((o(0) << 42) | (o(1) << 21) | o(2), *i)
+            })
+            .collect();
+        packed.par_sort_unstable();
+        group_sorted(&packed)
+    } else {
+        let mut keyed = keyed;
+        keyed.par_sort_unstable();
+        group_sorted(&keyed)
+    }
+}
+
+/// Runs of equal keys in a sorted `(key, index)` list become the groups.
+fn group_sorted<K: PartialEq>(sorted: &[(K, u32)]) -> VoxelGroups {
+    let mut offsets = Vec::with_capacity(sorted.len() / 4 + 2);
     offsets.push(0u32);
-    for i in 1..keyed.len() {
-        if keyed[i].0 != keyed[i - 1].0 {
+    for i in 1..sorted.len() {
+        if sorted[i].0 != sorted[i - 1].0 {
             offsets.push(i as u32);
         }
     }
-    if !keyed.is_empty() {
-        offsets.push(keyed.len() as u32);
+    if !sorted.is_empty() {
+        offsets.push(sorted.len() as u32);
     }
     VoxelGroups {
-        members: keyed.into_iter().map(|(_, i)| i).collect(),
+        members: sorted.iter().map(|(_, i)| *i).collect(),
         offsets,
     }
 }
@@ -165,6 +188,18 @@ mod tests {
         // Every output voxel holds one barycentre, so no two outputs share a voxel.
         let keys: std::collections::HashSet<_> = a.iter().map(|p| voxel_key(p, 4.0)).collect();
         assert_eq!(keys.len(), a.len());
+    }
+
+    #[test]
+    fn packed_and_wide_keys_agree() {
+        // Spanning more than 2^21 voxels takes the wide-key path; the order is the same.
+        let pts = [[0.1, 0.0, 0.0], [3.0e5, 0.0, 0.0], [0.25, 0.0, 0.0], [-1.0, 5.0, 0.0]];
+        let wide = voxel_subsample(&pts, 0.1);
+        let narrow = voxel_subsample(&[pts[0], pts[2], pts[3]], 0.1);
+        assert_eq!(wide.len(), 4);
+        assert_eq!(&wide[..3], &narrow[..]);
+        assert_eq!(wide[0], [-1.0, 5.0, 0.0]);
+        assert_eq!(wide[3], [3.0e5, 0.0, 0.0]);
     }
 
     #[test]
