@@ -7,4 +7,4 @@ dest="$(dirname "$root")/ci-check"
 rm -rf "$dest"
 git clone -q "$root" "$dest"
 cd "$dest"
-CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$root/target-ci}" CI=true bash .ci/run
+CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$dest-target}" CI=true bash .ci/run
