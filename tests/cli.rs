@@ -192,7 +192,11 @@ fn eval_of_perturbed_estimates_matches_a_hand_count() {
             0.5 * (rtes[n / 2 - 1] + rtes[n / 2])
         };
         // gt.log rotations are orthonormal to ~1e-4, so R_gt (0.1, 0, 0) has length 0.1 +- 1e-5.
-        assert!((row["rte"].as_f64().unwrap() - median).abs() < 1e-4, "{scene}: {} vs {median}", row["rte"]);
+        assert!(
+            (row["rte"].as_f64().unwrap() - median).abs() < 1e-4,
+            "{scene}: {} vs {median}",
+            row["rte"]
+        );
         recalls.push(want);
     }
     let mean = recalls.iter().sum::<f64>() / 8.0;

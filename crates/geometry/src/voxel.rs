@@ -45,7 +45,10 @@ pub fn voxel_groups(points: &[[f32; 3]], dl: f32) -> VoxelGroups {
         .map(|(i, p)| (voxel_key(p, inv), i as u32))
         .collect();
     let (lo, hi) = keyed.iter().fold(([i64::MAX; 3], [i64::MIN; 3]), |(lo, hi), (k, _)| {
-        (std::array::from_fn(|a| lo[a].min(k[a])), std::array::from_fn(|a| hi[a].max(k[a])))
+        (
+            std::array::from_fn(|a| lo[a].min(k[a])),
+            std::array::from_fn(|a| hi[a].max(k[a])),
+        )
     });
     // Sorting by (key, index) keeps the summation order inside a voxel fixed. When every
     // axis spans fewer than 2^21 voxels the key packs into one u64 with the same order,
