@@ -12,6 +12,7 @@ pub mod mesh;
 pub mod metrics;
 pub mod neighbors;
 pub mod overlap;
+pub mod ransac;
 pub mod transform;
 pub mod voxel;
 

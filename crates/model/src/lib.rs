@@ -2,7 +2,12 @@
 //! chosen in one place, [`backend`], by cargo feature.
 
 pub mod backend;
+pub mod filter;
+pub mod head;
 pub mod kabsch;
+pub mod matching;
+pub mod softmax;
 
 pub use backend::{BACKEND, inference_device, training_device};
+pub use head::{HeadConfig, HeadOutput, RegistrationHead};
 pub use kabsch::weighted_kabsch;

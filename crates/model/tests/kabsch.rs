@@ -16,13 +16,11 @@ fn values<const D: usize>(t: Tensor<D>) -> Vec<f64> {
     t.into_data().convert::<f64>().try_into_vec::<f64>().unwrap()
 }
 
+/// Source points, target points, weights and the pose that maps one onto the other.
+type Problem = (Vec<[f64; 3]>, Vec<[f64; 3]>, Vec<f64>, Rigid);
+
 /// Random source points, target = pose(source) + noise, and positive weights.
-fn problem(
-    rng: &mut ChaCha8Rng,
-    k: usize,
-    noise: f64,
-    planar: bool,
-) -> (Vec<[f64; 3]>, Vec<[f64; 3]>, Vec<f64>, Rigid) {
+fn problem(rng: &mut ChaCha8Rng, k: usize, noise: f64, planar: bool) -> Problem {
     let pose = Rigid::from_euler_xyz(
         rng.random_range(-3.0..3.0),
         rng.random_range(-1.5..1.5),

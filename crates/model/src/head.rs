@@ -1,0 +1,177 @@
+//! The registration head: enhanced superpoint features and positions of a batch of pairs in;
+//! correlation, correspondences, the kept set and the SE(3) transform out.
+
+use burn::module::Module;
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use superreg_geometry::ransac::ransac;
+
+use crate::filter::{Filter, host_weights, keep_top, top_k_count};
+use crate::kabsch::weighted_kabsch;
+use crate::matching::{Correspondences, MatcherConfig, MatcherKind, SinkhornParams, correlation, correspondences};
+
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct HeadConfig {
+    pub matcher: MatcherConfig,
+    pub filter: Filter,
+}
+
+impl HeadConfig {
+    pub fn init(&self, device: &Device) -> RegistrationHead {
+        RegistrationHead {
+            sinkhorn: (self.matcher.kind == MatcherKind::Sinkhorn).then(|| SinkhornParams::new(device)),
+            config: *self,
+        }
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct RegistrationHead {
+    pub sinkhorn: Option<SinkhornParams>,
+    #[module(skip)]
+    pub config: HeadConfig,
+}
+
+/// One pair's matches after filtering.
+#[derive(Debug, Clone)]
+pub struct PairMatches {
+    /// All `min(M', N')` correspondences.
+    pub all: Correspondences,
+    /// The ones used for the pose, and their positions in `all`.
+    pub kept: Correspondences,
+    pub kept_index: Vec<usize>,
+}
+
+#[derive(Debug, Clone)]
+pub struct HeadOutput {
+    pub correlation: Tensor<3>,
+    pub pairs: Vec<PairMatches>,
+    /// `[B, 3, 3]` and `[B, 3]`: source into target.
+    pub rotation: Tensor<3>,
+    pub translation: Tensor<2>,
+}
+
+fn rows(points: &Tensor<3>, b: usize, idx: &[u32]) -> Tensor<2> {
+    let device = points.device();
+    let i = Tensor::<1, Int>::from_data(
+        TensorData::new(idx.iter().map(|&v| v as i64).collect::<Vec<_>>(), [idx.len()]),
+        &device,
+    );
+    let [_, n, _] = points.dims();
+    points
+        .clone()
+        .slice([b..b + 1, 0..n, 0..3])
+        .squeeze_dim::<2>(0)
+        .select(0, i)
+}
+
+fn host_rows(points: &Tensor<3>, b: usize, idx: &[u32]) -> Vec<[f64; 3]> {
+    let v = rows(points, b, idx)
+        .into_data()
+        .convert::<f64>()
+        .try_into_vec::<f64>()
+        .expect("points");
+    v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
+}
+
+impl RegistrationHead {
+    /// `fx [B, M, D]`, `fy [B, N, D]` features and `px [B, M, 3]`, `py [B, N, 3]` positions,
+    /// padded; `lengths_*` give each pair's true sizes.
+    pub fn forward(
+        &self,
+        fx: Tensor<3>,
+        fy: Tensor<3>,
+        px: &Tensor<3>,
+        py: &Tensor<3>,
+        lengths_x: &[usize],
+        lengths_y: &[usize],
+    ) -> HeadOutput {
+        let cfg = &self.config;
+        let c = correlation(fx, fy, lengths_x, lengths_y, &cfg.matcher, self.sinkhorn.as_ref());
+        let all = correspondences(&c, lengths_x, lengths_y);
+        let pairs: Vec<PairMatches> = all
+            .into_iter()
+            .map(|a| {
+                let k = a.src.len();
+                let (kept, kept_index) = match cfg.filter {
+                    Filter::TopK { fraction, min_keep } => keep_top(&a, top_k_count(k, fraction, min_keep)),
+                    Filter::Ransac { top_k: Some(f), .. } => keep_top(&a, top_k_count(k, f, 3)),
+                    Filter::None | Filter::Ransac { top_k: None, .. } => (a.clone(), (0..k).collect()),
+                };
+                PairMatches {
+                    all: a,
+                    kept,
+                    kept_index,
+                }
+            })
+            .collect();
+        let (rotation, translation) = match cfg.filter {
+            Filter::Ransac { ransac: rc, .. } => self.ransac_poses(&pairs, px, py, rc),
+            _ => Self::kabsch_poses(&pairs, px, py),
+        };
+        HeadOutput {
+            correlation: c,
+            pairs,
+            rotation,
+            translation,
+        }
+    }
+
+    /// Weighted Kabsch on the kept correspondences, padded to a common count with zero weights.
+    fn kabsch_poses(pairs: &[PairMatches], px: &Tensor<3>, py: &Tensor<3>) -> (Tensor<3>, Tensor<2>) {
+        let kmax = pairs.iter().map(|p| p.kept.src.len()).max().unwrap_or(0).max(1);
+        let device = px.device();
+        let pad2 = |t: Tensor<2>| {
+            let k = t.dims()[0];
+            if k == kmax {
+                t
+            } else {
+                Tensor::cat(vec![t, Tensor::zeros([kmax - k, 3], &device)], 0)
+            }
+        };
+        let (mut s, mut t, mut w) = (Vec::new(), Vec::new(), Vec::new());
+        for (b, p) in pairs.iter().enumerate() {
+            s.push(pad2(rows(px, b, &p.kept.src)));
+            t.push(pad2(rows(py, b, &p.kept.tgt)));
+            let k = p.kept.weights.dims()[0];
+            let wb = p.kept.weights.clone();
+            w.push(if k == kmax {
+                wb
+            } else {
+                Tensor::cat(vec![wb, Tensor::zeros([kmax - k], &device)], 0)
+            });
+        }
+        weighted_kabsch(Tensor::stack(s, 0), Tensor::stack(t, 0), Tensor::stack(w, 0))
+    }
+
+    /// RANSAC per pair on the host (no gradient); falls back to Kabsch when it cannot run.
+    fn ransac_poses(
+        &self,
+        pairs: &[PairMatches],
+        px: &Tensor<3>,
+        py: &Tensor<3>,
+        rc: superreg_geometry::ransac::RansacConfig,
+    ) -> (Tensor<3>, Tensor<2>) {
+        let device = px.device();
+        let (mut rs, mut ts) = (Vec::new(), Vec::new());
+        for (b, p) in pairs.iter().enumerate() {
+            let src = host_rows(px, b, &p.kept.src);
+            let tgt = host_rows(py, b, &p.kept.tgt);
+            let w = host_weights(&p.kept.weights);
+            // A seed per pair keeps pairs independent and the batch deterministic.
+            let rc = superreg_geometry::ransac::RansacConfig {
+                seed: rc.seed.wrapping_add(b as u64),
+                ..rc
+            };
+            let pose = match ransac(&src, &tgt, &w, &rc) {
+                Some(r) => r.pose,
+                None => superreg_geometry::kabsch::weighted_kabsch(&src, &tgt, &w).unwrap_or_default(),
+            };
+            rs.extend(pose.rotation.transpose().as_slice().iter().copied());
+            ts.extend(pose.translation.iter().copied());
+        }
+        let b = pairs.len();
+        let r = Tensor::<3>::from_data(TensorData::new(rs, [b, 3, 3]), &device);
+        let t = Tensor::<2>::from_data(TensorData::new(ts, [b, 3]), &device);
+        (r, t)
+    }
+}

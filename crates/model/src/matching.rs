@@ -1,0 +1,199 @@
+//! Superpoint matching: the normalised correlation `C` of a batch of pairs, then one
+//! correspondence per superpoint of the smaller cloud with weight `C(x_i, y_i)`.
+//!
+//! Padding is described by the true lengths of each pair; padded rows and columns of `C` are
+//! exactly zero.
+
+use burn::module::{Module, Param};
+use burn::tensor::activation::softplus;
+use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
+
+use crate::softmax::softmax;
+
+/// Stand-in for minus infinity in masked logits (keeps softmax free of NaN).
+const MASKED: f64 = -1e9;
+
+/// How `C` is normalised.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MatcherKind {
+    /// `softmax(F_x F_y^T s)` over target superpoints: the paper's Eq. 1.
+    GlobalSoftmax,
+    /// `softmax(., rows) * softmax(., cols)`: the released code.
+    DualSoftmax,
+    /// Log-domain Sinkhorn with a slack row and column (the ablation of Table 5).
+    Sinkhorn,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MatcherConfig {
+    pub kind: MatcherKind,
+    /// Multiplies `F_x F_y^T`; `None` means `1 / sqrt(d)`.
+    pub scale: Option<f64>,
+    pub sinkhorn_iterations: usize,
+    /// Reproduce the released code's affinity `-(S - softplus(alpha))`, which ranks *lower*
+    /// similarity higher; superreg's default uses `+(S - softplus(alpha))`.
+    pub sinkhorn_released_sign: bool,
+}
+
+impl Default for MatcherConfig {
+    fn default() -> Self {
+        Self {
+            kind: MatcherKind::GlobalSoftmax,
+            scale: None,
+            sinkhorn_iterations: 3,
+            sinkhorn_released_sign: false,
+        }
+    }
+}
+
+/// The learnable parameters of the Sinkhorn matcher (alpha = beta = 1 at start).
+#[derive(Module, Debug)]
+pub struct SinkhornParams {
+    pub alpha: Param<Tensor<1>>,
+    pub beta: Param<Tensor<1>>,
+}
+
+impl SinkhornParams {
+    pub fn new(device: &Device) -> Self {
+        Self {
+            alpha: Param::from_tensor(Tensor::from_floats([1.0], device)),
+            beta: Param::from_tensor(Tensor::from_floats([1.0], device)),
+        }
+    }
+}
+
+/// `[B, len]` validity of padded rows.
+pub fn valid_mask(lengths: &[usize], len: usize, device: &Device) -> Tensor<2, Bool> {
+    let flags: Vec<bool> = lengths.iter().flat_map(|&l| (0..len).map(move |i| i < l)).collect();
+    Tensor::from_bool(TensorData::new(flags, [lengths.len(), len]), device)
+}
+
+fn logsumexp(x: Tensor<3>, dim: usize) -> Tensor<3> {
+    let m = x.clone().max_dim(dim).detach();
+    (x - m.clone()).exp().sum_dim(dim).log() + m
+}
+
+/// The normalised correlation `[B, M, N]` of features `fx [B, M, D]` and `fy [B, N, D]`.
+pub fn correlation(
+    fx: Tensor<3>,
+    fy: Tensor<3>,
+    lengths_x: &[usize],
+    lengths_y: &[usize],
+    cfg: &MatcherConfig,
+    sinkhorn: Option<&SinkhornParams>,
+) -> Tensor<3> {
+    let [b, m, d] = fx.dims();
+    let n = fy.dims()[1];
+    let device = fx.device();
+    let scale = cfg.scale.unwrap_or(1.0 / (d as f64).sqrt());
+    let scores = fx.matmul(fy.swap_dims(1, 2)) * scale;
+    // Masks cost full passes over [B, M, N]: build them only when some pair is padded.
+    let rows = lengths_x.iter().any(|&l| l < m).then(|| {
+        valid_mask(lengths_x, m, &device)
+            .unsqueeze_dim::<3>(2)
+            .expand([b, m, n])
+    });
+    let cols = lengths_y.iter().any(|&l| l < n).then(|| {
+        valid_mask(lengths_y, n, &device)
+            .unsqueeze_dim::<3>(1)
+            .expand([b, m, n])
+    });
+    let masked = |t: Tensor<3>, mask: &Option<Tensor<3, Bool>>, value: f64| match mask {
+        Some(valid) => t.mask_fill(valid.clone().bool_not(), value),
+        None => t,
+    };
+    let valid = match (&rows, &cols) {
+        (Some(r), Some(c)) => Some(r.clone().bool_and(c.clone())),
+        (r, c) => r.clone().or(c.clone()),
+    };
+    let c = match cfg.kind {
+        MatcherKind::GlobalSoftmax => softmax(masked(scores, &cols, MASKED), 2),
+        MatcherKind::DualSoftmax => {
+            let over_cols = softmax(masked(scores.clone(), &cols, MASKED), 2);
+            let over_rows = softmax(masked(scores, &rows, MASKED), 1);
+            over_cols * over_rows
+        }
+        MatcherKind::Sinkhorn => {
+            let p = sinkhorn.expect("the Sinkhorn matcher needs its parameters");
+            let affinity = sinkhorn_affinity(scores.clamp_min(0.0), p, cfg);
+            sinkhorn_plan(masked(affinity, &valid, MASKED), cfg)
+        }
+    };
+    masked(c, &valid, 0.0)
+}
+
+/// RPM-style affinity `(S - softplus(alpha)) / (exp(beta) + 0.02)` of the clamped similarity.
+fn sinkhorn_affinity(similarity: Tensor<3>, p: &SinkhornParams, cfg: &MatcherConfig) -> Tensor<3> {
+    let alpha = softplus(p.alpha.val(), 1.0).reshape([1, 1, 1]);
+    let temperature = p.beta.val().exp().add_scalar(0.02).reshape([1, 1, 1]);
+    let affinity = (similarity - alpha) / temperature;
+    if cfg.sinkhorn_released_sign {
+        affinity.neg()
+    } else {
+        affinity
+    }
+}
+
+/// Sinkhorn on affinities (padded entries already at `MASKED`): a zero slack row and column,
+/// then alternating log-domain row and column normalisation (slack excluded), then `exp`.
+fn sinkhorn_plan(affinity: Tensor<3>, cfg: &MatcherConfig) -> Tensor<3> {
+    let [b, m, n] = affinity.dims();
+    // Slack row and column of zeros.
+    let device = affinity.device();
+    let mut z = Tensor::cat(vec![affinity, Tensor::zeros([b, m, 1], &device)], 2);
+    z = Tensor::cat(vec![z, Tensor::zeros([b, 1, n + 1], &device)], 1);
+    for _ in 0..cfg.sinkhorn_iterations {
+        let body = z.clone().slice([0..b, 0..m, 0..n + 1]);
+        let body = body.clone() - logsumexp(body, 2);
+        z = Tensor::cat(vec![body, z.slice([0..b, m..m + 1, 0..n + 1])], 1);
+        let body = z.clone().slice([0..b, 0..m + 1, 0..n]);
+        let body = body.clone() - logsumexp(body, 1);
+        z = Tensor::cat(vec![body, z.slice([0..b, 0..m + 1, n..n + 1])], 2);
+    }
+    z.slice([0..b, 0..m, 0..n]).exp()
+}
+
+/// One pair's correspondences: superpoint indices and differentiable weights.
+#[derive(Debug, Clone)]
+pub struct Correspondences {
+    pub src: Vec<u32>,
+    pub tgt: Vec<u32>,
+    /// `[K]`, `C(x_i, y_i)`; carries gradient to the features.
+    pub weights: Tensor<1>,
+}
+
+fn int_vec(t: Tensor<1, Int>) -> Vec<u32> {
+    t.into_data()
+        .convert::<i64>()
+        .try_into_vec::<i64>()
+        .expect("indices")
+        .into_iter()
+        .map(|v| v as u32)
+        .collect()
+}
+
+/// Anchored on the cloud with fewer superpoints: each of its superpoints gets its argmax
+/// partner in `C`.
+pub fn correspondences(c: &Tensor<3>, lengths_x: &[usize], lengths_y: &[usize]) -> Vec<Correspondences> {
+    (0..lengths_x.len())
+        .map(|b| {
+            let (m, n) = (lengths_x[b], lengths_y[b]);
+            let cb: Tensor<2> = c.clone().slice([b..b + 1, 0..m, 0..n]).squeeze_dim(0);
+            if m <= n {
+                let (w, j) = cb.max_dim_with_indices(1);
+                Correspondences {
+                    src: (0..m as u32).collect(),
+                    tgt: int_vec(j.squeeze_dim(1)),
+                    weights: w.squeeze_dim(1),
+                }
+            } else {
+                let (w, i) = cb.max_dim_with_indices(0);
+                Correspondences {
+                    src: int_vec(i.squeeze_dim(0)),
+                    tgt: (0..n as u32).collect(),
+                    weights: w.squeeze_dim(0),
+                }
+            }
+        })
+        .collect()
+}
