@@ -119,6 +119,15 @@ fn write_estimates(
     }
 }
 
+fn total_pairs(report: &Value) -> u64 {
+    report["scenes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["pairs"].as_u64().unwrap())
+        .sum()
+}
+
 fn eval_json(bench: &Path, est: &Path, out: &Path) -> Value {
     ok(&run(
         "eval",
@@ -144,15 +153,7 @@ fn eval_of_ground_truth_is_perfect() {
     write_estimates(&bench, &dir, |_, g| Some(g.pose));
     let j = eval_json(&bench, &dir, &dir.join("r.json"));
     assert_eq!(j["scenes"].as_array().unwrap().len(), 8);
-    assert_eq!(
-        j["scenes"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|s| s["pairs"].as_u64().unwrap())
-            .sum::<u64>(),
-        1279
-    );
+    assert_eq!(total_pairs(&j), 1279);
     assert_eq!(j["mean"]["rr"], 1.0);
     assert!(j["mean"]["rre"].as_f64().unwrap() < 1e-3);
     assert!(j["mean"]["rte"].as_f64().unwrap() < 1e-9);
@@ -218,15 +219,7 @@ fn lomatch_counts_the_all_zero_information_pair_as_a_failure() {
         };
         assert!((row["rr"].as_f64().unwrap() - want).abs() < 1e-12, "{row}");
     }
-    assert_eq!(
-        j["scenes"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|s| s["pairs"].as_u64().unwrap())
-            .sum::<u64>(),
-        1726
-    );
+    assert_eq!(total_pairs(&j), 1726);
 }
 
 #[test]

@@ -2,25 +2,15 @@
 //! hot spots of KPConv preprocessing. Prints the median of repeated runs.
 
 use std::hint::black_box;
-use std::time::Instant;
+#[path = "../../../tests/common/timing.rs"]
+mod timing;
+
+use timing::median_ms;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use superreg_geometry::neighbors::KdIndex;
 use superreg_geometry::voxel::voxel_subsample;
-
-fn median_ms(repeats: usize, mut f: impl FnMut()) -> f64 {
-    f(); // warm-up
-    let mut t: Vec<f64> = (0..repeats)
-        .map(|_| {
-            let s = Instant::now();
-            f();
-            s.elapsed().as_secs_f64() * 1e3
-        })
-        .collect();
-    t.sort_by(f64::total_cmp);
-    t[t.len() / 2]
-}
 
 /// Points on a bumpy 2-D surface patch of `side` metres, like a depth-camera fragment.
 fn surface(n: usize, side: f32, seed: u64) -> Vec<[f32; 3]> {

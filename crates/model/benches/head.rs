@@ -4,25 +4,15 @@
 //! filter against inference with RANSAC.
 
 use std::hint::black_box;
-use std::time::Instant;
+#[path = "../../../tests/common/timing.rs"]
+mod timing;
+
+use timing::median_ms;
 
 use burn::tensor::{Distribution, Tensor};
 use superreg_geometry::ransac::RansacConfig;
 use superreg_model::filter::Filter;
 use superreg_model::{BACKEND, HeadConfig, inference_device, training_device};
-
-fn median_ms(repeats: usize, mut f: impl FnMut()) -> f64 {
-    f();
-    let mut t: Vec<f64> = (0..repeats)
-        .map(|_| {
-            let s = Instant::now();
-            f();
-            s.elapsed().as_secs_f64() * 1e3
-        })
-        .collect();
-    t.sort_by(f64::total_cmp);
-    t[t.len() / 2]
-}
 
 fn main() {
     let (b, m, n, d) = (4, 1000, 1000, 256);

@@ -4,6 +4,7 @@
 
 pub mod atomic;
 mod bytes;
+mod columns;
 pub mod kitti;
 pub mod lzf;
 pub mod npy;

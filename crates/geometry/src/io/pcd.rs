@@ -1,6 +1,7 @@
 //! PCD (Point Cloud Library): ascii, binary and binary_compressed (LZF) data.
 
 use super::bytes::{Cursor, Scalar, capacity, count, number};
+use super::columns::Columns;
 use super::lzf;
 use crate::cloud::PointCloud;
 use crate::error::ParseError;
@@ -145,16 +146,12 @@ pub fn parse(bytes: &[u8]) -> Result<PointCloud, ParseError> {
             ));
         }
     };
-    let find = |name: &str| fields.iter().position(|f| f.name == name);
-    let xyz = match (find("x"), find("y"), find("z")) {
-        (Some(x), Some(y), Some(z)) => [x, y, z],
-        _ => return Err(ParseError::field("FIELDS", "the PCD needs fields x, y and z")),
-    };
-    let normals = match (find("normal_x"), find("normal_y"), find("normal_z")) {
-        (Some(a), Some(b), Some(c)) => Some([a, b, c]),
-        _ => None,
-    };
-    let intensity = find("intensity");
+    let names: Vec<Option<&str>> = fields.iter().map(|f| Some(f.name.as_str())).collect();
+    let Columns {
+        xyz,
+        normals,
+        intensity,
+    } = Columns::find(&names).ok_or_else(|| ParseError::field("FIELDS", "the PCD needs fields x, y and z"))?;
     // Value offset of each field's first component within a point's flattened values.
     let mut first = Vec::with_capacity(fields.len());
     let mut per_point = 0usize;

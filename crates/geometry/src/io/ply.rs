@@ -2,6 +2,7 @@
 //! positions, normals and intensity are skipped. Writes binary little-endian PLY.
 
 use super::bytes::{Cursor, Scalar, capacity, count, number, utf8};
+use super::columns::Columns;
 use crate::cloud::PointCloud;
 use crate::error::ParseError;
 
@@ -150,42 +151,14 @@ fn parse_header(bytes: &[u8]) -> Result<Header, ParseError> {
     })
 }
 
-/// Which vertex property fills which slot of the output.
-struct Layout {
-    xyz: [usize; 3],
-    normals: Option<[usize; 3]>,
-    intensity: Option<usize>,
-}
-
-fn layout(el: &Element) -> Result<Layout, ParseError> {
-    let find = |names: &[&str]| -> Option<usize> {
-        el.props
-            .iter()
-            .position(|p| names.contains(&p.name.as_str()) && matches!(p.kind, Kind::Scalar(_)))
-    };
-    let xyz = match (find(&["x"]), find(&["y"]), find(&["z"])) {
-        (Some(x), Some(y), Some(z)) => [x, y, z],
-        _ => {
-            return Err(ParseError::line(
-                el.line,
-                "the `vertex` element needs scalar properties x, y and z",
-            ));
-        }
-    };
-    let normals = match (
-        find(&["nx", "normal_x"]),
-        find(&["ny", "normal_y"]),
-        find(&["nz", "normal_z"]),
-    ) {
-        (Some(a), Some(b), Some(c)) => Some([a, b, c]),
-        _ => None,
-    };
-    let intensity = find(&["intensity", "scalar_intensity", "reflectance", "scalar_Intensity"]);
-    Ok(Layout {
-        xyz,
-        normals,
-        intensity,
-    })
+fn layout(el: &Element) -> Result<Columns, ParseError> {
+    let names: Vec<Option<&str>> = el
+        .props
+        .iter()
+        .map(|p| matches!(p.kind, Kind::Scalar(_)).then_some(p.name.as_str()))
+        .collect();
+    Columns::find(&names)
+        .ok_or_else(|| ParseError::line(el.line, "the `vertex` element needs scalar properties x, y and z"))
 }
 
 fn min_item_size(el: &Element) -> usize {
@@ -203,7 +176,7 @@ struct Out {
 }
 
 impl Out {
-    fn new(lay: &Layout, cap: usize) -> Self {
+    fn new(lay: &Columns, cap: usize) -> Self {
         Out {
             cloud: PointCloud {
                 points: Vec::with_capacity(cap),
@@ -212,7 +185,7 @@ impl Out {
             },
         }
     }
-    fn push(&mut self, lay: &Layout, vals: &[f64]) {
+    fn push(&mut self, lay: &Columns, vals: &[f64]) {
         self.cloud.points.push(lay.xyz.map(|i| vals[i] as f32));
         if let (Some(n), Some(idx)) = (self.cloud.normals.as_mut(), lay.normals) {
             n.push(idx.map(|i| vals[i] as f32));
@@ -239,7 +212,7 @@ pub fn parse(bytes: &[u8]) -> Result<PointCloud, ParseError> {
     }
 }
 
-fn parse_binary(bytes: &[u8], h: &Header, vi: usize, lay: &Layout) -> Result<PointCloud, ParseError> {
+fn parse_binary(bytes: &[u8], h: &Header, vi: usize, lay: &Columns) -> Result<PointCloud, ParseError> {
     let big = h.encoding == Encoding::BinaryBe;
     let mut cur = Cursor::new(bytes);
     cur.pos = h.body;
@@ -294,7 +267,7 @@ fn parse_binary(bytes: &[u8], h: &Header, vi: usize, lay: &Layout) -> Result<Poi
     unreachable!("the vertex element is among the elements read")
 }
 
-fn parse_ascii(bytes: &[u8], h: &Header, vi: usize, lay: &Layout) -> Result<PointCloud, ParseError> {
+fn parse_ascii(bytes: &[u8], h: &Header, vi: usize, lay: &Columns) -> Result<PointCloud, ParseError> {
     let text = utf8(&bytes[h.body..]).map_err(|e| match e.location {
         crate::error::Location::Line(l) => ParseError::line(l + h.lines, e.message),
         _ => e,

@@ -2,6 +2,7 @@
 //! delimiter detection (comma, semicolon, else whitespace), extra columns ignored.
 
 use super::bytes::{number, utf8};
+use super::columns::Columns;
 use crate::cloud::PointCloud;
 use crate::error::ParseError;
 
@@ -20,44 +21,14 @@ fn split(line: &str, d: Delim) -> Vec<&str> {
     }
 }
 
-struct Columns {
-    xyz: [usize; 3],
-    normals: Option<[usize; 3]>,
-    intensity: Option<usize>,
-}
-
 fn columns_from_header(names: &[&str], line: usize) -> Result<Columns, ParseError> {
-    let norm: Vec<String> = names
+    let clean: Vec<&str> = names
         .iter()
-        .map(|n| {
-            n.trim_matches(|c| c == '"' || c == '\'' || c == '/' || c == '#')
-                .trim()
-                .to_ascii_lowercase()
-        })
+        .map(|n| n.trim_matches(|c| c == '"' || c == '\'' || c == '/' || c == '#').trim())
         .collect();
-    let find = |cands: &[&str]| norm.iter().position(|n| cands.contains(&n.as_str()));
-    let xyz = match (find(&["x", "//x"]), find(&["y"]), find(&["z"])) {
-        (Some(x), Some(y), Some(z)) => [x, y, z],
-        _ => {
-            return Err(ParseError::line(
-                line,
-                format!("header `{}` has no x, y and z columns", names.join(" ")),
-            ));
-        }
-    };
-    let normals = match (
-        find(&["nx", "normal_x"]),
-        find(&["ny", "normal_y"]),
-        find(&["nz", "normal_z"]),
-    ) {
-        (Some(a), Some(b), Some(c)) => Some([a, b, c]),
-        _ => None,
-    };
-    Ok(Columns {
-        xyz,
-        normals,
-        intensity: find(&["intensity", "i", "reflectance", "scalar_intensity"]),
-    })
+    let opts: Vec<Option<&str>> = clean.iter().map(|n| Some(*n)).collect();
+    Columns::find(&opts)
+        .ok_or_else(|| ParseError::line(line, format!("header `{}` has no x, y and z columns", names.join(" "))))
 }
 
 /// Parses text point data. Lines starting with `#` or `//` and blank lines are skipped.
@@ -91,14 +62,7 @@ pub fn parse(bytes: &[u8]) -> Result<PointCloud, ParseError> {
             intensity: None,
         }
     };
-    let needed = 1 + cols
-        .xyz
-        .iter()
-        .chain(cols.normals.iter().flatten())
-        .chain(cols.intensity.iter())
-        .max()
-        .copied()
-        .unwrap_or(2);
+    let needed = cols.width();
     let mut cloud = PointCloud {
         points: Vec::with_capacity(text.len() / 16),
         normals: cols.normals.map(|_| Vec::new()),
