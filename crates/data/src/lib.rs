@@ -1,4 +1,5 @@
-//! Datasets of superreg: pair lists, ground truth and (with later layers) augmentations and
-//! the KPConv preprocessing pyramid. Reads files through `superreg-geometry`.
+//! Datasets of superreg: pair lists, ground truth, the KPConv preprocessing pyramid and (with
+//! later layers) augmentations and batching. Reads files through `superreg-geometry`.
 
+pub mod pyramid;
 pub mod threedmatch;
