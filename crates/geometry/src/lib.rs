@@ -8,6 +8,7 @@ pub mod horn;
 pub mod icp;
 pub mod io;
 pub mod kabsch;
+pub mod kernel_points;
 pub mod mesh;
 pub mod metrics;
 pub mod neighbors;

@@ -1,10 +1,13 @@
 //! Burn modules of the superpoint-matching registration network. The compute backend is
 //! chosen in one place, [`backend`], by cargo feature.
 
+pub mod backbone;
 pub mod backend;
 pub mod filter;
 pub mod head;
+pub mod init;
 pub mod kabsch;
+pub mod kpconv;
 pub mod matching;
 pub mod softmax;
 

@@ -1,0 +1,313 @@
+//! The KPConv encoder: blocks from a config list (`simple`, `resnetb`, `resnetb_strided`,
+//! `unary`), instance norm per cloud without affine parameters, LeakyReLU 0.1, and the
+//! channel rule of KPConv's encoder (`simple` outputs half the current width; each strided
+//! block doubles the width of the blocks after it).
+
+use burn::module::Module;
+use burn::nn::Linear;
+use burn::tensor::activation::leaky_relu;
+use burn::tensor::{Device, Int, Tensor, TensorData};
+
+use crate::init::Seeder;
+use crate::kpconv::{KpConv, KpConvConfig, with_shadow_point, with_shadow_row};
+
+const SLOPE: f64 = 0.1;
+const NORM_EPS: f64 = 1e-5;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BlockKind {
+    Simple,
+    ResnetB,
+    ResnetBStrided,
+    Unary,
+}
+
+impl BlockKind {
+    pub fn parse(name: &str) -> Result<BlockKind, String> {
+        Ok(match name {
+            "simple" => BlockKind::Simple,
+            "resnetb" => BlockKind::ResnetB,
+            "resnetb_strided" => BlockKind::ResnetBStrided,
+            "unary" => BlockKind::Unary,
+            other => {
+                return Err(format!(
+                    "unknown block `{other}`; expected simple, resnetb, resnetb_strided or unary"
+                ));
+            }
+        })
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct BackboneConfig {
+    pub architecture: Vec<BlockKind>,
+    pub first_feats_dim: usize,
+    pub first_subsampling_dl: f64,
+    pub conv_radius: f64,
+    pub kp_extent: f64,
+    pub num_kernel_points: usize,
+    pub seed: u64,
+}
+
+impl BackboneConfig {
+    /// Levels the architecture visits (one more than its strided blocks).
+    pub fn num_levels(&self) -> usize {
+        1 + self
+            .architecture
+            .iter()
+            .filter(|b| **b == BlockKind::ResnetBStrided)
+            .count()
+    }
+
+    /// Width of the backbone's output features.
+    pub fn out_dim(&self) -> usize {
+        self.plan().last().map_or(1, |b| b.out_dim)
+    }
+
+    fn plan(&self) -> Vec<BlockPlan> {
+        let (mut level, mut in_dim, mut out_dim) = (0, 1, self.first_feats_dim);
+        self.architecture
+            .iter()
+            .map(|&kind| {
+                let produced = if kind == BlockKind::Simple {
+                    out_dim / 2
+                } else {
+                    out_dim
+                };
+                let plan = BlockPlan {
+                    kind,
+                    level,
+                    in_dim,
+                    out_dim: produced,
+                };
+                in_dim = produced;
+                if kind == BlockKind::ResnetBStrided {
+                    level += 1;
+                    out_dim *= 2;
+                }
+                plan
+            })
+            .collect()
+    }
+
+    pub fn init(&self, device: &Device) -> Backbone {
+        let mut seeder = Seeder::new(self.seed);
+        let blocks = self
+            .plan()
+            .into_iter()
+            .map(|p| p.init(self, &mut seeder, device))
+            .collect();
+        Backbone { blocks }
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct BlockPlan {
+    kind: BlockKind,
+    level: usize,
+    in_dim: usize,
+    out_dim: usize,
+}
+
+impl BlockPlan {
+    fn init(&self, cfg: &BackboneConfig, seeder: &mut Seeder, device: &Device) -> Block {
+        let seed = seeder.next_seed();
+        let dl = cfg.first_subsampling_dl * (1u64 << self.level) as f64;
+        let conv = |i: usize, o: usize| {
+            KpConvConfig {
+                in_channels: i,
+                out_channels: o,
+                num_kernel_points: cfg.num_kernel_points,
+                radius: cfg.conv_radius * dl,
+                extent: cfg.kp_extent * dl,
+                seed,
+            }
+            .init(device)
+        };
+        let (i, o) = (self.in_dim, self.out_dim);
+        let mut b = Block {
+            kind_code: self.kind as u8,
+            level: self.level,
+            conv: None,
+            unary1: None,
+            unary2: None,
+            shortcut: None,
+        };
+        match self.kind {
+            BlockKind::Simple => b.conv = Some(conv(i, o)),
+            BlockKind::Unary => b.unary1 = Some(seeder.linear(i, o, false, device)),
+            BlockKind::ResnetB | BlockKind::ResnetBStrided => {
+                let q = o / 4;
+                b.unary1 = (i != q).then(|| seeder.linear(i, q, false, device));
+                b.conv = Some(conv(q, q));
+                b.unary2 = Some(seeder.linear(q, o, false, device));
+                b.shortcut = (i != o).then(|| seeder.linear(i, o, false, device));
+            }
+        }
+        b
+    }
+}
+
+/// One level of a stacked batch, as tensors.
+#[derive(Debug, Clone)]
+pub struct LevelInput {
+    /// `[N + 1, 3]` with the shadow point last.
+    pub points: Tensor<2>,
+    pub neighbors: Tensor<2, Int>,
+    /// Into this level from the next level's points; `None` on the last level.
+    pub pools: Option<Tensor<2, Int>>,
+    /// Points per cloud.
+    pub lengths: Vec<usize>,
+}
+
+impl LevelInput {
+    pub fn new(
+        points: &[[f32; 3]],
+        neighbors: &[u32],
+        limit: usize,
+        pools: Option<(&[u32], usize)>,
+        lengths: Vec<usize>,
+        device: &Device,
+    ) -> Self {
+        let n = points.len();
+        let idx = |v: &[u32], rows: usize, cols: usize| {
+            Tensor::<2, Int>::from_data(
+                TensorData::new(v.iter().map(|&i| i as i64).collect::<Vec<_>>(), [rows, cols]),
+                device,
+            )
+        };
+        let pts = Tensor::<2>::from_data(
+            TensorData::new(points.iter().flatten().copied().collect::<Vec<f32>>(), [n, 3]),
+            device,
+        );
+        LevelInput {
+            points: with_shadow_point(pts),
+            neighbors: idx(neighbors, n, limit),
+            pools: pools.map(|(p, rows)| idx(p, rows, limit)),
+            lengths,
+        }
+    }
+
+    fn query_points(&self) -> Tensor<2> {
+        let n = self.points.dims()[0] - 1;
+        self.points.clone().slice([0..n, 0..3])
+    }
+}
+
+/// Instance norm over the points of each cloud (per channel, biased variance, no affine).
+pub fn instance_norm(x: Tensor<2>, lengths: &[usize]) -> Tensor<2> {
+    let c = x.dims()[1];
+    let mut parts = Vec::with_capacity(lengths.len());
+    let mut start = 0;
+    for &n in lengths {
+        let seg = x.clone().slice([start..start + n, 0..c]);
+        let mean = seg.clone().mean_dim(0);
+        let centred = seg - mean;
+        let var = centred.clone().powi_scalar(2).mean_dim(0);
+        parts.push(centred / var.add_scalar(NORM_EPS).sqrt());
+        start += n;
+    }
+    Tensor::cat(parts, 0)
+}
+
+fn norm_act(x: Tensor<2>, lengths: &[usize]) -> Tensor<2> {
+    leaky_relu(instance_norm(x, lengths), SLOPE)
+}
+
+/// Max over pooling neighbours (the shadow contributes zeros).
+fn max_pool(x: Tensor<2>, pools: Tensor<2, Int>) -> Tensor<2> {
+    let [q, l] = pools.dims();
+    let c = x.dims()[1];
+    with_shadow_row(x)
+        .select(0, pools.reshape([q * l]))
+        .reshape([q, l, c])
+        .max_dim(1)
+        .reshape([q, c])
+}
+
+#[derive(Module, Debug)]
+pub struct Block {
+    /// `BlockKind as u8`, kept as a plain number so the record stays simple.
+    pub kind_code: u8,
+    pub level: usize,
+    pub conv: Option<KpConv>,
+    pub unary1: Option<Linear>,
+    pub unary2: Option<Linear>,
+    pub shortcut: Option<Linear>,
+}
+
+impl Block {
+    fn kind(&self) -> BlockKind {
+        [
+            BlockKind::Simple,
+            BlockKind::ResnetB,
+            BlockKind::ResnetBStrided,
+            BlockKind::Unary,
+        ][self.kind_code as usize]
+    }
+
+    fn forward(&self, x: Tensor<2>, levels: &[LevelInput]) -> Tensor<2> {
+        let lv = &levels[self.level];
+        let conv = |conv: &KpConv, feats: Tensor<2>| match self.kind() {
+            BlockKind::ResnetBStrided => {
+                let next = &levels[self.level + 1];
+                let pools = lv.pools.clone().expect("a strided block needs pooling neighbours");
+                (
+                    conv.forward(next.query_points(), lv.points.clone(), pools, with_shadow_row(feats)),
+                    &next.lengths,
+                )
+            }
+            _ => (
+                conv.forward(
+                    lv.query_points(),
+                    lv.points.clone(),
+                    lv.neighbors.clone(),
+                    with_shadow_row(feats),
+                ),
+                &lv.lengths,
+            ),
+        };
+        match self.kind() {
+            BlockKind::Simple => {
+                let (y, lengths) = conv(self.conv.as_ref().expect("simple block conv"), x);
+                norm_act(y, lengths)
+            }
+            BlockKind::Unary => norm_act(self.unary1.as_ref().expect("unary linear").forward(x), &lv.lengths),
+            BlockKind::ResnetB | BlockKind::ResnetBStrided => {
+                let y = match &self.unary1 {
+                    Some(u) => norm_act(u.forward(x.clone()), &lv.lengths),
+                    None => x.clone(),
+                };
+                let (y, lengths) = conv(self.conv.as_ref().expect("resnet block conv"), y);
+                let y = norm_act(y, lengths);
+                let y = instance_norm(self.unary2.as_ref().expect("resnet unary2").forward(y), lengths);
+                let sc = match (self.kind(), &lv.pools) {
+                    (BlockKind::ResnetBStrided, Some(p)) => max_pool(x, p.clone()),
+                    _ => x,
+                };
+                let sc = match &self.shortcut {
+                    Some(s) => instance_norm(s.forward(sc), lengths),
+                    None => sc,
+                };
+                leaky_relu(y + sc, SLOPE)
+            }
+        }
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct Backbone {
+    pub blocks: Vec<Block>,
+}
+
+impl Backbone {
+    /// Features of the last level's points, `[N_last, out_dim]`, from `ones` input features.
+    pub fn forward(&self, levels: &[LevelInput]) -> Tensor<2> {
+        let n0 = levels[0].points.dims()[0] - 1;
+        let mut x = Tensor::ones([n0, 1], &levels[0].points.device());
+        for b in &self.blocks {
+            x = b.forward(x, levels);
+        }
+        x
+    }
+}

@@ -1,0 +1,208 @@
+//! Rigid kernel point convolution (KPConv): linear influence `max(0, 1 - d / extent)` of each
+//! of the kernel points on each neighbour, summed, then divided by the number of neighbours
+//! whose features sum to a positive value (the reference's normalisation). Computed as
+//! gather -> influence -> batched matmul, with no per-point loops.
+
+use burn::module::{Module, Param};
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use superreg_geometry::kernel_points::kernel_points;
+
+/// Coordinate of the shadow point that fills empty neighbour slots.
+pub const SHADOW: f32 = 1e6;
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KpConvConfig {
+    pub in_channels: usize,
+    pub out_channels: usize,
+    pub num_kernel_points: usize,
+    /// Kernel radius (absolute units): the kernel points are scaled by it.
+    pub radius: f64,
+    /// Influence extent (absolute units).
+    pub extent: f64,
+    /// Drives the kernel's random z-rotation and the weight initialisation.
+    pub seed: u64,
+}
+
+#[derive(Module, Debug)]
+pub struct KpConv {
+    /// `[K, C_in, C_out]`.
+    pub weights: Param<Tensor<3>>,
+    /// `[K, 3]`, frozen; stored so checkpoints carry the exact kernel.
+    pub kernel_points: Param<Tensor<2>>,
+    pub extent: f64,
+}
+
+impl KpConvConfig {
+    pub fn init(&self, device: &Device) -> KpConv {
+        let mut rng = ChaCha8Rng::seed_from_u64(self.seed);
+        let base = kernel_points(self.num_kernel_points, 0);
+        let angle: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+        let (s, c) = angle.sin_cos();
+        let kp: Vec<f32> = base
+            .iter()
+            .flat_map(|p| {
+                let (x, y) = (c * p[0] - s * p[1], s * p[0] + c * p[1]);
+                [x, y, p[2]].map(|v| (v * self.radius) as f32)
+            })
+            .collect();
+        let k = self.num_kernel_points;
+        // Kaiming-uniform bound for fan-in K * C_in.
+        let bound = (6.0 / (k * self.in_channels) as f64).sqrt() / 3f64.sqrt();
+        let w: Vec<f32> = (0..k * self.in_channels * self.out_channels)
+            .map(|_| rng.random_range(-bound..bound) as f32)
+            .collect();
+        KpConv {
+            weights: Param::from_tensor(Tensor::from_data(
+                TensorData::new(w, [k, self.in_channels, self.out_channels]),
+                device,
+            )),
+            kernel_points: Param::from_tensor(Tensor::from_data(TensorData::new(kp, [k, 3]), device))
+                .set_require_grad(false),
+            extent: self.extent,
+        }
+    }
+}
+
+/// Appends the shadow point (far away) to support positions.
+pub fn with_shadow_point(support: Tensor<2>) -> Tensor<2> {
+    let device = support.device();
+    Tensor::cat(vec![support, Tensor::full([1, 3], SHADOW, &device)], 0)
+}
+
+/// Appends a zero feature row for the shadow point.
+pub fn with_shadow_row(features: Tensor<2>) -> Tensor<2> {
+    let [_, c] = features.dims();
+    let device = features.device();
+    Tensor::cat(vec![features, Tensor::zeros([1, c], &device)], 0)
+}
+
+impl KpConv {
+    /// `query [Q, 3]`, `support [S + 1, 3]` (with the shadow point), `neighbors [Q, L]` into
+    /// the support (shadow = S), `features [S + 1, C_in]` (shadow row zero) -> `[Q, C_out]`.
+    pub fn forward(
+        &self,
+        query: Tensor<2>,
+        support: Tensor<2>,
+        neighbors: Tensor<2, Int>,
+        features: Tensor<2>,
+    ) -> Tensor<2> {
+        let [q, l] = neighbors.dims();
+        let [k, c_in, c_out] = self.weights.dims();
+        let flat = neighbors.reshape([q * l]);
+        let rel = support.select(0, flat.clone()).reshape([q, l, 3]) - query.unsqueeze_dim::<3>(1);
+        let kp = self.kernel_points.val().reshape([1, 1, k, 3]);
+        let d2 = (rel.unsqueeze_dim::<4>(2) - kp)
+            .powi_scalar(2)
+            .sum_dim(3)
+            .reshape([q, l, k]);
+        let influence = (d2.sqrt().div_scalar(self.extent).neg().add_scalar(1.0)).clamp_min(0.0);
+        let nf = features.select(0, flat).reshape([q, l, c_in]);
+        let count = nf
+            .clone()
+            .sum_dim(2)
+            .greater_elem(0.0)
+            .float()
+            .sum_dim(1)
+            .reshape([q, 1])
+            .clamp_min(1.0);
+        let weighted = influence.swap_dims(1, 2).matmul(nf); // [Q, K, C_in]
+        let out = weighted
+            .swap_dims(0, 1)
+            .matmul(self.weights.val())
+            .sum_dim(0)
+            .reshape([q, c_out]); // [Q, C_out]
+        out / count
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    fn host(t: Tensor<2>) -> Vec<f64> {
+        t.into_data().convert::<f64>().try_into_vec::<f64>().unwrap()
+    }
+
+    #[test]
+    fn matches_a_naive_loop() {
+        let device = crate::inference_device();
+        let (s, q, l, c_in, c_out) = (30, 12, 6, 4, 5);
+        let cfg = KpConvConfig {
+            in_channels: c_in,
+            out_channels: c_out,
+            num_kernel_points: 15,
+            radius: 0.3,
+            extent: 0.25,
+            seed: 5,
+        };
+        let conv = cfg.init(&device);
+        let support = Tensor::<2>::random([s, 3], Distribution::Uniform(-0.5, 0.5), &device);
+        let query = Tensor::<2>::random([q, 3], Distribution::Uniform(-0.5, 0.5), &device);
+        // Some features negative so the positive-sum count differs from the neighbour count.
+        let feats = Tensor::<2>::random([s, c_in], Distribution::Uniform(-0.5, 1.0), &device);
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let nb: Vec<i64> = (0..q * l)
+            .map(|i| {
+                if i % 5 == 4 {
+                    s as i64
+                } else {
+                    rng.random_range(0..s as i64)
+                }
+            })
+            .collect();
+        let neighbors = Tensor::<2, Int>::from_data(TensorData::new(nb.clone(), [q, l]), &device);
+        let out = host(conv.forward(
+            query.clone(),
+            with_shadow_point(support.clone()),
+            neighbors,
+            with_shadow_row(feats.clone()),
+        ));
+        let (sp, qp, f) = (host(support), host(query), host(feats));
+        let kp = host(conv.kernel_points.val());
+        let w: Vec<f64> = conv
+            .weights
+            .val()
+            .into_data()
+            .convert::<f64>()
+            .try_into_vec::<f64>()
+            .unwrap();
+        for qi in 0..q {
+            let mut acc = vec![0.0f64; c_out];
+            let mut count = 0;
+            for li in 0..l {
+                let j = nb[qi * l + li] as usize;
+                if j == s {
+                    continue; // shadow: zero features, far away
+                }
+                if (0..c_in).map(|c| f[j * c_in + c]).sum::<f64>() > 0.0 {
+                    count += 1;
+                }
+                for ki in 0..15 {
+                    let d = (0..3)
+                        .map(|a| (sp[j * 3 + a] - qp[qi * 3 + a] - kp[ki * 3 + a]).powi(2))
+                        .sum::<f64>()
+                        .sqrt();
+                    let h = (1.0 - d / 0.25).max(0.0);
+                    for (o, slot) in acc.iter_mut().enumerate() {
+                        for c in 0..c_in {
+                            *slot += h * f[j * c_in + c] * w[(ki * c_in + c) * c_out + o];
+                        }
+                    }
+                }
+            }
+            for o in 0..c_out {
+                let want = acc[o] / count.max(1) as f64;
+                assert!(
+                    (out[qi * c_out + o] - want).abs() < 1e-4,
+                    "query {qi} channel {o}: {} vs {want}",
+                    out[qi * c_out + o]
+                );
+            }
+        }
+        // The kernel is the scaled disposition, centre first.
+        assert!(kp[..3].iter().all(|v| v.abs() < 1e-7));
+    }
+}
