@@ -8,9 +8,13 @@ pub mod head;
 pub mod init;
 pub mod kabsch;
 pub mod kpconv;
+pub mod loss;
 pub mod matching;
+pub mod model;
 pub mod softmax;
+pub mod transformer;
 
 pub use backend::{BACKEND, inference_device, training_device};
 pub use head::{HeadConfig, HeadOutput, RegistrationHead};
 pub use kabsch::weighted_kabsch;
+pub use model::{Batch, ModelConfig, ModelOutput, RegistrationModel};

@@ -1,0 +1,216 @@
+//! The training losses (method-notes §2): the L1 transformation loss on source superpoints,
+//! InfoNCE on the enhanced features with a symmetric bilinear `W = triu(U) + triu(U)^T`, and
+//! the overlap BCE on logits against soft superpoint labels.
+//!
+//! The transformation loss is summed over the pairs of a batch and the others averaged, as the
+//! reference does, so the paper's weights (1, 0.1, 1) keep their balance.
+
+use burn::module::{Module, Param};
+use burn::tensor::{Bool, Device, Tensor, TensorData};
+use superreg_geometry::neighbors::KdIndex;
+use superreg_geometry::transform::Rigid;
+
+use crate::init::Seeder;
+use crate::model::{ModelOutput, Superpoints};
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LossConfig {
+    pub transform_weight: f64,
+    pub feature_weight: f64,
+    pub overlap_weight: f64,
+    /// InfoNCE positive radius: an anchor counts when its nearest target superpoint under the
+    /// ground-truth pose is closer than this.
+    pub positive_radius: f64,
+    /// Other targets within this radius of the anchor are neither positive nor negative.
+    pub negative_radius: f64,
+}
+
+/// Ground truth of a batch.
+#[derive(Debug, Clone)]
+pub struct Targets {
+    /// Source into target, one per pair.
+    pub poses: Vec<Rigid>,
+    /// Soft overlap labels of the source and target superpoints, per pair.
+    pub src_overlap: Vec<Vec<f32>>,
+    pub tgt_overlap: Vec<Vec<f32>>,
+}
+
+#[derive(Debug, Clone)]
+pub struct Losses {
+    pub total: Tensor<1>,
+    pub transform: Tensor<1>,
+    pub feature: Tensor<1>,
+    pub overlap_src: Tensor<1>,
+    pub overlap_tgt: Tensor<1>,
+}
+
+/// The bilinear form of InfoNCE, a model parameter (it receives weight decay).
+#[derive(Module, Debug)]
+pub struct InfoNce {
+    pub u: Param<Tensor<2>>,
+}
+
+impl InfoNce {
+    pub fn new(d: usize, seeder: &mut Seeder, device: &Device) -> Self {
+        Self {
+            u: Param::from_tensor(seeder.normal([d, d], 0.1, device)),
+        }
+    }
+
+    /// `W = triu(U) + triu(U)^T` (the diagonal counts twice).
+    pub fn w(&self) -> Tensor<2> {
+        let t = self.u.val().triu(0);
+        t.clone() + t.transpose()
+    }
+}
+
+fn pose_tensors(poses: &[Rigid], device: &Device) -> (Tensor<3>, Tensor<2>) {
+    let r: Vec<f32> = poses
+        .iter()
+        .flat_map(|p| {
+            p.rotation
+                .transpose()
+                .as_slice()
+                .iter()
+                .map(|&v| v as f32)
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    let t: Vec<f32> = poses
+        .iter()
+        .flat_map(|p| p.translation.iter().map(|&v| v as f32).collect::<Vec<_>>())
+        .collect();
+    let b = poses.len();
+    (
+        Tensor::from_data(TensorData::new(r, [b, 3, 3]), device),
+        Tensor::from_data(TensorData::new(t, [b, 3]), device),
+    )
+}
+
+fn host_points(sp: &Superpoints, b: usize) -> Vec<[f32; 3]> {
+    let n = sp.lengths[b];
+    let v: Vec<f32> = sp
+        .points
+        .clone()
+        .slice([b..b + 1, 0..n, 0..3])
+        .into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .expect("points");
+    v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
+}
+
+/// `sum_b mean_{i, xyz} |T_gt x_i - T_pred x_i|` over each pair's source superpoints.
+pub fn transform_loss(out: &ModelOutput, poses: &[Rigid]) -> Tensor<1> {
+    let device = out.src.points.device();
+    let (rg, tg) = pose_tensors(poses, &device);
+    let parts: Vec<Tensor<1>> = (0..poses.len())
+        .map(|b| {
+            let n = out.src.lengths[b];
+            let x: Tensor<2> = out.src.points.clone().slice([b..b + 1, 0..n, 0..3]).squeeze_dim(0);
+            let apply = |r: Tensor<3>, t: Tensor<2>| {
+                let r: Tensor<2> = r.slice([b..b + 1, 0..3, 0..3]).squeeze_dim(0);
+                x.clone().matmul(r.transpose()) + t.slice([b..b + 1, 0..3])
+            };
+            let pred = apply(out.head.rotation.clone(), out.head.translation.clone());
+            let gt = apply(rg.clone(), tg.clone());
+            (pred - gt).abs().mean().reshape([1])
+        })
+        .collect();
+    Tensor::cat(parts, 0).sum()
+}
+
+/// Binary cross-entropy with logits against soft labels, over each pair's valid superpoints.
+pub fn overlap_loss(sp: &Superpoints, labels: &[Vec<f32>]) -> Tensor<1> {
+    let device = sp.overlap_logits.device();
+    let parts: Vec<Tensor<1>> = (0..labels.len())
+        .map(|b| {
+            let n = sp.lengths[b];
+            let z: Tensor<1> = sp.overlap_logits.clone().slice([b..b + 1, 0..n]).reshape([n]);
+            let y = Tensor::<1>::from_data(TensorData::new(labels[b].clone(), [n]), &device);
+            // max(z, 0) - z y + log(1 + exp(-|z|)): stable for any logit.
+            z.clone().clamp_min(0.0) - z.clone() * y + z.abs().neg().exp().add_scalar(1.0).log()
+        })
+        .collect();
+    Tensor::cat(parts, 0).mean()
+}
+
+/// InfoNCE from source anchors to target superpoints under the ground-truth pose, averaged
+/// over anchors then over pairs (pairs without a valid anchor are skipped).
+pub fn feature_loss(nce: &InfoNce, out: &ModelOutput, poses: &[Rigid], cfg: &LossConfig) -> Tensor<1> {
+    let device = out.src.feats.device();
+    let w = nce.w();
+    let d = w.dims()[0];
+    let mut parts = Vec::new();
+    for (b, pose) in poses.iter().enumerate() {
+        let (m, n) = (out.src.lengths[b], out.tgt.lengths[b]);
+        let moved: Vec<[f32; 3]> = host_points(&out.src, b).iter().map(|p| pose.apply_f32(p)).collect();
+        let tgt = host_points(&out.tgt, b);
+        let index = KdIndex::new(&tgt);
+        let (rp2, rn2) = (
+            (cfg.positive_radius.powi(2)) as f32,
+            (cfg.negative_radius.powi(2)) as f32,
+        );
+        let mut anchors = Vec::new();
+        let mut positives = Vec::new();
+        let mut excluded = vec![false; m * n];
+        for (i, p) in moved.iter().enumerate() {
+            let Some((j, d2)) = index.nearest_one(p) else { continue };
+            if d2 >= rp2 {
+                continue;
+            }
+            let row = anchors.len();
+            anchors.push(i as i64);
+            positives.push(j as i64);
+            for (k, _) in index.radius_one(p, rn2.sqrt(), n) {
+                if k != j {
+                    excluded[row * n + k as usize] = true;
+                }
+            }
+        }
+        if anchors.is_empty() {
+            continue;
+        }
+        let a = anchors.len();
+        excluded.truncate(a * n);
+        let idx = |v: Vec<i64>| Tensor::<1, burn::tensor::Int>::from_data(TensorData::new(v, [a]), &device);
+        let fs: Tensor<2> = out
+            .src
+            .feats
+            .clone()
+            .slice([b..b + 1, 0..m, 0..d])
+            .squeeze_dim::<2>(0)
+            .select(0, idx(anchors));
+        let ft: Tensor<2> = out.tgt.feats.clone().slice([b..b + 1, 0..n, 0..d]).squeeze_dim(0);
+        let logits = fs.matmul(w.clone()).matmul(ft.transpose()); // [A, N]
+        let pos_idx = idx(positives).reshape([a, 1]);
+        let pos = logits.clone().gather(1, pos_idx);
+        let mask = Tensor::<2, Bool>::from_bool(TensorData::new(excluded, [a, n]), &device);
+        let logits = logits.mask_fill(mask, -1e9);
+        let max = logits.clone().max_dim(1).detach();
+        let lse = (logits - max.clone()).exp().sum_dim(1).log() + max;
+        parts.push((lse - pos).mean().reshape([1]));
+    }
+    if parts.is_empty() {
+        return Tensor::zeros([1], &device);
+    }
+    Tensor::cat(parts, 0).mean()
+}
+
+/// All losses and their weighted total.
+pub fn losses(nce: &InfoNce, out: &ModelOutput, targets: &Targets, cfg: &LossConfig) -> Losses {
+    let transform = transform_loss(out, &targets.poses);
+    let feature = feature_loss(nce, out, &targets.poses, cfg);
+    let overlap_src = overlap_loss(&out.src, &targets.src_overlap);
+    let overlap_tgt = overlap_loss(&out.tgt, &targets.tgt_overlap);
+    let total = transform.clone() * cfg.transform_weight
+        + feature.clone() * cfg.feature_weight
+        + (overlap_src.clone() + overlap_tgt.clone()) * cfg.overlap_weight;
+    Losses {
+        total,
+        transform,
+        feature,
+        overlap_src,
+        overlap_tgt,
+    }
+}

@@ -1,0 +1,167 @@
+//! The whole network of the paper's Fig. 2: KPConv backbone -> projection -> sine encoding ->
+//! transformer -> overlap logits and the registration head.
+//!
+//! A batch holds `B` pairs stacked as all sources first, then all targets (the reference's
+//! convention); the superpoints of the last pyramid level are split back into padded
+//! `[B, M', D]` and `[B, N', D]` tensors with their true lengths.
+
+use burn::module::Module;
+use burn::nn::Linear;
+use burn::tensor::{Bool, Device, Tensor};
+
+use crate::backbone::{Backbone, BackboneConfig, LevelInput};
+use crate::head::{HeadConfig, HeadOutput, RegistrationHead};
+use crate::init::Seeder;
+use crate::loss::InfoNce;
+use crate::matching::valid_mask;
+use crate::transformer::{Side, Transformer, TransformerConfig, sine_encoding};
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelConfig {
+    pub backbone: BackboneConfig,
+    pub transformer: TransformerConfig,
+    pub head: HeadConfig,
+    pub seed: u64,
+}
+
+impl ModelConfig {
+    pub fn init(&self, device: &Device) -> RegistrationModel {
+        let mut seeder = Seeder::new(self.seed);
+        let d = self.transformer.d_model;
+        let backbone = BackboneConfig {
+            seed: seeder.next_seed(),
+            ..self.backbone.clone()
+        }
+        .init(device);
+        RegistrationModel {
+            feat_proj: seeder.linear(self.backbone.out_dim(), d, true, device),
+            transformer: self.transformer.init(&mut seeder, device),
+            overlap: seeder.linear(d, 1, true, device),
+            head: self.head.init(device),
+            info_nce: InfoNce::new(d, &mut seeder, device),
+            backbone,
+            d_model: d,
+        }
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct RegistrationModel {
+    pub backbone: Backbone,
+    pub feat_proj: Linear,
+    pub transformer: Transformer,
+    /// Overlap logits per superpoint (BCE-with-logits in the loss; no double sigmoid).
+    pub overlap: Linear,
+    pub head: RegistrationHead,
+    /// The feature loss's bilinear form: trained with the model, so it lives in its record.
+    pub info_nce: InfoNce,
+    pub d_model: usize,
+}
+
+/// A stacked batch of `pairs` pairs: pyramid levels of the sources then the targets.
+#[derive(Debug, Clone)]
+pub struct Batch {
+    pub levels: Vec<LevelInput>,
+    pub pairs: usize,
+}
+
+/// One side's superpoints, padded.
+#[derive(Debug, Clone)]
+pub struct Superpoints {
+    /// `[B, max_len, 3]`.
+    pub points: Tensor<3>,
+    /// Enhanced features `[B, max_len, D]`.
+    pub feats: Tensor<3>,
+    /// Overlap logits `[B, max_len]`.
+    pub overlap_logits: Tensor<2>,
+    pub lengths: Vec<usize>,
+}
+
+#[derive(Debug, Clone)]
+pub struct ModelOutput {
+    pub src: Superpoints,
+    pub tgt: Superpoints,
+    pub head: HeadOutput,
+}
+
+/// Rows `[start, start + len)` of each segment, zero-padded to `max_len`, stacked.
+fn pad_segments(x: &Tensor<2>, starts: &[usize], lengths: &[usize]) -> Tensor<3> {
+    let c = x.dims()[1];
+    let device = x.device();
+    let max_len = lengths.iter().copied().max().unwrap_or(0);
+    let rows: Vec<Tensor<2>> = starts
+        .iter()
+        .zip(lengths)
+        .map(|(&s, &n)| {
+            let seg = x.clone().slice([s..s + n, 0..c]);
+            if n == max_len {
+                seg
+            } else {
+                Tensor::cat(vec![seg, Tensor::zeros([max_len - n, c], &device)], 0)
+            }
+        })
+        .collect();
+    Tensor::stack(rows, 0)
+}
+
+fn key_padding(lengths: &[usize], device: &Device) -> Option<Tensor<2, Bool>> {
+    let max_len = lengths.iter().copied().max().unwrap_or(0);
+    lengths
+        .iter()
+        .any(|&l| l < max_len)
+        .then(|| valid_mask(lengths, max_len, device).bool_not())
+}
+
+impl RegistrationModel {
+    pub fn forward(&self, batch: &Batch) -> ModelOutput {
+        let last = batch.levels.last().expect("a batch has at least one level");
+        let n = last.points.dims()[0] - 1;
+        let device = last.points.device();
+        let feats = self.feat_proj.forward(self.backbone.forward(&batch.levels));
+        let points = last.points.clone().slice([0..n, 0..3]);
+        let b = batch.pairs;
+        let mut starts = Vec::with_capacity(2 * b);
+        let mut acc = 0;
+        for &l in &last.lengths {
+            starts.push(acc);
+            acc += l;
+        }
+        let side = |range: std::ops::Range<usize>| {
+            let (st, ln) = (&starts[range.clone()], &last.lengths[range]);
+            let p = pad_segments(&points, st, ln);
+            let f = pad_segments(&feats, st, ln);
+            (
+                Side {
+                    pos: sine_encoding(p.clone(), self.d_model),
+                    feats: f,
+                    pad: key_padding(ln, &device),
+                },
+                p,
+                ln.to_vec(),
+            )
+        };
+        let (s, sp, sl) = side(0..b);
+        let (t, tp, tl) = side(b..2 * b);
+        let (fs, ft) = self.transformer.forward(s, t);
+        let logits = |f: &Tensor<3>| {
+            let [bb, m, _] = f.dims();
+            self.overlap.forward(f.clone()).reshape([bb, m])
+        };
+        let head = self.head.forward(fs.clone(), ft.clone(), &sp, &tp, &sl, &tl);
+        ModelOutput {
+            src: Superpoints {
+                overlap_logits: logits(&fs),
+                points: sp,
+                feats: fs,
+                lengths: sl,
+            },
+            tgt: Superpoints {
+                overlap_logits: logits(&ft),
+                points: tp,
+                feats: ft,
+                lengths: tl,
+            },
+            head,
+        }
+    }
+}

@@ -1,0 +1,174 @@
+//! Feature enhancement: the sine position encoding of superpoint coordinates and a stack of
+//! pre-norm layers of self-attention (each cloud), cross-attention (both clouds, from the
+//! post-self-attention states) and a ReLU feed-forward, shared by both clouds, then a final
+//! LayerNorm. The encoding is added to queries, keys and values.
+
+use burn::module::Module;
+use burn::nn::attention::{MhaInput, MultiHeadAttention, MultiHeadAttentionConfig};
+use burn::nn::{LayerNorm, LayerNormConfig, Linear};
+use burn::tensor::activation::relu;
+use burn::tensor::{Bool, Device, Tensor, TensorData};
+
+use crate::init::Seeder;
+
+/// `PositionEmbeddingCoordsSine(3, d)`: per axis `f = d / 3 / 2 * 2` features
+/// `[sin(x / t_0), cos(x / t_1), sin(x / t_2), ...]` with `t_k = 10000^(2 floor(k / 2) / f)`
+/// of the coordinates scaled by 2 pi, axes concatenated x | y | z, zero-padded to `d`.
+pub fn sine_encoding(xyz: Tensor<3>, d_model: usize) -> Tensor<3> {
+    let [b, n, _] = xyz.dims();
+    let f = d_model / 3 / 2 * 2;
+    let device = xyz.device();
+    let inv_t: Vec<f32> = (0..f)
+        .map(|k| 1.0 / 10000f64.powf(2.0 * (k / 2) as f64 / f as f64) as f32)
+        .collect();
+    let inv_t = Tensor::<1>::from_data(TensorData::new(inv_t, [f]), &device).reshape([1, 1, 1, f]);
+    let even: Vec<f32> = (0..f).map(|k| if k % 2 == 0 { 1.0 } else { 0.0 }).collect();
+    let even = Tensor::<1>::from_data(TensorData::new(even, [f]), &device).reshape([1, 1, 1, f]);
+    let angles = (xyz * std::f64::consts::TAU).unsqueeze_dim::<4>(3) * inv_t; // [B, N, 3, f]
+    let odd = even.clone().neg().add_scalar(1.0);
+    let enc = (angles.clone().sin() * even + angles.cos() * odd).reshape([b, n, 3 * f]);
+    let pad = d_model - 3 * f;
+    if pad == 0 {
+        enc
+    } else {
+        Tensor::cat(vec![enc, Tensor::zeros([b, n, pad], &device)], 2)
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TransformerConfig {
+    pub d_model: usize,
+    pub heads: usize,
+    pub d_ff: usize,
+    pub layers: usize,
+}
+
+impl Default for TransformerConfig {
+    fn default() -> Self {
+        Self {
+            d_model: 256,
+            heads: 8,
+            d_ff: 1024,
+            layers: 6,
+        }
+    }
+}
+
+fn mha(cfg: &TransformerConfig, seeder: &mut Seeder, device: &Device) -> MultiHeadAttention {
+    let mut m = MultiHeadAttentionConfig::new(cfg.d_model, cfg.heads)
+        .with_dropout(0.0)
+        .init(device);
+    m.query = seeder.reseed(m.query);
+    m.key = seeder.reseed(m.key);
+    m.value = seeder.reseed(m.value);
+    m.output = seeder.reseed(m.output);
+    m
+}
+
+impl TransformerConfig {
+    pub fn init(&self, seeder: &mut Seeder, device: &Device) -> Transformer {
+        let layers = (0..self.layers)
+            .map(|_| CrossLayer {
+                self_attn: mha(self, seeder, device),
+                cross_attn: mha(self, seeder, device),
+                norm1: LayerNormConfig::new(self.d_model).init(device),
+                norm2: LayerNormConfig::new(self.d_model).init(device),
+                norm3: LayerNormConfig::new(self.d_model).init(device),
+                ff1: seeder.linear(self.d_model, self.d_ff, true, device),
+                ff2: seeder.linear(self.d_ff, self.d_model, true, device),
+            })
+            .collect();
+        Transformer {
+            layers,
+            norm: LayerNormConfig::new(self.d_model).init(device),
+        }
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct CrossLayer {
+    pub self_attn: MultiHeadAttention,
+    pub cross_attn: MultiHeadAttention,
+    pub norm1: LayerNorm,
+    pub norm2: LayerNorm,
+    pub norm3: LayerNorm,
+    pub ff1: Linear,
+    pub ff2: Linear,
+}
+
+fn attend(m: &MultiHeadAttention, q: Tensor<3>, kv: Tensor<3>, pad: &Option<Tensor<2, Bool>>) -> Tensor<3> {
+    let input = MhaInput::new(q, kv.clone(), kv);
+    let input = match pad {
+        Some(p) => input.mask_pad(p.clone()),
+        None => input,
+    };
+    m.forward(input).context
+}
+
+/// One side of a pair batch: features, encoding and key padding (`true` = padded).
+#[derive(Debug, Clone)]
+pub struct Side {
+    pub feats: Tensor<3>,
+    pub pos: Tensor<3>,
+    pub pad: Option<Tensor<2, Bool>>,
+}
+
+impl CrossLayer {
+    fn forward(&self, s: Side, t: Side) -> (Side, Side) {
+        let sa = |x: &Side| {
+            let h = self.norm1.forward(x.feats.clone()) + x.pos.clone();
+            x.feats.clone() + attend(&self.self_attn, h.clone(), h, &x.pad)
+        };
+        let s1 = sa(&s);
+        let t1 = sa(&t);
+        let hs = self.norm2.forward(s1.clone()) + s.pos.clone();
+        let ht = self.norm2.forward(t1.clone()) + t.pos.clone();
+        let s2 = s1 + attend(&self.cross_attn, hs.clone(), ht.clone(), &t.pad);
+        let t2 = t1 + attend(&self.cross_attn, ht, hs, &s.pad);
+        let ff = |x: Tensor<3>| x.clone() + self.ff2.forward(relu(self.ff1.forward(self.norm3.forward(x))));
+        (Side { feats: ff(s2), ..s }, Side { feats: ff(t2), ..t })
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct Transformer {
+    pub layers: Vec<CrossLayer>,
+    pub norm: LayerNorm,
+}
+
+impl Transformer {
+    /// Conditions each cloud's features on the other's; returns the enhanced features.
+    pub fn forward(&self, mut s: Side, mut t: Side) -> (Tensor<3>, Tensor<3>) {
+        for layer in &self.layers {
+            (s, t) = layer.forward(s, t);
+        }
+        (self.norm.forward(s.feats), self.norm.forward(t.feats))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sine_encoding_layout() {
+        let device = crate::inference_device();
+        let xyz = Tensor::<3>::from_data(TensorData::new(vec![0.1f32, -0.2, 0.3], [1, 1, 3]), &device);
+        let e: Vec<f32> = sine_encoding(xyz, 256)
+            .into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .unwrap();
+        assert_eq!(e.len(), 256);
+        let f = 84;
+        for (axis, v) in [0.1f64, -0.2, 0.3].into_iter().enumerate() {
+            for k in 0..f {
+                let t = 10000f64.powf(2.0 * (k / 2) as f64 / f as f64);
+                let a = v * std::f64::consts::TAU / t;
+                let want = if k % 2 == 0 { a.sin() } else { a.cos() };
+                assert!((e[axis * f + k] as f64 - want).abs() < 1e-5, "axis {axis} k {k}");
+            }
+        }
+        assert!(e[252..].iter().all(|&v| v == 0.0));
+    }
+}
