@@ -148,7 +148,8 @@ impl BlockPlan {
     }
 }
 
-/// One level of a stacked batch, as tensors.
+/// One level of a stacked batch: tensors for the network, host arrays for the kernel
+/// influences (which need no gradient).
 #[derive(Debug, Clone)]
 pub struct LevelInput {
     /// `[N + 1, 3]` with the shadow point last.
@@ -158,6 +159,10 @@ pub struct LevelInput {
     pub pools: Option<Tensor<2, Int>>,
     /// Points per cloud.
     pub lengths: Vec<usize>,
+    pub host_points: Vec<[f32; 3]>,
+    pub host_neighbors: Vec<u32>,
+    pub host_pools: Option<Vec<u32>>,
+    pub limit: usize,
 }
 
 impl LevelInput {
@@ -185,12 +190,11 @@ impl LevelInput {
             neighbors: idx(neighbors, n, limit),
             pools: pools.map(|(p, rows)| idx(p, rows, limit)),
             lengths,
+            host_points: points.to_vec(),
+            host_neighbors: neighbors.to_vec(),
+            host_pools: pools.map(|(p, _)| p.to_vec()),
+            limit,
         }
-    }
-
-    fn query_points(&self) -> Tensor<2> {
-        let n = self.points.dims()[0] - 1;
-        self.points.clone().slice([0..n, 0..3])
     }
 }
 
@@ -248,24 +252,19 @@ impl Block {
 
     fn forward(&self, x: Tensor<2>, levels: &[LevelInput]) -> Tensor<2> {
         let lv = &levels[self.level];
+        let device = lv.points.device();
         let conv = |conv: &KpConv, feats: Tensor<2>| match self.kind() {
             BlockKind::ResnetBStrided => {
                 let next = &levels[self.level + 1];
                 let pools = lv.pools.clone().expect("a strided block needs pooling neighbours");
-                (
-                    conv.forward(next.query_points(), lv.points.clone(), pools, with_shadow_row(feats)),
-                    &next.lengths,
-                )
+                let host_pools = lv.host_pools.as_deref().expect("a strided block needs pooling neighbours");
+                let h = conv.influence(&next.host_points, &lv.host_points, host_pools, lv.limit, &device);
+                (conv.forward(h, pools, with_shadow_row(feats)), &next.lengths)
             }
-            _ => (
-                conv.forward(
-                    lv.query_points(),
-                    lv.points.clone(),
-                    lv.neighbors.clone(),
-                    with_shadow_row(feats),
-                ),
-                &lv.lengths,
-            ),
+            _ => {
+                let h = conv.influence(&lv.host_points, &lv.host_points, &lv.host_neighbors, lv.limit, &device);
+                (conv.forward(h, lv.neighbors.clone(), with_shadow_row(feats)), &lv.lengths)
+            }
         };
         match self.kind() {
             BlockKind::Simple => {

@@ -1,12 +1,17 @@
 //! Rigid kernel point convolution (KPConv): linear influence `max(0, 1 - d / extent)` of each
 //! of the kernel points on each neighbour, summed, then divided by the number of neighbours
 //! whose features sum to a positive value (the reference's normalisation). Computed as
-//! gather -> influence -> batched matmul, with no per-point loops.
+//! gather -> influence -> batched matmul, with no per-point loops in tensor code.
+//!
+//! Positions carry no gradient, so the influences `[Q, L, K]` are computed on the host (rayon)
+//! from the pyramid's own arrays: on burn-ndarray the 4-d broadcast of the same computation
+//! took ~2.5 s for a 19k-point level, the host loop tens of milliseconds.
 
 use burn::module::{Module, Param};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
 use superreg_geometry::kernel_points::kernel_points;
 
 /// Coordinate of the shadow point that fills empty neighbour slots.
@@ -78,41 +83,48 @@ pub fn with_shadow_row(features: Tensor<2>) -> Tensor<2> {
     Tensor::cat(vec![features, Tensor::zeros([1, c], &device)], 0)
 }
 
+/// Linear influences `max(0, 1 - |s_j - q - k| / extent)` as `[Q, L, K]` values; shadow
+/// slots (index `support.len()`) get zero.
+pub fn influences(query: &[[f32; 3]], support: &[[f32; 3]], neighbors: &[u32], limit: usize, kernel: &[[f32; 3]], extent: f32) -> Vec<f32> {
+    let k = kernel.len();
+    let mut out = vec![0.0f32; query.len() * limit * k];
+    out.par_chunks_mut(limit * k).zip(query.par_iter()).enumerate().for_each(|(qi, (row, q))| {
+        for li in 0..limit {
+            let j = neighbors[qi * limit + li] as usize;
+            let Some(s) = support.get(j) else { continue };
+            let rel = [s[0] - q[0], s[1] - q[1], s[2] - q[2]];
+            for (ki, kp) in kernel.iter().enumerate() {
+                let d = ((rel[0] - kp[0]).powi(2) + (rel[1] - kp[1]).powi(2) + (rel[2] - kp[2]).powi(2)).sqrt();
+                row[li * k + ki] = (1.0 - d / extent).max(0.0);
+            }
+        }
+    });
+    out
+}
+
 impl KpConv {
-    /// `query [Q, 3]`, `support [S + 1, 3]` (with the shadow point), `neighbors [Q, L]` into
-    /// the support (shadow = S), `features [S + 1, C_in]` (shadow row zero) -> `[Q, C_out]`.
-    pub fn forward(
-        &self,
-        query: Tensor<2>,
-        support: Tensor<2>,
-        neighbors: Tensor<2, Int>,
-        features: Tensor<2>,
-    ) -> Tensor<2> {
+    /// The kernel points on the host.
+    pub fn host_kernel(&self) -> Vec<[f32; 3]> {
+        let v: Vec<f32> = self.kernel_points.val().into_data().convert::<f32>().try_into_vec::<f32>().expect("kernel points");
+        v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
+    }
+
+    /// Influences of this kernel for queries and supports given on the host.
+    pub fn influence(&self, query: &[[f32; 3]], support: &[[f32; 3]], neighbors: &[u32], limit: usize, device: &Device) -> Tensor<3> {
+        let k = self.kernel_points.dims()[0];
+        let h = influences(query, support, neighbors, limit, &self.host_kernel(), self.extent as f32);
+        Tensor::from_data(TensorData::new(h, [query.len(), limit, k]), device)
+    }
+
+    /// `influence [Q, L, K]`, `neighbors [Q, L]` into the support (shadow = S) and
+    /// `features [S + 1, C_in]` (shadow row zero) -> `[Q, C_out]`.
+    pub fn forward(&self, influence: Tensor<3>, neighbors: Tensor<2, Int>, features: Tensor<2>) -> Tensor<2> {
         let [q, l] = neighbors.dims();
-        let [k, c_in, c_out] = self.weights.dims();
-        let flat = neighbors.reshape([q * l]);
-        let rel = support.select(0, flat.clone()).reshape([q, l, 3]) - query.unsqueeze_dim::<3>(1);
-        let kp = self.kernel_points.val().reshape([1, 1, k, 3]);
-        let d2 = (rel.unsqueeze_dim::<4>(2) - kp)
-            .powi_scalar(2)
-            .sum_dim(3)
-            .reshape([q, l, k]);
-        let influence = (d2.sqrt().div_scalar(self.extent).neg().add_scalar(1.0)).clamp_min(0.0);
-        let nf = features.select(0, flat).reshape([q, l, c_in]);
-        let count = nf
-            .clone()
-            .sum_dim(2)
-            .greater_elem(0.0)
-            .float()
-            .sum_dim(1)
-            .reshape([q, 1])
-            .clamp_min(1.0);
+        let [_, c_in, c_out] = self.weights.dims();
+        let nf = features.select(0, neighbors.reshape([q * l])).reshape([q, l, c_in]);
+        let count = nf.clone().sum_dim(2).greater_elem(0.0).float().sum_dim(1).reshape([q, 1]).clamp_min(1.0);
         let weighted = influence.swap_dims(1, 2).matmul(nf); // [Q, K, C_in]
-        let out = weighted
-            .swap_dims(0, 1)
-            .matmul(self.weights.val())
-            .sum_dim(0)
-            .reshape([q, c_out]); // [Q, C_out]
+        let out = weighted.swap_dims(0, 1).matmul(self.weights.val()).sum_dim(0).reshape([q, c_out]);
         out / count
     }
 }
@@ -139,11 +151,12 @@ mod tests {
             seed: 5,
         };
         let conv = cfg.init(&device);
-        let support = Tensor::<2>::random([s, 3], Distribution::Uniform(-0.5, 0.5), &device);
-        let query = Tensor::<2>::random([q, 3], Distribution::Uniform(-0.5, 0.5), &device);
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let mut pts = |n: usize| -> Vec<[f32; 3]> { (0..n).map(|_| [0; 3].map(|_: i32| rng.random_range(-0.5f32..0.5))).collect() };
+        let (support, query) = (pts(s), pts(q));
         // Some features negative so the positive-sum count differs from the neighbour count.
         let feats = Tensor::<2>::random([s, c_in], Distribution::Uniform(-0.5, 1.0), &device);
-        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
         let nb: Vec<i64> = (0..q * l)
             .map(|i| {
                 if i % 5 == 4 {
@@ -154,13 +167,12 @@ mod tests {
             })
             .collect();
         let neighbors = Tensor::<2, Int>::from_data(TensorData::new(nb.clone(), [q, l]), &device);
-        let out = host(conv.forward(
-            query.clone(),
-            with_shadow_point(support.clone()),
-            neighbors,
-            with_shadow_row(feats.clone()),
-        ));
-        let (sp, qp, f) = (host(support), host(query), host(feats));
+        let nb_u: Vec<u32> = nb.iter().map(|&v| v as u32).collect();
+        let h = conv.influence(&query, &support, &nb_u, l, &device);
+        let out = host(conv.forward(h, neighbors, with_shadow_row(feats.clone())));
+        let sp: Vec<f64> = support.iter().flatten().map(|&v| v as f64).collect();
+        let qp: Vec<f64> = query.iter().flatten().map(|&v| v as f64).collect();
+        let f = host(feats);
         let kp = host(conv.kernel_points.val());
         let w: Vec<f64> = conv
             .weights

@@ -112,12 +112,42 @@ fn key_padding(lengths: &[usize], device: &Device) -> Option<Tensor<2, Bool>> {
         .then(|| valid_mask(lengths, max_len, device).bool_not())
 }
 
+/// Wall time of each stage of a forward pass (seconds), for `bench` and `eval`.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StageTimes {
+    pub backbone: f64,
+    pub transformer: f64,
+    pub head: f64,
+}
+
+/// Waits until `t` is computed (lazy backends queue work) by reading one element back.
+fn sync<const D: usize>(t: &Tensor<D>) {
+    let ranges: [std::ops::Range<usize>; D] = std::array::from_fn(|_| 0..1);
+    let _ = t.clone().slice(ranges).into_data();
+}
+
 impl RegistrationModel {
     pub fn forward(&self, batch: &Batch) -> ModelOutput {
+        self.forward_timed(batch, None)
+    }
+
+    /// The forward pass; with `times`, each stage is synchronised and timed.
+    pub fn forward_timed(&self, batch: &Batch, mut times: Option<&mut StageTimes>) -> ModelOutput {
+        let mut clock = std::time::Instant::now();
+        let mut lap = |t: &mut Option<&mut StageTimes>, f: fn(&mut StageTimes) -> &mut f64| {
+            if let Some(st) = t.as_deref_mut() {
+                *f(st) = clock.elapsed().as_secs_f64();
+                clock = std::time::Instant::now();
+            }
+        };
         let last = batch.levels.last().expect("a batch has at least one level");
         let n = last.points.dims()[0] - 1;
         let device = last.points.device();
         let feats = self.feat_proj.forward(self.backbone.forward(&batch.levels));
+        if times.is_some() {
+            sync(&feats);
+        }
+        lap(&mut times, |t| &mut t.backbone);
         let points = last.points.clone().slice([0..n, 0..3]);
         let b = batch.pairs;
         let mut starts = Vec::with_capacity(2 * b);
@@ -130,37 +160,27 @@ impl RegistrationModel {
             let (st, ln) = (&starts[range.clone()], &last.lengths[range]);
             let p = pad_segments(&points, st, ln);
             let f = pad_segments(&feats, st, ln);
-            (
-                Side {
-                    pos: sine_encoding(p.clone(), self.d_model),
-                    feats: f,
-                    pad: key_padding(ln, &device),
-                },
-                p,
-                ln.to_vec(),
-            )
+            (Side { pos: sine_encoding(p.clone(), self.d_model), feats: f, pad: key_padding(ln, &device) }, p, ln.to_vec())
         };
         let (s, sp, sl) = side(0..b);
         let (t, tp, tl) = side(b..2 * b);
         let (fs, ft) = self.transformer.forward(s, t);
+        if times.is_some() {
+            sync(&ft);
+        }
+        lap(&mut times, |t| &mut t.transformer);
         let logits = |f: &Tensor<3>| {
             let [bb, m, _] = f.dims();
             self.overlap.forward(f.clone()).reshape([bb, m])
         };
         let head = self.head.forward(fs.clone(), ft.clone(), &sp, &tp, &sl, &tl);
+        if times.is_some() {
+            sync(&head.rotation);
+        }
+        lap(&mut times, |t| &mut t.head);
         ModelOutput {
-            src: Superpoints {
-                overlap_logits: logits(&fs),
-                points: sp,
-                feats: fs,
-                lengths: sl,
-            },
-            tgt: Superpoints {
-                overlap_logits: logits(&ft),
-                points: tp,
-                feats: ft,
-                lengths: tl,
-            },
+            src: Superpoints { overlap_logits: logits(&fs), points: sp, feats: fs, lengths: sl },
+            tgt: Superpoints { overlap_logits: logits(&ft), points: tp, feats: ft, lengths: tl },
             head,
         }
     }

@@ -1,0 +1,99 @@
+//! `bench --config CONFIG SRC TGT [--repeat N] [--json]`: median time of each stage of one
+//! registration (preprocessing, backbone, transformer, head) and the peak memory. The model
+//! has the config's architecture with seeded random weights: speed does not depend on them.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Result;
+use clap::Parser;
+use serde_json::json;
+use superreg_geometry::io::{Format, read_cloud};
+use superreg_model::model::StageTimes;
+use superreg_model::{BACKEND, inference_device};
+use superreg_train::config::Config;
+use superreg_train::pipeline::{batch, pyramids};
+
+#[derive(Parser)]
+#[command(about = "Time the stages of one registration with a config's model")]
+struct Args {
+    #[arg(long)]
+    config: PathBuf,
+    src: PathBuf,
+    tgt: PathBuf,
+    #[arg(long)]
+    format: Option<Format>,
+    /// Timed runs after one warm-up run.
+    #[arg(long, default_value_t = 5)]
+    repeat: usize,
+    #[arg(long)]
+    json: bool,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Peak resident memory of this process (Linux `VmHWM`), in MiB.
+fn peak_rss_mb() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+fn main() -> Result<()> {
+    superreg_train::logging::init();
+    let args = Args::parse();
+    let cfg = Config::load(&args.config)?;
+    let src = read_cloud(&args.src, args.format)?.finite_only().points;
+    let tgt = read_cloud(&args.tgt, args.format)?.finite_only().points;
+    let device = inference_device();
+    let model = cfg.model().init(&device);
+    let pcfg = cfg.pyramid();
+    let (mut pre, mut bb, mut tr, mut hd, mut total) = (vec![], vec![], vec![], vec![], vec![]);
+    let mut superpoints = [0usize; 2];
+    for run in 0..=args.repeat.max(1) {
+        let start = Instant::now();
+        let pyr = pyramids(&[(&src, &tgt)], &pcfg)?;
+        let b = batch(&pyr, &device);
+        let prep = start.elapsed().as_secs_f64();
+        let mut st = StageTimes::default();
+        let out = model.forward_timed(&b, Some(&mut st));
+        let all = start.elapsed().as_secs_f64();
+        superpoints = [out.src.lengths[0], out.tgt.lengths[0]];
+        if run > 0 {
+            pre.push(prep);
+            bb.push(st.backbone);
+            tr.push(st.transformer);
+            hd.push(st.head);
+            total.push(all);
+        }
+        tracing::info!("run {run}: {all:.3} s");
+    }
+    let (pre, bb, tr, hd, total) = (median(pre), median(bb), median(tr), median(hd), median(total));
+    let peak = peak_rss_mb();
+    if args.json {
+        let report = json!({
+            "stages": { "preprocess": pre, "backbone": bb, "transformer": tr, "head": hd },
+            "total": total,
+            "peak_rss_mb": peak,
+            "superpoints": superpoints,
+            "backend": BACKEND,
+            "points": [src.len(), tgt.len()],
+        });
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!("backend {BACKEND}; {} and {} points -> {} and {} superpoints", src.len(), tgt.len(), superpoints[0], superpoints[1]);
+        println!("preprocess   {:8.1} ms", pre * 1e3);
+        println!("backbone     {:8.1} ms", bb * 1e3);
+        println!("transformer  {:8.1} ms", tr * 1e3);
+        println!("head         {:8.1} ms", hd * 1e3);
+        println!("total        {:8.1} ms (median of {})", total * 1e3, args.repeat.max(1));
+        if let Some(p) = peak {
+            println!("peak RSS     {p:8.0} MiB");
+        }
+    }
+    Ok(())
+}
