@@ -11,6 +11,7 @@ fn run(bin: &str, args: &[&str]) -> Output {
     let exe = match bin {
         "inspect" => env!("CARGO_BIN_EXE_inspect"),
         "eval" => env!("CARGO_BIN_EXE_eval"),
+        "bench" => env!("CARGO_BIN_EXE_bench"),
         other => panic!("unknown binary {other}"),
     };
     Command::new(exe).args(args).output().unwrap()
@@ -247,4 +248,48 @@ fn eval_errors_name_the_file_and_line() {
         err.contains("est.log") && err.contains("line 4") && err.contains("oops"),
         "{err}"
     );
+}
+
+#[test]
+fn bench_reports_every_stage_as_json() {
+    let Some(root) = common::shared_data() else { return };
+    use superreg_geometry::io::{off, ply};
+    let mesh =
+        off::parse(&std::fs::read(root.join("modelnet/ModelNet40/monitor/test/monitor_0466.off")).unwrap()).unwrap();
+    let dir = common::temp_dir("bench");
+    // A ModelNet-size pair in the unit sphere, in two formats.
+    let mut paths = Vec::new();
+    for (seed, name) in [(1, "src.ply"), (2, "tgt.xyz")] {
+        let mut c = superreg_geometry::mesh::sample_surface(&mesh, 717, seed).unwrap();
+        let centre = c.centroid().unwrap();
+        let scale = c.bounds().unwrap().diagonal() / 2.0;
+        for p in &mut c.points {
+            *p = std::array::from_fn(|k| ((p[k] as f64 - centre[k]) / scale) as f32);
+        }
+        let path = dir.join(name);
+        if name.ends_with(".ply") {
+            ply::write(&path, &c).unwrap();
+        } else {
+            let text: String = c
+                .points
+                .iter()
+                .map(|p| format!("{} {} {}\n", p[0], p[1], p[2]))
+                .collect();
+            std::fs::write(&path, text).unwrap();
+        }
+        paths.push(path);
+    }
+    let cfg = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/modelnet.toml");
+    let out = ok(&run(
+        "bench",
+        &["--config", cfg, s(&paths[0]), s(&paths[1]), "--repeat", "1", "--json"],
+    ));
+    let j: Value = serde_json::from_str(&out).unwrap();
+    for stage in ["preprocess", "backbone", "transformer", "head"] {
+        assert!(j["stages"][stage].as_f64().unwrap() > 0.0, "{stage}");
+    }
+    assert!(j["total"].as_f64().unwrap() > 0.0);
+    assert!(j["peak_rss_mb"].as_f64().unwrap() > 1.0);
+    let sp = j["superpoints"].as_array().unwrap();
+    assert!(sp.iter().all(|v| v.as_u64().unwrap() > 10), "{sp:?}");
 }

@@ -85,34 +85,64 @@ pub fn with_shadow_row(features: Tensor<2>) -> Tensor<2> {
 
 /// Linear influences `max(0, 1 - |s_j - q - k| / extent)` as `[Q, L, K]` values; shadow
 /// slots (index `support.len()`) get zero.
-pub fn influences(query: &[[f32; 3]], support: &[[f32; 3]], neighbors: &[u32], limit: usize, kernel: &[[f32; 3]], extent: f32) -> Vec<f32> {
+pub fn influences(
+    query: &[[f32; 3]],
+    support: &[[f32; 3]],
+    neighbors: &[u32],
+    limit: usize,
+    kernel: &[[f32; 3]],
+    extent: f32,
+) -> Vec<f32> {
     let k = kernel.len();
     let mut out = vec![0.0f32; query.len() * limit * k];
-    out.par_chunks_mut(limit * k).zip(query.par_iter()).enumerate().for_each(|(qi, (row, q))| {
-        for li in 0..limit {
-            let j = neighbors[qi * limit + li] as usize;
-            let Some(s) = support.get(j) else { continue };
-            let rel = [s[0] - q[0], s[1] - q[1], s[2] - q[2]];
-            for (ki, kp) in kernel.iter().enumerate() {
-                let d = ((rel[0] - kp[0]).powi(2) + (rel[1] - kp[1]).powi(2) + (rel[2] - kp[2]).powi(2)).sqrt();
-                row[li * k + ki] = (1.0 - d / extent).max(0.0);
+    out.par_chunks_mut(limit * k)
+        .zip(query.par_iter())
+        .enumerate()
+        .for_each(|(qi, (row, q))| {
+            for li in 0..limit {
+                let j = neighbors[qi * limit + li] as usize;
+                let Some(s) = support.get(j) else { continue };
+                let rel = [s[0] - q[0], s[1] - q[1], s[2] - q[2]];
+                for (ki, kp) in kernel.iter().enumerate() {
+                    let d = ((rel[0] - kp[0]).powi(2) + (rel[1] - kp[1]).powi(2) + (rel[2] - kp[2]).powi(2)).sqrt();
+                    row[li * k + ki] = (1.0 - d / extent).max(0.0);
+                }
             }
-        }
-    });
+        });
     out
 }
 
 impl KpConv {
     /// The kernel points on the host.
     pub fn host_kernel(&self) -> Vec<[f32; 3]> {
-        let v: Vec<f32> = self.kernel_points.val().into_data().convert::<f32>().try_into_vec::<f32>().expect("kernel points");
+        let v: Vec<f32> = self
+            .kernel_points
+            .val()
+            .into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .expect("kernel points");
         v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
     }
 
     /// Influences of this kernel for queries and supports given on the host.
-    pub fn influence(&self, query: &[[f32; 3]], support: &[[f32; 3]], neighbors: &[u32], limit: usize, device: &Device) -> Tensor<3> {
+    pub fn influence(
+        &self,
+        query: &[[f32; 3]],
+        support: &[[f32; 3]],
+        neighbors: &[u32],
+        limit: usize,
+        device: &Device,
+    ) -> Tensor<3> {
         let k = self.kernel_points.dims()[0];
-        let h = influences(query, support, neighbors, limit, &self.host_kernel(), self.extent as f32);
+        let h = influences(
+            query,
+            support,
+            neighbors,
+            limit,
+            &self.host_kernel(),
+            self.extent as f32,
+        );
         Tensor::from_data(TensorData::new(h, [query.len(), limit, k]), device)
     }
 
@@ -122,9 +152,20 @@ impl KpConv {
         let [q, l] = neighbors.dims();
         let [_, c_in, c_out] = self.weights.dims();
         let nf = features.select(0, neighbors.reshape([q * l])).reshape([q, l, c_in]);
-        let count = nf.clone().sum_dim(2).greater_elem(0.0).float().sum_dim(1).reshape([q, 1]).clamp_min(1.0);
+        let count = nf
+            .clone()
+            .sum_dim(2)
+            .greater_elem(0.0)
+            .float()
+            .sum_dim(1)
+            .reshape([q, 1])
+            .clamp_min(1.0);
         let weighted = influence.swap_dims(1, 2).matmul(nf); // [Q, K, C_in]
-        let out = weighted.swap_dims(0, 1).matmul(self.weights.val()).sum_dim(0).reshape([q, c_out]);
+        let out = weighted
+            .swap_dims(0, 1)
+            .matmul(self.weights.val())
+            .sum_dim(0)
+            .reshape([q, c_out]);
         out / count
     }
 }
@@ -152,7 +193,11 @@ mod tests {
         };
         let conv = cfg.init(&device);
         let mut rng = ChaCha8Rng::seed_from_u64(1);
-        let mut pts = |n: usize| -> Vec<[f32; 3]> { (0..n).map(|_| [0; 3].map(|_: i32| rng.random_range(-0.5f32..0.5))).collect() };
+        let mut pts = |n: usize| -> Vec<[f32; 3]> {
+            (0..n)
+                .map(|_| [0; 3].map(|_: i32| rng.random_range(-0.5f32..0.5)))
+                .collect()
+        };
         let (support, query) = (pts(s), pts(q));
         // Some features negative so the positive-sum count differs from the neighbour count.
         let feats = Tensor::<2>::random([s, c_in], Distribution::Uniform(-0.5, 1.0), &device);

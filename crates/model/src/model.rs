@@ -160,7 +160,15 @@ impl RegistrationModel {
             let (st, ln) = (&starts[range.clone()], &last.lengths[range]);
             let p = pad_segments(&points, st, ln);
             let f = pad_segments(&feats, st, ln);
-            (Side { pos: sine_encoding(p.clone(), self.d_model), feats: f, pad: key_padding(ln, &device) }, p, ln.to_vec())
+            (
+                Side {
+                    pos: sine_encoding(p.clone(), self.d_model),
+                    feats: f,
+                    pad: key_padding(ln, &device),
+                },
+                p,
+                ln.to_vec(),
+            )
         };
         let (s, sp, sl) = side(0..b);
         let (t, tp, tl) = side(b..2 * b);
@@ -179,8 +187,18 @@ impl RegistrationModel {
         }
         lap(&mut times, |t| &mut t.head);
         ModelOutput {
-            src: Superpoints { overlap_logits: logits(&fs), points: sp, feats: fs, lengths: sl },
-            tgt: Superpoints { overlap_logits: logits(&ft), points: tp, feats: ft, lengths: tl },
+            src: Superpoints {
+                overlap_logits: logits(&fs),
+                points: sp,
+                feats: fs,
+                lengths: sl,
+            },
+            tgt: Superpoints {
+                overlap_logits: logits(&ft),
+                points: tp,
+                feats: ft,
+                lengths: tl,
+            },
             head,
         }
     }

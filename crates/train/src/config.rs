@@ -183,13 +183,24 @@ impl Config {
             bail!("model.architecture: must start with `simple` (the first block convolves the input)");
         }
         if strided + 1 != p.num_levels {
-            bail!("model.architecture: {strided} strided blocks need {} levels, but preprocessing.num_levels is {}", strided + 1, p.num_levels);
+            bail!(
+                "model.architecture: {strided} strided blocks need {} levels, but preprocessing.num_levels is {}",
+                strided + 1,
+                p.num_levels
+            );
         }
         if m.first_feats_dim < 8 || m.first_feats_dim % 8 != 0 {
-            bail!("model.first_feats_dim: must be a positive multiple of 8, got {}", m.first_feats_dim);
+            bail!(
+                "model.first_feats_dim: must be a positive multiple of 8, got {}",
+                m.first_feats_dim
+            );
         }
         if m.d_model == 0 || m.heads == 0 || m.d_model % m.heads != 0 {
-            bail!("model.d_model: {} must be a positive multiple of model.heads ({})", m.d_model, m.heads);
+            bail!(
+                "model.d_model: {} must be a positive multiple of model.heads ({})",
+                m.d_model,
+                m.heads
+            );
         }
         if m.num_kernel_points == 0 {
             bail!("model.num_kernel_points: must be at least 1");
@@ -223,17 +234,28 @@ impl Config {
     /// The network this config describes (validated configs only).
     pub fn model(&self) -> ModelConfig {
         let (p, m, x) = (&self.preprocessing, &self.model, &self.matcher);
-        let architecture = m.architecture.iter().map(|n| BlockKind::parse(n).expect("validated")).collect();
+        let architecture = m
+            .architecture
+            .iter()
+            .map(|n| BlockKind::parse(n).expect("validated"))
+            .collect();
         let kind = match x.kind {
             MatcherName::GlobalSoftmax => MatcherKind::GlobalSoftmax,
             MatcherName::DualSoftmax => MatcherKind::DualSoftmax,
             MatcherName::Sinkhorn => MatcherKind::Sinkhorn,
         };
         let filter = match x.filter {
-            FilterName::TopK => Filter::TopK { fraction: x.top_k_fraction, min_keep: x.min_keep },
+            FilterName::TopK => Filter::TopK {
+                fraction: x.top_k_fraction,
+                min_keep: x.min_keep,
+            },
             FilterName::None => Filter::None,
             FilterName::Ransac => Filter::Ransac {
-                ransac: RansacConfig { iterations: x.ransac_iterations, inlier_threshold: x.ransac_threshold, seed: self.seed },
+                ransac: RansacConfig {
+                    iterations: x.ransac_iterations,
+                    inlier_threshold: x.ransac_threshold,
+                    seed: self.seed,
+                },
                 top_k: x.ransac_top_k,
             },
         };
@@ -247,7 +269,12 @@ impl Config {
                 num_kernel_points: m.num_kernel_points,
                 seed: 0,
             },
-            transformer: TransformerConfig { d_model: m.d_model, heads: m.heads, d_ff: m.d_ff, layers: m.transformer_layers },
+            transformer: TransformerConfig {
+                d_model: m.d_model,
+                heads: m.heads,
+                d_ff: m.d_ff,
+                layers: m.transformer_layers,
+            },
             head: HeadConfig {
                 matcher: MatcherConfig {
                     kind,
@@ -291,11 +318,17 @@ mod tests {
         assert!(e.contains("neighborhood_limits"), "{e}");
         let e = Config::parse(&format!("{OK}[extra]\n")).unwrap_err().to_string();
         assert!(e.contains("extra"), "{e}");
-        let e = Config::parse(&OK.replace("\"resnetb_strided\", \"resnetb_strided\"", "\"resnetb_strided\"")).unwrap_err().to_string();
+        let e = Config::parse(&OK.replace("\"resnetb_strided\", \"resnetb_strided\"", "\"resnetb_strided\""))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("model.architecture") && e.contains("num_levels"), "{e}");
-        let e = Config::parse(&OK.replace("\"simple\"", "\"deformable\"")).unwrap_err().to_string();
+        let e = Config::parse(&OK.replace("\"simple\"", "\"deformable\""))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("deformable"), "{e}");
-        let e = Config::parse(&format!("{OK}[matcher]\nkind = \"mlp\"\n")).unwrap_err().to_string();
+        let e = Config::parse(&format!("{OK}[matcher]\nkind = \"mlp\"\n"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("mlp") && e.contains("global_softmax"), "{e}");
     }
 }

@@ -31,8 +31,18 @@ pub fn batch(pyramids: &[Pyramid], device: &Device) -> Batch {
         .map(|(l, s)| {
             let next = stacked.get(l + 1).map_or(0, |x| x.len());
             let pools = s.pools.as_deref().map(|p| (p, next));
-            LevelInput::new(&s.points, &s.neighbors, s.neighbor_limit, pools, s.lengths.clone(), device)
+            LevelInput::new(
+                &s.points,
+                &s.neighbors,
+                s.neighbor_limit,
+                pools,
+                s.lengths.clone(),
+                device,
+            )
         })
         .collect();
-    Batch { levels, pairs: pyramids.len() / 2 }
+    Batch {
+        levels,
+        pairs: pyramids.len() / 2,
+    }
 }

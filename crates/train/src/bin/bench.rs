@@ -85,7 +85,13 @@ fn main() -> Result<()> {
         });
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
-        println!("backend {BACKEND}; {} and {} points -> {} and {} superpoints", src.len(), tgt.len(), superpoints[0], superpoints[1]);
+        println!(
+            "backend {BACKEND}; {} and {} points -> {} and {} superpoints",
+            src.len(),
+            tgt.len(),
+            superpoints[0],
+            superpoints[1]
+        );
         println!("preprocess   {:8.1} ms", pre * 1e3);
         println!("backbone     {:8.1} ms", bb * 1e3);
         println!("transformer  {:8.1} ms", tr * 1e3);
