@@ -87,19 +87,6 @@ fn pose_tensors(poses: &[Rigid], device: &Device) -> (Tensor<3>, Tensor<2>) {
     )
 }
 
-fn host_points(sp: &Superpoints, b: usize) -> Vec<[f32; 3]> {
-    let n = sp.lengths[b];
-    let v: Vec<f32> = sp
-        .points
-        .clone()
-        .slice([b..b + 1, 0..n, 0..3])
-        .into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .expect("points");
-    v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
-}
-
 /// `sum_b mean_{i, xyz} |T_gt x_i - T_pred x_i|` over each pair's source superpoints.
 pub fn transform_loss(out: &ModelOutput, poses: &[Rigid]) -> Tensor<1> {
     let device = out.src.points.device();
@@ -144,8 +131,8 @@ pub fn feature_loss(nce: &InfoNce, out: &ModelOutput, poses: &[Rigid], cfg: &Los
     let mut parts = Vec::new();
     for (b, pose) in poses.iter().enumerate() {
         let (m, n) = (out.src.lengths[b], out.tgt.lengths[b]);
-        let moved: Vec<[f32; 3]> = host_points(&out.src, b).iter().map(|p| pose.apply_f32(p)).collect();
-        let tgt = host_points(&out.tgt, b);
+        let moved: Vec<[f32; 3]> = out.src.host_points(b).iter().map(|p| pose.apply_f32(p)).collect();
+        let tgt = out.tgt.host_points(b);
         let index = KdIndex::new(&tgt);
         let (rp2, rn2) = (
             (cfg.positive_radius.powi(2)) as f32,

@@ -77,6 +77,23 @@ pub struct Superpoints {
     pub lengths: Vec<usize>,
 }
 
+impl Superpoints {
+    /// Positions of pair `b`'s superpoints on the host (the ground-truth computations of the
+    /// losses and of the labels need them there).
+    pub fn host_points(&self, b: usize) -> Vec<[f32; 3]> {
+        let n = self.lengths[b];
+        let v: Vec<f32> = self
+            .points
+            .clone()
+            .slice([b..b + 1, 0..n, 0..3])
+            .into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .expect("superpoint positions");
+        v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
+    }
+}
+
 #[derive(Debug, Clone)]
 pub struct ModelOutput {
     pub src: Superpoints,

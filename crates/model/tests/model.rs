@@ -135,19 +135,7 @@ fn forward_shapes_losses_and_gradients_reach_every_parameter() {
                   other: &superreg_model::model::Superpoints,
                   b: usize,
                   pose: &Rigid| {
-        let pts = |sp: &superreg_model::model::Superpoints| -> Vec<[f32; 3]> {
-            let n = sp.lengths[b];
-            let v: Vec<f32> = sp
-                .points
-                .clone()
-                .slice([b..b + 1, 0..n, 0..3])
-                .into_data()
-                .convert::<f32>()
-                .try_into_vec()
-                .unwrap();
-            v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
-        };
-        overlap_masks(&pts(side), &pts(other), pose, 0.2)
+        overlap_masks(&side.host_points(b), &other.host_points(b), pose, 0.2)
             .0
             .into_iter()
             .map(|o| o as u8 as f32)
