@@ -189,13 +189,13 @@ impl Config {
                 p.num_levels
             );
         }
-        if m.first_feats_dim < 8 || m.first_feats_dim % 8 != 0 {
+        if m.first_feats_dim < 8 || !m.first_feats_dim.is_multiple_of(8) {
             bail!(
                 "model.first_feats_dim: must be a positive multiple of 8, got {}",
                 m.first_feats_dim
             );
         }
-        if m.d_model == 0 || m.heads == 0 || m.d_model % m.heads != 0 {
+        if m.d_model == 0 || m.heads == 0 || !m.d_model.is_multiple_of(m.heads) {
             bail!(
                 "model.d_model: {} must be a positive multiple of model.heads ({})",
                 m.d_model,

@@ -8,8 +8,11 @@ use superreg_data::pyramid::{Pyramid, PyramidConfig, build_pyramid, stack};
 use superreg_model::Batch;
 use superreg_model::backbone::LevelInput;
 
+/// A source and a target cloud.
+pub type CloudPair<'a> = (&'a [[f32; 3]], &'a [[f32; 3]]);
+
 /// Pyramids of the sources then the targets of `pairs`, in that order.
-pub fn pyramids(pairs: &[(&[[f32; 3]], &[[f32; 3]])], cfg: &PyramidConfig) -> Result<Vec<Pyramid>> {
+pub fn pyramids(pairs: &[CloudPair<'_>], cfg: &PyramidConfig) -> Result<Vec<Pyramid>> {
     let clouds: Vec<&[[f32; 3]]> = pairs.iter().map(|p| p.0).chain(pairs.iter().map(|p| p.1)).collect();
     clouds
         .par_iter()
