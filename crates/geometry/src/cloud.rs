@@ -114,21 +114,6 @@ impl PointCloud {
             intensity: self.intensity.clone(),
         }
     }
-
-    /// Checks that the attribute arrays have one entry per point.
-    pub fn check_consistent(&self) -> Result<(), String> {
-        if let Some(n) = &self.normals
-            && n.len() != self.points.len()
-        {
-            return Err(format!("{} normals for {} points", n.len(), self.points.len()));
-        }
-        if let Some(v) = &self.intensity
-            && v.len() != self.points.len()
-        {
-            return Err(format!("{} intensities for {} points", v.len(), self.points.len()));
-        }
-        Ok(())
-    }
 }
 
 #[cfg(test)]

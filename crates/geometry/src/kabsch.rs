@@ -58,13 +58,6 @@ pub fn rotation_from_covariance(h: &Matrix3<f64>) -> Matrix3<f64> {
     v * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * u.transpose()
 }
 
-/// f32 convenience wrapper.
-pub fn weighted_kabsch_f32(a: &[[f32; 3]], b: &[[f32; 3]], w: &[f32]) -> Result<Rigid, Error> {
-    let up = |p: &[[f32; 3]]| p.iter().map(|q| q.map(f64::from)).collect::<Vec<_>>();
-    let w: Vec<f64> = w.iter().map(|&x| x as f64).collect();
-    weighted_kabsch(&up(a), &up(b), &w)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
