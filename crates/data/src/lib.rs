@@ -1,5 +1,11 @@
-//! Datasets of superreg: pair lists, ground truth, the KPConv preprocessing pyramid and (with
-//! later layers) augmentations and batching. Reads files through `superreg-geometry`.
+//! Datasets of superreg: pair lists, ground truth, augmentations, the embedded demo shapes and
+//! the KPConv preprocessing pyramid. Reads files through `superreg-geometry`.
 
+pub mod augment;
+pub mod demo;
 pub mod pyramid;
+pub mod sample;
+pub mod shapes;
 pub mod threedmatch;
+
+pub use sample::{PairDataset, PairSample, mix_seed};

@@ -95,6 +95,37 @@ pub fn build_pyramid(points: &[[f32; 3]], cfg: &PyramidConfig) -> Result<Pyramid
     Ok(Pyramid { levels })
 }
 
+impl Pyramid {
+    /// Soft overlap labels of the last level (the superpoints) from per-point labels of level 0:
+    /// level by level, the mean over each point's valid pooling neighbours (the reference's
+    /// `compute_overlaps`). A point without pooling neighbours gets 0.
+    pub fn lift_labels(&self, level0: &[f32]) -> Result<Vec<f32>, String> {
+        let n0 = self.levels.first().map_or(0, |l| l.points.len());
+        if level0.len() != n0 {
+            return Err(format!("{} labels for {n0} level-0 points", level0.len()));
+        }
+        let mut labels = level0.to_vec();
+        for level in &self.levels {
+            let Some(pools) = &level.pools else { break };
+            labels = (0..pools.n_queries)
+                .map(|q| {
+                    let (sum, count) = pools
+                        .row(q)
+                        .iter()
+                        .filter(|&&i| i != pools.shadow)
+                        .fold((0.0f32, 0usize), |(s, c), &i| (s + labels[i as usize], c + 1));
+                    if count == 0 {
+                        0.0
+                    } else {
+                        (sum / count as f32).clamp(0.0, 1.0)
+                    }
+                })
+                .collect();
+        }
+        Ok(labels)
+    }
+}
+
 /// Several clouds' level stacked: points concatenated, indices offset, the shadow index the
 /// total count (one shadow slot shared by all clouds).
 #[derive(Debug, Clone, PartialEq)]
@@ -264,5 +295,35 @@ mod tests {
                 assert!(pools.iter().all(|&i| i <= shadow));
             }
         }
+    }
+
+    #[test]
+    fn lifted_labels_are_means_over_pooling_neighbours() {
+        let p = build_pyramid(&cloud(2000), &cfg()).unwrap();
+        let n0 = p.levels[0].points.len();
+        // Constant labels stay constant; a half-space label lifts to values between 0 and 1
+        // that match a direct two-level mean.
+        assert!(p.lift_labels(&vec![1.0; n0]).unwrap().iter().all(|&v| v == 1.0));
+        let l0: Vec<f32> = p.levels[0].points.iter().map(|q| (q[0] < 1.0) as u8 as f32).collect();
+        let got = p.lift_labels(&l0).unwrap();
+        let mean = |labels: &[f32], nb: &superreg_geometry::neighbors::Neighbors, q: usize| {
+            let v: Vec<f32> = nb
+                .row(q)
+                .iter()
+                .filter(|&&i| i != nb.shadow)
+                .map(|&i| labels[i as usize])
+                .collect();
+            v.iter().sum::<f32>() / v.len() as f32
+        };
+        let pools0 = p.levels[0].pools.as_ref().unwrap();
+        let l1: Vec<f32> = (0..pools0.n_queries).map(|q| mean(&l0, pools0, q)).collect();
+        let pools1 = p.levels[1].pools.as_ref().unwrap();
+        let l2: Vec<f32> = (0..pools1.n_queries).map(|q| mean(&l1, pools1, q)).collect();
+        assert_eq!(got.len(), p.levels[2].points.len());
+        for (a, b) in got.iter().zip(&l2) {
+            assert!((a - b).abs() < 1e-6);
+        }
+        assert!(got.iter().any(|&v| v > 0.0 && v < 1.0));
+        assert!(p.lift_labels(&[1.0]).unwrap_err().contains("labels for"));
     }
 }

@@ -1,0 +1,280 @@
+//! Augmentations as composable steps over a pair. The ModelNet protocol of RPMNet (method-notes
+//! §3) is the sequence `Crop, RandomRigid, Resample, Jitter, Shuffle`; the 3DMatch and KITTI
+//! pipelines reuse the same steps with other values.
+
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use superreg_geometry::transform::Rigid;
+
+use crate::sample::PairSample;
+
+/// A pair being augmented. `*_ids` name each point's index in the clean cloud the pair was cut
+/// from (ModelNet), so index-based overlap labels survive resampling and shuffling.
+#[derive(Debug, Clone)]
+pub struct Working {
+    pub src: Vec<[f32; 3]>,
+    pub tgt: Vec<[f32; 3]>,
+    pub src_ids: Vec<u32>,
+    pub tgt_ids: Vec<u32>,
+    /// Source into target.
+    pub pose: Rigid,
+    pub src_overlap: Option<Vec<bool>>,
+    pub tgt_overlap: Option<Vec<bool>>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Augment {
+    /// Each cloud keeps the `p_keep` fraction of its points farthest along a random direction
+    /// through its centroid (RPMNet's RandomCrop). Sets the index-based overlap labels: a point
+    /// overlaps when its clean index survives the other cloud's crop.
+    Crop { p_keep: f64 },
+    /// Moves the source by `Rx Ry Rz` with each angle uniform in `[0, max_angle_deg]` and a
+    /// translation uniform in `[-max_translation, max_translation]^3`.
+    RandomRigid { max_angle_deg: f64, max_translation: f64 },
+    /// Exactly `count` points per cloud: without replacement when there are enough, else all
+    /// points plus random repeats.
+    Resample { count: usize },
+    /// Gaussian noise of `sigma`, clipped to `±clip`, on every coordinate of both clouds.
+    Jitter { sigma: f64, clip: f64 },
+    /// Random point order in both clouds.
+    Shuffle,
+}
+
+fn keep<T: Copy>(v: &[T], idx: &[usize]) -> Vec<T> {
+    idx.iter().map(|&i| v[i]).collect()
+}
+
+fn crop_indices(points: &[[f32; 3]], p_keep: f64, rng: &mut ChaCha8Rng) -> Vec<usize> {
+    let dir = loop {
+        let d: [f64; 3] = std::array::from_fn(|_| normal(rng));
+        let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        if n > 1e-9 {
+            break d.map(|v| v / n);
+        }
+    };
+    let count = points.len() as f64;
+    let c: [f64; 3] = std::array::from_fn(|k| points.iter().map(|p| p[k] as f64).sum::<f64>() / count);
+    let dist: Vec<f64> = points
+        .iter()
+        .map(|p| (0..3).map(|k| (p[k] as f64 - c[k]) * dir[k]).sum())
+        .collect();
+    let kept = ((p_keep * count).round() as usize).clamp(1, points.len());
+    let mut order: Vec<usize> = (0..points.len()).collect();
+    order.sort_by(|&a, &b| dist[b].total_cmp(&dist[a]).then(a.cmp(&b)));
+    order.truncate(kept);
+    order.sort_unstable();
+    order
+}
+
+fn resample_indices(n: usize, count: usize, rng: &mut ChaCha8Rng) -> Vec<usize> {
+    let mut idx: Vec<usize> = (0..n).collect();
+    idx.shuffle(rng);
+    if count <= n {
+        idx.truncate(count);
+    } else {
+        idx.extend((0..count - n).map(|_| rng.random_range(0..n)));
+    }
+    idx
+}
+
+impl Working {
+    /// Both clouds cut from one clean cloud (the ModelNet setting): identity pose.
+    pub fn from_clean(points: &[[f32; 3]]) -> Working {
+        let ids: Vec<u32> = (0..points.len() as u32).collect();
+        Working {
+            src: points.to_vec(),
+            tgt: points.to_vec(),
+            src_ids: ids.clone(),
+            tgt_ids: ids,
+            pose: Rigid::identity(),
+            src_overlap: None,
+            tgt_overlap: None,
+        }
+    }
+
+    /// A pair with its own pose and labels (3DMatch, KITTI).
+    pub fn from_sample(s: PairSample) -> Working {
+        Working {
+            src_ids: (0..s.src.len() as u32).collect(),
+            tgt_ids: (0..s.tgt.len() as u32).collect(),
+            src: s.src,
+            tgt: s.tgt,
+            pose: s.pose,
+            src_overlap: s.src_overlap,
+            tgt_overlap: s.tgt_overlap,
+        }
+    }
+
+    fn select_src(&mut self, idx: &[usize]) {
+        self.src = keep(&self.src, idx);
+        self.src_ids = keep(&self.src_ids, idx);
+        self.src_overlap = self.src_overlap.as_ref().map(|o| keep(o, idx));
+    }
+
+    fn select_tgt(&mut self, idx: &[usize]) {
+        self.tgt = keep(&self.tgt, idx);
+        self.tgt_ids = keep(&self.tgt_ids, idx);
+        self.tgt_overlap = self.tgt_overlap.as_ref().map(|o| keep(o, idx));
+    }
+
+    pub fn apply(&mut self, step: &Augment, rng: &mut ChaCha8Rng) {
+        match *step {
+            Augment::Crop { p_keep } => {
+                let s = crop_indices(&self.src, p_keep, rng);
+                let t = crop_indices(&self.tgt, p_keep, rng);
+                self.select_src(&s);
+                self.select_tgt(&t);
+                let survives = |ids: &[u32], other: &[u32]| {
+                    let set: std::collections::HashSet<u32> = other.iter().copied().collect();
+                    ids.iter().map(|i| set.contains(i)).collect::<Vec<bool>>()
+                };
+                self.src_overlap = Some(survives(&self.src_ids, &self.tgt_ids));
+                self.tgt_overlap = Some(survives(&self.tgt_ids, &self.src_ids));
+            }
+            Augment::RandomRigid {
+                max_angle_deg,
+                max_translation,
+            } => {
+                let max = max_angle_deg.to_radians();
+                let angles: [f64; 3] = std::array::from_fn(|_| rng.random::<f64>() * max);
+                let t: [f64; 3] = std::array::from_fn(|_| rng.random_range(-1.0..=1.0) * max_translation);
+                let m = Rigid::from_translation(t).compose(&Rigid::from_euler_xyz(angles[0], angles[1], angles[2]));
+                for p in &mut self.src {
+                    *p = m.apply_f32(p);
+                }
+                self.pose = self.pose.compose(&m.inverse());
+            }
+            Augment::Resample { count } => {
+                let s = resample_indices(self.src.len(), count, rng);
+                let t = resample_indices(self.tgt.len(), count, rng);
+                self.select_src(&s);
+                self.select_tgt(&t);
+            }
+            Augment::Jitter { sigma, clip } => {
+                for p in self.src.iter_mut().chain(self.tgt.iter_mut()) {
+                    for v in p.iter_mut() {
+                        *v += (normal(rng) * sigma).clamp(-clip, clip) as f32;
+                    }
+                }
+            }
+            Augment::Shuffle => {
+                let mut s: Vec<usize> = (0..self.src.len()).collect();
+                let mut t: Vec<usize> = (0..self.tgt.len()).collect();
+                s.shuffle(rng);
+                t.shuffle(rng);
+                self.select_src(&s);
+                self.select_tgt(&t);
+            }
+        }
+    }
+
+    /// Runs `steps` in order with one random stream seeded by `seed`.
+    pub fn run(mut self, steps: &[Augment], seed: u64) -> Working {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        for s in steps {
+            self.apply(s, &mut rng);
+        }
+        self
+    }
+
+    pub fn into_sample(self, raw: Option<Vec<[f32; 3]>>) -> PairSample {
+        PairSample {
+            src: self.src,
+            tgt: self.tgt,
+            pose: self.pose,
+            src_overlap: self.src_overlap,
+            tgt_overlap: self.tgt_overlap,
+            raw,
+        }
+    }
+}
+
+/// The ModelNet (RPMNet "crop") protocol with the given keep ratio.
+pub fn modelnet_protocol(p_keep: f64) -> Vec<Augment> {
+    vec![
+        Augment::Crop { p_keep },
+        Augment::RandomRigid {
+            max_angle_deg: 45.0,
+            max_translation: 0.5,
+        },
+        Augment::Resample { count: 717 },
+        Augment::Jitter {
+            sigma: 0.01,
+            clip: 0.05,
+        },
+        Augment::Shuffle,
+    ]
+}
+
+/// A standard normal sample by Box-Muller (no extra crate for one distribution).
+pub fn normal<R: Rng>(rng: &mut R) -> f64 {
+    let u1: f64 = 1.0 - rng.random::<f64>();
+    let u2: f64 = rng.random();
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sphere(n: usize) -> Vec<[f32; 3]> {
+        (0..n)
+            .map(|i| {
+                let z = 1.0 - 2.0 * (i as f32 + 0.5) / n as f32;
+                let r = (1.0 - z * z).sqrt();
+                let a = i as f32 * 2.399_963;
+                [r * a.cos(), r * a.sin(), z]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn modelnet_protocol_keeps_the_pose_consistent_and_labels_by_index() {
+        let clean = sphere(2048);
+        let w = Working::from_clean(&clean).run(&modelnet_protocol(0.7), 3);
+        assert_eq!((w.src.len(), w.tgt.len()), (717, 717));
+        // Without jitter every point maps exactly onto its clean copy in the target frame.
+        for (p, &id) in w.src.iter().zip(&w.src_ids) {
+            let q = w.pose.apply_f32(p);
+            let c = clean[id as usize];
+            let d = (0..3).map(|k| (q[k] - c[k]).powi(2)).sum::<f32>().sqrt();
+            assert!(d < 0.05 * 3f32.sqrt() + 1e-4, "{d}");
+        }
+        let (so, to) = (w.src_overlap.unwrap(), w.tgt_overlap.unwrap());
+        // Two 70 % half-space crops of a sphere share roughly 40-70 % of the points.
+        let frac = so.iter().filter(|&&b| b).count() as f64 / so.len() as f64;
+        assert!(frac > 0.3 && frac <= 1.0, "{frac}");
+        assert_eq!(so.len(), 717);
+        assert_eq!(to.len(), 717);
+        let angle = w.pose.rotation_angle().to_degrees();
+        assert!(angle <= 45.0 * 3f64.sqrt() + 1e-9, "{angle}");
+        // Same seed, same pair; another seed, another pair.
+        let a = Working::from_clean(&clean).run(&modelnet_protocol(0.7), 9);
+        let b = Working::from_clean(&clean).run(&modelnet_protocol(0.7), 9);
+        assert_eq!(a.src, b.src);
+        assert_ne!(a.src, Working::from_clean(&clean).run(&modelnet_protocol(0.7), 10).src);
+    }
+
+    #[test]
+    fn crop_keeps_a_half_space_and_labels_match_a_direct_count() {
+        let clean = sphere(1000);
+        let mut w = Working::from_clean(&clean);
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        w.apply(&Augment::Crop { p_keep: 0.5 }, &mut rng);
+        assert_eq!(w.src.len(), 500);
+        let tgt: std::collections::HashSet<u32> = w.tgt_ids.iter().copied().collect();
+        let expected: Vec<bool> = w.src_ids.iter().map(|i| tgt.contains(i)).collect();
+        assert_eq!(w.src_overlap.as_ref().unwrap(), &expected);
+        // Jitter is clipped.
+        let before = w.src.clone();
+        w.apply(&Augment::Jitter { sigma: 1.0, clip: 0.05 }, &mut rng);
+        for (a, b) in before.iter().zip(&w.src) {
+            assert!((0..3).all(|k| (a[k] - b[k]).abs() <= 0.05 + 1e-6));
+        }
+        // Resampling above the count repeats points.
+        w.apply(&Augment::Resample { count: 800 }, &mut rng);
+        assert_eq!(w.src.len(), 800);
+        assert_eq!(w.src_overlap.as_ref().unwrap().len(), 800);
+    }
+}
