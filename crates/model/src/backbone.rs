@@ -252,25 +252,22 @@ impl Block {
 
     fn forward(&self, x: Tensor<2>, levels: &[LevelInput]) -> Tensor<2> {
         let lv = &levels[self.level];
-        let device = lv.points.device();
         let conv = |conv: &KpConv, feats: Tensor<2>| match self.kind() {
             BlockKind::ResnetBStrided => {
                 let next = &levels[self.level + 1];
-                let pools = lv.pools.clone().expect("a strided block needs pooling neighbours");
                 let host_pools = lv
                     .host_pools
                     .as_deref()
                     .expect("a strided block needs pooling neighbours");
-                let h = conv.influence(&next.host_points, &lv.host_points, host_pools, lv.limit, &device);
-                (conv.forward(h, pools, with_shadow_row(feats)), &next.lengths)
-            }
-            _ => {
-                let h = conv.influence(&lv.host_points, &lv.host_points, &lv.host_neighbors, lv.limit, &device);
                 (
-                    conv.forward(h, lv.neighbors.clone(), with_shadow_row(feats)),
-                    &lv.lengths,
+                    conv.forward(feats, &next.host_points, &lv.host_points, host_pools, lv.limit),
+                    &next.lengths,
                 )
             }
+            _ => (
+                conv.forward(feats, &lv.host_points, &lv.host_points, &lv.host_neighbors, lv.limit),
+                &lv.lengths,
+            ),
         };
         match self.kind() {
             BlockKind::Simple => {

@@ -1,18 +1,22 @@
 //! Rigid kernel point convolution (KPConv): linear influence `max(0, 1 - d / extent)` of each
 //! of the kernel points on each neighbour, summed, then divided by the number of neighbours
-//! whose features sum to a positive value (the reference's normalisation). Computed as
-//! gather -> influence -> batched matmul, with no per-point loops in tensor code.
+//! whose features sum to a positive value (the reference's normalisation). Computed as the
+//! fused aggregation of [`crate::aggregate`] followed by one matmul with the weights.
 //!
 //! Positions carry no gradient, so the influences `[Q, L, K]` are computed on the host (rayon)
 //! from the pyramid's own arrays: on burn-ndarray the 4-d broadcast of the same computation
 //! took ~2.5 s for a 19k-point level, the host loop tens of milliseconds.
 
 use burn::module::{Module, Param};
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use std::sync::Arc;
+
+use burn::tensor::{Device, Tensor, TensorData};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use superreg_geometry::kernel_points::kernel_points;
+
+use crate::aggregate::{ConvGeometry, kp_aggregate};
 
 /// Coordinate of the shadow point that fills empty neighbour slots.
 pub const SHADOW: f32 = 1e6;
@@ -125,48 +129,34 @@ impl KpConv {
         v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
     }
 
-    /// Influences of this kernel for queries and supports given on the host.
-    pub fn influence(
+    /// The convolution of `features [supports, C_in]` (no shadow row) at `query` points with
+    /// their `[queries, limit]` neighbours among `support` (index `support.len()` = empty) ->
+    /// `[queries, C_out]`: influences on the host, the fused aggregation, one matmul.
+    pub fn forward(
         &self,
+        features: Tensor<2>,
         query: &[[f32; 3]],
         support: &[[f32; 3]],
         neighbors: &[u32],
         limit: usize,
-        device: &Device,
-    ) -> Tensor<3> {
-        let k = self.kernel_points.dims()[0];
-        let h = influences(
-            query,
-            support,
-            neighbors,
+    ) -> Tensor<2> {
+        let [k, c_in, c_out] = self.weights.dims();
+        let geometry = ConvGeometry {
+            influence: influences(
+                query,
+                support,
+                neighbors,
+                limit,
+                &self.host_kernel(),
+                self.extent as f32,
+            ),
+            neighbors: neighbors.to_vec(),
+            queries: query.len(),
             limit,
-            &self.host_kernel(),
-            self.extent as f32,
-        );
-        Tensor::from_data(TensorData::new(h, [query.len(), limit, k]), device)
-    }
-
-    /// `influence [Q, L, K]`, `neighbors [Q, L]` into the support (shadow = S) and
-    /// `features [S + 1, C_in]` (shadow row zero) -> `[Q, C_out]`.
-    pub fn forward(&self, influence: Tensor<3>, neighbors: Tensor<2, Int>, features: Tensor<2>) -> Tensor<2> {
-        let [q, l] = neighbors.dims();
-        let [_, c_in, c_out] = self.weights.dims();
-        let nf = features.select(0, neighbors.reshape([q * l])).reshape([q, l, c_in]);
-        let count = nf
-            .clone()
-            .sum_dim(2)
-            .greater_elem(0.0)
-            .float()
-            .sum_dim(1)
-            .reshape([q, 1])
-            .clamp_min(1.0);
-        let weighted = influence.swap_dims(1, 2).matmul(nf); // [Q, K, C_in]
-        let out = weighted
-            .swap_dims(0, 1)
-            .matmul(self.weights.val())
-            .sum_dim(0)
-            .reshape([q, c_out]);
-        out / count
+            kernel: k,
+            supports: support.len(),
+        };
+        kp_aggregate(features, Arc::new(geometry)).matmul(self.weights.val().reshape([k * c_in, c_out]))
     }
 }
 
@@ -211,10 +201,8 @@ mod tests {
                 }
             })
             .collect();
-        let neighbors = Tensor::<2, Int>::from_data(TensorData::new(nb.clone(), [q, l]), &device);
         let nb_u: Vec<u32> = nb.iter().map(|&v| v as u32).collect();
-        let h = conv.influence(&query, &support, &nb_u, l, &device);
-        let out = host(conv.forward(h, neighbors, with_shadow_row(feats.clone())));
+        let out = host(conv.forward(feats.clone(), &query, &support, &nb_u, l));
         let sp: Vec<f64> = support.iter().flatten().map(|&v| v as f64).collect();
         let qp: Vec<f64> = query.iter().flatten().map(|&v| v as f64).collect();
         let f = host(feats);
@@ -261,5 +249,64 @@ mod tests {
         }
         // The kernel is the scaled disposition, centre first.
         assert!(kp[..3].iter().all(|v| v.abs() < 1e-7));
+    }
+
+    #[test]
+    fn fused_aggregation_gradient_matches_composed_ops() {
+        use burn::tensor::Int;
+        let device = crate::training_device();
+        let (s, q, l, k, c) = (25, 10, 7, 15, 3);
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let nb: Vec<u32> = (0..q * l)
+            .map(|i| {
+                if i % 4 == 3 {
+                    s as u32
+                } else {
+                    rng.random_range(0..s as u32)
+                }
+            })
+            .collect();
+        let influence: Vec<f32> = (0..q * l * k)
+            .map(|_| rng.random_range(-0.2f32..1.0).max(0.0))
+            .collect();
+        let geom = Arc::new(ConvGeometry {
+            neighbors: nb.clone(),
+            influence: influence.clone(),
+            queries: q,
+            limit: l,
+            kernel: k,
+            supports: s,
+        });
+        let feats = Tensor::<2>::random([s, c], Distribution::Uniform(-0.5, 1.0), &device);
+        let w = Tensor::<2>::random([q, k * c], Distribution::Normal(0.0, 1.0), &device);
+        let a = feats.clone().require_grad();
+        let fused = kp_aggregate(a.clone(), geom);
+        let ga = (fused.clone() * w.clone()).sum().backward();
+        // The same map from burn's own differentiable operations.
+        let b = feats.clone().require_grad();
+        let host_f = host(feats);
+        let counts: Vec<f32> = (0..q)
+            .map(|qi| {
+                let n = (0..l)
+                    .filter(|&li| {
+                        let j = nb[qi * l + li] as usize;
+                        j < s && (0..c).map(|ch| host_f[j * c + ch]).sum::<f64>() > 0.0
+                    })
+                    .count();
+                n.max(1) as f32
+            })
+            .collect();
+        let idx = Tensor::<1, Int>::from_data(
+            TensorData::new(nb.iter().map(|&v| v as i64).collect::<Vec<_>>(), [q * l]),
+            &device,
+        );
+        let nf = with_shadow_row(b.clone()).select(0, idx).reshape([q, l, c]);
+        let h = Tensor::<3>::from_data(TensorData::new(influence, [q, l, k]), &device);
+        let count = Tensor::<3>::from_data(TensorData::new(counts, [q, 1, 1]), &device);
+        let composed = (h.swap_dims(1, 2).matmul(nf) / count).reshape([q, k * c]);
+        let gb = (composed.clone() * w).sum().backward();
+        let diff = |x: Vec<f64>, y: Vec<f64>| x.iter().zip(&y).map(|(p, q)| (p - q).abs()).fold(0.0, f64::max);
+        assert!(diff(host(fused), host(composed)) < 1e-5);
+        assert!(diff(host(a.grad(&ga).unwrap()), host(b.grad(&gb).unwrap())) < 1e-4);
     }
 }

@@ -1,10 +1,12 @@
 //! Burn modules of the superpoint-matching registration network. The compute backend is
 //! chosen in one place, [`backend`], by cargo feature.
 
+pub mod aggregate;
 pub mod backbone;
 pub mod backend;
 pub mod filter;
 pub mod head;
+pub mod host;
 pub mod init;
 pub mod kabsch;
 pub mod kpconv;

@@ -7,13 +7,12 @@
 
 use burn::module::Module;
 use burn::nn::Linear;
-use burn::tensor::{Bool, Device, Tensor};
+use burn::tensor::{Device, Tensor};
 
 use crate::backbone::{Backbone, BackboneConfig, LevelInput};
 use crate::head::{HeadConfig, HeadOutput, RegistrationHead};
 use crate::init::Seeder;
 use crate::loss::InfoNce;
-use crate::matching::valid_mask;
 use crate::transformer::{Side, Transformer, TransformerConfig, sine_encoding};
 
 #[derive(Debug, Clone, PartialEq)]
@@ -121,14 +120,6 @@ fn pad_segments(x: &Tensor<2>, starts: &[usize], lengths: &[usize]) -> Tensor<3>
     Tensor::stack(rows, 0)
 }
 
-fn key_padding(lengths: &[usize], device: &Device) -> Option<Tensor<2, Bool>> {
-    let max_len = lengths.iter().copied().max().unwrap_or(0);
-    lengths
-        .iter()
-        .any(|&l| l < max_len)
-        .then(|| valid_mask(lengths, max_len, device).bool_not())
-}
-
 /// Wall time of each stage of a forward pass (seconds), for `bench` and `eval`.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct StageTimes {
@@ -159,7 +150,6 @@ impl RegistrationModel {
         };
         let last = batch.levels.last().expect("a batch has at least one level");
         let n = last.points.dims()[0] - 1;
-        let device = last.points.device();
         let feats = self.feat_proj.forward(self.backbone.forward(&batch.levels));
         if times.is_some() {
             sync(&feats);
@@ -181,7 +171,7 @@ impl RegistrationModel {
                 Side {
                     pos: sine_encoding(p.clone(), self.d_model),
                     feats: f,
-                    pad: key_padding(ln, &device),
+                    lengths: ln.to_vec(),
                 },
                 p,
                 ln.to_vec(),

@@ -4,12 +4,12 @@
 //! LayerNorm. The encoding is added to queries, keys and values.
 
 use burn::module::Module;
-use burn::nn::attention::{MhaInput, MultiHeadAttention, MultiHeadAttentionConfig};
 use burn::nn::{LayerNorm, LayerNormConfig, Linear};
 use burn::tensor::activation::relu;
-use burn::tensor::{Bool, Device, Tensor, TensorData};
+use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::init::Seeder;
+use crate::softmax::masked_softmax;
 
 /// `PositionEmbeddingCoordsSine(3, d)`: per axis `f = d / 3 / 2 * 2` features
 /// `[sin(x / t_0), cos(x / t_1), sin(x / t_2), ...]` with `t_k = 10000^(2 floor(k / 2) / f)`
@@ -54,23 +54,50 @@ impl Default for TransformerConfig {
     }
 }
 
-fn mha(cfg: &TransformerConfig, seeder: &mut Seeder, device: &Device) -> MultiHeadAttention {
-    let mut m = MultiHeadAttentionConfig::new(cfg.d_model, cfg.heads)
-        .with_dropout(0.0)
-        .init(device);
-    m.query = seeder.reseed(m.query);
-    m.key = seeder.reseed(m.key);
-    m.value = seeder.reseed(m.value);
-    m.output = seeder.reseed(m.output);
-    m
+/// Multi-head scaled dot-product attention (torch's `nn.MultiheadAttention` without dropout)
+/// whose key padding is folded into the fused softmax, so padded keys cost no masking pass.
+#[derive(Module, Debug)]
+pub struct Attention {
+    pub query: Linear,
+    pub key: Linear,
+    pub value: Linear,
+    pub output: Linear,
+    pub heads: usize,
+}
+
+impl Attention {
+    fn new(cfg: &TransformerConfig, seeder: &mut Seeder, device: &Device) -> Attention {
+        let d = cfg.d_model;
+        Attention {
+            query: seeder.linear(d, d, true, device),
+            key: seeder.linear(d, d, true, device),
+            value: seeder.linear(d, d, true, device),
+            output: seeder.linear(d, d, true, device),
+            heads: cfg.heads,
+        }
+    }
+
+    /// `q [B, N, D]` attends to `kv [B, M, D]`, of which batch `b` has `key_lengths[b]` valid rows.
+    pub fn forward(&self, q: Tensor<3>, kv: Tensor<3>, key_lengths: &[usize]) -> Tensor<3> {
+        let [b, n, d] = q.dims();
+        let m = kv.dims()[1];
+        let (h, dh) = (self.heads, d / self.heads);
+        let split = |x: Tensor<3>, len: usize| x.reshape([b, len, h, dh]).swap_dims(1, 2); // [B, H, len, dh]
+        let qh = split(self.query.forward(q), n).mul_scalar(1.0 / (dh as f64).sqrt());
+        let kh = split(self.key.forward(kv.clone()), m);
+        let vh = split(self.value.forward(kv), m);
+        let weights = masked_softmax(qh.matmul(kh.swap_dims(2, 3)), key_lengths.to_vec());
+        let context = weights.matmul(vh).swap_dims(1, 2).reshape([b, n, d]);
+        self.output.forward(context)
+    }
 }
 
 impl TransformerConfig {
     pub fn init(&self, seeder: &mut Seeder, device: &Device) -> Transformer {
         let layers = (0..self.layers)
             .map(|_| CrossLayer {
-                self_attn: mha(self, seeder, device),
-                cross_attn: mha(self, seeder, device),
+                self_attn: Attention::new(self, seeder, device),
+                cross_attn: Attention::new(self, seeder, device),
                 norm1: LayerNormConfig::new(self.d_model).init(device),
                 norm2: LayerNormConfig::new(self.d_model).init(device),
                 norm3: LayerNormConfig::new(self.d_model).init(device),
@@ -87,8 +114,8 @@ impl TransformerConfig {
 
 #[derive(Module, Debug)]
 pub struct CrossLayer {
-    pub self_attn: MultiHeadAttention,
-    pub cross_attn: MultiHeadAttention,
+    pub self_attn: Attention,
+    pub cross_attn: Attention,
     pub norm1: LayerNorm,
     pub norm2: LayerNorm,
     pub norm3: LayerNorm,
@@ -96,35 +123,26 @@ pub struct CrossLayer {
     pub ff2: Linear,
 }
 
-fn attend(m: &MultiHeadAttention, q: Tensor<3>, kv: Tensor<3>, pad: &Option<Tensor<2, Bool>>) -> Tensor<3> {
-    let input = MhaInput::new(q, kv.clone(), kv);
-    let input = match pad {
-        Some(p) => input.mask_pad(p.clone()),
-        None => input,
-    };
-    m.forward(input).context
-}
-
-/// One side of a pair batch: features, encoding and key padding (`true` = padded).
+/// One side of a pair batch: padded features, their encoding and each pair's true length.
 #[derive(Debug, Clone)]
 pub struct Side {
     pub feats: Tensor<3>,
     pub pos: Tensor<3>,
-    pub pad: Option<Tensor<2, Bool>>,
+    pub lengths: Vec<usize>,
 }
 
 impl CrossLayer {
     fn forward(&self, s: Side, t: Side) -> (Side, Side) {
         let sa = |x: &Side| {
             let h = self.norm1.forward(x.feats.clone()) + x.pos.clone();
-            x.feats.clone() + attend(&self.self_attn, h.clone(), h, &x.pad)
+            x.feats.clone() + self.self_attn.forward(h.clone(), h, &x.lengths)
         };
         let s1 = sa(&s);
         let t1 = sa(&t);
         let hs = self.norm2.forward(s1.clone()) + s.pos.clone();
         let ht = self.norm2.forward(t1.clone()) + t.pos.clone();
-        let s2 = s1 + attend(&self.cross_attn, hs.clone(), ht.clone(), &t.pad);
-        let t2 = t1 + attend(&self.cross_attn, ht, hs, &s.pad);
+        let s2 = s1 + self.cross_attn.forward(hs.clone(), ht.clone(), &t.lengths);
+        let t2 = t1 + self.cross_attn.forward(ht, hs, &s.lengths);
         let ff = |x: Tensor<3>| x.clone() + self.ff2.forward(relu(self.ff1.forward(self.norm3.forward(x))));
         (Side { feats: ff(s2), ..s }, Side { feats: ff(t2), ..t })
     }

@@ -1,0 +1,167 @@
+//! The KPConv neighbourhood aggregation as one fused operation with a hand-written backward:
+//! `A[q, k, c] = sum_l h[q, l, k] f[n(q, l), c] / count_q`, where `count_q` is the number of
+//! neighbours whose features sum above zero (at least 1; the reference's normalisation,
+//! treated as a constant as there). The convolution is then one `[Q, K C] x [K C, C_out]`
+//! matmul. Composed from gather, batched matmul and broadcast division, the same step costs
+//! ~10x more on burn-ndarray, most of it in the backward pass.
+//!
+//! Influences and neighbour indices never need gradients and live on the host already, so
+//! the operation runs on the host (rayon over queries) on every backend.
+
+// burn-ndarray is deprecated upstream, but it is our fastest CPU backend (see backend.rs).
+#![allow(deprecated)]
+
+use std::sync::Arc;
+
+use burn::backend::autodiff::checkpoint::{base::Checkpointer, strategy::CheckpointStrategy};
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind, unary};
+use burn::backend::{Autodiff, Backend, Dispatch, backend_extension, tensor::FloatTensor};
+use burn::tensor::Tensor;
+use rayon::prelude::*;
+
+use crate::host::{read, write};
+
+/// Neighbourhoods and kernel influences of one convolution, on the host.
+#[derive(Debug, Clone)]
+pub struct ConvGeometry {
+    /// `[queries, limit]` indices into the supports; `supports` marks an empty slot.
+    pub neighbors: Vec<u32>,
+    /// `[queries, limit, kernel]`.
+    pub influence: Vec<f32>,
+    pub queries: usize,
+    pub limit: usize,
+    pub kernel: usize,
+    pub supports: usize,
+}
+
+#[backend_extension(
+    NdArray: cfg(feature = "ndarray"),
+    Cube: cfg(feature = "wgpu"),
+    Autodiff,
+)]
+pub trait AggregateOps: Backend {
+    /// `features [supports, C]` -> `[queries, kernel * C]`.
+    fn kp_aggregate(features: FloatTensor<Self>, geometry: Arc<ConvGeometry>) -> FloatTensor<Self> {
+        host_forward::<Self>(features, &geometry).0
+    }
+}
+
+#[cfg(feature = "ndarray")]
+impl AggregateOps for burn::backend::NdArray {}
+
+#[cfg(feature = "wgpu")]
+impl AggregateOps for burn::backend::Cube {}
+
+/// Forward on the host; also returns `1 / count_q` for the backward pass.
+fn host_forward<B: Backend>(features: FloatTensor<B>, g: &ConvGeometry) -> (FloatTensor<B>, Vec<f32>) {
+    let like = features.clone();
+    let f = read::<B>(features);
+    let c = f.len() / g.supports.max(1);
+    let positive: Vec<bool> = f.chunks_exact(c.max(1)).map(|r| r.iter().sum::<f32>() > 0.0).collect();
+    let (k, l) = (g.kernel, g.limit);
+    let mut out = vec![0.0f32; g.queries * k * c];
+    let mut inv = vec![0.0f32; g.queries];
+    out.par_chunks_mut(k * c)
+        .zip(inv.par_iter_mut())
+        .enumerate()
+        .for_each(|(q, (row, inv_q))| {
+            let mut count = 0usize;
+            for li in 0..l {
+                let j = g.neighbors[q * l + li] as usize;
+                if j >= g.supports {
+                    continue;
+                }
+                count += positive[j] as usize;
+                let fj = &f[j * c..(j + 1) * c];
+                let h = &g.influence[(q * l + li) * k..(q * l + li + 1) * k];
+                for (ki, &w) in h.iter().enumerate() {
+                    if w != 0.0 {
+                        for (o, &v) in row[ki * c..(ki + 1) * c].iter_mut().zip(fj) {
+                            *o += w * v;
+                        }
+                    }
+                }
+            }
+            *inv_q = 1.0 / count.max(1) as f32;
+            row.iter_mut().for_each(|v| *v *= *inv_q);
+        });
+    (write::<B>(out, &[g.queries, k * c], &like), inv)
+}
+
+/// `dF[n(q, l), c] += sum_k h[q, l, k] dA[q, k, c] / count_q`, accumulated per support by
+/// walking each support's (query, slot) list so the threads never write the same row.
+fn host_backward(grad: &[f32], g: &ConvGeometry, inv: &[f32]) -> Vec<f32> {
+    let (k, l) = (g.kernel, g.limit);
+    let c = grad.len() / (g.queries * k).max(1);
+    let mut offsets = vec![0u32; g.supports + 1];
+    for &j in &g.neighbors {
+        if (j as usize) < g.supports {
+            offsets[j as usize + 1] += 1;
+        }
+    }
+    for i in 0..g.supports {
+        offsets[i + 1] += offsets[i];
+    }
+    let mut slots = vec![0u32; offsets[g.supports] as usize];
+    let mut fill = offsets.clone();
+    for (s, &j) in g.neighbors.iter().enumerate() {
+        if (j as usize) < g.supports {
+            slots[fill[j as usize] as usize] = s as u32;
+            fill[j as usize] += 1;
+        }
+    }
+    let mut df = vec![0.0f32; g.supports * c];
+    df.par_chunks_mut(c.max(1)).enumerate().for_each(|(j, row)| {
+        for &s in &slots[offsets[j] as usize..offsets[j + 1] as usize] {
+            let (q, s) = (s as usize / l, s as usize);
+            let h = &g.influence[s * k..(s + 1) * k];
+            let ga = &grad[q * k * c..(q + 1) * k * c];
+            for (ki, &w) in h.iter().enumerate() {
+                if w != 0.0 {
+                    let w = w * inv[q];
+                    for (o, &v) in row.iter_mut().zip(&ga[ki * c..(ki + 1) * c]) {
+                        *o += w * v;
+                    }
+                }
+            }
+        }
+    });
+    df
+}
+
+#[derive(Debug)]
+struct AggregateBackward;
+
+impl<B: Backend> Backward<B, 1> for AggregateBackward {
+    type State = (Arc<ConvGeometry>, Vec<f32>);
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let (geometry, inv) = ops.state;
+        unary::<B, _>(ops.parents, ops.node, grads, |grad| {
+            let like = grad.clone();
+            let df = host_backward(&read::<B>(grad), &geometry, &inv);
+            let c = df.len() / geometry.supports.max(1);
+            write::<B>(df, &[geometry.supports, c], &like)
+        });
+    }
+}
+
+impl<B: Backend + AggregateOps, C: CheckpointStrategy> AggregateOps for Autodiff<B, C> {
+    fn kp_aggregate(features: FloatTensor<Self>, geometry: Arc<ConvGeometry>) -> FloatTensor<Self> {
+        let guard = features.node();
+        let (out, inv) = host_forward::<B>(features.into_primitive(), &geometry);
+        match AggregateBackward.prepare::<C>([guard]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => prep.finish((geometry, inv), out),
+            OpsKind::UnTracked(prep) => prep.finish(out),
+        }
+    }
+}
+
+/// The aggregation on tensors: `features [supports, C]` -> `[queries, kernel * C]`.
+pub fn kp_aggregate(features: Tensor<2>, geometry: Arc<ConvGeometry>) -> Tensor<2> {
+    Tensor::from_dispatch(<Dispatch as AggregateOps>::kp_aggregate(
+        features.into_dispatch(),
+        geometry,
+    ))
+}
