@@ -12,6 +12,7 @@ fn run(bin: &str, args: &[&str]) -> Output {
         "inspect" => env!("CARGO_BIN_EXE_inspect"),
         "eval" => env!("CARGO_BIN_EXE_eval"),
         "bench" => env!("CARGO_BIN_EXE_bench"),
+        "train" => env!("CARGO_BIN_EXE_train"),
         other => panic!("unknown binary {other}"),
     };
     Command::new(exe).args(args).output().unwrap()
@@ -292,4 +293,55 @@ fn bench_reports_every_stage_as_json() {
     assert!(j["peak_rss_mb"].as_f64().unwrap() > 1.0);
     let sp = j["superpoints"].as_array().unwrap();
     assert!(sp.iter().all(|v| v.as_u64().unwrap() > 10), "{sp:?}");
+}
+
+#[test]
+fn train_writes_a_summary_and_names_it_last() {
+    let dir = common::temp_dir("train-cli");
+    let cfg = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/demo.toml");
+    let run_dir = dir.join("run");
+    // The demo config, shrunk to seconds: a tiny model, a few pairs, two steps.
+    let sets = [
+        "dataset.train_shapes=4",
+        "dataset.val_shapes=2",
+        "dataset.test_shapes=3",
+        "training.max_steps=2",
+        "training.batch_size=2",
+        "model.architecture=[\"simple\", \"resnetb_strided\"]",
+        "model.first_feats_dim=8",
+        "model.d_model=16",
+        "model.heads=2",
+        "model.d_ff=16",
+        "model.transformer_layers=1",
+    ];
+    let mut args = vec![cfg, "--out", s(&run_dir)];
+    for set in &sets {
+        args.extend(["--set", set]);
+    }
+    let out = ok(&run("train", &args));
+    let last = out.lines().last().unwrap();
+    assert_eq!(Path::new(last), run_dir.join("summary.json"));
+    let j: Value = serde_json::from_str(&std::fs::read_to_string(last).unwrap()).unwrap();
+    for m in ["untrained", "trained"] {
+        assert_eq!(j[m]["pairs"], 3, "{m}");
+        let rate = j[m]["success_rate"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&rate));
+        assert!(j[m]["rre_mean"].as_f64().unwrap() >= 0.0 && j[m]["rte_mean"].as_f64().unwrap() >= 0.0);
+    }
+    assert!(j["seconds"].as_f64().unwrap() > 0.0);
+    assert_eq!(j["run_dir"], s(&run_dir));
+    let resolved = superreg_train::config::Config::load(&run_dir.join("config.toml")).unwrap();
+    assert_eq!(resolved.model.d_model, 16);
+    // Unknown keys and bad values fail with the key's name.
+    let bad = run(
+        "train",
+        &[cfg, "--out", s(&dir.join("bad")), "--set", "training.epochz=3"],
+    );
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("epochz"));
+    let bad = run(
+        "train",
+        &[cfg, "--out", s(&dir.join("bad")), "--set", "optimizer.lr=-1"],
+    );
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("optimizer.lr"));
 }

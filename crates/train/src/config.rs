@@ -24,6 +24,147 @@ pub struct Config {
     pub model: ModelSection,
     #[serde(default)]
     pub matcher: MatcherSection,
+    /// What to train and evaluate on; `train` and `eval` need it, `bench` does not.
+    pub dataset: Option<DatasetSection>,
+    #[serde(default)]
+    pub loss: LossSection,
+    #[serde(default)]
+    pub optimizer: OptimizerSection,
+    #[serde(default)]
+    pub training: TrainingSection,
+    #[serde(default)]
+    pub evaluation: EvaluationSection,
+}
+
+/// The dataset, by kind.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum DatasetSection {
+    /// The embedded procedural shapes under the ModelNet protocol (no download).
+    Demo {
+        train_shapes: usize,
+        val_shapes: usize,
+        test_shapes: usize,
+        /// Fraction of each cloud kept by the half-space crop (0.7 ModelNet, 0.5 ModelLoNet).
+        #[serde(default = "defaults::p_keep")]
+        p_keep: f64,
+    },
+}
+
+impl DatasetSection {
+    pub fn name(&self) -> &'static str {
+        match self {
+            DatasetSection::Demo { .. } => "demo",
+        }
+    }
+}
+
+/// Loss weights and the InfoNCE radii (method-notes §2). Radii left out are 2 and 4 superpoint
+/// grid cells (the ModelNet and 3DMatch values).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LossSection {
+    pub transform_weight: f64,
+    pub feature_weight: f64,
+    pub overlap_weight: f64,
+    pub positive_radius: Option<f64>,
+    pub negative_radius: Option<f64>,
+}
+
+impl Default for LossSection {
+    fn default() -> Self {
+        Self {
+            transform_weight: 1.0,
+            feature_weight: 0.1,
+            overlap_weight: 1.0,
+            positive_radius: None,
+            negative_radius: None,
+        }
+    }
+}
+
+/// AdamW with global gradient-norm clipping and a step decay of the learning rate per
+/// iteration. Epsilon defaults to PyTorch's 1e-8 (burn's own default is 1e-5).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OptimizerSection {
+    pub lr: f64,
+    pub weight_decay: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub epsilon: f64,
+    /// Global L2 norm the gradients are scaled down to (0 disables clipping).
+    pub grad_clip_norm: f64,
+    /// The learning rate is multiplied by `lr_gamma` every `lr_step` iterations.
+    pub lr_step: usize,
+    pub lr_gamma: f64,
+}
+
+impl Default for OptimizerSection {
+    fn default() -> Self {
+        Self {
+            lr: 1e-4,
+            weight_decay: 1e-4,
+            beta1: 0.9,
+            beta2: 0.999,
+            epsilon: 1e-8,
+            grad_clip_norm: 0.1,
+            lr_step: 127_800,
+            lr_gamma: 0.5,
+        }
+    }
+}
+
+/// The training loop.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainingSection {
+    pub epochs: usize,
+    pub batch_size: usize,
+    /// Stop after this many optimisation steps in all (for short runs and benchmarks).
+    pub max_steps: Option<usize>,
+    /// Background threads preparing batches (samples, augmentation, pyramids).
+    pub workers: usize,
+    /// Prepared batches waiting for the model at most.
+    pub queue: usize,
+    /// Consecutive steps with a non-finite loss or gradient before training stops.
+    pub max_nonfinite_steps: usize,
+    /// Write the `last` checkpoint every this many steps (and at every epoch's end).
+    pub checkpoint_every: usize,
+    /// Validate every this many epochs.
+    pub validate_every: usize,
+}
+
+impl Default for TrainingSection {
+    fn default() -> Self {
+        Self {
+            epochs: 100,
+            batch_size: 2,
+            max_steps: None,
+            workers: 1,
+            queue: 4,
+            max_nonfinite_steps: 10,
+            checkpoint_every: 500,
+            validate_every: 1,
+        }
+    }
+}
+
+/// The success criterion of validation and of the `train` summary.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvaluationSection {
+    pub success_rre_deg: f64,
+    pub success_rte: f64,
+}
+
+impl Default for EvaluationSection {
+    fn default() -> Self {
+        Self {
+            success_rre_deg: 10.0,
+            success_rte: 0.1,
+        }
+    }
 }
 
 /// The network (method-notes §1-§2).
@@ -113,6 +254,9 @@ mod defaults {
     pub fn layers() -> usize {
         6
     }
+    pub fn p_keep() -> f64 {
+        0.7
+    }
 }
 
 /// The KPConv preprocessing pyramid (method-notes §1).
@@ -134,6 +278,53 @@ pub struct PreprocessingConfig {
     pub neighborhood_limits: Vec<usize>,
 }
 
+fn flatten(prefix: &str, v: &toml::Value, out: &mut std::collections::BTreeMap<String, String>) {
+    match v {
+        toml::Value::Table(t) => {
+            for (k, v) in t {
+                let key = if prefix.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{prefix}.{k}")
+                };
+                flatten(&key, v, out);
+            }
+        }
+        other => {
+            out.insert(prefix.to_string(), other.to_string());
+        }
+    }
+}
+
+/// Sets `a.b.c=value` in a parsed config, creating tables on the way.
+fn apply_override(root: &mut toml::Value, assignment: &str) -> Result<()> {
+    let Some((key, raw)) = assignment.split_once('=') else {
+        bail!("--set {assignment}: expected key=value");
+    };
+    let (key, raw) = (key.trim(), raw.trim());
+    let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(raw.to_string()));
+    let parts: Vec<&str> = key.split('.').collect();
+    if parts.iter().any(|p| p.is_empty()) {
+        bail!("--set {assignment}: empty key component");
+    }
+    let mut node = root;
+    for p in &parts[..parts.len() - 1] {
+        let table = node
+            .as_table_mut()
+            .ok_or_else(|| anyhow::anyhow!("--set {key}: `{p}` is not a table"))?;
+        node = table
+            .entry(p.to_string())
+            .or_insert_with(|| toml::Value::Table(Default::default()));
+    }
+    node.as_table_mut()
+        .ok_or_else(|| anyhow::anyhow!("--set {key}: the parent is not a table"))?
+        .insert(parts[parts.len() - 1].to_string(), value);
+    Ok(())
+}
+
 fn positive(v: f64, key: &str) -> Result<()> {
     if !(v.is_finite() && v > 0.0) {
         bail!("{key}: must be a positive number, got {v}");
@@ -144,15 +335,71 @@ fn positive(v: f64, key: &str) -> Result<()> {
 impl Config {
     /// Parses and checks a config held in a string.
     pub fn parse(text: &str) -> Result<Config> {
-        let cfg: Config = toml::from_str(text).map_err(|e| anyhow::anyhow!("{}", e.to_string().trim_end()))?;
+        Self::parse_with(text, &[])
+    }
+
+    /// Parses a config and applies `key.path=value` overrides (values in TOML syntax; a bare
+    /// word is taken as a string) before checking it.
+    pub fn parse_with(text: &str, overrides: &[String]) -> Result<Config> {
+        let mut value: toml::Value =
+            toml::from_str(text).map_err(|e| anyhow::anyhow!("{}", e.to_string().trim_end()))?;
+        for o in overrides {
+            apply_override(&mut value, o)?;
+        }
+        let cfg: Config = value
+            .try_into()
+            .map_err(|e: toml::de::Error| anyhow::anyhow!("{}", e.to_string().trim_end()))?;
         cfg.validate()?;
         Ok(cfg)
     }
 
     pub fn load(path: &Path) -> Result<Config> {
+        Self::load_with(path, &[])
+    }
+
+    pub fn load_with(path: &Path, overrides: &[String]) -> Result<Config> {
         let text =
             std::fs::read_to_string(path).with_context(|| format!("{}: cannot read the config", path.display()))?;
-        Self::parse(&text).with_context(|| format!("{}: invalid config", path.display()))
+        Self::parse_with(&text, overrides).with_context(|| format!("{}: invalid config", path.display()))
+    }
+
+    /// The config as TOML (what a run folder and a checkpoint keep).
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("a config serialises")
+    }
+
+    /// InfoNCE radii: the config's, or 2 and 4 superpoint grid cells.
+    pub fn loss_radii(&self) -> (f64, f64) {
+        let cell = self.preprocessing.first_subsampling_dl * 2f64.powi(self.preprocessing.num_levels as i32 - 1);
+        let rp = self.loss.positive_radius.unwrap_or(2.0 * cell);
+        (rp, self.loss.negative_radius.unwrap_or(2.0 * rp))
+    }
+
+    /// The first key whose value differs between `self` and `other` among those that shape a
+    /// training run (everything but the run length, checkpoint cadence and worker counts).
+    pub fn trajectory_mismatch(&self, other: &Config) -> Option<String> {
+        let flat = |c: &Config| {
+            let mut out = std::collections::BTreeMap::new();
+            flatten("", &toml::Value::try_from(c).expect("a config serialises"), &mut out);
+            for k in [
+                "training.epochs",
+                "training.max_steps",
+                "training.checkpoint_every",
+                "training.workers",
+                "training.queue",
+                "training.validate_every",
+            ] {
+                out.remove(k);
+            }
+            out
+        };
+        let (a, b) = (flat(self), flat(other));
+        let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+        keys.into_iter().find(|k| a.get(*k) != b.get(*k)).map(|k| {
+            let show =
+                |m: &std::collections::BTreeMap<String, String>| m.get(k).cloned().unwrap_or_else(|| "(absent)".into());
+            format!("{k} = {} here, {} there", show(&a), show(&b))
+        })
     }
 
     pub fn validate(&self) -> Result<()> {
@@ -216,6 +463,84 @@ impl Config {
             bail!("matcher.scale: must be a positive number");
         }
         positive(x.ransac_threshold, "matcher.ransac_threshold")?;
+        if let Some(DatasetSection::Demo {
+            train_shapes,
+            val_shapes,
+            test_shapes,
+            p_keep,
+        }) = &self.dataset
+        {
+            for (v, k) in [
+                (train_shapes, "train_shapes"),
+                (val_shapes, "val_shapes"),
+                (test_shapes, "test_shapes"),
+            ] {
+                if *v == 0 {
+                    bail!("dataset.{k}: must be at least 1");
+                }
+            }
+            if !(*p_keep > 0.0 && *p_keep <= 1.0) {
+                bail!("dataset.p_keep: must be in (0, 1], got {p_keep}");
+            }
+        }
+        let l = &self.loss;
+        for (v, k) in [
+            (l.transform_weight, "transform_weight"),
+            (l.feature_weight, "feature_weight"),
+            (l.overlap_weight, "overlap_weight"),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                bail!("loss.{k}: must be a non-negative number, got {v}");
+            }
+        }
+        if let Some(r) = l.positive_radius {
+            positive(r, "loss.positive_radius")?;
+        }
+        if let Some(r) = l.negative_radius {
+            positive(r, "loss.negative_radius")?;
+        }
+        let o = &self.optimizer;
+        positive(o.lr, "optimizer.lr")?;
+        positive(o.epsilon, "optimizer.epsilon")?;
+        for (v, k) in [(o.beta1, "beta1"), (o.beta2, "beta2")] {
+            if !(0.0..1.0).contains(&v) {
+                bail!("optimizer.{k}: must be in [0, 1), got {v}");
+            }
+        }
+        if !(o.weight_decay.is_finite() && o.weight_decay >= 0.0) {
+            bail!(
+                "optimizer.weight_decay: must be a non-negative number, got {}",
+                o.weight_decay
+            );
+        }
+        if !(o.grad_clip_norm.is_finite() && o.grad_clip_norm >= 0.0) {
+            bail!(
+                "optimizer.grad_clip_norm: must be a non-negative number (0 disables), got {}",
+                o.grad_clip_norm
+            );
+        }
+        if o.lr_step == 0 {
+            bail!("optimizer.lr_step: must be at least 1");
+        }
+        if !(o.lr_gamma > 0.0 && o.lr_gamma <= 1.0) {
+            bail!("optimizer.lr_gamma: must be in (0, 1], got {}", o.lr_gamma);
+        }
+        let t = &self.training;
+        for (v, k) in [
+            (t.epochs, "epochs"),
+            (t.batch_size, "batch_size"),
+            (t.workers, "workers"),
+            (t.queue, "queue"),
+            (t.max_nonfinite_steps, "max_nonfinite_steps"),
+            (t.checkpoint_every, "checkpoint_every"),
+            (t.validate_every, "validate_every"),
+        ] {
+            if v == 0 {
+                bail!("training.{k}: must be at least 1");
+            }
+        }
+        positive(self.evaluation.success_rre_deg, "evaluation.success_rre_deg")?;
+        positive(self.evaluation.success_rte, "evaluation.success_rte")?;
         Ok(())
     }
 
@@ -298,7 +623,7 @@ mod tests {
     #[test]
     fn shipped_configs_parse() {
         let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
-        for name in ["3dmatch", "kitti", "modelnet"] {
+        for name in ["3dmatch", "kitti", "modelnet", "demo"] {
             Config::load(&root.join(format!("{name}.toml"))).unwrap();
         }
         assert_eq!(Config::parse(OK).unwrap().preprocessing.num_levels, 3);
@@ -326,9 +651,62 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("deformable"), "{e}");
+        let e = Config::parse(&format!("{OK}[optimizer]\nlr_gama = 0.5\n"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("lr_gama"), "{e}");
+        let e = Config::parse(&format!("{OK}[optimizer]\nlr = 0.0\n"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("optimizer.lr"), "{e}");
+        let e = Config::parse(&format!("{OK}[training]\nbatch_size = 0\n"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("training.batch_size"), "{e}");
+        let demo = "[dataset]\nkind = \"demo\"\ntrain_shapes = 4\nval_shapes = 2\ntest_shapes = 2\n";
+        let e = Config::parse(&format!("{OK}{demo}p_kep = 0.5\n"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("p_kep"), "{e}");
+        let e = Config::parse(&format!("{OK}{demo}p_keep = 1.5\n"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("dataset.p_keep"), "{e}");
+        let e = Config::parse(&format!("{OK}[dataset]\nkind = \"shapenet\"\n"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("shapenet"), "{e}");
         let e = Config::parse(&format!("{OK}[matcher]\nkind = \"mlp\"\n"))
             .unwrap_err()
             .to_string();
         assert!(e.contains("mlp") && e.contains("global_softmax"), "{e}");
+    }
+
+    #[test]
+    fn overrides_apply_and_mismatches_name_the_key() {
+        let sets = [
+            "training.batch_size=3".to_string(),
+            "model.d_model = 128".to_string(),
+            "matcher.kind=sinkhorn".to_string(),
+        ];
+        let c = Config::parse_with(OK, &sets).unwrap();
+        assert_eq!(c.training.batch_size, 3);
+        assert_eq!(c.model.d_model, 128);
+        assert_eq!(c.matcher.kind, MatcherName::Sinkhorn);
+        let e = Config::parse_with(OK, &["training.bach=1".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("bach"), "{e}");
+        assert!(Config::parse_with(OK, &["novalue".into()]).is_err());
+        let base = Config::parse(OK).unwrap();
+        assert_eq!(Config::parse(&base.to_toml()).unwrap(), base);
+        let longer = Config::parse_with(OK, &["training.epochs=7".into()]).unwrap();
+        assert_eq!(base.trajectory_mismatch(&longer), None);
+        let m = base.trajectory_mismatch(&c).unwrap();
+        assert!(
+            m.starts_with("matcher.kind") || m.starts_with("model.d_model") || m.starts_with("training.batch_size"),
+            "{m}"
+        );
+        assert_eq!(base.loss_radii(), (2.0 * 0.1, 4.0 * 0.1));
     }
 }

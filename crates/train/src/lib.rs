@@ -1,8 +1,13 @@
 //! Configs, the data-to-batch pipeline, evaluation protocols and the command-line tools of
-//! superreg (`inspect`, `eval`, `bench`).
+//! superreg (`train`, `inspect`, `eval`, `bench`).
 
+pub mod checkpoint;
 pub mod config;
+pub mod datasets;
+pub mod evaluate;
 pub mod inspect;
+pub mod loader;
 pub mod logging;
 pub mod pipeline;
 pub mod protocol_eval;
+pub mod trainer;

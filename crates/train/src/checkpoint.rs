@@ -1,0 +1,191 @@
+//! The checkpoint file: one self-contained, versioned file that `train --resume`, `eval` and
+//! `register` load with no other input.
+//!
+//! Layout (integers little-endian):
+//! `b"SUPERREG-CKPT\n"`, `u32` format version (1), then three length-prefixed (`u64`) blocks:
+//! the JSON header ([`Header`]: resolved config as TOML text, training position, metadata),
+//! the model's burnpack record, and the optimizer's burnpack record (empty when absent).
+//! Written atomically (temp file + rename), so a crash never leaves a torn checkpoint.
+
+use std::path::Path;
+
+use anyhow::{Context, Result, anyhow, bail};
+use burn::module::Module;
+use burn::optim::ModuleOptimizer;
+use burn::store::ModuleRecord;
+use burn::tensor::{Bytes, Device};
+use serde::{Deserialize, Serialize};
+use superreg_geometry::io::atomic::write_atomic;
+use superreg_model::RegistrationModel;
+
+use crate::config::Config;
+
+const MAGIC: &[u8] = b"SUPERREG-CKPT\n";
+pub const FORMAT_VERSION: u32 = 1;
+
+/// Where training stands, so `--resume` continues exactly there.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Position {
+    /// Optimisation steps taken (also the learning-rate scheduler's position).
+    pub step: usize,
+    /// The epoch in progress and how many of its batches are done. The data order and every
+    /// augmentation are functions of (seed, epoch, index), so this is the whole RNG state.
+    pub epoch: usize,
+    pub batch_in_epoch: usize,
+    /// Consecutive skipped (non-finite) steps.
+    pub nonfinite_run: usize,
+    /// Best validation success so far and the epoch it was reached.
+    pub best_success: Option<f64>,
+    pub best_epoch: Option<usize>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Header {
+    pub format_version: u32,
+    /// The resolved config, TOML.
+    pub config: String,
+    pub position: Position,
+    /// Dataset kind and the density the model was trained at (`register` compares inputs).
+    pub dataset: String,
+    pub training_voxel: f64,
+    pub backend: String,
+    pub package_version: String,
+}
+
+/// A loaded checkpoint.
+pub struct Checkpoint {
+    pub header: Header,
+    pub config: Config,
+    pub model: RegistrationModel,
+    /// Present in training checkpoints.
+    pub optimizer: Option<burn::optim::OptimizerRecord>,
+}
+
+fn block(out: &mut Vec<u8>, bytes: &[u8]) {
+    out.extend_from_slice(&(bytes.len() as u64).to_le_bytes());
+    out.extend_from_slice(bytes);
+}
+
+/// Writes a checkpoint of `model` (and `optimizer`) trained with `cfg` at `position`.
+pub fn save(
+    path: &Path,
+    cfg: &Config,
+    model: &RegistrationModel,
+    optimizer: Option<&ModuleOptimizer>,
+    position: Position,
+) -> Result<()> {
+    let header = Header {
+        format_version: FORMAT_VERSION,
+        config: cfg.to_toml(),
+        position,
+        dataset: cfg.dataset.as_ref().map_or("none", |d| d.name()).to_string(),
+        training_voxel: cfg.preprocessing.first_subsampling_dl,
+        backend: superreg_model::BACKEND.to_string(),
+        package_version: env!("CARGO_PKG_VERSION").to_string(),
+    };
+    let model_bytes = model
+        .clone()
+        .into_record()
+        .into_bytes()
+        .map_err(|e| anyhow!("{}: cannot serialise the model: {e:?}", path.display()))?;
+    let optim_bytes = match optimizer {
+        Some(o) => o
+            .into_bytes()
+            .map_err(|e| anyhow!("{}: cannot serialise the optimizer: {e:?}", path.display()))?
+            .to_vec(),
+        None => Vec::new(),
+    };
+    let mut out = Vec::with_capacity(model_bytes.len() + optim_bytes.len() + 4096);
+    out.extend_from_slice(MAGIC);
+    out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+    block(&mut out, &serde_json::to_vec_pretty(&header)?);
+    block(&mut out, &model_bytes);
+    block(&mut out, &optim_bytes);
+    write_atomic(path, &out).with_context(|| format!("{}: cannot write the checkpoint", path.display()))
+}
+
+struct Reader<'a> {
+    bytes: &'a [u8],
+    at: usize,
+    path: &'a Path,
+}
+
+impl<'a> Reader<'a> {
+    fn take(&mut self, n: usize, what: &str) -> Result<&'a [u8]> {
+        if self.bytes.len() - self.at < n {
+            bail!(
+                "{}: truncated checkpoint: {what} needs {n} bytes at offset {}, {} remain",
+                self.path.display(),
+                self.at,
+                self.bytes.len() - self.at
+            );
+        }
+        self.at += n;
+        Ok(&self.bytes[self.at - n..self.at])
+    }
+
+    fn block(&mut self, what: &str) -> Result<&'a [u8]> {
+        let n = u64::from_le_bytes(self.take(8, what)?.try_into().expect("8 bytes"));
+        self.take(usize::try_from(n).unwrap_or(usize::MAX), what)
+    }
+}
+
+/// Reads the header and config only (cheap; for messages and compatibility checks).
+pub fn read_header(path: &Path) -> Result<(Header, Config, Vec<u8>)> {
+    let bytes = std::fs::read(path).with_context(|| format!("{}: cannot read the checkpoint", path.display()))?;
+    let mut r = Reader {
+        bytes: &bytes,
+        at: 0,
+        path,
+    };
+    if r.take(MAGIC.len(), "the magic").ok() != Some(MAGIC) {
+        bail!("{}: not a superreg checkpoint (bad magic)", path.display());
+    }
+    let version = u32::from_le_bytes(r.take(4, "the version")?.try_into().expect("4 bytes"));
+    if version != FORMAT_VERSION {
+        bail!(
+            "{}: checkpoint format version {version}, this build reads {FORMAT_VERSION}",
+            path.display()
+        );
+    }
+    let header: Header = serde_json::from_slice(r.block("the header")?)
+        .with_context(|| format!("{}: the checkpoint header is not valid JSON", path.display()))?;
+    let config = Config::parse(&header.config)
+        .with_context(|| format!("{}: the config stored in the checkpoint", path.display()))?;
+    let at = r.at;
+    Ok((header, config, bytes[at..].to_vec()))
+}
+
+/// Loads a checkpoint with its model on `device`.
+pub fn load(path: &Path, device: &Device) -> Result<Checkpoint> {
+    let (header, config, rest) = read_header(path)?;
+    let mut r = Reader {
+        bytes: &rest,
+        at: 0,
+        path,
+    };
+    let model_bytes = r.block("the model record")?;
+    let optim_bytes = r.block("the optimizer record")?;
+    let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(model_bytes.to_vec()))
+        .map_err(|e| anyhow!("{}: the model record is unreadable: {e:?}", path.display()))?;
+    let model = config.model().init(device).try_load_record(record).map_err(|e| {
+        anyhow!(
+            "{}: the model record does not fit the stored config: {e:?}",
+            path.display()
+        )
+    })?;
+    let optimizer = if optim_bytes.is_empty() {
+        None
+    } else {
+        Some(
+            burn::optim::OptimizerRecord::from_bytes(Bytes::from_bytes_vec(optim_bytes.to_vec()))
+                .map_err(|e| anyhow!("{}: the optimizer record is unreadable: {e:?}", path.display()))?,
+        )
+    };
+    Ok(Checkpoint {
+        header,
+        config,
+        model,
+        optimizer,
+    })
+}

@@ -1,0 +1,112 @@
+//! Registration metrics of a model on a dataset split: what validation, the `train` summary
+//! and (per dataset protocol) `eval` report.
+
+use anyhow::Result;
+use burn::tensor::{Device, Tensor};
+use serde::Serialize;
+use superreg_data::{PairDataset, mix_seed};
+use superreg_geometry::metrics::pose::{rotation_error_deg, translation_error};
+use superreg_geometry::transform::Rigid;
+use superreg_model::{ModelOutput, RegistrationModel};
+
+use crate::config::Config;
+use crate::loader::{Prepared, prefetch, prepare};
+use crate::pipeline::batch;
+
+/// Seed of evaluation pair `index`: fixed per split, whatever the epoch (the test-time
+/// determinism of the reference, which seeds each pair by its index).
+pub fn eval_seed(cfg: &Config, index: usize) -> u64 {
+    mix_seed(&[cfg.seed, 0xE7A1, index as u64])
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct PairResult {
+    pub index: usize,
+    pub rre_deg: f64,
+    pub rte: f64,
+    pub success: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Summary {
+    pub pairs: usize,
+    pub success_rate: f64,
+    pub rre_mean: f64,
+    pub rte_mean: f64,
+}
+
+pub fn summarise(results: &[PairResult]) -> Summary {
+    let n = results.len().max(1) as f64;
+    Summary {
+        pairs: results.len(),
+        success_rate: results.iter().filter(|r| r.success).count() as f64 / n,
+        rre_mean: results.iter().map(|r| r.rre_deg).sum::<f64>() / n,
+        rte_mean: results.iter().map(|r| r.rte).sum::<f64>() / n,
+    }
+}
+
+/// The predicted poses of a batch on the host.
+pub fn predicted_poses(out: &ModelOutput) -> Vec<Rigid> {
+    let read = |t: Tensor<2>| -> Vec<f64> {
+        t.into_data()
+            .convert::<f64>()
+            .try_into_vec::<f64>()
+            .expect("pose values")
+    };
+    let [b, _, _] = out.head.rotation.dims();
+    let r = read(out.head.rotation.clone().reshape([b, 9]));
+    let t = read(out.head.translation.clone());
+    (0..b)
+        .map(|i| {
+            let m = nalgebra::Matrix3::from_row_slice(&r[9 * i..9 * i + 9]);
+            Rigid::new(m, nalgebra::Vector3::new(t[3 * i], t[3 * i + 1], t[3 * i + 2]))
+        })
+        .collect()
+}
+
+/// RRE (degrees), RTE and success of estimated against ground-truth poses.
+pub fn score(cfg: &Config, indices: &[usize], est: &[Rigid], gt: &[Rigid]) -> Vec<PairResult> {
+    indices
+        .iter()
+        .zip(est.iter().zip(gt))
+        .map(|(&index, (e, g))| {
+            let (rre_deg, rte) = (rotation_error_deg(e, g), translation_error(e, g));
+            let success = rre_deg < cfg.evaluation.success_rre_deg && rte < cfg.evaluation.success_rte;
+            PairResult {
+                index,
+                rre_deg,
+                rte,
+                success,
+            }
+        })
+        .collect()
+}
+
+/// Registers every pair of `dataset` with `model` (an inference model on `device`), in
+/// batches of the training batch size, with the data prepared in the background.
+pub fn evaluate(
+    cfg: &Config,
+    model: &RegistrationModel,
+    dataset: &dyn PairDataset,
+    overlap_radius: f32,
+    device: &Device,
+    mut progress: impl FnMut(usize),
+) -> Result<Vec<PairResult>> {
+    let bs = cfg.training.batch_size;
+    let jobs = dataset.len().div_ceil(bs);
+    let pcfg = cfg.pyramid();
+    let make = |j: usize| -> Result<Prepared> {
+        let items: Vec<(usize, u64)> = (j * bs..((j + 1) * bs).min(dataset.len()))
+            .map(|i| (i, eval_seed(cfg, i)))
+            .collect();
+        prepare(dataset, &items, &pcfg, overlap_radius)
+    };
+    let mut results = Vec::with_capacity(dataset.len());
+    prefetch(jobs, cfg.training.workers, cfg.training.queue, make, |_, p| {
+        let out = model.forward(&batch(&p.pyramids, device));
+        results.extend(score(cfg, &p.indices, &predicted_poses(&out), &p.poses));
+        progress(p.indices.len());
+        Ok(true)
+    })?;
+    Ok(results)
+}

@@ -1,0 +1,481 @@
+//! The training loop: seeded epochs over the train split, AdamW with global gradient-norm
+//! clipping and a per-iteration step decay, non-finite steps skipped, validation with the
+//! config's success criterion, metrics to `metrics.jsonl`, and `last` / `best` checkpoints
+//! from which `--resume` continues exactly.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::{Device, Tensor};
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use serde_json::json;
+use superreg_data::mix_seed;
+use superreg_model::loss::{LossConfig, Targets, losses};
+use superreg_model::{RegistrationModel, inference_device, training_device};
+
+use crate::checkpoint::{self, Position};
+use crate::config::Config;
+use crate::datasets::{Splits, splits};
+use crate::evaluate::{Summary, evaluate, predicted_poses, score, summarise};
+use crate::loader::{Prepared, prefetch, prepare};
+use crate::pipeline::batch;
+
+/// Files of a run folder.
+pub struct RunPaths {
+    pub dir: PathBuf,
+}
+
+impl RunPaths {
+    pub fn last(&self) -> PathBuf {
+        self.dir.join("last.ckpt")
+    }
+    pub fn best(&self) -> PathBuf {
+        self.dir.join("best.ckpt")
+    }
+    pub fn metrics(&self) -> PathBuf {
+        self.dir.join("metrics.jsonl")
+    }
+    pub fn config(&self) -> PathBuf {
+        self.dir.join("config.toml")
+    }
+}
+
+/// The learning rate of step `step` (0-based): StepLR stepped per iteration.
+pub fn learning_rate(cfg: &Config, step: usize) -> f64 {
+    let o = &cfg.optimizer;
+    o.lr * o.lr_gamma.powi((step / o.lr_step) as i32)
+}
+
+/// The shuffled order of the train split in `epoch`.
+pub fn epoch_order(cfg: &Config, n: usize, epoch: usize) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..n).collect();
+    order.shuffle(&mut ChaCha8Rng::seed_from_u64(mix_seed(&[
+        cfg.seed,
+        0x0D0E,
+        epoch as u64,
+    ])));
+    order
+}
+
+/// Global L2 norm of all gradients.
+struct SquaredNorm<'a> {
+    grads: &'a GradientsParams,
+    parts: Vec<Tensor<1>>,
+}
+
+impl ModuleVisitor for SquaredNorm<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if let Some(g) = self.grads.get::<D>(param.id) {
+            self.parts.push(g.powi_scalar(2).sum());
+        }
+    }
+}
+
+struct Scale<'a> {
+    grads: &'a mut GradientsParams,
+    factor: f64,
+}
+
+impl ModuleVisitor for Scale<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if let Some(g) = self.grads.remove::<D>(param.id) {
+            self.grads.register(param.id, g.mul_scalar(self.factor));
+        }
+    }
+}
+
+pub fn grad_norm(model: &RegistrationModel, grads: &GradientsParams) -> f64 {
+    let mut v = SquaredNorm {
+        grads,
+        parts: Vec::new(),
+    };
+    model.visit(&mut v);
+    if v.parts.is_empty() {
+        return 0.0;
+    }
+    Tensor::cat(v.parts, 0).sum().into_scalar::<f64>().sqrt()
+}
+
+fn scale_grads(model: &RegistrationModel, grads: &mut GradientsParams, factor: f64) {
+    model.visit(&mut Scale { grads, factor });
+}
+
+fn optimizer(cfg: &Config) -> ModuleOptimizer {
+    let o = &cfg.optimizer;
+    AdamWConfig::new()
+        .with_beta_1(o.beta1 as f32)
+        .with_beta_2(o.beta2 as f32)
+        .with_epsilon(o.epsilon as f32)
+        .with_weight_decay(o.weight_decay as f32)
+        .init()
+}
+
+fn loss_config(cfg: &Config) -> LossConfig {
+    let (positive_radius, negative_radius) = cfg.loss_radii();
+    LossConfig {
+        transform_weight: cfg.loss.transform_weight,
+        feature_weight: cfg.loss.feature_weight,
+        overlap_weight: cfg.loss.overlap_weight,
+        positive_radius,
+        negative_radius,
+    }
+}
+
+/// What one optimisation step did.
+#[derive(Debug, Clone)]
+pub struct StepRecord {
+    pub loss: f64,
+    pub transform: f64,
+    pub feature: f64,
+    pub overlap: f64,
+    pub grad_norm: f64,
+    pub successes: usize,
+    pub pairs: usize,
+    pub skipped: bool,
+}
+
+/// A model, its optimizer and where they stand.
+pub struct Trainer {
+    pub cfg: Config,
+    pub model: RegistrationModel,
+    pub optim: ModuleOptimizer,
+    pub position: Position,
+    device: Device,
+}
+
+impl Trainer {
+    pub fn new(cfg: Config) -> Trainer {
+        let device = training_device();
+        Trainer {
+            model: cfg.model().init(&device),
+            optim: optimizer(&cfg),
+            position: Position {
+                step: 0,
+                epoch: 0,
+                batch_in_epoch: 0,
+                nonfinite_run: 0,
+                best_success: None,
+                best_epoch: None,
+            },
+            cfg,
+            device,
+        }
+    }
+
+    /// Continues from a checkpoint written by a run of a compatible config.
+    pub fn resume(cfg: Config, path: &Path) -> Result<Trainer> {
+        let device = training_device();
+        let ck = checkpoint::load(path, &device)?;
+        if let Some(m) = cfg.trajectory_mismatch(&ck.config) {
+            bail!("{}: the checkpoint comes from another config: {m}", path.display());
+        }
+        let optim = match ck.optimizer {
+            Some(r) => optimizer(&cfg).load_record(r),
+            None => bail!(
+                "{}: an inference checkpoint has no optimizer state to resume from",
+                path.display()
+            ),
+        };
+        Ok(Trainer {
+            model: ck.model,
+            optim,
+            position: ck.header.position,
+            cfg,
+            device,
+        })
+    }
+
+    /// One optimisation step on a prepared batch.
+    pub fn step(&mut self, p: &Prepared) -> Result<StepRecord> {
+        let clock = std::time::Instant::now();
+        let b = batch(&p.pyramids, &self.device);
+        let t_batch = clock.elapsed().as_secs_f64();
+        let mut st = superreg_model::model::StageTimes::default();
+        let out = self.model.forward_timed(&b, Some(&mut st));
+        let t_fwd = clock.elapsed().as_secs_f64();
+        let targets = Targets {
+            poses: p.poses.clone(),
+            src_overlap: p.src_labels.clone(),
+            tgt_overlap: p.tgt_labels.clone(),
+        };
+        let l = losses(&self.model.info_nce, &out, &targets, &loss_config(&self.cfg));
+        let scalar = |t: &Tensor<1>| t.clone().into_scalar::<f64>();
+        let results = score(&self.cfg, &p.indices, &predicted_poses(&out), &p.poses);
+        let mut rec = StepRecord {
+            loss: scalar(&l.total),
+            transform: scalar(&l.transform),
+            feature: scalar(&l.feature),
+            overlap: scalar(&l.overlap_src) + scalar(&l.overlap_tgt),
+            grad_norm: f64::NAN,
+            successes: results.iter().filter(|r| r.success).count(),
+            pairs: results.len(),
+            skipped: true,
+        };
+        let t_loss = clock.elapsed().as_secs_f64();
+        if rec.loss.is_finite() {
+            let mut grads = GradientsParams::from_grads(l.total.backward(), &self.model);
+            tracing::debug!(
+                "step times (s): batch {t_batch:.3} forward {:.3} (backbone {:.3} transformer {:.3} head {:.3}) loss {:.3} backward {:.3}; source superpoints {:?}",
+                t_fwd - t_batch,
+                st.backbone,
+                st.transformer,
+                st.head,
+                t_loss - t_fwd,
+                clock.elapsed().as_secs_f64() - t_loss,
+                out.src.lengths
+            );
+            rec.grad_norm = grad_norm(&self.model, &grads);
+            if rec.grad_norm.is_finite() {
+                let clip = self.cfg.optimizer.grad_clip_norm;
+                if clip > 0.0 && rec.grad_norm > clip {
+                    scale_grads(&self.model, &mut grads, clip / rec.grad_norm);
+                }
+                let lr = learning_rate(&self.cfg, self.position.step);
+                self.model = self.optim.step(lr, self.model.clone(), grads);
+                rec.skipped = false;
+            }
+        }
+        self.position.step += 1;
+        if rec.skipped {
+            self.position.nonfinite_run += 1;
+            tracing::warn!(
+                "step {}: non-finite loss ({}) or gradient norm ({}); step skipped ({} in a row)",
+                self.position.step,
+                rec.loss,
+                rec.grad_norm,
+                self.position.nonfinite_run
+            );
+            if self.position.nonfinite_run >= self.cfg.training.max_nonfinite_steps {
+                bail!(
+                    "training stopped: {} steps in a row had a non-finite loss or gradient (training.max_nonfinite_steps = {}); lower optimizer.lr or check the data",
+                    self.position.nonfinite_run,
+                    self.cfg.training.max_nonfinite_steps
+                );
+            }
+        } else {
+            self.position.nonfinite_run = 0;
+        }
+        Ok(rec)
+    }
+
+    pub fn save(&self, path: &Path) -> Result<()> {
+        checkpoint::save(path, &self.cfg, &self.model, Some(&self.optim), self.position)
+    }
+
+    /// The model without autodiff, for evaluation.
+    pub fn inference_model(&self) -> RegistrationModel {
+        self.model.valid()
+    }
+}
+
+fn append(path: &Path, line: serde_json::Value) -> Result<()> {
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .with_context(|| format!("{}: cannot open the metrics log", path.display()))?;
+    writeln!(f, "{line}").with_context(|| format!("{}: cannot write the metrics log", path.display()))
+}
+
+/// Keeps the metric lines up to `step` (a resumed run rewrites what came after).
+fn truncate_metrics(path: &Path, step: usize) -> Result<()> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(());
+    };
+    let kept: String = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v["step"].as_u64())
+                .is_some_and(|s| s as usize <= step)
+        })
+        .map(|l| format!("{l}\n"))
+        .collect();
+    superreg_geometry::io::atomic::write_atomic(path, kept.as_bytes())
+        .with_context(|| format!("{}: cannot rewrite", path.display()))
+}
+
+/// Validation (or test) metrics of the trainer's current model.
+pub fn validate(
+    cfg: &Config,
+    model: &RegistrationModel,
+    dataset: &dyn superreg_data::PairDataset,
+    overlap_radius: f32,
+    label: &str,
+) -> Result<Summary> {
+    let bar = bar(dataset.len() as u64, label);
+    let results = evaluate(cfg, model, dataset, overlap_radius, &inference_device(), |n| {
+        bar.inc(n as u64)
+    })?;
+    bar.finish_and_clear();
+    Ok(summarise(&results))
+}
+
+pub fn bar(len: u64, label: &str) -> ProgressBar {
+    let b = ProgressBar::new(len);
+    b.set_style(
+        ProgressStyle::with_template("{prefix:>10} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta} {msg}")
+            .expect("a valid template")
+            .progress_chars("=> "),
+    );
+    b.set_prefix(label.to_string());
+    b
+}
+
+/// Trains `cfg` in `run_dir` (from the start, or from the checkpoint `resume`).
+/// Returns the trainer at the end.
+pub fn train(cfg: &Config, run_dir: &Path, resume: Option<&Path>) -> Result<Trainer> {
+    std::fs::create_dir_all(run_dir).with_context(|| format!("{}: cannot create the run folder", run_dir.display()))?;
+    let paths = RunPaths {
+        dir: run_dir.to_path_buf(),
+    };
+    superreg_geometry::io::atomic::write_atomic(&paths.config(), cfg.to_toml().as_bytes())
+        .with_context(|| format!("{}: cannot write", paths.config().display()))?;
+    let Splits {
+        train: train_set,
+        val,
+        overlap_radius,
+        ..
+    } = splits(cfg)?;
+    let mut trainer = match resume {
+        Some(p) => {
+            let t = Trainer::resume(cfg.clone(), p)?;
+            tracing::info!(
+                "resuming {} at step {} (epoch {}, batch {})",
+                p.display(),
+                t.position.step,
+                t.position.epoch + 1,
+                t.position.batch_in_epoch
+            );
+            truncate_metrics(&paths.metrics(), t.position.step)?;
+            t
+        }
+        None => {
+            let _ = std::fs::remove_file(paths.metrics());
+            Trainer::new(cfg.clone())
+        }
+    };
+    let t = &cfg.training;
+    let bs = t.batch_size;
+    let per_epoch = train_set.len().div_ceil(bs);
+    let total_steps = t.max_steps.unwrap_or(usize::MAX).min(per_epoch * t.epochs);
+    tracing::info!(
+        "training on {} ({} train pairs, {} val) for {} steps, batch {}",
+        cfg.dataset.as_ref().map_or("?", |d| d.name()),
+        train_set.len(),
+        val.len(),
+        total_steps,
+        bs
+    );
+    let progress = bar(total_steps as u64, "train");
+    progress.set_position(trainer.position.step as u64);
+    let pcfg = cfg.pyramid();
+    let mut window: std::collections::VecDeque<(usize, usize)> = Default::default();
+    while trainer.position.epoch < t.epochs && trainer.position.step < total_steps {
+        let epoch = trainer.position.epoch;
+        let order = epoch_order(cfg, train_set.len(), epoch);
+        let first = trainer.position.batch_in_epoch;
+        let jobs = per_epoch - first;
+        let make = |j: usize| {
+            let b = first + j;
+            let items: Vec<(usize, u64)> = order[b * bs..((b + 1) * bs).min(order.len())]
+                .iter()
+                .map(|&i| (i, mix_seed(&[cfg.seed, epoch as u64, i as u64])))
+                .collect();
+            prepare(train_set.as_ref(), &items, &pcfg, overlap_radius)
+        };
+        prefetch(jobs, t.workers, t.queue, make, |_, prepared| {
+            let rec = trainer.step(&prepared)?;
+            trainer.position.batch_in_epoch += 1;
+            let step = trainer.position.step;
+            window.push_back((rec.successes, rec.pairs));
+            if window.len() > 50 {
+                window.pop_front();
+            }
+            let (s, n) = window.iter().fold((0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
+            append(
+                &paths.metrics(),
+                json!({"step": step, "epoch": epoch + 1, "loss": rec.loss, "transform": rec.transform,
+                       "feature": rec.feature, "overlap": rec.overlap, "grad_norm": rec.grad_norm,
+                       "lr": learning_rate(cfg, step - 1), "success": rec.successes as f64 / rec.pairs.max(1) as f64,
+                       "skipped": rec.skipped}),
+            )?;
+            progress.set_position(step as u64);
+            progress.set_message(format!(
+                "loss {:.4} success {:.0}%",
+                rec.loss,
+                100.0 * s as f64 / n.max(1) as f64
+            ));
+            if step.is_multiple_of(t.checkpoint_every) {
+                trainer.save(&paths.last())?;
+            }
+            tracing::debug!(
+                "step {step}: loss {:.5} transform {:.5} feature {:.4} overlap {:.4} |g| {:.3}",
+                rec.loss,
+                rec.transform,
+                rec.feature,
+                rec.overlap,
+                rec.grad_norm
+            );
+            Ok(step < total_steps)
+        })?;
+        if trainer.position.batch_in_epoch < per_epoch {
+            break; // stopped by max_steps inside the epoch
+        }
+        trainer.position.epoch += 1;
+        trainer.position.batch_in_epoch = 0;
+        if trainer.position.epoch.is_multiple_of(t.validate_every) || trainer.position.epoch == t.epochs {
+            let v = validate(
+                cfg,
+                &trainer.inference_model(),
+                val.as_ref(),
+                overlap_radius,
+                "validate",
+            )?;
+            tracing::info!(
+                "epoch {}: validation success {:.1} %, RRE {:.2} deg, RTE {:.4}",
+                trainer.position.epoch,
+                100.0 * v.success_rate,
+                v.rre_mean,
+                v.rte_mean
+            );
+            append(
+                &paths.metrics(),
+                json!({"step": trainer.position.step, "epoch": trainer.position.epoch, "val": v}),
+            )?;
+            if trainer.position.best_success.is_none_or(|b| v.success_rate > b) {
+                trainer.position.best_success = Some(v.success_rate);
+                trainer.position.best_epoch = Some(trainer.position.epoch);
+                trainer.save(&paths.best())?;
+            }
+        }
+        trainer.save(&paths.last())?;
+    }
+    progress.finish_and_clear();
+    if trainer.position.best_success.is_none() {
+        // Stopped before any validation (max_steps): the final model is the best one known.
+        let v = validate(
+            cfg,
+            &trainer.inference_model(),
+            val.as_ref(),
+            overlap_radius,
+            "validate",
+        )?;
+        append(
+            &paths.metrics(),
+            json!({"step": trainer.position.step, "epoch": trainer.position.epoch, "val": v}),
+        )?;
+        trainer.position.best_success = Some(v.success_rate);
+        trainer.position.best_epoch = Some(trainer.position.epoch);
+        trainer.save(&paths.best())?;
+    }
+    trainer.save(&paths.last())?;
+    Ok(trainer)
+}

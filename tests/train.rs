@@ -1,0 +1,128 @@
+//! Training on the embedded demo with a tiny config: an interrupted and resumed run retraces
+//! the uninterrupted one exactly, checkpoints from another config are refused by name, and
+//! non-finite steps are skipped and then stop the run.
+
+mod common;
+
+use std::path::Path;
+
+use serde_json::Value;
+use superreg_data::demo::{DemoDataset, Split};
+use superreg_geometry::transform::Rigid;
+use superreg_train::config::Config;
+use superreg_train::loader::prepare;
+use superreg_train::trainer::{Trainer, train};
+
+const TINY: &str = r#"
+seed = 3
+[dataset]
+kind = "demo"
+train_shapes = 6
+val_shapes = 2
+test_shapes = 2
+[preprocessing]
+first_subsampling_dl = 0.08
+voxelize_input = false
+num_levels = 2
+conv_radius = 2.5
+kp_extent = 2.0
+neighborhood_limits = [16, 16]
+[model]
+architecture = ["simple", "resnetb_strided", "resnetb"]
+first_feats_dim = 8
+d_model = 16
+heads = 2
+d_ff = 32
+transformer_layers = 1
+[optimizer]
+lr = 1e-3
+lr_step = 4
+lr_gamma = 0.5
+[training]
+epochs = 2
+batch_size = 2
+workers = 2
+queue = 2
+checkpoint_every = 100
+"#;
+
+fn lines(dir: &Path) -> Vec<Value> {
+    std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+#[test]
+fn resumed_run_equals_the_uninterrupted_one() {
+    let dir = common::temp_dir("resume");
+    let cfg = Config::parse(TINY).unwrap();
+    let full = dir.join("full");
+    let end = train(&cfg, &full, None).unwrap();
+    assert_eq!(end.position.step, 6);
+    let part = dir.join("part");
+    let stopped = Config::parse_with(TINY, &["training.max_steps=4".into()]).unwrap();
+    assert_eq!(train(&stopped, &part, None).unwrap().position.step, 4);
+    let resumed = train(&cfg, &part, Some(&part.join("last.ckpt"))).unwrap();
+    assert_eq!(resumed.position.step, 6);
+    let (a, b) = (lines(&full), lines(&part));
+    let steps = |v: &[Value]| {
+        v.iter()
+            .filter(|l| l.get("loss").is_some())
+            .cloned()
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(steps(&a).len(), 6);
+    assert_eq!(steps(&a), steps(&b), "per-step losses of the resumed run differ");
+    let vals = |v: &[Value]| v.iter().filter_map(|l| l.get("val").cloned()).collect::<Vec<_>>();
+    // The interrupted run validated once more (when it stopped); the epoch validations agree.
+    assert_eq!(vals(&a).last(), vals(&b).last());
+    assert!(
+        steps(&a).iter().any(|l| l["lr"].as_f64() == Some(5e-4)),
+        "StepLR halves at step 4"
+    );
+    for f in ["last.ckpt", "best.ckpt", "config.toml"] {
+        assert!(full.join(f).is_file(), "{f}");
+    }
+    // Resuming under another model is refused with the key that differs.
+    let other = Config::parse_with(TINY, &["model.d_model=32".into(), "model.d_ff=64".into()]).unwrap();
+    let e = train(&other, &dir.join("other"), Some(&full.join("last.ckpt"))).unwrap_err();
+    assert!(e.to_string().contains("model.d_ff"), "{e:#}");
+    // Corrupt checkpoints are errors, not panics.
+    let bytes = std::fs::read(full.join("last.ckpt")).unwrap();
+    std::fs::write(dir.join("cut.ckpt"), &bytes[..bytes.len() / 2]).unwrap();
+    let e = Trainer::resume(cfg.clone(), &dir.join("cut.ckpt")).err().unwrap();
+    assert!(e.to_string().contains("truncated"), "{e:#}");
+    std::fs::write(dir.join("bad.ckpt"), b"hello").unwrap();
+    assert!(
+        Trainer::resume(cfg, &dir.join("bad.ckpt"))
+            .err()
+            .unwrap()
+            .to_string()
+            .contains("not a superreg checkpoint")
+    );
+}
+
+#[test]
+fn non_finite_steps_are_skipped_then_stop_the_run() {
+    let cfg = Config::parse_with(TINY, &["training.max_nonfinite_steps=2".into()]).unwrap();
+    let data = DemoDataset::new(Split::Train, 6, 3, 0.7);
+    let good = prepare(&data, &[(0, 1), (1, 2)], &cfg.pyramid(), 0.04).unwrap();
+    let mut bad = good.clone();
+    bad.poses[0] = Rigid::from_translation([f64::NAN, 0.0, 0.0]);
+    let mut t = Trainer::new(cfg);
+    let before = t.model.feat_proj.weight.val().into_data();
+    let r = t.step(&bad).unwrap();
+    assert!(r.skipped && !r.loss.is_finite());
+    assert_eq!(
+        t.model.feat_proj.weight.val().into_data(),
+        before,
+        "a skipped step changes nothing"
+    );
+    assert!(!t.step(&good).unwrap().skipped, "a finite step resets the count");
+    assert!(!t.step(&good).unwrap().skipped);
+    t.step(&bad).unwrap();
+    let e = t.step(&bad).err().unwrap().to_string();
+    assert!(e.contains("non-finite") && e.contains("max_nonfinite_steps"), "{e}");
+}
