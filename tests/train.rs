@@ -87,7 +87,9 @@ fn resumed_run_equals_the_uninterrupted_one() {
     }
     // Resuming under another model is refused with the key that differs.
     let other = Config::parse_with(TINY, &["model.d_model=32".into(), "model.d_ff=64".into()]).unwrap();
-    let e = train(&other, &dir.join("other"), Some(&full.join("last.ckpt"))).unwrap_err();
+    let e = train(&other, &dir.join("other"), Some(&full.join("last.ckpt")))
+        .err()
+        .unwrap();
     assert!(e.to_string().contains("model.d_ff"), "{e:#}");
     // Corrupt checkpoints are errors, not panics.
     let bytes = std::fs::read(full.join("last.ckpt")).unwrap();
