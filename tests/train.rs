@@ -128,3 +128,36 @@ fn non_finite_steps_are_skipped_then_stop_the_run() {
     let e = t.step(&bad).err().unwrap().to_string();
     assert!(e.contains("non-finite") && e.contains("max_nonfinite_steps"), "{e}");
 }
+
+#[test]
+fn the_demo_model_overfits_one_pair() {
+    use superreg_geometry::metrics::pose::rotation_error_deg;
+    use superreg_train::evaluate::predicted_poses;
+    use superreg_train::pipeline::batch;
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/demo.toml");
+    let cfg = Config::load_with(Path::new(path), &["training.batch_size=1".into()]).unwrap();
+    let data = DemoDataset::new(Split::Train, 1, 0, 0.7);
+    let pair = prepare(&data, &[(0, 5)], &cfg.pyramid(), 0.04).unwrap();
+    let mut t = Trainer::new(cfg);
+    let rre = |t: &Trainer| {
+        let out = t
+            .inference_model()
+            .forward(&batch(&pair.pyramids, &superreg_model::inference_device()));
+        rotation_error_deg(&predicted_poses(&out)[0], &pair.poses[0])
+    };
+    let start = rre(&t);
+    let mut best = start;
+    let mut steps = 0;
+    for step in 1..=400 {
+        steps = step;
+        t.step(&pair).unwrap();
+        if step % 20 == 0 {
+            best = rre(&t);
+            if best < 2.0 {
+                break;
+            }
+        }
+    }
+    eprintln!("overfit: RRE {start:.2} -> {best:.3} deg in {steps} steps");
+    assert!(best < 2.0, "RRE {best:.2} deg after 400 steps (from {start:.2})");
+}
