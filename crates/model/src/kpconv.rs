@@ -169,6 +169,19 @@ mod tests {
         t.into_data().convert::<f64>().try_into_vec::<f64>().unwrap()
     }
 
+    /// `n` random neighbour indices into `supports` points, every `shadow_every`-th the shadow.
+    fn random_neighbors(rng: &mut ChaCha8Rng, n: usize, supports: usize, shadow_every: usize) -> Vec<u32> {
+        (0..n)
+            .map(|i| {
+                if i % shadow_every == shadow_every - 1 {
+                    supports as u32
+                } else {
+                    rng.random_range(0..supports as u32)
+                }
+            })
+            .collect()
+    }
+
     #[test]
     fn matches_a_naive_loop() {
         let device = crate::inference_device();
@@ -192,17 +205,8 @@ mod tests {
         // Some features negative so the positive-sum count differs from the neighbour count.
         let feats = Tensor::<2>::random([s, c_in], Distribution::Uniform(-0.5, 1.0), &device);
         let mut rng = ChaCha8Rng::seed_from_u64(2);
-        let nb: Vec<i64> = (0..q * l)
-            .map(|i| {
-                if i % 5 == 4 {
-                    s as i64
-                } else {
-                    rng.random_range(0..s as i64)
-                }
-            })
-            .collect();
-        let nb_u: Vec<u32> = nb.iter().map(|&v| v as u32).collect();
-        let out = host(conv.forward(feats.clone(), &query, &support, &nb_u, l));
+        let nb = random_neighbors(&mut rng, q * l, s, 5);
+        let out = host(conv.forward(feats.clone(), &query, &support, &nb, l));
         let sp: Vec<f64> = support.iter().flatten().map(|&v| v as f64).collect();
         let qp: Vec<f64> = query.iter().flatten().map(|&v| v as f64).collect();
         let f = host(feats);
@@ -257,15 +261,7 @@ mod tests {
         let device = crate::training_device();
         let (s, q, l, k, c) = (25, 10, 7, 15, 3);
         let mut rng = ChaCha8Rng::seed_from_u64(4);
-        let nb: Vec<u32> = (0..q * l)
-            .map(|i| {
-                if i % 4 == 3 {
-                    s as u32
-                } else {
-                    rng.random_range(0..s as u32)
-                }
-            })
-            .collect();
+        let nb = random_neighbors(&mut rng, q * l, s, 4);
         let influence: Vec<f32> = (0..q * l * k)
             .map(|_| rng.random_range(-0.2f32..1.0).max(0.0))
             .collect();

@@ -329,6 +329,38 @@ pub fn bar(len: u64, label: &str) -> ProgressBar {
     b
 }
 
+/// Validates the trainer's model, logs the figures and keeps `best.ckpt` when the success
+/// rate improves.
+fn validate_epoch(
+    trainer: &mut Trainer,
+    val: &dyn superreg_data::PairDataset,
+    overlap_radius: f32,
+    paths: &RunPaths,
+) -> Result<()> {
+    let v = validate(
+        &trainer.cfg,
+        &trainer.inference_model(),
+        val,
+        overlap_radius,
+        "validate",
+    )?;
+    let p = &mut trainer.position;
+    tracing::info!(
+        "epoch {}: validation success {:.1} %, RRE {:.2} deg, RTE {:.4}",
+        p.epoch,
+        100.0 * v.success_rate,
+        v.rre_mean,
+        v.rte_mean
+    );
+    append(&paths.metrics(), json!({"step": p.step, "epoch": p.epoch, "val": v}))?;
+    if p.best_success.is_none_or(|b| v.success_rate > b) {
+        p.best_success = Some(v.success_rate);
+        p.best_epoch = Some(p.epoch);
+        trainer.save(&paths.best())?;
+    }
+    Ok(())
+}
+
 /// Trains `cfg` in `run_dir` (from the start, or from the checkpoint `resume`).
 /// Returns the trainer at the end.
 pub fn train(cfg: &Config, run_dir: &Path, resume: Option<&Path>) -> Result<Trainer> {
@@ -432,49 +464,14 @@ pub fn train(cfg: &Config, run_dir: &Path, resume: Option<&Path>) -> Result<Trai
         trainer.position.epoch += 1;
         trainer.position.batch_in_epoch = 0;
         if trainer.position.epoch.is_multiple_of(t.validate_every) || trainer.position.epoch == t.epochs {
-            let v = validate(
-                cfg,
-                &trainer.inference_model(),
-                val.as_ref(),
-                overlap_radius,
-                "validate",
-            )?;
-            tracing::info!(
-                "epoch {}: validation success {:.1} %, RRE {:.2} deg, RTE {:.4}",
-                trainer.position.epoch,
-                100.0 * v.success_rate,
-                v.rre_mean,
-                v.rte_mean
-            );
-            append(
-                &paths.metrics(),
-                json!({"step": trainer.position.step, "epoch": trainer.position.epoch, "val": v}),
-            )?;
-            if trainer.position.best_success.is_none_or(|b| v.success_rate > b) {
-                trainer.position.best_success = Some(v.success_rate);
-                trainer.position.best_epoch = Some(trainer.position.epoch);
-                trainer.save(&paths.best())?;
-            }
+            validate_epoch(&mut trainer, val.as_ref(), overlap_radius, &paths)?;
         }
         trainer.save(&paths.last())?;
     }
     progress.finish_and_clear();
     if trainer.position.best_success.is_none() {
         // Stopped before any validation (max_steps): the final model is the best one known.
-        let v = validate(
-            cfg,
-            &trainer.inference_model(),
-            val.as_ref(),
-            overlap_radius,
-            "validate",
-        )?;
-        append(
-            &paths.metrics(),
-            json!({"step": trainer.position.step, "epoch": trainer.position.epoch, "val": v}),
-        )?;
-        trainer.position.best_success = Some(v.success_rate);
-        trainer.position.best_epoch = Some(trainer.position.epoch);
-        trainer.save(&paths.best())?;
+        validate_epoch(&mut trainer, val.as_ref(), overlap_radius, &paths)?;
     }
     trainer.save(&paths.last())?;
     Ok(trainer)
