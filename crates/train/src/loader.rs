@@ -24,8 +24,6 @@ pub struct Prepared {
     /// Soft overlap labels of each pair's source and target superpoints.
     pub src_labels: Vec<Vec<f32>>,
     pub tgt_labels: Vec<Vec<f32>>,
-    /// The samples as the model saw them (level 0 before the pyramid), for the metrics.
-    pub samples: Vec<PairSample>,
 }
 
 /// Drops non-finite points (and their labels).
@@ -89,7 +87,6 @@ pub fn prepare(
         poses: Vec::new(),
         src_labels: Vec::new(),
         tgt_labels: Vec::new(),
-        samples: Vec::new(),
     };
     let mut tgt_pyramids = Vec::new();
     for &(index, seed) in items {
@@ -108,7 +105,6 @@ pub fn prepare(
         out.poses.push(sample.pose);
         out.pyramids.push(ps);
         tgt_pyramids.push(pt);
-        out.samples.push(sample);
     }
     out.pyramids.extend(tgt_pyramids);
     Ok(out)
