@@ -39,6 +39,37 @@ pub enum Augment {
     Jitter { sigma: f64, clip: f64 },
     /// Random point order in both clouds.
     Shuffle,
+    /// At most `max` points per cloud, a random subset of larger clouds (3DMatch's 30k cap).
+    Cap { max: usize },
+    /// A small random motion of each cloud about its centroid (RegTR's "small" perturbation):
+    /// a rotation vector with each component `N(0, rotation_sigma^2)` (radians) and a
+    /// translation with each component `N(0, translation_sigma^2)`.
+    Perturb {
+        rotation_sigma: f64,
+        translation_sigma: f64,
+    },
+    /// A large random motion of each cloud (RegTR's "large", KITTI): Euler `zyx` angles uniform
+    /// in `[0, 2 pi)` and a translation uniform in `[-max_translation, max_translation]^3`.
+    LargePerturb { max_translation: f64 },
+    /// Swaps source and target (inverting the pose) with probability one half.
+    Swap,
+}
+
+/// The "small" perturbation of RegTR's 3DMatch training (method-notes §3).
+pub const SMALL_PERTURB: Augment = Augment::Perturb {
+    rotation_sigma: 0.1 * std::f64::consts::PI / 1.732_050_807_568_877_2,
+    translation_sigma: 0.1 / 1.732_050_807_568_877_2,
+};
+
+fn centroid(points: &[[f32; 3]]) -> [f64; 3] {
+    let n = points.len().max(1) as f64;
+    std::array::from_fn(|k| points.iter().map(|p| p[k] as f64).sum::<f64>() / n)
+}
+
+/// `R` about `c` then `t`: `x -> R (x - c) + c + t`.
+fn about(rotation: &Rigid, c: [f64; 3], t: [f64; 3]) -> Rigid {
+    let back = Rigid::from_translation([c[0] + t[0], c[1] + t[1], c[2] + t[2]]);
+    back.compose(rotation).compose(&Rigid::from_translation(c.map(|v| -v)))
 }
 
 fn keep<T: Copy>(v: &[T], idx: &[usize]) -> Vec<T> {
@@ -166,7 +197,66 @@ impl Working {
                 self.select_src(&s);
                 self.select_tgt(&t);
             }
+            Augment::Cap { max } => {
+                if self.src.len() > max {
+                    self.select_src(&resample_indices(self.src.len(), max, rng));
+                }
+                if self.tgt.len() > max {
+                    self.select_tgt(&resample_indices(self.tgt.len(), max, rng));
+                }
+            }
+            Augment::Perturb {
+                rotation_sigma,
+                translation_sigma,
+            } => {
+                let mut draw = |c: [f64; 3]| {
+                    let v: [f64; 3] = std::array::from_fn(|_| normal(rng) * rotation_sigma);
+                    let t: [f64; 3] = std::array::from_fn(|_| normal(rng) * translation_sigma);
+                    let angle = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+                    let r = if angle > 0.0 {
+                        Rigid::from_axis_angle(v.map(|x| x / angle), angle)
+                    } else {
+                        Rigid::identity()
+                    };
+                    about(&r, c, t)
+                };
+                let ms = draw(centroid(&self.src));
+                let mt = draw(centroid(&self.tgt));
+                self.move_both(&ms, &mt);
+            }
+            Augment::LargePerturb { max_translation } => {
+                let mut draw = || {
+                    let a: [f64; 3] = std::array::from_fn(|_| rng.random::<f64>() * std::f64::consts::TAU);
+                    let t: [f64; 3] = std::array::from_fn(|_| rng.random_range(-1.0..=1.0) * max_translation);
+                    let z = Rigid::from_axis_angle([0.0, 0.0, 1.0], a[0]);
+                    let y = Rigid::from_axis_angle([0.0, 1.0, 0.0], a[1]);
+                    let x = Rigid::from_axis_angle([1.0, 0.0, 0.0], a[2]);
+                    Rigid::from_translation(t).compose(&z.compose(&y).compose(&x))
+                };
+                let ms = draw();
+                let mt = draw();
+                self.move_both(&ms, &mt);
+            }
+            Augment::Swap => {
+                if rng.random::<bool>() {
+                    std::mem::swap(&mut self.src, &mut self.tgt);
+                    std::mem::swap(&mut self.src_ids, &mut self.tgt_ids);
+                    std::mem::swap(&mut self.src_overlap, &mut self.tgt_overlap);
+                    self.pose = self.pose.inverse();
+                }
+            }
         }
+    }
+
+    /// Moves the source by `ms` and the target by `mt`, keeping the pose consistent.
+    fn move_both(&mut self, ms: &Rigid, mt: &Rigid) {
+        for p in &mut self.src {
+            *p = ms.apply_f32(p);
+        }
+        for p in &mut self.tgt {
+            *p = mt.apply_f32(p);
+        }
+        self.pose = mt.compose(&self.pose).compose(&ms.inverse());
     }
 
     /// Runs `steps` in order with one random stream seeded by `seed`.
@@ -204,6 +294,34 @@ pub fn modelnet_protocol(p_keep: f64) -> Vec<Augment> {
             clip: 0.05,
         },
         Augment::Shuffle,
+    ]
+}
+
+/// RegTR's 3DMatch training pipeline: small perturbation, jitter N(0, 0.005), shuffle with a
+/// cap of 30,000 points, random swap.
+pub fn threedmatch_protocol() -> Vec<Augment> {
+    vec![
+        SMALL_PERTURB,
+        Augment::Jitter {
+            sigma: 0.005,
+            clip: f64::INFINITY,
+        },
+        Augment::Shuffle,
+        Augment::Cap { max: 30_000 },
+        Augment::Swap,
+    ]
+}
+
+/// The KITTI training pipeline: large perturbation, jitter N(0, 0.01), shuffle, swap.
+pub fn kitti_protocol() -> Vec<Augment> {
+    vec![
+        Augment::LargePerturb { max_translation: 4.0 },
+        Augment::Jitter {
+            sigma: 0.01,
+            clip: f64::INFINITY,
+        },
+        Augment::Shuffle,
+        Augment::Swap,
     ]
 }
 
@@ -276,5 +394,56 @@ mod tests {
         w.apply(&Augment::Resample { count: 800 }, &mut rng);
         assert_eq!(w.src.len(), 800);
         assert_eq!(w.src_overlap.as_ref().unwrap().len(), 800);
+    }
+
+    /// Every point of the source lands on its clean twin in the target under the pose.
+    fn assert_consistent(w: &Working, tol: f32) {
+        let at: std::collections::HashMap<u32, [f32; 3]> =
+            w.tgt_ids.iter().copied().zip(w.tgt.iter().copied()).collect();
+        for (p, id) in w.src.iter().zip(&w.src_ids) {
+            let q = w.pose.apply_f32(p);
+            let t = at[id];
+            let d = (0..3).map(|k| (q[k] - t[k]).powi(2)).sum::<f32>().sqrt();
+            assert!(d < tol, "{d}");
+        }
+    }
+
+    #[test]
+    fn perturbations_swap_and_cap_keep_the_pose_consistent() {
+        let clean = sphere(500);
+        for seed in 0..8 {
+            let steps = [
+                SMALL_PERTURB,
+                Augment::LargePerturb { max_translation: 4.0 },
+                Augment::Swap,
+            ];
+            let w = Working::from_clean(&clean).run(&steps, seed);
+            assert_consistent(&w, 1e-4);
+            assert!(w.pose.rotation_angle() > 1e-3);
+        }
+        // Swaps happen about half of the time and invert the pose.
+        let swapped = (0..200)
+            .filter(|&s| {
+                let mut w = Working::from_clean(&clean);
+                w.src_ids[0] = 9999;
+                w.run(&[Augment::Swap], s).tgt_ids[0] == 9999
+            })
+            .count();
+        assert!((70..130).contains(&swapped), "{swapped}");
+        let w = Working::from_clean(&clean).run(&[Augment::Shuffle, Augment::Cap { max: 300 }], 1);
+        assert_eq!((w.src.len(), w.tgt.len()), (300, 300));
+        let w = Working::from_clean(&clean).run(&threedmatch_protocol(), 5);
+        assert_eq!(w.src.len(), 500);
+        // The small perturbation moves each cloud about its own centroid: the centroid moves by
+        // the translation only (sigma 0.058 per axis), not by the rotation.
+        let w = Working::from_clean(
+            &sphere(500)
+                .iter()
+                .map(|p| [p[0] + 10.0, p[1], p[2]])
+                .collect::<Vec<_>>(),
+        )
+        .run(&[SMALL_PERTURB], 3);
+        let c = centroid(&w.src);
+        assert!((c[0] - 10.0).abs() < 0.4 && c[1].abs() < 0.4, "{c:?}");
     }
 }

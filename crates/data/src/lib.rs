@@ -1,8 +1,11 @@
-//! Datasets of superreg: pair lists, ground truth, augmentations, the embedded demo shapes and
-//! the KPConv preprocessing pyramid. Reads files through `superreg-geometry`.
+//! Datasets of superreg: the embedded demo shapes, ModelNet40, 3DMatch and KITTI (pair lists,
+//! ground truth, protocols), composable augmentations and the KPConv preprocessing pyramid.
+//! Reads files through `superreg-geometry`.
 
 pub mod augment;
 pub mod demo;
+pub mod kitti;
+pub mod modelnet;
 pub mod pyramid;
 pub mod sample;
 pub mod shapes;

@@ -11,6 +11,7 @@ pub mod npy;
 pub mod off;
 pub mod pcd;
 pub mod pickle;
+pub mod pickler;
 pub mod ply;
 pub mod text;
 pub mod threedmatch;

@@ -1,0 +1,228 @@
+//! Miniature datasets written by the tests in the real layouts and formats: the ModelNet HDF5
+//! release, the preprocessed 3DMatch release with its pickles and a benchmark folder, and
+//! KITTI odometry drives whose scans are consistent with their poses.
+
+use std::path::Path;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use superreg_data::kitti::standard_velo_to_cam;
+use superreg_data::modelnet::CATEGORIES;
+use superreg_data::shapes::Shape;
+use superreg_geometry::PointCloud;
+use superreg_geometry::io::npy::Array;
+use superreg_geometry::io::pickle::Value;
+use superreg_geometry::io::threedmatch::{LogEntry, format_log};
+use superreg_geometry::io::{kitti, pickler};
+use superreg_geometry::transform::Rigid;
+
+fn write(path: &Path, bytes: &[u8]) {
+    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+    std::fs::write(path, bytes).unwrap();
+}
+
+/// The `modelnet40_ply_hdf5_2048` layout with `per_file` shapes in each of one train and one
+/// test file, labels cycling over `labels` (indices into [`CATEGORIES`]).
+pub fn modelnet_h5(dir: &Path, per_file: usize, labels: &[u8]) {
+    write(&dir.join("shape_names.txt"), (CATEGORIES.join("\n") + "\n").as_bytes());
+    for (split, seed) in [("train", 100u64), ("test", 200)] {
+        let name = format!("ply_data_{split}0.h5");
+        write(
+            &dir.join(format!("{split}_files.txt")),
+            format!("data/modelnet40_ply_hdf5_2048/{name}\n").as_bytes(),
+        );
+        let (mut data, mut normal, mut label) = (Vec::new(), Vec::new(), Vec::new());
+        for k in 0..per_file {
+            let c = Shape::random(seed + k as u64).sample(2048, seed + k as u64).unwrap();
+            data.extend(c.points.iter().flatten());
+            normal.extend(c.normals.unwrap().iter().flatten());
+            label.push(labels[k % labels.len()]);
+        }
+        let mut b = hdf5_pure::FileBuilder::new();
+        let s = per_file as u64;
+        b.create_dataset("data").with_f32_data(&data).with_shape(&[s, 2048, 3]);
+        b.create_dataset("normal")
+            .with_f32_data(&normal)
+            .with_shape(&[s, 2048, 3]);
+        b.create_dataset("label").with_u8_data(&label).with_shape(&[s, 1]);
+        write(&dir.join(name), &b.finish().unwrap());
+    }
+}
+
+/// A cloud as a legacy `torch.save` of a float64 `(N, 3)` array (a 3DMatch fragment).
+pub fn pth(points: &[[f32; 3]]) -> Vec<u8> {
+    pickler::torch_legacy(&Value::Array(Array {
+        shape: vec![points.len(), 3],
+        data: points.iter().flatten().map(|&v| v as f64).collect(),
+    }))
+}
+
+/// Fragment `k` of a scene: the part of `base` with `x` in a sliding window, in its own frame
+/// (`world_from[k]` maps it to the scene).
+fn fragment(base: &[[f32; 3]], k: usize, world_from: &Rigid) -> Vec<[f32; 3]> {
+    let lo = -1.2 + 0.35 * k as f32;
+    let to_frag = world_from.inverse();
+    base.iter()
+        .filter(|p| p[0] >= lo && p[0] <= lo + 1.6)
+        .map(|p| to_frag.apply_f32(p))
+        .collect()
+}
+
+/// The preprocessed 3DMatch release for one training scene and the benchmark scene
+/// `7-scenes-redkitchen`, each with `frags` fragments cut from `base` (metres), consecutive
+/// fragments paired. Returns the benchmark's gt.log entries.
+pub fn threedmatch(dir: &Path, base: &[[f32; 3]], frags: usize) -> Vec<LogEntry> {
+    let poses: Vec<Rigid> = (0..frags)
+        .map(|k| {
+            Rigid::from_translation([0.3 * k as f64, -0.2, 0.1]).compose(&Rigid::from_euler_xyz(
+                0.2 * k as f64,
+                -0.1,
+                0.3,
+            ))
+        })
+        .collect();
+    let mut log = Vec::new();
+    for (split, scene) in [("train", "7-scenes-chess"), ("test", "7-scenes-redkitchen")] {
+        let (mut src, mut tgt, mut rot, mut trans, mut overlap) = (vec![], vec![], vec![], vec![], vec![]);
+        for (k, pose) in poses.iter().enumerate() {
+            write(
+                &dir.join(format!("{split}/{scene}/cloud_bin_{k}.pth")),
+                &pth(&fragment(base, k, pose)),
+            );
+        }
+        for k in 0..frags - 1 {
+            let rel = poses[k + 1].inverse().compose(&poses[k]);
+            src.push(Value::Str(format!("{split}/{scene}/cloud_bin_{k}.pth")));
+            tgt.push(Value::Str(format!("{split}/{scene}/cloud_bin_{}.pth", k + 1)));
+            let r = rel.rotation;
+            rot.push(Value::Array(Array {
+                shape: vec![3, 3],
+                data: (0..9).map(|i| r[(i / 3, i % 3)]).collect(),
+            }));
+            trans.push(Value::Array(Array {
+                shape: vec![3, 1],
+                data: rel.translation.iter().copied().collect(),
+            }));
+            overlap.push(Value::Float(0.5));
+            if split == "test" {
+                log.push(LogEntry {
+                    i: k + 1,
+                    j: k,
+                    n_frames: frags,
+                    pose: rel,
+                });
+            }
+        }
+        let list = Value::Dict(vec![
+            (Value::Str("src".into()), Value::List(src)),
+            (Value::Str("tgt".into()), Value::List(tgt)),
+            (Value::Str("rot".into()), Value::List(rot)),
+            (Value::Str("trans".into()), Value::List(trans)),
+            (Value::Str("overlap".into()), Value::List(overlap)),
+        ]);
+        let file = if split == "train" {
+            "train_info.pkl"
+        } else {
+            "val_info.pkl"
+        };
+        write(&dir.join("metadata").join(file), &pickler::to_bytes(&list));
+    }
+    let bench = dir.join("benchmarks/3DMatch/7-scenes-redkitchen");
+    write(&bench.join("gt.log"), format_log(&log).as_bytes());
+    let eye: String = (0..6)
+        .map(|r| {
+            (0..6)
+                .map(|c| if r == c { "1" } else { "0" })
+                .collect::<Vec<_>>()
+                .join(" ")
+                + "\n"
+        })
+        .collect();
+    let info: String = log
+        .iter()
+        .map(|e| format!("{} {} {}\n{eye}", e.i, e.j, e.n_frames))
+        .collect();
+    write(&bench.join("gt.info"), info.as_bytes());
+    log
+}
+
+/// A synthetic street in the camera-0 world frame (x right, y down, z forward): the ground
+/// 1.65 m below the camera, walls at x = +-7 m, and boxes along the road.
+fn street(rng: &mut ChaCha8Rng, length: f64) -> Vec<[f64; 3]> {
+    let mut pts = Vec::new();
+    let z_range = -20.0..length + 20.0;
+    for _ in 0..30_000 {
+        pts.push([rng.random_range(-7.0..7.0), 1.65, rng.random_range(z_range.clone())]);
+    }
+    for side in [-7.0, 7.0] {
+        for _ in 0..15_000 {
+            pts.push([side, rng.random_range(-2.0..1.65), rng.random_range(z_range.clone())]);
+        }
+    }
+    for b in 0..((length + 40.0) / 4.0) as usize {
+        let (cx, cz): (f64, f64) = (if b % 2 == 0 { -4.5 } else { 4.0 }, -20.0 + 4.0 * b as f64);
+        for _ in 0..800 {
+            let (u, w, h) = (
+                rng.random_range(-0.8..0.8),
+                rng.random_range(-0.8..0.8),
+                rng.random_range(0.2..1.65),
+            );
+            // The face towards the road, the front face, or the top.
+            let p = match rng.random_range(0..3) {
+                0 => [cx - 0.8 * cx.signum(), h, cz + u],
+                1 => [cx + u, h, cz - 0.8],
+                _ => [cx + u, 0.2, cz + w],
+            };
+            pts.push(p);
+        }
+    }
+    pts
+}
+
+/// KITTI drives `0..=10`, each with `frames` scans `step` metres apart along the camera's z
+/// axis, the scans seen from the velodyne through the standard calibration (each scan keeps
+/// the street within 30 m, randomly thinned to about `per_scan` points). Returns the poses.
+pub fn kitti_drives(dir: &Path, frames: usize, step: f64, per_scan: usize) -> Vec<Rigid> {
+    let v = standard_velo_to_cam();
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let world = street(&mut rng, frames as f64 * step);
+    let poses: Vec<Rigid> = (0..frames)
+        .map(|t| {
+            Rigid::from_translation([0.05 * t as f64, 0.0, step * t as f64]).compose(&Rigid::from_euler_xyz(
+                0.0,
+                0.01 * t as f64,
+                0.0,
+            ))
+        })
+        .collect();
+    let text: String = poses
+        .iter()
+        .map(|p| {
+            let m = p.to_rows4();
+            (0..3)
+                .flat_map(|r| (0..4).map(move |c| format!("{:.9e}", m[r][c])))
+                .collect::<Vec<_>>()
+                .join(" ")
+                + "\n"
+        })
+        .collect();
+    for drive in 0..=10usize {
+        write(&dir.join(format!("dataset/poses/{drive:02}.txt")), text.as_bytes());
+        for (t, pose) in poses.iter().enumerate() {
+            let to_velo = v.inverse().compose(&pose.inverse());
+            let near: Vec<[f32; 3]> = world
+                .iter()
+                .filter(|w| (w[0] - pose.translation[0]).hypot(w[2] - pose.translation[2]) < 30.0)
+                .map(|w| to_velo.apply(&(*w).into()))
+                .map(|p| [p[0] as f32, p[1] as f32, p[2] as f32])
+                .collect();
+            let keep = per_scan as f64 / near.len() as f64;
+            let cloud = PointCloud::from_points(near.into_iter().filter(|_| rng.random::<f64>() < keep).collect());
+            write(
+                &dir.join(format!("dataset/sequences/{drive:02}/velodyne/{t:06}.bin")),
+                &kitti::to_bytes(&cloud),
+            );
+        }
+    }
+    poses
+}
