@@ -13,6 +13,9 @@ use superreg_model::matching::{MatcherConfig, MatcherKind};
 use superreg_model::transformer::TransformerConfig;
 use superreg_model::{HeadConfig, ModelConfig};
 
+mod dataset;
+pub use dataset::{DatasetSection, FragmentFormat, ModelNetSource};
+
 /// A whole config file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -34,29 +37,6 @@ pub struct Config {
     pub training: TrainingSection,
     #[serde(default)]
     pub evaluation: EvaluationSection,
-}
-
-/// The dataset, by kind.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
-pub enum DatasetSection {
-    /// The embedded procedural shapes under the ModelNet protocol (no download).
-    Demo {
-        train_shapes: usize,
-        val_shapes: usize,
-        test_shapes: usize,
-        /// Fraction of each cloud kept by the half-space crop (0.7 ModelNet, 0.5 ModelLoNet).
-        #[serde(default = "defaults::p_keep")]
-        p_keep: f64,
-    },
-}
-
-impl DatasetSection {
-    pub fn name(&self) -> &'static str {
-        match self {
-            DatasetSection::Demo { .. } => "demo",
-        }
-    }
 }
 
 /// Loss weights and the InfoNCE radii (method-notes §2). Radii left out are 2 and 4 superpoint
@@ -253,9 +233,6 @@ mod defaults {
     }
     pub fn layers() -> usize {
         6
-    }
-    pub fn p_keep() -> f64 {
-        0.7
     }
 }
 
@@ -463,25 +440,8 @@ impl Config {
             bail!("matcher.scale: must be a positive number");
         }
         positive(x.ransac_threshold, "matcher.ransac_threshold")?;
-        if let Some(DatasetSection::Demo {
-            train_shapes,
-            val_shapes,
-            test_shapes,
-            p_keep,
-        }) = &self.dataset
-        {
-            for (v, k) in [
-                (train_shapes, "train_shapes"),
-                (val_shapes, "val_shapes"),
-                (test_shapes, "test_shapes"),
-            ] {
-                if *v == 0 {
-                    bail!("dataset.{k}: must be at least 1");
-                }
-            }
-            if !(*p_keep > 0.0 && *p_keep <= 1.0) {
-                bail!("dataset.p_keep: must be in (0, 1], got {p_keep}");
-            }
+        if let Some(d) = &self.dataset {
+            d.validate()?;
         }
         let l = &self.loss;
         for (v, k) in [

@@ -1,0 +1,135 @@
+//! `train` on each benchmark's loader: a miniature dataset in the real layout (and the real
+//! ModelNet meshes of the shared data) trains a few steps with a tiny model and validates.
+
+mod common;
+#[path = "common/layouts.rs"]
+mod layouts;
+
+use std::path::Path;
+
+use superreg_data::shapes::Shape;
+use superreg_train::config::Config;
+use superreg_train::datasets::splits;
+use superreg_train::trainer::train;
+
+/// A tiny model on a pyramid of `levels` levels at `dl`, 2 steps of batch 1, with `dataset`.
+fn config(dataset: &str, dl: f64, voxelize: bool, success: (f64, f64)) -> Config {
+    let toml = format!(
+        r#"
+seed = 1
+[dataset]
+{dataset}
+[preprocessing]
+first_subsampling_dl = {dl}
+voxelize_input = {voxelize}
+num_levels = 2
+conv_radius = 2.5
+kp_extent = 2.0
+neighborhood_limits = [16, 16]
+[model]
+architecture = ["simple", "resnetb_strided", "resnetb"]
+first_feats_dim = 8
+d_model = 16
+heads = 2
+d_ff = 32
+transformer_layers = 1
+[training]
+epochs = 1
+batch_size = 1
+max_steps = 2
+workers = 1
+[evaluation]
+success_rre_deg = {}
+success_rte = {}
+"#,
+        success.0, success.1
+    );
+    Config::parse(&toml).unwrap()
+}
+
+/// Trains (`steps` is 2, or fewer when the split has fewer pairs) and validates once.
+fn trains_and_validates(cfg: &Config, dir: &Path, steps: usize) {
+    let end = train(cfg, dir, None).unwrap();
+    assert_eq!(end.position.step, steps);
+    let metrics = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
+    let val: Vec<&str> = metrics.lines().filter(|l| l.contains("\"val\"")).collect();
+    assert_eq!(val.len(), 1, "{metrics}");
+    assert!(val[0].contains("rre_mean"), "{}", val[0]);
+    assert!(dir.join("best.ckpt").is_file());
+}
+
+#[test]
+fn modelnet_h5_and_off_train() {
+    let dir = common::temp_dir("ds-modelnet");
+    layouts::modelnet_h5(&dir.join("h5"), 4, &[0, 25]);
+    let root = dir.join("h5").display().to_string();
+    let cfg = config(
+        &format!("kind = \"modelnet\"\nroot = \"{root}\"\ntest_p_keep = 0.5"),
+        0.08,
+        false,
+        (10.0, 0.1),
+    );
+    let s = splits(&cfg).unwrap();
+    assert_eq!((s.train.len(), s.val.len(), s.test.len()), (2, 2, 2));
+    trains_and_validates(&cfg, &dir.join("run-h5"), 2);
+    // The real meshes of the shared data, through the OFF path.
+    let Some(shared) = common::shared_data() else { return };
+    let off = shared.join("modelnet/ModelNet40").display().to_string();
+    let cache = dir.join("cache").display().to_string();
+    let cfg = config(
+        &format!("kind = \"modelnet\"\nroot = \"{off}\"\nsource = \"off\"\ncache_dir = \"{cache}\""),
+        0.08,
+        false,
+        (10.0, 0.1),
+    );
+    // One desk mesh in the training split: an epoch is one step.
+    trains_and_validates(&cfg, &dir.join("run-off"), 1);
+}
+
+#[test]
+fn threedmatch_trains_on_the_release_layout() {
+    let dir = common::temp_dir("ds-3dmatch");
+    let room: Vec<[f32; 3]> = Shape::random(11)
+        .sample(6000, 11)
+        .unwrap()
+        .points
+        .iter()
+        .map(|p| p.map(|v| v * 1.5))
+        .collect();
+    layouts::threedmatch(&dir.join("3dmatch"), &room, 4);
+    let root = dir.join("3dmatch").display().to_string();
+    let cfg = config(
+        &format!("kind = \"3dmatch\"\nroot = \"{root}\""),
+        0.05,
+        false,
+        (10.0, 0.1),
+    );
+    let s = splits(&cfg).unwrap();
+    assert_eq!((s.train.len(), s.val.len(), s.test.len()), (3, 3, 3));
+    trains_and_validates(&cfg, &dir.join("run"), 2);
+    assert!(
+        dir.join("3dmatch/superreg-cache/overlap-0.0375/train/pair_000000.mask")
+            .is_file()
+    );
+    // A missing benchmark is an error that names the folder and the README.
+    let bad = config(
+        &format!("kind = \"3dmatch\"\nroot = \"{root}\"\nbenchmark = \"3DLoMatch\""),
+        0.05,
+        false,
+        (10.0, 0.1),
+    );
+    let e = format!("{:#}", splits(&bad).err().unwrap());
+    assert!(e.contains("3DLoMatch") && e.contains("datasets/README.md"), "{e}");
+}
+
+#[test]
+fn kitti_trains_on_the_odometry_layout() {
+    let dir = common::temp_dir("ds-kitti");
+    layouts::kitti_drives(&dir, 12, 1.2, 3000);
+    let root = dir.display().to_string();
+    let cfg = config(&format!("kind = \"kitti\"\nroot = \"{root}\""), 0.6, true, (5.0, 2.0));
+    let s = splits(&cfg).unwrap();
+    assert_eq!((s.train.len(), s.val.len(), s.test.len()), (6, 2, 3));
+    trains_and_validates(&cfg, &dir.join("run"), 2);
+    assert!(dir.join("icp/0_0_8.npy").is_file());
+}
