@@ -2,6 +2,9 @@
 //! release, the preprocessed 3DMatch release with its pickles and a benchmark folder, and
 //! KITTI odometry drives whose scans are consistent with their poses.
 
+// Each test or bench binary uses a different part.
+#![allow(dead_code)]
+
 use std::path::Path;
 
 use rand::{Rng, SeedableRng};
@@ -57,13 +60,17 @@ pub fn pth(points: &[[f32; 3]]) -> Vec<u8> {
     }))
 }
 
-/// Fragment `k` of a scene: the part of `base` with `x` in a sliding window, in its own frame
-/// (`world_from[k]` maps it to the scene).
+/// Fragment `k` of a scene: the part of `base` in a window over 70 % of its x extent, slid by
+/// 8 % a fragment, in its own frame (`world_from` maps it to the scene).
 fn fragment(base: &[[f32; 3]], k: usize, world_from: &Rigid) -> Vec<[f32; 3]> {
-    let lo = -1.2 + 0.35 * k as f32;
+    let (min, max) = base
+        .iter()
+        .fold((f32::MAX, f32::MIN), |(a, b), p| (a.min(p[0]), b.max(p[0])));
+    let lo = min + 0.08 * k as f32 * (max - min);
+    let hi = lo + 0.7 * (max - min);
     let to_frag = world_from.inverse();
     base.iter()
-        .filter(|p| p[0] >= lo && p[0] <= lo + 1.6)
+        .filter(|p| p[0] >= lo && p[0] <= hi)
         .map(|p| to_frag.apply_f32(p))
         .collect()
 }
