@@ -8,8 +8,13 @@ mod layouts;
 use std::path::Path;
 
 use superreg_data::shapes::Shape;
+use superreg_geometry::io::threedmatch::read_log;
+use superreg_model::inference_device;
+use superreg_train::benchmark::{assemble, run_pairs};
+use superreg_train::checkpoint;
 use superreg_train::config::Config;
 use superreg_train::datasets::splits;
+use superreg_train::protocol_eval::evaluate_3dmatch;
 use superreg_train::trainer::train;
 
 /// A tiny model on a pyramid of `levels` levels at `dl`, 2 steps of batch 1, with `dataset`.
@@ -105,12 +110,29 @@ fn threedmatch_trains_on_the_release_layout() {
         (10.0, 0.1),
     );
     let s = splits(&cfg).unwrap();
-    assert_eq!((s.train.len(), s.val.len(), s.test.len()), (3, 3, 3));
+    assert_eq!((s.train.len(), s.val.len(), s.test.len()), (3, 5, 5));
     trains_and_validates(&cfg, &dir.join("run"), 2);
     assert!(
         dir.join("3dmatch/superreg-cache/overlap-0.0375/train/pair_000000.mask")
             .is_file()
     );
+    // Evaluating the checkpoint writes each scene's est.log, and the model-free protocol on
+    // those files gives the same recall.
+    let device = inference_device();
+    let ck = checkpoint::load(&dir.join("run/best.ckpt"), &device).unwrap();
+    let records = run_pairs(&cfg, &ck.model, s.test.as_ref(), s.overlap_radius, &device, |_| {}).unwrap();
+    let out = dir.join("eval");
+    let report = assemble(&cfg, s.test.as_ref(), &records, &out).unwrap();
+    let log = read_log(&out.join("est/7-scenes-redkitchen/est.log")).unwrap();
+    assert_eq!(log.len(), 5);
+    for (e, r) in log.iter().zip(&records) {
+        let (a, b) = (e.pose.to_rows4(), r.est);
+        assert!((0..4).all(|i| (0..4).all(|k| (a[i][k] - b[i][k]).abs() < 1e-6)));
+    }
+    let again = evaluate_3dmatch(&dir.join("3dmatch/benchmarks/3DMatch"), &out.join("est")).unwrap();
+    let rr = report.json["protocol"]["recall"]["mean"]["rr"].as_f64();
+    assert_eq!(rr, Some(again.recall), "{}", report.json);
+    assert!(report.table.contains("FMR"), "{}", report.table);
     // A missing benchmark is an error that names the folder and the README.
     let bad = config(
         &format!("kind = \"3dmatch\"\nroot = \"{root}\"\nbenchmark = \"3DLoMatch\""),

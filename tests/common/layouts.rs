@@ -76,8 +76,8 @@ fn fragment(base: &[[f32; 3]], k: usize, world_from: &Rigid) -> Vec<[f32; 3]> {
 }
 
 /// The preprocessed 3DMatch release for one training scene and the benchmark scene
-/// `7-scenes-redkitchen`, each with `frags` fragments cut from `base` (metres), consecutive
-/// fragments paired. Returns the benchmark's gt.log entries.
+/// `7-scenes-redkitchen`, each with `frags` fragments cut from `base` (metres). Returns the
+/// benchmark's gt.log entries.
 pub fn threedmatch(dir: &Path, base: &[[f32; 3]], frags: usize) -> Vec<LogEntry> {
     let poses: Vec<Rigid> = (0..frags)
         .map(|k| {
@@ -97,10 +97,16 @@ pub fn threedmatch(dir: &Path, base: &[[f32; 3]], frags: usize) -> Vec<LogEntry>
                 &pth(&fragment(base, k, pose)),
             );
         }
-        for k in 0..frags - 1 {
-            let rel = poses[k + 1].inverse().compose(&poses[k]);
+        // Consecutive fragments; the test scene also pairs every other one (the benchmark
+        // protocol only counts pairs with j - i > 1).
+        let gap = if split == "test" { 2 } else { 1 };
+        let links: Vec<(usize, usize)> = (1..=gap)
+            .flat_map(|g| (0..frags.saturating_sub(g)).map(move |k| (k, k + g)))
+            .collect();
+        for (k, l) in links {
+            let rel = poses[l].inverse().compose(&poses[k]);
             src.push(Value::Str(format!("{split}/{scene}/cloud_bin_{k}.pth")));
-            tgt.push(Value::Str(format!("{split}/{scene}/cloud_bin_{}.pth", k + 1)));
+            tgt.push(Value::Str(format!("{split}/{scene}/cloud_bin_{l}.pth")));
             let r = rel.rotation;
             rot.push(Value::Array(Array {
                 shape: vec![3, 3],
@@ -113,7 +119,7 @@ pub fn threedmatch(dir: &Path, base: &[[f32; 3]], frags: usize) -> Vec<LogEntry>
             overlap.push(Value::Float(0.5));
             if split == "test" {
                 log.push(LogEntry {
-                    i: k + 1,
+                    i: l,
                     j: k,
                     n_frames: frags,
                     pose: rel,

@@ -12,7 +12,7 @@ pub struct PairSample {
     /// the other cloud's crop); otherwise the loader computes them geometrically.
     pub src_overlap: Option<Vec<bool>>,
     pub tgt_overlap: Option<Vec<bool>>,
-    /// The clean, uncropped source in the source frame (ModelNet's Chamfer distance needs it).
+    /// The clean, uncropped shape in the target frame (ModelNet's Chamfer distance needs it).
     pub raw: Option<Vec<[f32; 3]>>,
 }
 

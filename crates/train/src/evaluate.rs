@@ -10,8 +10,6 @@ use superreg_geometry::transform::Rigid;
 use superreg_model::{ModelOutput, RegistrationModel};
 
 use crate::config::Config;
-use crate::loader::{Prepared, prefetch, prepare};
-use crate::pipeline::batch;
 
 /// Seed of evaluation pair `index`: fixed per split, whatever the epoch (the test-time
 /// determinism of the reference, which seeds each pair by its index).
@@ -90,23 +88,8 @@ pub fn evaluate(
     dataset: &dyn PairDataset,
     overlap_radius: f32,
     device: &Device,
-    mut progress: impl FnMut(usize),
+    progress: impl FnMut(usize),
 ) -> Result<Vec<PairResult>> {
-    let bs = cfg.training.batch_size;
-    let jobs = dataset.len().div_ceil(bs);
-    let pcfg = cfg.pyramid();
-    let make = |j: usize| -> Result<Prepared> {
-        let items: Vec<(usize, u64)> = (j * bs..((j + 1) * bs).min(dataset.len()))
-            .map(|i| (i, eval_seed(cfg, i)))
-            .collect();
-        prepare(dataset, &items, &pcfg, overlap_radius)
-    };
-    let mut results = Vec::with_capacity(dataset.len());
-    prefetch(jobs, cfg.training.workers, cfg.training.queue, make, |_, p| {
-        let out = model.forward(&batch(&p.pyramids, device));
-        results.extend(score(cfg, &p.indices, &predicted_poses(&out), &p.poses));
-        progress(p.indices.len());
-        Ok(true)
-    })?;
-    Ok(results)
+    let records = crate::benchmark::run_pairs(cfg, model, dataset, overlap_radius, device, progress)?;
+    Ok(records.iter().map(crate::benchmark::PairRecord::result).collect())
 }

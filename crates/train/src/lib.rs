@@ -1,6 +1,7 @@
 //! Configs, the data-to-batch pipeline, evaluation protocols and the command-line tools of
 //! superreg (`train`, `inspect`, `eval`, `bench`).
 
+pub mod benchmark;
 pub mod checkpoint;
 pub mod config;
 pub mod datasets;
@@ -10,4 +11,5 @@ pub mod loader;
 pub mod logging;
 pub mod pipeline;
 pub mod protocol_eval;
+pub mod register;
 pub mod trainer;
