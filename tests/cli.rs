@@ -13,6 +13,7 @@ fn run(bin: &str, args: &[&str]) -> Output {
         "eval" => env!("CARGO_BIN_EXE_eval"),
         "bench" => env!("CARGO_BIN_EXE_bench"),
         "train" => env!("CARGO_BIN_EXE_train"),
+        "register" => env!("CARGO_BIN_EXE_register"),
         other => panic!("unknown binary {other}"),
     };
     Command::new(exe).args(args).output().unwrap()
@@ -332,6 +333,7 @@ fn train_writes_a_summary_and_names_it_last() {
     assert_eq!(j["run_dir"], s(&run_dir));
     let resolved = superreg_train::config::Config::load(&run_dir.join("config.toml")).unwrap();
     assert_eq!(resolved.model.d_model, 16);
+    eval_and_register_agree(&resolved, &run_dir, &j);
     // Unknown keys and bad values fail with the key's name.
     let bad = run(
         "train",
@@ -344,4 +346,88 @@ fn train_writes_a_summary_and_names_it_last() {
         &[cfg, "--out", s(&dir.join("bad")), "--set", "optimizer.lr=-1"],
     );
     assert!(String::from_utf8_lossy(&bad.stderr).contains("optimizer.lr"));
+}
+
+/// `eval` on the trained demo checkpoint reproduces the summary's test figures, and `register`
+/// on test pair 1, written as a PLY and a NPY file, gives the transform `eval` gave that pair.
+fn eval_and_register_agree(cfg: &superreg_train::config::Config, run_dir: &Path, summary: &Value) {
+    use superreg_data::PairDataset;
+    use superreg_data::demo::{DemoDataset, Split};
+    use superreg_geometry::PointCloud;
+    use superreg_geometry::io::{npy, ply};
+    let ckpt = run_dir.join("best.ckpt");
+    let out_dir = run_dir.join("eval");
+    // The run's own resolved config: what the checkpoint is evaluated with.
+    let cfg_file = run_dir.join("config.toml");
+    let out = ok(&run(
+        "eval",
+        &[s(&cfg_file), "--checkpoint", s(&ckpt), "--out", s(&out_dir)],
+    ));
+    assert_eq!(
+        Path::new(out.lines().last().unwrap()),
+        out_dir.join("report.json"),
+        "{out}"
+    );
+    let report: Value = serde_json::from_str(&std::fs::read_to_string(out_dir.join("report.json")).unwrap()).unwrap();
+    let rate = report["summary"]["success_rate"].as_f64().unwrap();
+    assert_eq!(rate, summary["trained"]["success_rate"].as_f64().unwrap());
+    assert!(
+        report["protocol"]["chamfer_distance"].as_f64().unwrap() >= 0.0,
+        "{report}"
+    );
+    assert!(
+        std::fs::read_to_string(out_dir.join("pairs.csv"))
+            .unwrap()
+            .lines()
+            .count()
+            == 4
+    );
+    let pairs: Value = serde_json::from_str(&std::fs::read_to_string(out_dir.join("pairs.json")).unwrap()).unwrap();
+    let est = &pairs[1]["est"];
+    let Some(superreg_train::config::DatasetSection::Demo {
+        test_shapes, p_keep, ..
+    }) = &cfg.dataset
+    else {
+        panic!()
+    };
+    let pair = DemoDataset::new(Split::Test, *test_shapes, cfg.seed, *p_keep)
+        .get(1, superreg_train::evaluate::eval_seed(cfg, 1))
+        .unwrap();
+    let (src, tgt) = (run_dir.join("src.ply"), run_dir.join("tgt.npy"));
+    std::fs::write(&src, ply::to_bytes(&PointCloud::from_points(pair.src))).unwrap();
+    std::fs::write(
+        &tgt,
+        npy::cloud_to_bytes(&PointCloud::from_points(pair.tgt), npy::Dtype::F32),
+    )
+    .unwrap();
+    let aligned = run_dir.join("aligned.ply");
+    let out = ok(&run(
+        "register",
+        &[
+            s(&src),
+            s(&tgt),
+            "--checkpoint",
+            s(&ckpt),
+            "--json",
+            "--out",
+            s(&aligned),
+        ],
+    ));
+    let r: Value = serde_json::from_str(&out).unwrap();
+    for i in 0..4 {
+        for k in 0..4 {
+            let (a, b) = (r["transform"][i][k].as_f64().unwrap(), est[i][k].as_f64().unwrap());
+            assert!((a - b).abs() < 1e-4, "register {a} vs eval {b} at ({i}, {k})");
+        }
+    }
+    assert!(r["correspondences"].as_u64().unwrap() >= 3);
+    let overlap = r["predicted_overlap"][0].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&overlap));
+    assert_eq!(ply::parse(&std::fs::read(&aligned).unwrap()).unwrap().len(), 717);
+    // A missing checkpoint is an error naming it.
+    let bad = run(
+        "register",
+        &[s(&src), s(&tgt), "--checkpoint", s(&run_dir.join("nope.ckpt"))],
+    );
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("nope.ckpt"));
 }

@@ -50,6 +50,9 @@ pub struct Header {
     pub training_voxel: f64,
     pub backend: String,
     pub package_version: String,
+    /// The git commit the writing binary was built from (`unknown` outside a checkout).
+    #[serde(default)]
+    pub commit: String,
 }
 
 /// A loaded checkpoint.
@@ -82,6 +85,7 @@ pub fn save(
         training_voxel: cfg.preprocessing.first_subsampling_dl,
         backend: superreg_model::BACKEND.to_string(),
         package_version: env!("CARGO_PKG_VERSION").to_string(),
+        commit: env!("SUPERREG_COMMIT").to_string(),
     };
     let model_bytes = model
         .clone()

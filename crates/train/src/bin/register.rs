@@ -1,0 +1,97 @@
+//! `register SRC TGT --checkpoint CKPT`: the transform taking SRC onto TGT, from any supported
+//! point cloud formats. Prints the 4x4 matrix, the kept correspondences, their mean weight,
+//! the predicted overlap and the timings (`--json` for one JSON object); `--out` writes the
+//! aligned source as PLY.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use clap::Parser;
+use superreg_geometry::io::{Format, ply, read_cloud};
+use superreg_geometry::transform::Rigid;
+use superreg_model::inference_device;
+use superreg_train::checkpoint;
+use superreg_train::register::{RegisterOptions, register};
+
+#[derive(Parser)]
+#[command(about = "Register two point clouds with a trained checkpoint")]
+struct Args {
+    src: PathBuf,
+    tgt: PathBuf,
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Format of both files when their extensions do not tell (ply, pcd, xyz, bin, npy, pth, off).
+    #[arg(long)]
+    format: Option<Format>,
+    /// Resample both clouds on this voxel grid first (the checkpoint's training density is its
+    /// config's first_subsampling_dl).
+    #[arg(long)]
+    voxel: Option<f64>,
+    /// Refine the estimate: `icp` (point-to-point on the resampled clouds).
+    #[arg(long)]
+    refine: Option<Refine>,
+    /// Refuse clouds with more superpoints than this (memory grows with their square).
+    #[arg(long, default_value_t = 5000)]
+    max_superpoints: usize,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    json: bool,
+    /// Write the source, moved onto the target, as a PLY file.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+#[derive(Clone, Copy, PartialEq, clap::ValueEnum)]
+enum Refine {
+    Icp,
+}
+
+fn main() -> Result<()> {
+    superreg_train::logging::init();
+    let args = Args::parse();
+    let device = inference_device();
+    let ck = checkpoint::load(&args.checkpoint, &device)?;
+    let src = read_cloud(&args.src, args.format)?.finite_only();
+    let tgt = read_cloud(&args.tgt, args.format)?.finite_only();
+    let opts = RegisterOptions {
+        voxel: args.voxel,
+        refine_icp: args.refine == Some(Refine::Icp),
+        max_superpoints: args.max_superpoints,
+    };
+    let r = register(&ck.config, &ck.model, &device, &src.points, &tgt.points, &opts)?;
+    for w in &r.warnings {
+        tracing::warn!("{w}");
+    }
+    if let Some(path) = &args.out {
+        ply::write(path, &src.transformed(&Rigid::from_rows4(&r.transform)))?;
+    }
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+        return Ok(());
+    }
+    println!("transform (source into target):");
+    for row in &r.transform {
+        println!("  {:>12.6} {:>12.6} {:>12.6} {:>12.6}", row[0], row[1], row[2], row[3]);
+    }
+    println!(
+        "superpoints {} / {}, correspondences kept {}, mean weight {:.4}, predicted overlap {:.1} % / {:.1} %",
+        r.superpoints[0],
+        r.superpoints[1],
+        r.correspondences,
+        r.mean_weight,
+        100.0 * r.predicted_overlap[0],
+        100.0 * r.predicted_overlap[1]
+    );
+    if let Some(f) = r.icp_fitness {
+        println!("ICP fitness {f:.3}");
+    }
+    let t = &r.times;
+    println!(
+        "time (s): preprocessing {:.3}, backbone {:.3}, transformer {:.3}, matching + solve {:.3}, refine {:.3}",
+        t.preprocess, t.backbone, t.transformer, t.head, t.refine
+    );
+    if let Some(path) = &args.out {
+        println!("{}", path.display());
+    }
+    Ok(())
+}

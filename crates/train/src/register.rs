@@ -1,0 +1,177 @@
+//! `register`: one pair of the user's clouds through a checkpoint. Inputs are resampled to the
+//! checkpoint's density when asked (or when its config voxelizes its inputs), checked against
+//! it, capped in superpoints so a huge cloud cannot exhaust memory, and optionally refined by
+//! ICP.
+
+use std::time::Instant;
+
+use anyhow::{Result, bail};
+use burn::tensor::Device;
+use serde::Serialize;
+use superreg_geometry::icp::{IcpConfig, icp_point_to_point};
+use superreg_geometry::neighbors::median_spacing;
+use superreg_geometry::voxel::voxel_subsample;
+use superreg_model::RegistrationModel;
+use superreg_model::model::StageTimes;
+
+use crate::config::Config;
+use crate::evaluate::predicted_poses;
+use crate::inspect::density_hint;
+use crate::pipeline::{batch, pyramids};
+
+/// Options of one registration.
+#[derive(Debug, Clone, Default)]
+pub struct RegisterOptions {
+    /// Resample both clouds on this grid first (`None`: the config's input voxelization).
+    pub voxel: Option<f64>,
+    /// Refine the estimate by point-to-point ICP on the resampled clouds.
+    pub refine_icp: bool,
+    /// Refuse clouds with more superpoints than this.
+    pub max_superpoints: usize,
+}
+
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct RegisterTimes {
+    pub preprocess: f64,
+    pub backbone: f64,
+    pub transformer: f64,
+    pub head: f64,
+    pub refine: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Registration {
+    /// Source into target, row-major 4x4.
+    pub transform: [[f64; 4]; 4],
+    /// The network's estimate before any refinement.
+    pub network_transform: [[f64; 4]; 4],
+    pub superpoints: [usize; 2],
+    pub correspondences: usize,
+    pub mean_weight: f64,
+    /// Mean predicted overlap probability of the source and target superpoints.
+    pub predicted_overlap: [f64; 2],
+    pub icp_fitness: Option<f64>,
+    pub warnings: Vec<String>,
+    pub times: RegisterTimes,
+}
+
+/// Warnings when a cloud's density is off the checkpoint's (with the voxel size that fits).
+fn density_warnings(name: &str, points: &[[f32; 3]], dl: f64) -> Vec<String> {
+    let Some(spacing) = median_spacing(points, 50_000) else {
+        return Vec::new();
+    };
+    let kept = voxel_subsample(points, dl as f32).len() as f64 / points.len().max(1) as f64;
+    let (suggest, hint) = density_hint(spacing, kept, dl);
+    match suggest {
+        Some(v) => vec![format!("{name}: {hint} (--voxel {v})")],
+        None if spacing > 2.0 * dl => vec![format!("{name}: {hint}")],
+        None => Vec::new(),
+    }
+}
+
+fn sigmoid_mean(logits: Vec<f32>) -> f64 {
+    logits.iter().map(|&z| 1.0 / (1.0 + (-z as f64).exp())).sum::<f64>() / logits.len().max(1) as f64
+}
+
+/// Registers `src` onto `tgt` with `model` (trained with `cfg`).
+pub fn register(
+    cfg: &Config,
+    model: &RegistrationModel,
+    device: &Device,
+    src: &[[f32; 3]],
+    tgt: &[[f32; 3]],
+    opts: &RegisterOptions,
+) -> Result<Registration> {
+    if src.len() < 3 || tgt.len() < 3 {
+        bail!(
+            "each cloud needs at least 3 finite points (source {}, target {})",
+            src.len(),
+            tgt.len()
+        );
+    }
+    let clock = Instant::now();
+    let dl = cfg.preprocessing.first_subsampling_dl;
+    let voxel = opts.voxel.or(cfg.preprocessing.voxelize_input.then_some(dl));
+    let (s, t) = match voxel {
+        Some(v) => (voxel_subsample(src, v as f32), voxel_subsample(tgt, v as f32)),
+        None => (src.to_vec(), tgt.to_vec()),
+    };
+    let mut warnings = density_warnings("source", &s, dl);
+    warnings.extend(density_warnings("target", &t, dl));
+    let mut pcfg = cfg.pyramid();
+    pcfg.voxelize_input = false;
+    let pyr = pyramids(&[(&s, &t)], &pcfg)?;
+    let counts = [
+        pyr[0].levels.last().map_or(0, |l| l.points.len()),
+        pyr[1].levels.last().map_or(0, |l| l.points.len()),
+    ];
+    if counts.iter().any(|&c| c > opts.max_superpoints) {
+        bail!(
+            "{} and {} superpoints exceed the cap of {} (the cloud is much larger than the checkpoint's scale): \
+             crop it, or resample it with a larger --voxel, or raise --max-superpoints",
+            counts[0],
+            counts[1],
+            opts.max_superpoints
+        );
+    }
+    if counts.iter().any(|&c| c < 8) {
+        warnings.push(format!(
+            "only {counts:?} superpoints: the cloud is small for this checkpoint's grid ({:.3}); expect a poor estimate",
+            dl * 2f64.powi(cfg.preprocessing.num_levels as i32 - 1)
+        ));
+    }
+    let preprocess = clock.elapsed().as_secs_f64();
+    let mut st = StageTimes::default();
+    let out = model.forward_timed(&batch(&pyr, device), Some(&mut st));
+    let net = predicted_poses(&out)[0];
+    let kept = &out.head.pairs[0].kept;
+    let w: Vec<f32> = kept
+        .weights
+        .clone()
+        .into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .unwrap_or_default();
+    let logits = |sp: &superreg_model::model::Superpoints| {
+        let n = sp.lengths[0];
+        sp.overlap_logits
+            .clone()
+            .slice([0..1, 0..n])
+            .into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .unwrap_or_default()
+    };
+    let clock = Instant::now();
+    let (pose, fitness) = if opts.refine_icp {
+        let icp = IcpConfig {
+            max_correspondence_distance: 2.0 * voxel.unwrap_or(dl),
+            ..IcpConfig::default()
+        };
+        let r = icp_point_to_point(&s, &t, net, &icp);
+        (r.pose, Some(r.fitness))
+    } else {
+        (net, None)
+    };
+    Ok(Registration {
+        transform: pose.to_rows4(),
+        network_transform: net.to_rows4(),
+        superpoints: counts,
+        correspondences: kept.src.len(),
+        mean_weight: w.iter().map(|&v| v as f64).sum::<f64>() / w.len().max(1) as f64,
+        predicted_overlap: [sigmoid_mean(logits(&out.src)), sigmoid_mean(logits(&out.tgt))],
+        icp_fitness: fitness,
+        warnings,
+        times: RegisterTimes {
+            preprocess,
+            backbone: st.backbone,
+            transformer: st.transformer,
+            head: st.head,
+            refine: if opts.refine_icp {
+                clock.elapsed().as_secs_f64()
+            } else {
+                0.0
+            },
+        },
+    })
+}
