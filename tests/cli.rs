@@ -401,19 +401,49 @@ fn eval_and_register_agree(cfg: &superreg_train::config::Config, run_dir: &Path,
     )
     .unwrap();
     let aligned = run_dir.join("aligned.ply");
-    let out = ok(&run(
-        "register",
-        &[
-            s(&src),
-            s(&tgt),
-            "--checkpoint",
-            s(&ckpt),
-            "--json",
-            "--out",
-            s(&aligned),
-        ],
-    ));
-    let r: Value = serde_json::from_str(&out).unwrap();
+    let (picture, colored) = (run_dir.join("pair.png"), run_dir.join("pair.ply"));
+    let args = [
+        s(&src),
+        s(&tgt),
+        "--checkpoint",
+        s(&ckpt),
+        "--json",
+        "--out",
+        s(&aligned),
+        "--picture",
+        s(&picture),
+        "--colored-ply",
+        s(&colored),
+    ];
+    let r: Value = serde_json::from_str(&ok(&run("register", &args))).unwrap();
+    let png = png::Decoder::new(std::io::Cursor::new(std::fs::read(&picture).unwrap()))
+        .read_info()
+        .unwrap();
+    assert_eq!((png.info().width, png.info().height), (1280, 640));
+    assert_eq!(ply::parse(&std::fs::read(&colored).unwrap()).unwrap().len(), 2 * 717);
+    // The charts of eval: every correspondence of the 3 pairs in the histogram's bars.
+    let svg = std::fs::read_to_string(out_dir.join("weights.svg")).unwrap();
+    let total: usize = svg
+        .split("<title>")
+        .skip(1)
+        .map(|t| {
+            t.split("</title>")
+                .next()
+                .unwrap()
+                .rsplit(": ")
+                .next()
+                .unwrap()
+                .parse::<f64>()
+                .unwrap() as usize
+        })
+        .sum();
+    assert!(svg.contains(&format!("({total} correspondences)")), "{total}");
+    assert!(total >= 3 * 3, "{total}");
+    assert!(
+        std::fs::read_to_string(out_dir.join("recall_overlap.svg"))
+            .unwrap()
+            .contains("(3 pairs)")
+    );
     for i in 0..4 {
         for k in 0..4 {
             let (a, b) = (r["transform"][i][k].as_f64().unwrap(), est[i][k].as_f64().unwrap());

@@ -192,3 +192,47 @@ fn kitti_layout_pairs_and_icp_refined_ground_truth() {
     let e = kitti::list_pairs(&dir, &[1]).unwrap_err().to_string();
     assert!(e.contains("01.txt"), "{e}");
 }
+
+#[test]
+fn real_kitti_scans_load_through_the_drive_layout() {
+    let Some(shared) = common::shared_data() else { return };
+    // The two real scans as the frames of drive 00, 1.2 m apart, refined poses cached as
+    // Predator ships them: the loader reads the real files through the layout.
+    let dir = common::temp_dir("kitti-real");
+    let seq = dir.join("dataset/sequences/00/velodyne");
+    std::fs::create_dir_all(&seq).unwrap();
+    let scans = ["000000.bin", "000001.bin"].map(|f| shared.join("kitti/sequences_unknown").join(f));
+    for t in 0..12 {
+        std::fs::copy(&scans[t % 2], seq.join(format!("{t:06}.bin"))).unwrap();
+    }
+    let poses: String = (0..12)
+        .map(|t| format!("1 0 0 0 0 1 0 0 0 0 1 {}\n", 1.2 * t as f64))
+        .collect();
+    std::fs::create_dir_all(dir.join("dataset/poses")).unwrap();
+    std::fs::write(dir.join("dataset/poses/00.txt"), poses).unwrap();
+    let pairs = kitti::list_pairs(&dir, &[0]).unwrap();
+    assert_eq!((pairs[0].t0, pairs[0].t1), (0, 8));
+    let cached = Rigid::from_translation([0.1, 0.2, 9.6]);
+    let m = cached.to_rows4();
+    let data: Vec<f64> = m.iter().flatten().copied().collect();
+    std::fs::create_dir_all(dir.join("icp")).unwrap();
+    std::fs::write(
+        dir.join("icp/0_0_8.npy"),
+        superreg_geometry::io::npy::to_bytes(&[4, 4], &data, superreg_geometry::io::npy::Dtype::F64),
+    )
+    .unwrap();
+    let d = KittiDataset {
+        root: dir.clone(),
+        pairs,
+        steps: Vec::new(),
+        icp_cache: dir.join("icp"),
+    };
+    let s = d.get(0, 0).unwrap();
+    assert!(
+        s.src.len() > 100_000 && s.tgt.len() > 100_000,
+        "{} {}",
+        s.src.len(),
+        s.tgt.len()
+    );
+    assert_eq!(s.pose.to_rows4(), m);
+}

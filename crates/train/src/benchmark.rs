@@ -28,6 +28,7 @@ use superreg_model::model::StageTimes;
 use crate::config::{Config, DatasetSection, FragmentFormat};
 use crate::evaluate::{PairResult, eval_seed, predicted_poses, score, summarise};
 use crate::loader::{Prepared, prefetch, prepare};
+use crate::pictures;
 use crate::pipeline::batch;
 
 /// Seconds per pair in each stage (a batch's time split evenly over its pairs).
@@ -53,7 +54,13 @@ pub struct PairRecord {
     pub kept: usize,
     pub mean_weight: f64,
     pub inlier_ratio: f64,
+    /// Mean soft overlap label of the source superpoints (the overlap ratio of the pair).
+    pub overlap: f64,
     pub times: PairTimes,
+    /// Weight of every correspondence and whether it is an inlier (within the InfoNCE
+    /// positive radius under the ground truth): the weight histogram's data.
+    #[serde(skip)]
+    pub weights: Vec<(f32, bool)>,
 }
 
 impl PairRecord {
@@ -86,6 +93,7 @@ pub fn run_pairs(
         let p = prepare(dataset, &items, &pcfg, overlap_radius)?;
         Ok((p, clock.elapsed().as_secs_f64()))
     };
+    let inlier_radius = cfg.loss_radii().0;
     let mut out = Vec::with_capacity(dataset.len());
     prefetch(
         dataset.len().div_ceil(bs),
@@ -103,13 +111,21 @@ pub fn run_pairs(
                 let (sp, tp) = (o.src.host_points(b), o.tgt.host_points(b));
                 let s: Vec<[f32; 3]> = m.src.iter().map(|&i| sp[i as usize]).collect();
                 let t: Vec<[f32; 3]> = m.tgt.iter().map(|&i| tp[i as usize]).collect();
-                let w: Vec<f32> = m
-                    .weights
-                    .clone()
-                    .into_data()
-                    .convert::<f32>()
-                    .try_into_vec::<f32>()
-                    .unwrap_or_default();
+                let w = host_weights(&m.weights);
+                let all = &o.head.pairs[b].all;
+                let weights = all
+                    .src
+                    .iter()
+                    .zip(&all.tgt)
+                    .zip(host_weights(&all.weights))
+                    .map(|((&i, &j), w)| {
+                        let d = p.poses[b].apply_f32(&sp[i as usize]);
+                        let t = tp[j as usize];
+                        let d2: f64 = (0..3).map(|k| (d[k] as f64 - t[k] as f64).powi(2)).sum();
+                        (w, d2.sqrt() < inlier_radius)
+                    })
+                    .collect();
+                let labels = &p.src_labels[b];
                 out.push(PairRecord {
                     index: r.index,
                     est: est[b].to_rows4(),
@@ -120,6 +136,8 @@ pub fn run_pairs(
                     kept: s.len(),
                     mean_weight: w.iter().map(|&v| v as f64).sum::<f64>() / w.len().max(1) as f64,
                     inlier_ratio: inlier_ratio(&s, &t, &p.poses[b], INLIER_DISTANCE),
+                    overlap: labels.iter().map(|&v| v as f64).sum::<f64>() / labels.len().max(1) as f64,
+                    weights,
                     times: PairTimes {
                         preprocess: prep / n,
                         backbone: st.backbone / n,
@@ -133,6 +151,14 @@ pub fn run_pairs(
         },
     )?;
     Ok(out)
+}
+
+pub fn host_weights(t: &burn::tensor::Tensor<1>) -> Vec<f32> {
+    t.clone()
+        .into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .unwrap_or_default()
 }
 
 fn rigid(m: &[[f64; 4]; 4]) -> Rigid {
@@ -305,11 +331,11 @@ pub struct EvalOutput {
 /// Per-pair CSV rows.
 pub fn pairs_csv(records: &[PairRecord]) -> String {
     let mut s = String::from(
-        "index,rre_deg,rte,success,kept,mean_weight,inlier_ratio,t_preprocess,t_backbone,t_transformer,t_head\n",
+        "index,rre_deg,rte,success,kept,mean_weight,inlier_ratio,overlap,t_preprocess,t_backbone,t_transformer,t_head\n",
     );
     for r in records {
         s += &format!(
-            "{},{:.6},{:.6},{},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6}\n",
+            "{},{:.6},{:.6},{},{},{:.6},{:.6},{:.4},{:.6},{:.6},{:.6},{:.6}\n",
             r.index,
             r.rre_deg,
             r.rte,
@@ -317,6 +343,7 @@ pub fn pairs_csv(records: &[PairRecord]) -> String {
             r.kept,
             r.mean_weight,
             r.inlier_ratio,
+            r.overlap,
             r.times.preprocess,
             r.times.backbone,
             r.times.transformer,
@@ -360,12 +387,31 @@ pub fn assemble(cfg: &Config, dataset: &dyn PairDataset, records: &[PairRecord],
     })
 }
 
-/// Writes `report.json`, `pairs.csv` and `pairs.json` under `out`.
-pub fn write_outputs(out: &Path, o: &EvalOutput, records: &[PairRecord]) -> Result<Vec<PathBuf>> {
+/// Writes `report.json`, `pairs.csv`, `pairs.json`, and the pictures `weights.svg` (the
+/// histogram of correspondence weights) and `recall_overlap.svg` under `out`.
+pub fn write_outputs(out: &Path, o: &EvalOutput, records: &[PairRecord], title: &str) -> Result<Vec<PathBuf>> {
+    let weights: Vec<(f32, bool)> = records.iter().flat_map(|r| r.weights.iter().copied()).collect();
+    let overlaps: Vec<(f64, bool)> = records.iter().map(|r| (r.overlap, r.success)).collect();
     let files = [
         (out.join("report.json"), serde_json::to_string_pretty(&o.json)?),
         (out.join("pairs.csv"), o.csv.clone()),
         (out.join("pairs.json"), serde_json::to_string(records)?),
+        (
+            out.join("weights.svg"),
+            pictures::weight_histogram_svg(
+                &format!("{title}: correspondence weights ({} correspondences)", weights.len()),
+                &weights,
+                40,
+            ),
+        ),
+        (
+            out.join("recall_overlap.svg"),
+            pictures::recall_overlap_svg(
+                &format!("{title}: registration recall against overlap ({} pairs)", records.len()),
+                &overlaps,
+                10,
+            ),
+        ),
     ];
     for (path, text) in &files {
         write_atomic(path, text.as_bytes()).with_context(|| format!("{}: cannot write", path.display()))?;

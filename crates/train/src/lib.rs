@@ -9,6 +9,7 @@ pub mod evaluate;
 pub mod inspect;
 pub mod loader;
 pub mod logging;
+pub mod pictures;
 pub mod pipeline;
 pub mod protocol_eval;
 pub mod register;

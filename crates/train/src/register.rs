@@ -53,6 +53,9 @@ pub struct Registration {
     pub icp_fitness: Option<f64>,
     pub warnings: Vec<String>,
     pub times: RegisterTimes,
+    /// The kept correspondences' source superpoints (source frame) and weights.
+    #[serde(skip)]
+    pub kept_points: Vec<([f32; 3], f32)>,
 }
 
 /// Warnings when a cloud's density is off the checkpoint's (with the voxel size that fits).
@@ -125,13 +128,9 @@ pub fn register(
     let out = model.forward_timed(&batch(&pyr, device), Some(&mut st));
     let net = predicted_poses(&out)[0];
     let kept = &out.head.pairs[0].kept;
-    let w: Vec<f32> = kept
-        .weights
-        .clone()
-        .into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .unwrap_or_default();
+    let w = crate::benchmark::host_weights(&kept.weights);
+    let sp = out.src.host_points(0);
+    let kept_points = kept.src.iter().zip(&w).map(|(&i, &wt)| (sp[i as usize], wt)).collect();
     let logits = |sp: &superreg_model::model::Superpoints| {
         let n = sp.lengths[0];
         sp.overlap_logits
@@ -173,5 +172,6 @@ pub fn register(
                 0.0
             },
         },
+        kept_points,
     })
 }

@@ -138,7 +138,7 @@ fn main() -> Result<()> {
     })?;
     progress.finish_and_clear();
     let report = assemble(&cfg, dataset, &records, &out)?;
-    let files = write_outputs(&out, &report, &records)?;
+    let files = write_outputs(&out, &report, &records, &format!("{name} {label}"))?;
     print!("{}", report.table);
     println!("{}", files[0].display());
     Ok(())

@@ -1,16 +1,18 @@
 //! `register SRC TGT --checkpoint CKPT`: the transform taking SRC onto TGT, from any supported
 //! point cloud formats. Prints the 4x4 matrix, the kept correspondences, their mean weight,
 //! the predicted overlap and the timings (`--json` for one JSON object); `--out` writes the
-//! aligned source as PLY.
+//! aligned source as PLY, `--colored-ply` both clouds coloured, `--picture` a PNG rendering.
 
 use std::path::PathBuf;
 
 use anyhow::Result;
 use clap::Parser;
+use superreg_geometry::io::atomic::write_atomic;
 use superreg_geometry::io::{Format, ply, read_cloud};
 use superreg_geometry::transform::Rigid;
 use superreg_model::inference_device;
 use superreg_train::checkpoint;
+use superreg_train::pictures::{SOURCE_RGB, TARGET_RGB, colored_ply, pair_picture};
 use superreg_train::register::{RegisterOptions, register};
 
 #[derive(Parser)]
@@ -39,6 +41,13 @@ struct Args {
     /// Write the source, moved onto the target, as a PLY file.
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Write both clouds, aligned and coloured (source blue, target yellow), as one PLY file.
+    #[arg(long)]
+    colored_ply: Option<PathBuf>,
+    /// Render a PNG: left, the clouds as given; right, after registration, with the kept
+    /// correspondences' source superpoints coloured by weight (dark purple low, yellow the strongest).
+    #[arg(long)]
+    picture: Option<PathBuf>,
 }
 
 #[derive(Clone, Copy, PartialEq, clap::ValueEnum)]
@@ -62,8 +71,20 @@ fn main() -> Result<()> {
     for w in &r.warnings {
         tracing::warn!("{w}");
     }
+    let pose = Rigid::from_rows4(&r.transform);
+    let aligned = src.transformed(&pose);
     if let Some(path) = &args.out {
-        ply::write(path, &src.transformed(&Rigid::from_rows4(&r.transform)))?;
+        ply::write(path, &aligned)?;
+    }
+    if let Some(path) = &args.colored_ply {
+        let bytes = colored_ply(&[(&aligned.points, SOURCE_RGB), (&tgt.points, TARGET_RGB)]);
+        write_atomic(path, &bytes)?;
+    }
+    if let Some(path) = &args.picture {
+        let marks: Vec<([f32; 3], f32)> = r.kept_points.iter().map(|(p, w)| (pose.apply_f32(p), *w)).collect();
+        let png = pair_picture(&src.points, &aligned.points, &tgt.points, &marks)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        write_atomic(path, &png)?;
     }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&r)?);
@@ -90,7 +111,7 @@ fn main() -> Result<()> {
         "time (s): preprocessing {:.3}, backbone {:.3}, transformer {:.3}, matching + solve {:.3}, refine {:.3}",
         t.preprocess, t.backbone, t.transformer, t.head, t.refine
     );
-    if let Some(path) = &args.out {
+    for path in [&args.out, &args.colored_ply, &args.picture].into_iter().flatten() {
         println!("{}", path.display());
     }
     Ok(())
