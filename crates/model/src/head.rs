@@ -48,6 +48,9 @@ pub struct HeadOutput {
     /// `[B, 3, 3]` and `[B, 3]`: source into target.
     pub rotation: Tensor<3>,
     pub translation: Tensor<2>,
+    /// Seconds spent on correlation, correspondences and filtering (the correspondences are
+    /// read to the host, so the work is done by then); the rest of the head is the solve.
+    pub matching_seconds: f64,
 }
 
 fn rows(points: &Tensor<3>, b: usize, idx: &[u32]) -> Tensor<2> {
@@ -86,6 +89,7 @@ impl RegistrationHead {
         lengths_y: &[usize],
     ) -> HeadOutput {
         let cfg = &self.config;
+        let clock = std::time::Instant::now();
         let c = correlation(fx, fy, lengths_x, lengths_y, &cfg.matcher, self.sinkhorn.as_ref());
         let all = correspondences(&c, lengths_x, lengths_y);
         let pairs: Vec<PairMatches> = all
@@ -104,6 +108,7 @@ impl RegistrationHead {
                 }
             })
             .collect();
+        let matching_seconds = clock.elapsed().as_secs_f64();
         let (rotation, translation) = match cfg.filter {
             Filter::Ransac { ransac: rc, .. } => self.ransac_poses(&pairs, px, py, rc),
             _ => Self::kabsch_poses(&pairs, px, py),
@@ -113,6 +118,7 @@ impl RegistrationHead {
             pairs,
             rotation,
             translation,
+            matching_seconds,
         }
     }
 

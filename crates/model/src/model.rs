@@ -125,7 +125,11 @@ fn pad_segments(x: &Tensor<2>, starts: &[usize], lengths: &[usize]) -> Tensor<3>
 pub struct StageTimes {
     pub backbone: f64,
     pub transformer: f64,
+    /// The whole registration head: `matching` (correlation, correspondences, filter) and
+    /// `solve` (weighted Kabsch or RANSAC).
     pub head: f64,
+    pub matching: f64,
+    pub solve: f64,
 }
 
 /// Waits until `t` is computed (lazy backends queue work) by reading one element back.
@@ -193,6 +197,10 @@ impl RegistrationModel {
             sync(&head.rotation);
         }
         lap(&mut times, |t| &mut t.head);
+        if let Some(st) = times {
+            st.matching = head.matching_seconds;
+            st.solve = (st.head - head.matching_seconds).max(0.0);
+        }
         ModelOutput {
             src: Superpoints {
                 overlap_logits: logits(&fs),

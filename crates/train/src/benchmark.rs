@@ -37,8 +37,10 @@ pub struct PairTimes {
     pub preprocess: f64,
     pub backbone: f64,
     pub transformer: f64,
-    /// Matching, filtering and the weighted Kabsch solve.
-    pub head: f64,
+    /// Correlation, correspondences and the outlier filter.
+    pub matching: f64,
+    /// The weighted Kabsch (or RANSAC) solve.
+    pub solve: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -142,7 +144,8 @@ pub fn run_pairs(
                         preprocess: prep / n,
                         backbone: st.backbone / n,
                         transformer: st.transformer / n,
-                        head: st.head / n,
+                        matching: st.matching / n,
+                        solve: st.solve / n,
                     },
                 });
             }
@@ -172,7 +175,8 @@ fn mean_times(records: &[PairRecord]) -> PairTimes {
         preprocess: sum(|t| t.preprocess),
         backbone: sum(|t| t.backbone),
         transformer: sum(|t| t.transformer),
-        head: sum(|t| t.head),
+        matching: sum(|t| t.matching),
+        solve: sum(|t| t.solve),
     }
 }
 
@@ -331,11 +335,11 @@ pub struct EvalOutput {
 /// Per-pair CSV rows.
 pub fn pairs_csv(records: &[PairRecord]) -> String {
     let mut s = String::from(
-        "index,rre_deg,rte,success,kept,mean_weight,inlier_ratio,overlap,t_preprocess,t_backbone,t_transformer,t_head\n",
+        "index,rre_deg,rte,success,kept,mean_weight,inlier_ratio,overlap,t_preprocess,t_backbone,t_transformer,t_matching,t_solve\n",
     );
     for r in records {
         s += &format!(
-            "{},{:.6},{:.6},{},{},{:.6},{:.6},{:.4},{:.6},{:.6},{:.6},{:.6}\n",
+            "{},{:.6},{:.6},{},{},{:.6},{:.6},{:.4},{:.6},{:.6},{:.6},{:.6},{:.6}\n",
             r.index,
             r.rre_deg,
             r.rte,
@@ -347,7 +351,8 @@ pub fn pairs_csv(records: &[PairRecord]) -> String {
             r.times.preprocess,
             r.times.backbone,
             r.times.transformer,
-            r.times.head
+            r.times.matching,
+            r.times.solve
         );
     }
     s
@@ -371,8 +376,8 @@ pub fn assemble(cfg: &Config, dataset: &dyn PairDataset, records: &[PairRecord],
     );
     table += &lines;
     table += &format!(
-        "time per pair (s): preprocessing {:.4}, backbone {:.4}, transformer {:.4}, matching + solve {:.4}\n",
-        times.preprocess, times.backbone, times.transformer, times.head
+        "time per pair (s): preprocessing {:.4}, backbone {:.4}, transformer {:.4}, matching {:.4}, solve {:.4}\n",
+        times.preprocess, times.backbone, times.transformer, times.matching, times.solve
     );
     let json = json!({
         "dataset": cfg.dataset.as_ref().map(DatasetSection::name),

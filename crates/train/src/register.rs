@@ -35,7 +35,8 @@ pub struct RegisterTimes {
     pub preprocess: f64,
     pub backbone: f64,
     pub transformer: f64,
-    pub head: f64,
+    pub matching: f64,
+    pub solve: f64,
     pub refine: f64,
 }
 
@@ -165,7 +166,8 @@ pub fn register(
             preprocess,
             backbone: st.backbone,
             transformer: st.transformer,
-            head: st.head,
+            matching: st.matching,
+            solve: st.solve,
             refine: if opts.refine_icp {
                 clock.elapsed().as_secs_f64()
             } else {

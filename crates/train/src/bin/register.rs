@@ -108,8 +108,8 @@ fn main() -> Result<()> {
     }
     let t = &r.times;
     println!(
-        "time (s): preprocessing {:.3}, backbone {:.3}, transformer {:.3}, matching + solve {:.3}, refine {:.3}",
-        t.preprocess, t.backbone, t.transformer, t.head, t.refine
+        "time (s): preprocessing {:.3}, backbone {:.3}, transformer {:.3}, matching {:.3}, solve {:.3}, refine {:.3}",
+        t.preprocess, t.backbone, t.transformer, t.matching, t.solve, t.refine
     );
     for path in [&args.out, &args.colored_ply, &args.picture].into_iter().flatten() {
         println!("{}", path.display());
