@@ -9,20 +9,14 @@ use crate::shapes::Shape;
 /// Points sampled on each shape before cropping (the ModelNet release has 2,048).
 pub const CLEAN_POINTS: usize = 2048;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Split {
-    Train,
-    Val,
-    Test,
-}
+pub use crate::sample::Split;
 
-impl Split {
-    fn id(self) -> u64 {
-        match self {
-            Split::Train => 1,
-            Split::Val => 2,
-            Split::Test => 3,
-        }
+/// Each split draws its shapes from its own seed stream.
+fn stream(split: Split) -> u64 {
+    match split {
+        Split::Train => 1,
+        Split::Val => 2,
+        Split::Test => 3,
     }
 }
 
@@ -47,7 +41,7 @@ impl DemoDataset {
 
     /// The clean shape of `index` (the same in every epoch: augmentations vary, shapes do not).
     pub fn clean(&self, index: usize) -> Result<Vec<[f32; 3]>, String> {
-        let shape_seed = mix_seed(&[self.seed, self.split.id(), index as u64]);
+        let shape_seed = mix_seed(&[self.seed, stream(self.split), index as u64]);
         Ok(Shape::random(shape_seed).sample(CLEAN_POINTS, shape_seed)?.points)
     }
 }

@@ -11,4 +11,4 @@ pub mod sample;
 pub mod shapes;
 pub mod threedmatch;
 
-pub use sample::{PairDataset, PairSample, mix_seed};
+pub use sample::{PairDataset, PairSample, Split, mix_seed};

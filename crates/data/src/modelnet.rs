@@ -60,29 +60,21 @@ pub const CATEGORIES: [&str; 40] = [
 /// Points per clean shape (the HDF5 release's count; OFF meshes are sampled to it).
 pub const POINTS: usize = 2048;
 
-/// Which categories and which file split a ModelNet split reads.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Split {
-    /// half1, train files.
-    Train,
-    /// half1, test files.
-    Val,
-    /// half2, test files.
-    Test,
+pub use crate::sample::Split;
+
+/// The categories of a split: half1 for training and validation, half2 for testing.
+fn half(split: Split) -> &'static [&'static str] {
+    match split {
+        Split::Train | Split::Val => &CATEGORIES[..20],
+        Split::Test => &CATEGORIES[20..],
+    }
 }
 
-impl Split {
-    fn half(self) -> &'static [&'static str] {
-        match self {
-            Split::Train | Split::Val => &CATEGORIES[..20],
-            Split::Test => &CATEGORIES[20..],
-        }
-    }
-    fn files(self) -> &'static str {
-        match self {
-            Split::Train => "train",
-            Split::Val | Split::Test => "test",
-        }
+/// The file split a split reads: validation is half1's test files.
+fn file_split(split: Split) -> &'static str {
+    match split {
+        Split::Train => "train",
+        Split::Val | Split::Test => "test",
     }
 }
 
@@ -154,7 +146,7 @@ fn text_lines(path: &Path) -> Result<Vec<String>, Error> {
 /// `test_files.txt` listing the `.h5` files; listed paths are resolved by file name in `dir`).
 pub fn read_h5_release(dir: &Path, split: Split) -> Result<Vec<Shape>, Error> {
     let names = text_lines(&dir.join("shape_names.txt"))?;
-    let list = dir.join(format!("{}_files.txt", split.files()));
+    let list = dir.join(format!("{}_files.txt", file_split(split)));
     let mut shapes = Vec::new();
     for entry in text_lines(&list)? {
         let name = Path::new(&entry)
@@ -162,14 +154,14 @@ pub fn read_h5_release(dir: &Path, split: Split) -> Result<Vec<Shape>, Error> {
             .ok_or_else(|| ParseError::whole(format!("`{entry}` names no file")).in_file(&list))?;
         shapes.extend(read_h5(&dir.join(name), &names)?);
     }
-    let half = split.half();
+    let half = half(split);
     shapes.retain(|s| half.contains(&s.category.as_str()));
     if shapes.is_empty() {
         return Err(Error::Invalid(format!(
             "{}: no shapes of the {:?} categories in the {} files",
             dir.display(),
             split,
-            split.files()
+            file_split(split)
         )));
     }
     Ok(shapes)
@@ -227,8 +219,8 @@ pub fn sampled_off(path: &Path, cache: &Path) -> Result<Vec<[f32; 3]>, Error> {
 /// category order then file-name order.
 pub fn read_off_release(dir: &Path, split: Split, cache: &Path) -> Result<Vec<Shape>, Error> {
     let mut shapes = Vec::new();
-    for &category in split.half() {
-        let folder = dir.join(category).join(split.files());
+    for &category in half(split) {
+        let folder = dir.join(category).join(file_split(split));
         if !folder.is_dir() {
             continue;
         }
@@ -240,7 +232,7 @@ pub fn read_off_release(dir: &Path, split: Split, cache: &Path) -> Result<Vec<Sh
         files.sort();
         for f in files {
             let stem = f.file_stem().unwrap_or_default().to_string_lossy().into_owned();
-            let entry = cache.join(category).join(split.files()).join(format!("{stem}.npy"));
+            let entry = cache.join(category).join(file_split(split)).join(format!("{stem}.npy"));
             shapes.push(Shape {
                 points: sampled_off(&f, &entry)?,
                 category: category.to_string(),
@@ -252,7 +244,7 @@ pub fn read_off_release(dir: &Path, split: Split, cache: &Path) -> Result<Vec<Sh
             "{}: no .off meshes of the {:?} categories (expected <category>/{}/*.off)",
             dir.display(),
             split,
-            split.files()
+            file_split(split)
         )));
     }
     Ok(shapes)

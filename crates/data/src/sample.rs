@@ -16,6 +16,14 @@ pub struct PairSample {
     pub raw: Option<Vec<[f32; 3]>>,
 }
 
+/// The three splits every dataset has.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Split {
+    Train,
+    Val,
+    Test,
+}
+
 /// A split of a registration dataset. `seed` fixes every random choice of `get` (the loader
 /// derives it from the config seed, the epoch for training, and the index), so a sample is a
 /// pure function of `(index, seed)`.

@@ -3,12 +3,12 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
-use superreg_data::PairDataset;
 use superreg_data::augment::{kitti_protocol, threedmatch_protocol};
-use superreg_data::demo::{DemoDataset, Split};
+use superreg_data::demo::DemoDataset;
 use superreg_data::kitti::{self, KittiDataset};
 use superreg_data::modelnet::{self, ModelNetDataset};
 use superreg_data::threedmatch::{Fragments, ThreeDMatchDataset, benchmark_pairs, read_pairs};
+use superreg_data::{PairDataset, Split};
 
 use crate::config::{Config, DatasetSection, FragmentFormat, ModelNetSource};
 
@@ -62,12 +62,9 @@ pub fn splits(cfg: &Config) -> Result<Splits> {
                     ModelNetSource::Off => modelnet::read_off_release(root, split, &cache),
                 };
                 Splits {
-                    train: boxed(ModelNetDataset::new(read(modelnet::Split::Train)?, *p_keep)),
-                    val: boxed(ModelNetDataset::new(read(modelnet::Split::Val)?, *p_keep)),
-                    test: boxed(ModelNetDataset::new(
-                        read(modelnet::Split::Test)?,
-                        test_p_keep.unwrap_or(*p_keep),
-                    )),
+                    train: boxed(ModelNetDataset::new(read(Split::Train)?, *p_keep)),
+                    val: boxed(ModelNetDataset::new(read(Split::Val)?, *p_keep)),
+                    test: boxed(ModelNetDataset::new(read(Split::Test)?, test_p_keep.unwrap_or(*p_keep))),
                     overlap_radius: 0.04,
                 }
             }
