@@ -15,7 +15,7 @@ use superreg_geometry::voxel::voxel_subsample;
 use superreg_geometry::{Error, ParseError, Rigid};
 
 use crate::augment::{Augment, Working};
-use crate::sample::{PairDataset, PairSample};
+use crate::sample::{PairDataset, PairSample, item};
 
 /// Drives of each split.
 pub const TRAIN_DRIVES: [usize; 6] = [0, 1, 2, 3, 4, 5];
@@ -238,10 +238,7 @@ impl PairDataset for KittiDataset {
     }
 
     fn get(&self, index: usize, seed: u64) -> Result<PairSample, String> {
-        let p = self
-            .pairs
-            .get(index)
-            .ok_or_else(|| format!("KITTI pair {index} out of range (the split has {})", self.pairs.len()))?;
+        let p = item(&self.pairs, index, "KITTI")?;
         let (src, tgt) = (self.scan(p.drive, p.t0)?, self.scan(p.drive, p.t1)?);
         let pose = self.refined_pose(p, &src, &tgt)?;
         let sample = PairSample {

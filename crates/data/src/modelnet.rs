@@ -11,7 +11,7 @@ use superreg_geometry::mesh::sample_surface;
 use superreg_geometry::{Error, ParseError};
 
 use crate::augment::{Augment, Working, modelnet_protocol};
-use crate::sample::{PairDataset, PairSample};
+use crate::sample::{PairDataset, PairSample, item};
 
 /// The 40 categories in `shape_names.txt` order; half1 is the first 20, half2 the rest.
 pub const CATEGORIES: [&str; 40] = [
@@ -272,12 +272,7 @@ impl PairDataset for ModelNetDataset {
     }
 
     fn get(&self, index: usize, seed: u64) -> Result<PairSample, String> {
-        let shape = self.shapes.get(index).ok_or_else(|| {
-            format!(
-                "ModelNet pair {index} out of range (the split has {})",
-                self.shapes.len()
-            )
-        })?;
+        let shape = item(&self.shapes, index, "ModelNet")?;
         let w = Working::from_clean(&shape.points).run(&self.steps, seed);
         Ok(w.into_sample(Some(shape.points.clone())))
     }

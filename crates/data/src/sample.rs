@@ -37,6 +37,14 @@ pub trait PairDataset: Send + Sync {
     fn get(&self, index: usize, seed: u64) -> Result<PairSample, String>;
 }
 
+/// Item `index` of a split's `items`, or the error every dataset gives for an index past its
+/// end (`what` names the dataset).
+pub fn item<'a, T>(items: &'a [T], index: usize, what: &str) -> Result<&'a T, String> {
+    items
+        .get(index)
+        .ok_or_else(|| format!("{what} pair {index} out of range (the split has {})", items.len()))
+}
+
 /// A well-mixed 64-bit seed from several parts (splitmix64 steps), so that nearby indices or
 /// epochs give unrelated random streams.
 pub fn mix_seed(parts: &[u64]) -> u64 {

@@ -18,7 +18,7 @@ use superreg_geometry::voxel::voxel_subsample;
 use superreg_geometry::{Error, ParseError, Rigid};
 
 use crate::augment::{Augment, Working};
-use crate::sample::{PairDataset, PairSample};
+use crate::sample::{PairDataset, PairSample, item};
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct MetaPair {
@@ -232,10 +232,7 @@ impl PairDataset for ThreeDMatchDataset {
     }
 
     fn get(&self, index: usize, seed: u64) -> Result<PairSample, String> {
-        let p = self
-            .pairs
-            .get(index)
-            .ok_or_else(|| format!("3DMatch pair {index} out of range (the list has {})", self.pairs.len()))?;
+        let p = item(&self.pairs, index, "3DMatch")?;
         let (src, tgt) = (self.read(&p.src)?, self.read(&p.tgt)?);
         let entry = self.cache.join(format!("pair_{index:06}.mask"));
         let (so, to) = cached_masks(&entry, &src, &tgt, &p.pose, self.overlap_radius).map_err(|e| e.to_string())?;
