@@ -6,10 +6,13 @@
 use burn::module::Module;
 use burn::nn::Linear;
 use burn::tensor::activation::leaky_relu;
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use std::sync::Arc;
+
+use burn::tensor::{Device, Tensor};
 
 use crate::init::Seeder;
-use crate::kpconv::{KpConv, KpConvConfig, with_shadow_point, with_shadow_row};
+use crate::kpconv::{KpConv, KpConvConfig};
+use crate::pool::{PoolGeometry, max_pool};
 
 const SLOPE: f64 = 0.1;
 const NORM_EPS: f64 = 1e-5;
@@ -148,20 +151,17 @@ impl BlockPlan {
     }
 }
 
-/// One level of a stacked batch: tensors for the network, host arrays for the kernel
-/// influences (which need no gradient).
+/// One level of a stacked batch. Positions and neighbourhoods stay on the host: the fused
+/// aggregation and pooling read them there, and they need no gradient.
 #[derive(Debug, Clone)]
 pub struct LevelInput {
-    /// `[N + 1, 3]` with the shadow point last.
-    pub points: Tensor<2>,
-    pub neighbors: Tensor<2, Int>,
-    /// Into this level from the next level's points; `None` on the last level.
-    pub pools: Option<Tensor<2, Int>>,
+    pub device: Device,
     /// Points per cloud.
     pub lengths: Vec<usize>,
     pub host_points: Vec<[f32; 3]>,
     pub host_neighbors: Vec<u32>,
-    pub host_pools: Option<Vec<u32>>,
+    /// Into this level from the next level's points; `None` on the last level.
+    pub pool: Option<Arc<PoolGeometry>>,
     pub limit: usize,
 }
 
@@ -174,25 +174,19 @@ impl LevelInput {
         lengths: Vec<usize>,
         device: &Device,
     ) -> Self {
-        let n = points.len();
-        let idx = |v: &[u32], rows: usize, cols: usize| {
-            Tensor::<2, Int>::from_data(
-                TensorData::new(v.iter().map(|&i| i as i64).collect::<Vec<_>>(), [rows, cols]),
-                device,
-            )
-        };
-        let pts = Tensor::<2>::from_data(
-            TensorData::new(points.iter().flatten().copied().collect::<Vec<f32>>(), [n, 3]),
-            device,
-        );
         LevelInput {
-            points: with_shadow_point(pts),
-            neighbors: idx(neighbors, n, limit),
-            pools: pools.map(|(p, rows)| idx(p, rows, limit)),
+            device: device.clone(),
             lengths,
             host_points: points.to_vec(),
             host_neighbors: neighbors.to_vec(),
-            host_pools: pools.map(|(p, _)| p.to_vec()),
+            pool: pools.map(|(p, rows)| {
+                Arc::new(PoolGeometry {
+                    neighbors: p.to_vec(),
+                    queries: rows,
+                    limit,
+                    supports: points.len(),
+                })
+            }),
             limit,
         }
     }
@@ -216,17 +210,6 @@ pub fn instance_norm(x: Tensor<2>, lengths: &[usize]) -> Tensor<2> {
 
 fn norm_act(x: Tensor<2>, lengths: &[usize]) -> Tensor<2> {
     leaky_relu(instance_norm(x, lengths), SLOPE)
-}
-
-/// Max over pooling neighbours (the shadow contributes zeros).
-fn max_pool(x: Tensor<2>, pools: Tensor<2, Int>) -> Tensor<2> {
-    let [q, l] = pools.dims();
-    let c = x.dims()[1];
-    with_shadow_row(x)
-        .select(0, pools.reshape([q * l]))
-        .reshape([q, l, c])
-        .max_dim(1)
-        .reshape([q, c])
 }
 
 #[derive(Module, Debug)]
@@ -255,12 +238,9 @@ impl Block {
         let conv = |conv: &KpConv, feats: Tensor<2>| match self.kind() {
             BlockKind::ResnetBStrided => {
                 let next = &levels[self.level + 1];
-                let host_pools = lv
-                    .host_pools
-                    .as_deref()
-                    .expect("a strided block needs pooling neighbours");
+                let pool = lv.pool.as_ref().expect("a strided block needs pooling neighbours");
                 (
-                    conv.forward(feats, &next.host_points, &lv.host_points, host_pools, lv.limit),
+                    conv.forward(feats, &next.host_points, &lv.host_points, &pool.neighbors, lv.limit),
                     &next.lengths,
                 )
             }
@@ -283,7 +263,7 @@ impl Block {
                 let (y, lengths) = conv(self.conv.as_ref().expect("resnet block conv"), y);
                 let y = norm_act(y, lengths);
                 let y = instance_norm(self.unary2.as_ref().expect("resnet unary2").forward(y), lengths);
-                let sc = match (self.kind(), &lv.pools) {
+                let sc = match (self.kind(), &lv.pool) {
                     (BlockKind::ResnetBStrided, Some(p)) => max_pool(x, p.clone()),
                     _ => x,
                 };
@@ -305,8 +285,7 @@ pub struct Backbone {
 impl Backbone {
     /// Features of the last level's points, `[N_last, out_dim]`, from `ones` input features.
     pub fn forward(&self, levels: &[LevelInput]) -> Tensor<2> {
-        let n0 = levels[0].points.dims()[0] - 1;
-        let mut x = Tensor::ones([n0, 1], &levels[0].points.device());
+        let mut x = Tensor::ones([levels[0].host_points.len(), 1], &levels[0].device);
         for b in &self.blocks {
             x = b.forward(x, levels);
         }

@@ -6,8 +6,6 @@
 // burn-ndarray is deprecated upstream, but it is our fastest CPU backend (see backend.rs).
 #![allow(deprecated)]
 
-use std::any::Any;
-
 use burn::backend::{Backend, TensorMetadata, tensor::FloatTensor};
 use burn::tensor::{Shape, TensorData, try_read_sync};
 
@@ -33,7 +31,7 @@ mod nd {
 /// The values of a float tensor in row-major order, as f32.
 pub fn read<B: Backend>(t: FloatTensor<B>) -> Vec<f32> {
     #[cfg(feature = "ndarray")]
-    if let Some(v) = (&t as &dyn Any)
+    if let Some(v) = (&t as &dyn std::any::Any)
         .downcast_ref::<burn_ndarray::NdArrayTensor>()
         .and_then(nd::to_vec)
     {
@@ -50,7 +48,7 @@ pub fn write<B: Backend>(values: Vec<f32>, shape: &[usize], like: &FloatTensor<B
     if like.dtype() == burn::tensor::DType::F32
         && std::any::TypeId::of::<FloatTensor<B>>() == std::any::TypeId::of::<burn_ndarray::NdArrayTensor>()
     {
-        let boxed: Box<dyn Any> = Box::new(nd::from_vec(values, shape));
+        let boxed: Box<dyn std::any::Any> = Box::new(nd::from_vec(values, shape));
         return *boxed.downcast::<FloatTensor<B>>().expect("the type ids match");
     }
     let data = TensorData::new(values, Shape::from(shape.to_vec())).convert_dtype(like.dtype());

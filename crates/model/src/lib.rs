@@ -2,6 +2,7 @@
 //! chosen in one place, [`backend`], by cargo feature.
 
 pub mod aggregate;
+pub mod attention;
 pub mod backbone;
 pub mod backend;
 pub mod filter;
@@ -13,6 +14,8 @@ pub mod kpconv;
 pub mod loss;
 pub mod matching;
 pub mod model;
+pub mod pool;
+pub mod simd;
 pub mod softmax;
 pub mod transformer;
 

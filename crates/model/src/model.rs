@@ -7,7 +7,7 @@
 
 use burn::module::Module;
 use burn::nn::Linear;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::backbone::{Backbone, BackboneConfig, LevelInput};
 use crate::head::{HeadConfig, HeadOutput, RegistrationHead};
@@ -153,13 +153,18 @@ impl RegistrationModel {
             }
         };
         let last = batch.levels.last().expect("a batch has at least one level");
-        let n = last.points.dims()[0] - 1;
         let feats = self.feat_proj.forward(self.backbone.forward(&batch.levels));
         if times.is_some() {
             sync(&feats);
         }
         lap(&mut times, |t| &mut t.backbone);
-        let points = last.points.clone().slice([0..n, 0..3]);
+        let points = Tensor::<2>::from_data(
+            TensorData::new(
+                last.host_points.iter().flatten().copied().collect::<Vec<f32>>(),
+                [last.host_points.len(), 3],
+            ),
+            &last.device,
+        );
         let b = batch.pairs;
         let mut starts = Vec::with_capacity(2 * b);
         let mut acc = 0;

@@ -80,6 +80,7 @@ mod rows {
     use rayon::prelude::*;
 
     use crate::host::{read, write};
+    use crate::simd::{softmax_backward_row, softmax_row};
 
     /// Values and row length when `dim` is the last dimension of an f32 tensor.
     fn last(t: &FloatTensor<NdArray>, dim: usize) -> Option<(Vec<f32>, usize)> {
@@ -88,16 +89,6 @@ mod rows {
             return None;
         }
         Some((read::<NdArray>(t.clone()), shape[dim].max(1)))
-    }
-
-    fn softmax_row(row: &mut [f32]) {
-        let m = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        let mut sum = 0.0;
-        for x in row.iter_mut() {
-            *x = (*x - m).exp();
-            sum += *x;
-        }
-        row.iter_mut().for_each(|x| *x /= sum);
     }
 
     pub fn forward(t: &FloatTensor<NdArray>, dim: usize) -> Option<FloatTensor<NdArray>> {
@@ -121,10 +112,9 @@ mod rows {
     pub fn backward(y: &FloatTensor<NdArray>, g: &FloatTensor<NdArray>, dim: usize) -> Option<FloatTensor<NdArray>> {
         let (yv, n) = last(y, dim)?;
         let mut gv = read::<NdArray>(g.clone());
-        gv.par_chunks_mut(n).zip(yv.par_chunks(n)).for_each(|(gr, yr)| {
-            let s: f32 = gr.iter().zip(yr).map(|(a, b)| a * b).sum();
-            gr.iter_mut().zip(yr).for_each(|(a, b)| *a = b * (*a - s));
-        });
+        gv.par_chunks_mut(n)
+            .zip(yv.par_chunks(n))
+            .for_each(|(gr, yr)| softmax_backward_row(gr, yr));
         Some(write::<NdArray>(gv, y.shape().as_slice(), y))
     }
 }

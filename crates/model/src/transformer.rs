@@ -8,8 +8,8 @@ use burn::nn::{LayerNorm, LayerNormConfig, Linear};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor, TensorData};
 
+use crate::attention::attention;
 use crate::init::Seeder;
-use crate::softmax::masked_softmax;
 
 /// `PositionEmbeddingCoordsSine(3, d)`: per axis `f = d / 3 / 2 * 2` features
 /// `[sin(x / t_0), cos(x / t_1), sin(x / t_2), ...]` with `t_k = 10000^(2 floor(k / 2) / f)`
@@ -55,7 +55,7 @@ impl Default for TransformerConfig {
 }
 
 /// Multi-head scaled dot-product attention (torch's `nn.MultiheadAttention` without dropout)
-/// whose key padding is folded into the fused softmax, so padded keys cost no masking pass.
+/// over the fused attention operation, which skips padded keys.
 #[derive(Module, Debug)]
 pub struct Attention {
     pub query: Linear,
@@ -79,16 +79,9 @@ impl Attention {
 
     /// `q [B, N, D]` attends to `kv [B, M, D]`, of which batch `b` has `key_lengths[b]` valid rows.
     pub fn forward(&self, q: Tensor<3>, kv: Tensor<3>, key_lengths: &[usize]) -> Tensor<3> {
-        let [b, n, d] = q.dims();
-        let m = kv.dims()[1];
-        let (h, dh) = (self.heads, d / self.heads);
-        let split = |x: Tensor<3>, len: usize| x.reshape([b, len, h, dh]).swap_dims(1, 2); // [B, H, len, dh]
-        let qh = split(self.query.forward(q), n).mul_scalar(1.0 / (dh as f64).sqrt());
-        let kh = split(self.key.forward(kv.clone()), m);
-        let vh = split(self.value.forward(kv), m);
-        let weights = masked_softmax(qh.matmul(kh.swap_dims(2, 3)), key_lengths.to_vec());
-        let context = weights.matmul(vh).swap_dims(1, 2).reshape([b, n, d]);
-        self.output.forward(context)
+        let (k, v) = (self.key.forward(kv.clone()), self.value.forward(kv));
+        self.output
+            .forward(attention(self.query.forward(q), k, v, self.heads, key_lengths))
     }
 }
 

@@ -1,0 +1,417 @@
+//! Multi-head scaled dot-product attention over projected `[B, len, D]` tensors as one fused
+//! operation with a hand-written backward. On burn-ndarray it runs on the host: one task per
+//! (pair, head) multiplies the head's strided column block in place (`gemm`, no head split or
+//! transpose copies), applies the vectorised softmax to the valid keys only and writes its
+//! block of the output. Composed from reshapes, swaps, batched matmuls and a softmax, the same
+//! step cost ~3x more there. Other backends compose it from their own operations.
+
+// burn-ndarray is deprecated upstream, but it is our fastest CPU backend (see backend.rs).
+#![allow(deprecated)]
+
+use std::sync::Arc;
+
+use burn::backend::autodiff::checkpoint::{base::Checkpointer, strategy::CheckpointStrategy};
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::{Autodiff, Backend, Dispatch, TensorMetadata, backend_extension, tensor::FloatTensor};
+use burn::tensor::{Shape, Tensor};
+
+use crate::softmax::FusedSoftmaxOps;
+
+/// Head count and the valid keys of each pair.
+#[derive(Debug, Clone)]
+pub struct AttentionShape {
+    pub heads: usize,
+    pub key_lengths: Vec<usize>,
+}
+
+#[backend_extension(
+    NdArray: cfg(feature = "ndarray"),
+    Cube: cfg(feature = "wgpu"),
+    Autodiff,
+)]
+pub trait AttentionOps: Backend {
+    /// `softmax(q k^T / sqrt(dh)) v` per head; `q [B, N, D]`, `k, v [B, M, D]` -> `[B, N, D]`.
+    fn fused_attention(
+        q: FloatTensor<Self>,
+        k: FloatTensor<Self>,
+        v: FloatTensor<Self>,
+        shape: Arc<AttentionShape>,
+    ) -> FloatTensor<Self>;
+}
+
+/// The attention from the backend's own operations (and the fused masked softmax), for
+/// backends without the host kernel; on an autodiff backend its backward is recorded op by op.
+fn composed<B: Backend + FusedSoftmaxOps>(
+    q: FloatTensor<B>,
+    k: FloatTensor<B>,
+    v: FloatTensor<B>,
+    s: &AttentionShape,
+) -> FloatTensor<B> {
+    let (qs, m) = (q.shape(), k.shape()[1]);
+    let (b, n, d) = (qs[0], qs[1], qs[2]);
+    let (h, dh) = (s.heads, d / s.heads);
+    let split =
+        |x: FloatTensor<B>, len: usize| B::float_swap_dims(B::float_reshape(x, Shape::new([b, len, h, dh])), 1, 2);
+    let qh = B::float_mul_scalar(split(q, n), (1.0 / (dh as f64).sqrt()).into());
+    let kt = B::float_swap_dims(split(k, m), 2, 3);
+    let weights = B::fused_masked_softmax(B::float_matmul(qh, kt), Arc::new(s.key_lengths.clone()));
+    let context = B::float_swap_dims(B::float_matmul(weights, split(v, m)), 1, 2);
+    B::float_reshape(context, Shape::new([b, n, d]))
+}
+
+#[cfg(feature = "wgpu")]
+impl AttentionOps for burn::backend::Cube {
+    fn fused_attention(
+        q: FloatTensor<Self>,
+        k: FloatTensor<Self>,
+        v: FloatTensor<Self>,
+        shape: Arc<AttentionShape>,
+    ) -> FloatTensor<Self> {
+        composed::<Self>(q, k, v, &shape)
+    }
+}
+
+#[cfg(feature = "ndarray")]
+impl AttentionOps for burn::backend::NdArray {
+    fn fused_attention(
+        q: FloatTensor<Self>,
+        k: FloatTensor<Self>,
+        v: FloatTensor<Self>,
+        shape: Arc<AttentionShape>,
+    ) -> FloatTensor<Self> {
+        host::forward::<Self>(q, k, v, &shape, false).0
+    }
+}
+
+/// The host kernels (used on burn-ndarray, whose arrays they read in place).
+mod host {
+    use burn::backend::{Backend, TensorMetadata, tensor::FloatTensor};
+    use gemm::{Parallelism, gemm};
+    use rayon::prelude::*;
+
+    use super::AttentionShape;
+    use crate::host::{read, write};
+    use crate::simd::{softmax_backward_row, softmax_row};
+
+    /// A pointer the (pair, head) tasks share; each writes its own disjoint blocks.
+    #[derive(Clone, Copy)]
+    struct Shared(*mut f32);
+    // SAFETY: the tasks write disjoint index sets (one head's column block of one pair).
+    unsafe impl Send for Shared {}
+    unsafe impl Sync for Shared {}
+
+    impl Shared {
+        /// The element `i` further on (a method, so closures capture the whole `Shared`).
+        fn at(self, i: usize) -> *mut f32 {
+            self.0.wrapping_add(i)
+        }
+    }
+
+    /// `C[m x n] = scale * A[m x k] B[k x n]` (overwriting `C`), each matrix given by its
+    /// first element and its row and column strides.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn matmul(
+        (m, n, k): (usize, usize, usize),
+        scale: f32,
+        a: (*const f32, usize, usize),
+        b: (*const f32, usize, usize),
+        c: (*mut f32, usize, usize),
+    ) {
+        if m == 0 || n == 0 {
+            return;
+        }
+        // SAFETY: the caller passes strides that stay inside its buffers.
+        unsafe {
+            gemm(
+                m,
+                n,
+                k,
+                c.0,
+                c.2 as isize,
+                c.1 as isize,
+                false,
+                a.0,
+                a.2 as isize,
+                a.1 as isize,
+                b.0,
+                b.2 as isize,
+                b.1 as isize,
+                0.0,
+                scale,
+                false,
+                false,
+                false,
+                Parallelism::None,
+            )
+        }
+    }
+
+    /// Dimensions `(B, N, M, D)` of a query and a key tensor.
+    fn dims<B: Backend>(q: &FloatTensor<B>, k: &FloatTensor<B>) -> (usize, usize, usize, usize) {
+        let (qs, ks) = (q.shape(), k.shape());
+        (qs[0], qs[1], ks[1], qs[2])
+    }
+
+    /// Query rows per task: a block's scores (`ROWS x M`) stay in cache between the scores
+    /// matmul, the softmax and the output matmul.
+    const ROWS: usize = 64;
+
+    /// The attention output, and with `keep_probs` the probabilities `[B, H, N, M]` (zero on
+    /// padded keys) that the backward pass needs.
+    pub fn forward<B: Backend>(
+        q: FloatTensor<B>,
+        k: FloatTensor<B>,
+        v: FloatTensor<B>,
+        s: &AttentionShape,
+        keep_probs: bool,
+    ) -> (FloatTensor<B>, Option<Vec<f32>>) {
+        let (b, n, m, d) = dims::<B>(&q, &k);
+        let (h, dh) = (s.heads, d / s.heads);
+        let scale = 1.0 / (dh as f32).sqrt();
+        let like = q.clone();
+        let (qv, kv, vv) = (read::<B>(q), read::<B>(k), read::<B>(v));
+        let mut out = vec![0.0f32; b * n * d];
+        let out_ptr = Shared(out.as_mut_ptr());
+        // Rows `r0..r0 + p.len() / m` of head `hi` of pair `bi`, their scores in `p`.
+        let block = |bi: usize, hi: usize, r0: usize, p: &mut [f32]| {
+            let rows = p.len() / m.max(1);
+            let len = s.key_lengths[bi].min(m);
+            let (qo, ko) = ((bi * n + r0) * d + hi * dh, bi * m * d + hi * dh);
+            // SAFETY: blocks of `qv`, `kv`, `vv` and `p` in bounds; this task alone writes
+            // these rows of pair `bi`'s columns `hi * dh..(hi + 1) * dh` of `out`.
+            unsafe {
+                let scores = (p.as_mut_ptr(), m, 1);
+                matmul(
+                    (rows, len, dh),
+                    scale,
+                    (qv[qo..].as_ptr(), d, 1),
+                    (kv[ko..].as_ptr(), 1, d),
+                    scores,
+                );
+                p.chunks_mut(m).for_each(|row| softmax_row(&mut row[..len]));
+                let o = (out_ptr.at(qo), d, 1);
+                matmul((rows, dh, len), 1.0, (p.as_ptr(), m, 1), (vv[ko..].as_ptr(), d, 1), o);
+            }
+        };
+        let probs = if keep_probs {
+            let mut probs = vec![0.0f32; b * h * n * m];
+            probs.par_chunks_mut((n * m).max(1)).enumerate().for_each(|(bh, p)| {
+                p.par_chunks_mut(ROWS * m.max(1))
+                    .enumerate()
+                    .for_each(|(i, p)| block(bh / h, bh % h, i * ROWS, p));
+            });
+            Some(probs)
+        } else {
+            let blocks = n.div_ceil(ROWS);
+            (0..b * h * blocks)
+                .into_par_iter()
+                .for_each_init(Vec::new, |scratch: &mut Vec<f32>, t| {
+                    let (bh, r0) = (t / blocks, t % blocks * ROWS);
+                    scratch.resize(ROWS.min(n - r0) * m, 0.0);
+                    block(bh / h, bh % h, r0, scratch);
+                });
+            None
+        };
+        (write::<B>(out, &[b, n, d], &like), probs)
+    }
+
+    /// Gradients of `q`, `k` and `v` from the output gradient and the saved probabilities.
+    pub fn backward<B: Backend>(
+        grad: FloatTensor<B>,
+        (q, k, v): (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>),
+        probs: &[f32],
+        s: &AttentionShape,
+    ) -> [FloatTensor<B>; 3] {
+        let (b, n, m, d) = dims::<B>(&q, &k);
+        let (h, dh) = (s.heads, d / s.heads);
+        let scale = 1.0 / (dh as f32).sqrt();
+        let (like_q, like_k) = (q.clone(), k.clone());
+        let (qv, kv, vv, gv) = (read::<B>(q), read::<B>(k), read::<B>(v), read::<B>(grad));
+        let (mut dq, mut dk, mut dv) = (
+            vec![0.0f32; b * n * d],
+            vec![0.0f32; b * m * d],
+            vec![0.0f32; b * m * d],
+        );
+        let ptrs = (
+            Shared(dq.as_mut_ptr()),
+            Shared(dk.as_mut_ptr()),
+            Shared(dv.as_mut_ptr()),
+        );
+        (0..b * h).into_par_iter().for_each(|bh| {
+            let (bi, hi) = (bh / h, bh % h);
+            let len = s.key_lengths[bi].min(m);
+            let (qo, ko) = (bi * n * d + hi * dh, bi * m * d + hi * dh);
+            let p = &probs[bh * n * m..(bh + 1) * n * m];
+            let mut ds = vec![0.0f32; n * len];
+            // SAFETY: as in `forward`; this task alone writes pair `bi`'s head `hi` columns
+            // of `dq`, `dk` and `dv`.
+            unsafe {
+                // dV = P^T dO; dP = dO V^T, then dS = the softmax backward of dP.
+                let g = (gv[qo..].as_ptr(), d, 1);
+                matmul((len, dh, n), 1.0, (p.as_ptr(), 1, m), g, (ptrs.2.at(ko), d, 1));
+                matmul(
+                    (n, len, dh),
+                    1.0,
+                    g,
+                    (vv[ko..].as_ptr(), 1, d),
+                    (ds.as_mut_ptr(), len, 1),
+                );
+                ds.chunks_mut(len.max(1))
+                    .zip(p.chunks(m))
+                    .for_each(|(row, y)| softmax_backward_row(row, &y[..len]));
+                // dQ = scale dS K; dK = scale dS^T Q.
+                let ds_ptr = ds.as_ptr();
+                matmul(
+                    (n, dh, len),
+                    scale,
+                    (ds_ptr, len, 1),
+                    (kv[ko..].as_ptr(), d, 1),
+                    (ptrs.0.at(qo), d, 1),
+                );
+                matmul(
+                    (len, dh, n),
+                    scale,
+                    (ds_ptr, 1, len),
+                    (qv[qo..].as_ptr(), d, 1),
+                    (ptrs.1.at(ko), d, 1),
+                );
+            }
+        });
+        [
+            write::<B>(dq, &[b, n, d], &like_q),
+            write::<B>(dk, &[b, m, d], &like_k),
+            write::<B>(dv, &[b, m, d], &like_k),
+        ]
+    }
+}
+
+#[derive(Debug)]
+struct AttentionBackward;
+
+impl<B: Backend> Backward<B, 3> for AttentionBackward {
+    /// `q`, `k`, `v`, the probabilities and the shape.
+    type State = ([FloatTensor<B>; 3], Vec<f32>, Arc<AttentionShape>);
+
+    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let grad = grads.consume::<B>(&ops.node);
+        let ([q, k, v], probs, shape) = ops.state;
+        let out = host::backward::<B>(grad, (q, k, v), &probs, &shape);
+        for (parent, g) in ops.parents.into_iter().zip(out) {
+            if let Some(node) = parent {
+                grads.register::<B>(node.id, g);
+            }
+        }
+    }
+}
+
+/// Whether `B` runs the host kernel (burn-ndarray) rather than the composed operations.
+fn uses_host<B: Backend>() -> bool {
+    #[cfg(feature = "ndarray")]
+    if std::any::TypeId::of::<B>() == std::any::TypeId::of::<burn::backend::NdArray>() {
+        return true;
+    }
+    false
+}
+
+impl<B: Backend + AttentionOps + FusedSoftmaxOps, C: CheckpointStrategy> AttentionOps for Autodiff<B, C> {
+    fn fused_attention(
+        q: FloatTensor<Self>,
+        k: FloatTensor<Self>,
+        v: FloatTensor<Self>,
+        shape: Arc<AttentionShape>,
+    ) -> FloatTensor<Self> {
+        if !uses_host::<B>() {
+            return composed::<Self>(q, k, v, &shape);
+        }
+        let parents = [q.node(), k.node(), v.node()];
+        let inputs = [q.into_primitive(), k.into_primitive(), v.into_primitive()];
+        let [qp, kp, vp] = inputs.clone();
+        match AttentionBackward.prepare::<C>(parents).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let (out, probs) = host::forward::<B>(qp, kp, vp, &shape, true);
+                prep.finish((inputs, probs.expect("kept"), shape), out)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(host::forward::<B>(qp, kp, vp, &shape, false).0),
+        }
+    }
+}
+
+/// Multi-head attention of projected `q [B, N, D]` over `k, v [B, M, D]`, where pair `b` has
+/// `key_lengths[b]` valid keys.
+pub fn attention(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, heads: usize, key_lengths: &[usize]) -> Tensor<3> {
+    let shape = Arc::new(AttentionShape {
+        heads,
+        key_lengths: key_lengths.to_vec(),
+    });
+    Tensor::from_dispatch(<Dispatch as AttentionOps>::fused_attention(
+        q.into_dispatch(),
+        k.into_dispatch(),
+        v.into_dispatch(),
+        shape,
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::{Distribution, Tensor};
+
+    use crate::softmax::masked_softmax;
+
+    /// The attention from reshapes, swaps, batched matmuls and the masked softmax.
+    fn reference(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, heads: usize, lengths: &[usize]) -> Tensor<3> {
+        let [b, n, d] = q.dims();
+        let m = k.dims()[1];
+        let dh = d / heads;
+        let split = |x: Tensor<3>, len: usize| x.reshape([b, len, heads, dh]).swap_dims(1, 2);
+        let qh = split(q, n).mul_scalar(1.0 / (dh as f64).sqrt());
+        let w = masked_softmax(qh.matmul(split(k, m).swap_dims(2, 3)), lengths.to_vec());
+        w.matmul(split(v, m)).swap_dims(1, 2).reshape([b, n, d])
+    }
+
+    #[test]
+    fn matches_the_composed_attention_forward_and_backward() {
+        let device = crate::training_device();
+        let (b, n, m, d, heads) = (2, 7, 9, 12, 3);
+        let lengths = [9, 5];
+        let rand = |rows: usize| Tensor::<3>::random([b, rows, d], Distribution::Normal(0.0, 1.0), &device);
+        let (q, k, v, w) = (rand(n), rand(m), rand(m), rand(n));
+        let fused_in = [q.clone(), k.clone(), v.clone()].map(|t| t.require_grad());
+        let ref_in = [q, k, v].map(|t| t.require_grad());
+        let [fq, fk, fv] = fused_in.clone();
+        let [rq, rk, rv] = ref_in.clone();
+        let fused = super::attention(fq, fk, fv, heads, &lengths);
+        let composed = reference(rq, rk, rv, heads, &lengths);
+        let host = |t: Tensor<3>| t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
+        let diff = |a: Vec<f32>, b: Vec<f32>| a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        assert!(diff(host(fused.clone()), host(composed.clone())) < 1e-5);
+        let gf = (fused * w.clone()).sum().backward();
+        let gr = (composed * w).sum().backward();
+        for (name, (a, r)) in ["q", "k", "v"].iter().zip(fused_in.iter().zip(&ref_in)) {
+            let (ga, gb) = (a.grad(&gf).unwrap(), r.grad(&gr).unwrap());
+            let scale = host(gb.clone()).iter().fold(0.0f32, |s, x| s.max(x.abs()));
+            assert!(scale > 0.0, "{name}: no gradient");
+            assert!(
+                diff(host(ga), host(gb)) < 1e-5 * scale.max(1.0),
+                "{name} gradient differs"
+            );
+        }
+        // Padded keys of pair 1 (rows 5..9) get no gradient.
+        let gk = host(fused_in[1].grad(&gf).unwrap());
+        assert!(gk[(m + 5) * d..].iter().all(|&x| x == 0.0));
+    }
+
+    #[test]
+    fn inference_blocks_match_the_composed_attention() {
+        // 150 queries: two full row blocks and a partial one, without the saved probabilities.
+        let device = crate::inference_device();
+        let (b, n, m, d, heads) = (2, 150, 80, 16, 4);
+        let lengths = [61, 80];
+        let rand = |rows: usize| Tensor::<3>::random([b, rows, d], Distribution::Normal(0.0, 1.0), &device);
+        let (q, k, v) = (rand(n), rand(m), rand(m));
+        let fused = super::attention(q.clone(), k.clone(), v.clone(), heads, &lengths);
+        let composed = reference(q, k, v, heads, &lengths);
+        let diff = (fused - composed).abs().max().into_scalar::<f32>();
+        assert!(diff < 1e-5, "differs by {diff}");
+    }
+}

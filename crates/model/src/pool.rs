@@ -1,0 +1,180 @@
+//! The max-pool shortcut of strided blocks as one fused operation with a hand-written
+//! backward: `out[q, c] = max_l f[n(q, l), c]`, where an empty slot (index = supports) is
+//! KPConv's shadow row of zeros. Composed from a select of `Q x L` rows, a reshape and a
+//! `max_dim`, the same step took about a fifth of a ModelNet-size forward on burn-ndarray.
+//! The pooling indices live on the host already, so it runs there (rayon over queries) on
+//! every backend; the backward sends each output gradient to the row that won the max.
+
+// burn-ndarray is deprecated upstream, but it is our fastest CPU backend (see backend.rs).
+#![allow(deprecated)]
+
+use std::sync::Arc;
+
+use burn::backend::autodiff::checkpoint::{base::Checkpointer, strategy::CheckpointStrategy};
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind, unary};
+use burn::backend::{Autodiff, Backend, Dispatch, backend_extension, tensor::FloatTensor};
+use burn::tensor::Tensor;
+use rayon::prelude::*;
+
+use crate::host::{read, write};
+
+/// Pooling neighbourhoods of one strided block, on the host.
+#[derive(Debug, Clone)]
+pub struct PoolGeometry {
+    /// `[queries, limit]` indices into the supports; `supports` marks an empty slot.
+    pub neighbors: Vec<u32>,
+    pub queries: usize,
+    pub limit: usize,
+    pub supports: usize,
+}
+
+/// Marks an output whose maximum came from the shadow row (no gradient flows back).
+const SHADOW: u32 = u32::MAX;
+
+#[backend_extension(
+    NdArray: cfg(feature = "ndarray"),
+    Cube: cfg(feature = "wgpu"),
+    Autodiff,
+)]
+pub trait PoolOps: Backend {
+    /// `features [supports, C]` -> `[queries, C]`.
+    fn max_pool(features: FloatTensor<Self>, geometry: Arc<PoolGeometry>) -> FloatTensor<Self> {
+        host_forward::<Self>(features, &geometry).0
+    }
+}
+
+#[cfg(feature = "ndarray")]
+impl PoolOps for burn::backend::NdArray {}
+
+#[cfg(feature = "wgpu")]
+impl PoolOps for burn::backend::Cube {}
+
+/// Forward on the host; also returns the winning support of each output value.
+fn host_forward<B: Backend>(features: FloatTensor<B>, g: &PoolGeometry) -> (FloatTensor<B>, Vec<u32>) {
+    let like = features.clone();
+    let f = read::<B>(features);
+    let c = f.len() / g.supports.max(1);
+    let mut out = vec![0.0f32; g.queries * c];
+    let mut arg = vec![SHADOW; g.queries * c];
+    out.par_chunks_mut(c.max(1))
+        .zip(arg.par_chunks_mut(c.max(1)))
+        .enumerate()
+        .for_each(|(q, (row, arg_row))| {
+            let slots = &g.neighbors[q * g.limit..(q + 1) * g.limit];
+            let mut first = true;
+            for &j in slots {
+                if j as usize >= g.supports {
+                    // The shadow row of zeros takes part in the max.
+                    if first {
+                        first = false;
+                    } else {
+                        for (o, a) in row.iter_mut().zip(arg_row.iter_mut()) {
+                            if 0.0 > *o {
+                                *o = 0.0;
+                                *a = SHADOW;
+                            }
+                        }
+                    }
+                    continue;
+                }
+                let fj = &f[j as usize * c..(j as usize + 1) * c];
+                for ((o, a), &v) in row.iter_mut().zip(arg_row.iter_mut()).zip(fj) {
+                    if first || v > *o {
+                        *o = v;
+                        *a = j;
+                    }
+                }
+                first = false;
+            }
+        });
+    (write::<B>(out, &[g.queries, c], &like), arg)
+}
+
+#[derive(Debug)]
+struct PoolBackward;
+
+impl<B: Backend> Backward<B, 1> for PoolBackward {
+    type State = (Arc<PoolGeometry>, Vec<u32>);
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let (geometry, arg) = ops.state;
+        unary::<B, _>(ops.parents, ops.node, grads, |grad| {
+            let like = grad.clone();
+            let g = read::<B>(grad);
+            let c = g.len() / geometry.queries.max(1);
+            let mut df = vec![0.0f32; geometry.supports * c];
+            for (i, (&j, &v)) in arg.iter().zip(&g).enumerate() {
+                if j != SHADOW {
+                    df[j as usize * c + i % c] += v;
+                }
+            }
+            write::<B>(df, &[geometry.supports, c], &like)
+        });
+    }
+}
+
+impl<B: Backend + PoolOps, C: CheckpointStrategy> PoolOps for Autodiff<B, C> {
+    fn max_pool(features: FloatTensor<Self>, geometry: Arc<PoolGeometry>) -> FloatTensor<Self> {
+        let guard = features.node();
+        let (out, arg) = host_forward::<B>(features.into_primitive(), &geometry);
+        match PoolBackward.prepare::<C>([guard]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => prep.finish((geometry, arg), out),
+            OpsKind::UnTracked(prep) => prep.finish(out),
+        }
+    }
+}
+
+/// Max over pooling neighbours: `features [supports, C]` -> `[queries, C]`.
+pub fn max_pool(features: Tensor<2>, geometry: Arc<PoolGeometry>) -> Tensor<2> {
+    Tensor::from_dispatch(<Dispatch as PoolOps>::max_pool(features.into_dispatch(), geometry))
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::{Distribution, Int, Tensor, TensorData};
+
+    use super::*;
+    use crate::kpconv::with_shadow_row;
+
+    #[test]
+    fn matches_the_composed_max_pool_forward_and_backward() {
+        let device = crate::training_device();
+        let (s, q, l, c) = (9usize, 5usize, 4usize, 6usize);
+        // Every query has a different mix of real and empty (index s) slots, one has none real.
+        let neighbors: Vec<u32> = (0..q * l)
+            .map(|i| {
+                if (i * 7) % 5 == 0 || i / l == 3 {
+                    s as u32
+                } else {
+                    ((i * 5) % s) as u32
+                }
+            })
+            .collect();
+        let geometry = Arc::new(PoolGeometry {
+            neighbors: neighbors.clone(),
+            queries: q,
+            limit: l,
+            supports: s,
+        });
+        let feats = Tensor::<2>::random([s, c], Distribution::Normal(0.0, 1.0), &device);
+        let w = Tensor::<2>::random([q, c], Distribution::Normal(0.0, 1.0), &device);
+        let a = feats.clone().require_grad();
+        let fused = max_pool(a.clone(), geometry);
+        let ga = (fused.clone() * w.clone()).sum().backward();
+        let b = feats.require_grad();
+        let idx = Tensor::<1, Int>::from_data(
+            TensorData::new(neighbors.iter().map(|&v| v as i64).collect::<Vec<_>>(), [q * l]),
+            &device,
+        );
+        let composed = with_shadow_row(b.clone())
+            .select(0, idx)
+            .reshape([q, l, c])
+            .max_dim(1)
+            .reshape([q, c]);
+        let gb = (composed.clone() * w).sum().backward();
+        let host = |t: Tensor<2>| t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
+        assert_eq!(host(fused), host(composed));
+        assert_eq!(host(a.grad(&ga).unwrap()), host(b.grad(&gb).unwrap()));
+    }
+}
