@@ -175,3 +175,64 @@ fn forward_shapes_losses_and_gradients_reach_every_parameter() {
     assert!(v.checked > 20, "{} parameters checked", v.checked);
     assert!(v.missing.is_empty(), "parameters without gradient: {:?}", v.missing);
 }
+
+/// The same seeded model and batch on wgpu and on ndarray give the same forward pass. Runs
+/// where both backends are built (`--features wgpu`; CI uses a software Vulkan driver).
+#[cfg(all(feature = "ndarray", feature = "wgpu"))]
+#[test]
+#[allow(deprecated)] // burn-ndarray is deprecated upstream; it is the reference here
+fn wgpu_forward_matches_ndarray() {
+    let (cfg, pcfg) = configs();
+    let pose = Rigid::from_euler_xyz(0.2, -0.1, 0.3);
+    let src = shape(600, 0.0);
+    let tgt: Vec<[f32; 3]> = shape(520, 7.0).iter().map(|q| pose.apply_f32(q)).collect();
+    let pyr = [build_pyramid(&src, &pcfg).unwrap(), build_pyramid(&tgt, &pcfg).unwrap()];
+    let run = |device: &Device| {
+        let out = cfg.init(device).forward(&to_batch(&[&pyr[0], &pyr[1]], 1, device));
+        let host = |t: Tensor<3>| t.into_data().convert::<f32>().into_vec::<f32>().unwrap();
+        (
+            host(out.src.feats),
+            host(out.tgt.feats),
+            host(out.head.rotation),
+            out.head
+                .translation
+                .into_data()
+                .convert::<f32>()
+                .into_vec::<f32>()
+                .unwrap(),
+        )
+    };
+    let gpu = run(&superreg_model::inference_device());
+    let cpu = run(&Device::ndarray());
+    let worst = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+    assert_eq!(gpu.0.len(), cpu.0.len());
+    eprintln!(
+        "wgpu vs ndarray, largest differences: features {:.2e} / {:.2e}, rotation {:.2e}, translation {:.2e}",
+        worst(&gpu.0, &cpu.0),
+        worst(&gpu.1, &cpu.1),
+        worst(&gpu.2, &cpu.2),
+        worst(&gpu.3, &cpu.3)
+    );
+    assert!(gpu.0.iter().any(|&v| v != 0.0), "the wgpu features are all zero");
+    // Features are LayerNorm outputs (unit scale): f32 reduction order differs only.
+    assert!(
+        worst(&gpu.0, &cpu.0) < 1e-4,
+        "source features differ by {}",
+        worst(&gpu.0, &cpu.0)
+    );
+    assert!(
+        worst(&gpu.1, &cpu.1) < 1e-4,
+        "target features differ by {}",
+        worst(&gpu.1, &cpu.1)
+    );
+    assert!(
+        worst(&gpu.2, &cpu.2) < 1e-4,
+        "rotations differ by {}",
+        worst(&gpu.2, &cpu.2)
+    );
+    assert!(
+        worst(&gpu.3, &cpu.3) < 1e-4,
+        "translations differ by {}",
+        worst(&gpu.3, &cpu.3)
+    );
+}
