@@ -170,8 +170,11 @@ mod host {
         let (h, dh) = (s.heads, d / s.heads);
         let scale = 1.0 / (dh as f32).sqrt();
         let like = q.clone();
-        let (qv, kv, vv) = (read::<B>(q), read::<B>(k), read::<B>(v));
         let mut out = vec![0.0f32; b * n * d];
+        if n * m == 0 {
+            return (write::<B>(out, &[b, n, d], &like), keep_probs.then(Vec::new));
+        }
+        let (qv, kv, vv) = (read::<B>(q), read::<B>(k), read::<B>(v));
         let out_ptr = Shared(out.as_mut_ptr());
         // Rows `r0..r0 + p.len() / m` of head `hi` of pair `bi`, their scores in `p`.
         let block = |bi: usize, hi: usize, r0: usize, p: &mut [f32]| {
@@ -238,7 +241,9 @@ mod host {
             Shared(dk.as_mut_ptr()),
             Shared(dv.as_mut_ptr()),
         );
-        (0..b * h).into_par_iter().for_each(|bh| {
+        // Without queries or keys every gradient is zero.
+        let tasks = if n * m == 0 { 0 } else { b * h };
+        (0..tasks).into_par_iter().for_each(|bh| {
             let (bi, hi) = (bh / h, bh % h);
             let len = s.key_lengths[bi].min(m);
             let (qo, ko) = (bi * n * d + hi * dh, bi * m * d + hi * dh);

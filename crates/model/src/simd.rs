@@ -13,7 +13,8 @@ fn exp_nonpositive(x: f32) -> f32 {
     const SHIFTER: f32 = 12_582_912.0;
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
-    let x = x.max(-87.0);
+    // Not `max`, which would turn a NaN score into a valid weight: NaN goes through.
+    let x = if x < -87.0 { -87.0 } else { x };
     let shifted = x * std::f32::consts::LOG2_E + SHIFTER;
     let n = shifted - SHIFTER;
     let k = shifted.to_bits().wrapping_sub(SHIFTER.to_bits()) as i32;
@@ -118,6 +119,7 @@ mod tests {
         assert!(worst < 3e-7, "relative error {worst}");
         assert!(exp_nonpositive(-200.0) < 2e-38 && exp_nonpositive(-200.0) > 0.0);
         assert_eq!(exp_nonpositive(0.0), 1.0);
+        assert!(exp_nonpositive(f32::NAN).is_nan());
     }
 
     #[test]
