@@ -206,33 +206,16 @@ fn wgpu_forward_matches_ndarray() {
     let cpu = run(&Device::ndarray());
     let worst = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
     assert_eq!(gpu.0.len(), cpu.0.len());
-    eprintln!(
-        "wgpu vs ndarray, largest differences: features {:.2e} / {:.2e}, rotation {:.2e}, translation {:.2e}",
-        worst(&gpu.0, &cpu.0),
-        worst(&gpu.1, &cpu.1),
-        worst(&gpu.2, &cpu.2),
-        worst(&gpu.3, &cpu.3)
-    );
     assert!(gpu.0.iter().any(|&v| v != 0.0), "the wgpu features are all zero");
+    let diffs = [
+        ("source features", worst(&gpu.0, &cpu.0)),
+        ("target features", worst(&gpu.1, &cpu.1)),
+        ("rotations", worst(&gpu.2, &cpu.2)),
+        ("translations", worst(&gpu.3, &cpu.3)),
+    ];
+    eprintln!("wgpu vs ndarray, largest differences: {diffs:?}");
     // Features are LayerNorm outputs (unit scale): f32 reduction order differs only.
-    assert!(
-        worst(&gpu.0, &cpu.0) < 1e-4,
-        "source features differ by {}",
-        worst(&gpu.0, &cpu.0)
-    );
-    assert!(
-        worst(&gpu.1, &cpu.1) < 1e-4,
-        "target features differ by {}",
-        worst(&gpu.1, &cpu.1)
-    );
-    assert!(
-        worst(&gpu.2, &cpu.2) < 1e-4,
-        "rotations differ by {}",
-        worst(&gpu.2, &cpu.2)
-    );
-    assert!(
-        worst(&gpu.3, &cpu.3) < 1e-4,
-        "translations differ by {}",
-        worst(&gpu.3, &cpu.3)
-    );
+    for (what, d) in diffs {
+        assert!(d < 1e-4, "{what} differ by {d}");
+    }
 }
