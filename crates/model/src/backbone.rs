@@ -3,11 +3,11 @@
 //! channel rule of KPConv's encoder (`simple` outputs half the current width; each strided
 //! block doubles the width of the blocks after it).
 
+use std::sync::Arc;
+
 use burn::module::Module;
 use burn::nn::Linear;
 use burn::tensor::activation::leaky_relu;
-use std::sync::Arc;
-
 use burn::tensor::{Device, Tensor};
 
 use crate::init::Seeder;

@@ -18,9 +18,6 @@ use superreg_geometry::kernel_points::kernel_points;
 
 use crate::aggregate::{ConvGeometry, kp_aggregate};
 
-/// Coordinate of the shadow point that fills empty neighbour slots.
-pub const SHADOW: f32 = 1e6;
-
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct KpConvConfig {
     pub in_channels: usize,
@@ -72,12 +69,6 @@ impl KpConvConfig {
             extent: self.extent,
         }
     }
-}
-
-/// Appends the shadow point (far away) to support positions.
-pub fn with_shadow_point(support: Tensor<2>) -> Tensor<2> {
-    let device = support.device();
-    Tensor::cat(vec![support, Tensor::full([1, 3], SHADOW, &device)], 0)
 }
 
 /// Appends a zero feature row for the shadow point.
