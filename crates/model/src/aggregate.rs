@@ -5,8 +5,12 @@
 //! matmul. Composed from gather, batched matmul and broadcast division, the same step costs
 //! ~10x more on burn-ndarray, most of it in the backward pass.
 //!
-//! Influences and neighbour indices never need gradients and live on the host already, so
-//! the operation runs on the host (rayon over queries) on every backend.
+//! Two paths, chosen by the device (`backend::uses_host_kernels`):
+//! - burn-ndarray: influences and neighbour indices live on the host, so the operation runs
+//!   there (rayon over queries) with a hand-written backward;
+//! - the Cube backends (wgpu, CUDA): [`device_aggregate`] composes gather, batched matmul and a
+//!   division from burn's own operations (GeoTransformer's form on CUDA), so the features
+//!   never leave the device and autodiff records the backward.
 
 // burn-ndarray is deprecated upstream, but it is our fastest CPU backend (see backend.rs).
 #![allow(deprecated)]
@@ -17,7 +21,7 @@ use burn::backend::autodiff::checkpoint::{base::Checkpointer, strategy::Checkpoi
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind, unary};
 use burn::backend::{Autodiff, Backend, Dispatch, backend_extension, tensor::FloatTensor};
-use burn::tensor::Tensor;
+use burn::tensor::{Int, Tensor};
 use rayon::prelude::*;
 
 use crate::host::{read, write};
@@ -37,7 +41,6 @@ pub struct ConvGeometry {
 
 #[backend_extension(
     NdArray: cfg(feature = "ndarray"),
-    Cube: cfg(feature = "wgpu"),
     Autodiff,
 )]
 pub trait AggregateOps: Backend {
@@ -49,9 +52,6 @@ pub trait AggregateOps: Backend {
 
 #[cfg(feature = "ndarray")]
 impl AggregateOps for burn::backend::NdArray {}
-
-#[cfg(feature = "wgpu")]
-impl AggregateOps for burn::backend::Cube {}
 
 /// Forward on the host; also returns `1 / count_q` for the backward pass.
 fn host_forward<B: Backend>(features: FloatTensor<B>, g: &ConvGeometry) -> (FloatTensor<B>, Vec<f32>) {
@@ -164,4 +164,38 @@ pub fn kp_aggregate(features: Tensor<2>, geometry: Arc<ConvGeometry>) -> Tensor<
         features.into_dispatch(),
         geometry,
     ))
+}
+
+/// Appends a zero feature row for the shadow index (empty neighbour slots).
+pub fn with_shadow_row(features: Tensor<2>) -> Tensor<2> {
+    let [_, c] = features.dims();
+    let device = features.device();
+    Tensor::cat(vec![features, Tensor::zeros([1, c], &device)], 0)
+}
+
+/// Neighbourhoods and kernel influences of one convolution, on the device.
+#[derive(Debug, Clone)]
+pub struct DeviceConv {
+    /// `[queries * limit]` indices into the supports; `supports` marks an empty slot.
+    pub neighbors: Tensor<1, Int>,
+    /// `[queries, limit, kernel]`, zero on empty slots.
+    pub influence: Tensor<3>,
+}
+
+/// The aggregation from composed device operations: `features [supports, C]` ->
+/// `[queries, kernel * C]`. The neighbour count is a constant of the step, as on the host.
+pub fn device_aggregate(features: Tensor<2>, g: &DeviceConv) -> Tensor<2> {
+    let [q, l, k] = g.influence.dims();
+    let c = features.dims()[1];
+    let padded = with_shadow_row(features);
+    // The shadow row sums to zero, so it never counts.
+    let positive = padded.clone().detach().sum_dim(1).greater_elem(0.0).float();
+    let count = positive
+        .select(0, g.neighbors.clone())
+        .reshape([q, l])
+        .sum_dim(1)
+        .clamp_min(1.0)
+        .reshape([q, 1, 1]);
+    let gathered = padded.select(0, g.neighbors.clone()).reshape([q, l, c]);
+    (g.influence.clone().swap_dims(1, 2).matmul(gathered) / count).reshape([q, k * c])
 }

@@ -27,7 +27,7 @@ pub struct AttentionShape {
 
 #[backend_extension(
     NdArray: cfg(feature = "ndarray"),
-    Cube: cfg(feature = "wgpu"),
+    Cube: cfg(feature = "cube"),
     Autodiff,
 )]
 pub trait AttentionOps: Backend {
@@ -60,7 +60,7 @@ fn composed<B: Backend + FusedSoftmaxOps>(
     B::float_reshape(context, Shape::new([b, n, d]))
 }
 
-#[cfg(feature = "wgpu")]
+#[cfg(feature = "cube")]
 impl AttentionOps for burn::backend::Cube {
     fn fused_attention(
         q: FloatTensor<Self>,

@@ -8,11 +8,13 @@ use std::sync::Arc;
 use burn::module::Module;
 use burn::nn::Linear;
 use burn::tensor::activation::leaky_relu;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Device, Int, Tensor, TensorData};
 
+use crate::backend::uses_host_kernels;
+use crate::host::index_tensor;
 use crate::init::Seeder;
-use crate::kpconv::{KpConv, KpConvConfig};
-use crate::pool::{PoolGeometry, max_pool};
+use crate::kpconv::{KpConv, KpConvConfig, Neighbourhood, SHADOW_COORDINATE};
+use crate::pool::{PoolGeometry, device_max_pool, max_pool};
 
 const SLOPE: f64 = 0.1;
 const NORM_EPS: f64 = 1e-5;
@@ -151,8 +153,10 @@ impl BlockPlan {
     }
 }
 
-/// One level of a stacked batch. Positions and neighbourhoods stay on the host: the fused
-/// aggregation and pooling read them there, and they need no gradient.
+/// One level of a stacked batch. Positions and neighbourhoods need no gradient. The host
+/// copies serve the fused host kernels (burn-ndarray) and the losses' ground truth; on the
+/// Cube backends the same geometry is also uploaded here, once per batch, for the composed
+/// device path ([`DeviceLevel`]).
 #[derive(Debug, Clone)]
 pub struct LevelInput {
     pub device: Device,
@@ -163,6 +167,19 @@ pub struct LevelInput {
     /// Into this level from the next level's points; `None` on the last level.
     pub pool: Option<Arc<PoolGeometry>>,
     pub limit: usize,
+    /// The geometry on the device, where the device path runs.
+    pub on_device: Option<DeviceLevel>,
+}
+
+/// A level's geometry on the device.
+#[derive(Debug, Clone)]
+pub struct DeviceLevel {
+    /// `[N + 1, 3]`: the points, then the shadow point (beyond every kernel's reach).
+    pub points: Tensor<2>,
+    /// `[N * limit]` neighbour indices (`N` = empty).
+    pub neighbors: Tensor<1, Int>,
+    /// `[next * limit]` pooling indices into this level, on all but the last level.
+    pub pool: Option<Tensor<1, Int>>,
 }
 
 impl LevelInput {
@@ -174,6 +191,15 @@ impl LevelInput {
         lengths: Vec<usize>,
         device: &Device,
     ) -> Self {
+        let on_device = (!uses_host_kernels(device)).then(|| {
+            let mut xyz: Vec<f32> = points.iter().flatten().copied().collect();
+            xyz.extend([SHADOW_COORDINATE; 3]);
+            DeviceLevel {
+                points: Tensor::from_data(TensorData::new(xyz, [points.len() + 1, 3]), device),
+                neighbors: index_tensor(neighbors, device),
+                pool: pools.map(|(p, _)| index_tensor(p, device)),
+            }
+        });
         LevelInput {
             device: device.clone(),
             lengths,
@@ -188,6 +214,64 @@ impl LevelInput {
                 })
             }),
             limit,
+            on_device,
+        }
+    }
+
+    fn len(&self) -> usize {
+        self.host_points.len()
+    }
+
+    /// This level's own neighbourhoods (`query = None`) or the pooling ones from the next
+    /// level's points into this one.
+    fn site<'a>(&'a self, query: Option<&'a LevelInput>) -> Neighbourhood<'a> {
+        let pool = || self.pool.as_ref().expect("a strided block needs pooling neighbours");
+        match (&self.on_device, query) {
+            (Some(d), None) => Neighbourhood::Device {
+                query: d.points.clone().slice([0..self.len(), 0..3]),
+                support: d.points.clone(),
+                neighbors: d.neighbors.clone(),
+                limit: self.limit,
+            },
+            (Some(d), Some(next)) => Neighbourhood::Device {
+                query: next
+                    .on_device
+                    .as_ref()
+                    .expect("levels share a device")
+                    .points
+                    .clone()
+                    .slice([0..next.len(), 0..3]),
+                support: d.points.clone(),
+                neighbors: d.pool.clone().expect("a strided block needs pooling neighbours"),
+                limit: self.limit,
+            },
+            (None, None) => Neighbourhood::Host {
+                query: &self.host_points,
+                support: &self.host_points,
+                neighbors: &self.host_neighbors,
+                limit: self.limit,
+            },
+            (None, Some(next)) => Neighbourhood::Host {
+                query: &next.host_points,
+                support: &self.host_points,
+                neighbors: &pool().neighbors,
+                limit: self.limit,
+            },
+        }
+    }
+
+    /// Max over the pooling neighbours into the next level.
+    fn max_pool(&self, features: Tensor<2>) -> Tensor<2> {
+        match &self.on_device {
+            Some(d) => device_max_pool(
+                features,
+                d.pool.clone().expect("a strided block needs pooling neighbours"),
+                self.limit,
+            ),
+            None => max_pool(
+                features,
+                self.pool.clone().expect("a strided block needs pooling neighbours"),
+            ),
         }
     }
 }
@@ -238,16 +322,9 @@ impl Block {
         let conv = |conv: &KpConv, feats: Tensor<2>| match self.kind() {
             BlockKind::ResnetBStrided => {
                 let next = &levels[self.level + 1];
-                let pool = lv.pool.as_ref().expect("a strided block needs pooling neighbours");
-                (
-                    conv.forward(feats, &next.host_points, &lv.host_points, &pool.neighbors, lv.limit),
-                    &next.lengths,
-                )
+                (conv.forward(feats, lv.site(Some(next))), &next.lengths)
             }
-            _ => (
-                conv.forward(feats, &lv.host_points, &lv.host_points, &lv.host_neighbors, lv.limit),
-                &lv.lengths,
-            ),
+            _ => (conv.forward(feats, lv.site(None)), &lv.lengths),
         };
         match self.kind() {
             BlockKind::Simple => {
@@ -263,8 +340,8 @@ impl Block {
                 let (y, lengths) = conv(self.conv.as_ref().expect("resnet block conv"), y);
                 let y = norm_act(y, lengths);
                 let y = instance_norm(self.unary2.as_ref().expect("resnet unary2").forward(y), lengths);
-                let sc = match (self.kind(), &lv.pool) {
-                    (BlockKind::ResnetBStrided, Some(p)) => max_pool(x, p.clone()),
+                let sc = match self.kind() {
+                    BlockKind::ResnetBStrided => lv.max_pool(x),
                     _ => x,
                 };
                 let sc = match &self.shortcut {

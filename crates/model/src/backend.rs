@@ -1,25 +1,40 @@
-//! The one place the compute backend is chosen: cargo feature `ndarray` (default, CPU) or
-//! `wgpu` (GPU through Vulkan/Metal/DX12; wins when both are enabled).
+//! The one place the compute backend is chosen, by cargo feature: `ndarray` (default, CPU),
+//! `wgpu` (GPU through Vulkan/Metal/DX12) or `cuda` (NVIDIA through CubeCL's CUDA runtime).
+//! When several are enabled the GPU one wins, `cuda` before `wgpu`; the other devices stay
+//! constructible (`Device::ndarray()`, `Device::wgpu(..)`), which is how the tests compare them.
+//!
+//! The model has two implementations of its hot operations: fused host kernels for
+//! burn-ndarray (whose arrays are host memory) and composed device operations for the Cube
+//! backends (wgpu, CUDA), which never leave the device. [`uses_host_kernels`] picks between
+//! them from the device a tensor lives on.
 
 use burn::tensor::Device;
 
-#[cfg(not(any(feature = "ndarray", feature = "wgpu")))]
-compile_error!("superreg-model needs a backend: enable the `ndarray` or the `wgpu` feature");
+#[cfg(not(any(feature = "ndarray", feature = "wgpu", feature = "cuda")))]
+compile_error!("superreg-model needs a backend: enable the `ndarray`, `wgpu` or `cuda` feature");
 
 /// Name of the backend this build runs on.
-#[cfg(feature = "wgpu")]
+#[cfg(feature = "cuda")]
+pub const BACKEND: &str = "cuda";
+#[cfg(all(feature = "wgpu", not(feature = "cuda")))]
 pub const BACKEND: &str = "wgpu";
-#[cfg(all(feature = "ndarray", not(feature = "wgpu")))]
+#[cfg(all(feature = "ndarray", not(any(feature = "wgpu", feature = "cuda"))))]
 pub const BACKEND: &str = "ndarray";
 
 /// Device for inference (`eval`, `register`): no autodiff bookkeeping.
-#[cfg(feature = "wgpu")]
+#[cfg(feature = "cuda")]
+pub fn inference_device() -> Device {
+    Device::cuda(burn::tensor::DeviceIndex::Default)
+}
+
+/// Device for inference (`eval`, `register`): no autodiff bookkeeping.
+#[cfg(all(feature = "wgpu", not(feature = "cuda")))]
 pub fn inference_device() -> Device {
     Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)
 }
 
 /// Device for inference (`eval`, `register`): no autodiff bookkeeping.
-#[cfg(all(feature = "ndarray", not(feature = "wgpu")))]
+#[cfg(all(feature = "ndarray", not(any(feature = "wgpu", feature = "cuda"))))]
 #[allow(deprecated)] // burn-ndarray is deprecated upstream but faster than `flex` on our matmuls
 pub fn inference_device() -> Device {
     Device::ndarray()
@@ -28,6 +43,23 @@ pub fn inference_device() -> Device {
 /// Device for training: the inference device with autodiff enabled.
 pub fn training_device() -> Device {
     inference_device().autodiff()
+}
+
+/// Whether tensors on `device` (with or without autodiff) go through the fused host kernels
+/// (burn-ndarray) rather than the composed device operations.
+pub fn uses_host_kernels(device: &Device) -> bool {
+    #[cfg(feature = "ndarray")]
+    {
+        matches!(
+            device.clone().inner().as_dispatch(),
+            burn::backend::DispatchDevice::NdArray(_)
+        )
+    }
+    #[cfg(not(feature = "ndarray"))]
+    {
+        let _ = device;
+        false
+    }
 }
 
 #[cfg(test)]

@@ -1,8 +1,11 @@
-//! Outlier filtering of weighted correspondences before the pose solve.
+//! Outlier filtering of weighted correspondences before the pose solve. The top-k filter runs
+//! on the device on every backend (burn's top-k on burn-ndarray, a rank-and-scatter one on
+//! the Cube backends); RANSAC reads the kept correspondences to the host.
 
-use burn::tensor::Tensor;
+use burn::tensor::{IndexingUpdateOp, Int, Tensor};
 use superreg_geometry::ransac::RansacConfig;
 
+use crate::backend::uses_host_kernels;
 use crate::matching::Correspondences;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -30,33 +33,64 @@ pub fn top_k_count(k: usize, fraction: f64, min_keep: usize) -> usize {
     (((k as f64) * fraction).floor() as usize).max(min_keep).min(k)
 }
 
-/// The `count` highest-weighted correspondences, in decreasing weight order, and the
-/// positions they had in `c`.
-pub fn keep_top(c: &Correspondences, count: usize) -> (Correspondences, Vec<usize>) {
-    let (w, idx) = c.weights.clone().topk_with_indices(count, 0);
-    let kept: Vec<usize> = idx
-        .into_data()
-        .convert::<i64>()
-        .try_into_vec::<i64>()
-        .expect("indices")
-        .into_iter()
-        .map(|v| v as usize)
-        .collect();
-    (
-        Correspondences {
-            src: kept.iter().map(|&i| c.src[i]).collect(),
-            tgt: kept.iter().map(|&i| c.tgt[i]).collect(),
-            weights: w,
-        },
-        kept,
-    )
+/// The `count` highest-weighted correspondences, in decreasing weight order.
+pub fn keep_top(c: &Correspondences, count: usize) -> Correspondences {
+    let positions = if uses_host_kernels(&c.weights.device()) {
+        c.weights.clone().topk_with_indices(count, 0).1
+    } else {
+        device_top_k(c.weights.clone(), count)
+    };
+    c.select(positions)
 }
 
-/// Host copy of a weight vector.
+/// Positions of the `count` largest values of `w [K]`, largest first, without a sort: burn's
+/// top-k sorts on the host on the Cube backends. Each value's rank is the number of values
+/// that beat it (larger, or equal at a lower position, so the ranks are a permutation), and
+/// scattering positions by rank orders them. `K^2` comparisons: `K` is a pair's superpoint
+/// count (~1,500 at most on 3DMatch), small work for a device.
+pub fn device_top_k(w: Tensor<1>, count: usize) -> Tensor<1, Int> {
+    let k = w.dims()[0];
+    let device = w.device();
+    let w = w.detach();
+    let wj = w.clone().reshape([1, k]).expand([k, k]);
+    let wi = w.reshape([k, 1]).expand([k, k]);
+    let pos = Tensor::<1, Int>::arange(0..k as i64, &device);
+    let earlier = pos
+        .clone()
+        .reshape([1, k])
+        .expand([k, k])
+        .lower(pos.clone().reshape([k, 1]).expand([k, k]));
+    let beats = wj.clone().greater(wi.clone()).bool_or(wj.equal(wi).bool_and(earlier));
+    let rank = beats.int().sum_dim(1).reshape([k]);
+    Tensor::<1, Int>::zeros([k], &device)
+        .scatter(0, rank, pos, IndexingUpdateOp::Add)
+        .slice([0..count])
+}
+
+/// Host copy of a weight vector (one counted read).
 pub fn host_weights(w: &Tensor<1>) -> Vec<f64> {
-    w.clone()
-        .into_data()
-        .convert::<f64>()
-        .try_into_vec::<f64>()
-        .expect("weights")
+    crate::host::floats_f64(w.clone())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::TensorData;
+
+    /// The device top-k orders like a stable descending sort on the host, ties included,
+    /// for every count from 1 to all.
+    #[test]
+    fn device_top_k_matches_a_host_sort() {
+        let device = crate::inference_device();
+        // 37 values with repeats (ties) and a negative one.
+        let w: Vec<f32> = (0..37).map(|i| ((i * 7919) % 11) as f32 * 0.1 - 0.05).collect();
+        let mut order: Vec<usize> = (0..w.len()).collect();
+        order.sort_by(|&a, &b| w[b].total_cmp(&w[a]).then(a.cmp(&b)));
+        let t = Tensor::<1>::from_data(TensorData::new(w.clone(), [w.len()]), &device);
+        for count in [1, 5, 36, 37] {
+            let got = crate::host::indices(device_top_k(t.clone(), count));
+            let want: Vec<u32> = order[..count].iter().map(|&i| i as u32).collect();
+            assert_eq!(got, want, "count {count}");
+        }
+    }
 }

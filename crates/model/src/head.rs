@@ -1,8 +1,12 @@
 //! The registration head: enhanced superpoint features and positions of a batch of pairs in;
-//! correlation, correspondences, the kept set and the SE(3) transform out.
+//! correlation, correspondences, the kept set and the SE(3) transform out. Everything stays
+//! on the device but the 3x3 Kabsch blocks (and RANSAC, an inference option, which reads the
+//! kept correspondences).
 
 use burn::module::Module;
 use burn::tensor::{Device, Int, Tensor, TensorData};
+
+use crate::host::floats_f64;
 use superreg_geometry::ransac::ransac;
 
 use crate::filter::{Filter, host_weights, keep_top, top_k_count};
@@ -36,9 +40,8 @@ pub struct RegistrationHead {
 pub struct PairMatches {
     /// All `min(M', N')` correspondences.
     pub all: Correspondences,
-    /// The ones used for the pose, and their positions in `all`.
+    /// The ones used for the pose.
     pub kept: Correspondences,
-    pub kept_index: Vec<usize>,
 }
 
 #[derive(Debug, Clone)]
@@ -48,31 +51,23 @@ pub struct HeadOutput {
     /// `[B, 3, 3]` and `[B, 3]`: source into target.
     pub rotation: Tensor<3>,
     pub translation: Tensor<2>,
-    /// Seconds spent on correlation, correspondences and filtering (the correspondences are
-    /// read to the host, so the work is done by then); the rest of the head is the solve.
+    /// Seconds spent on correlation, correspondences and filtering (measured when the head
+    /// runs with `sync`, which waits for the device); the rest of the head is the solve.
     pub matching_seconds: f64,
 }
 
-fn rows(points: &Tensor<3>, b: usize, idx: &[u32]) -> Tensor<2> {
-    let device = points.device();
-    let i = Tensor::<1, Int>::from_data(
-        TensorData::new(idx.iter().map(|&v| v as i64).collect::<Vec<_>>(), [idx.len()]),
-        &device,
-    );
+/// Rows `idx` of pair `b`'s points `[B, N, 3]` -> `[K, 3]`.
+fn rows(points: &Tensor<3>, b: usize, idx: &Tensor<1, Int>) -> Tensor<2> {
     let [_, n, _] = points.dims();
     points
         .clone()
         .slice([b..b + 1, 0..n, 0..3])
         .squeeze_dim::<2>(0)
-        .select(0, i)
+        .select(0, idx.clone())
 }
 
-fn host_rows(points: &Tensor<3>, b: usize, idx: &[u32]) -> Vec<[f64; 3]> {
-    let v = rows(points, b, idx)
-        .into_data()
-        .convert::<f64>()
-        .try_into_vec::<f64>()
-        .expect("points");
+fn host_rows(points: &Tensor<3>, b: usize, idx: &Tensor<1, Int>) -> Vec<[f64; 3]> {
+    let v = floats_f64(rows(points, b, idx));
     v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
 }
 
@@ -88,6 +83,21 @@ impl RegistrationHead {
         lengths_x: &[usize],
         lengths_y: &[usize],
     ) -> HeadOutput {
+        self.forward_timed(fx, fy, px, py, lengths_x, lengths_y, false)
+    }
+
+    /// [`Self::forward`]; with `sync`, waits for the matching to finish before timing it.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_timed(
+        &self,
+        fx: Tensor<3>,
+        fy: Tensor<3>,
+        px: &Tensor<3>,
+        py: &Tensor<3>,
+        lengths_x: &[usize],
+        lengths_y: &[usize],
+        sync: bool,
+    ) -> HeadOutput {
         let cfg = &self.config;
         let clock = std::time::Instant::now();
         let c = correlation(fx, fy, lengths_x, lengths_y, &cfg.matcher, self.sinkhorn.as_ref());
@@ -95,19 +105,18 @@ impl RegistrationHead {
         let pairs: Vec<PairMatches> = all
             .into_iter()
             .map(|a| {
-                let k = a.src.len();
-                let (kept, kept_index) = match cfg.filter {
+                let k = a.len();
+                let kept = match cfg.filter {
                     Filter::TopK { fraction, min_keep } => keep_top(&a, top_k_count(k, fraction, min_keep)),
                     Filter::Ransac { top_k: Some(f), .. } => keep_top(&a, top_k_count(k, f, 3)),
-                    Filter::None | Filter::Ransac { top_k: None, .. } => (a.clone(), (0..k).collect()),
+                    Filter::None | Filter::Ransac { top_k: None, .. } => a.clone(),
                 };
-                PairMatches {
-                    all: a,
-                    kept,
-                    kept_index,
-                }
+                PairMatches { all: a, kept }
             })
             .collect();
+        if sync && let Some(p) = pairs.last() {
+            crate::model::sync(&p.kept.weights);
+        }
         let matching_seconds = clock.elapsed().as_secs_f64();
         let (rotation, translation) = match cfg.filter {
             Filter::Ransac { ransac: rc, .. } => self.ransac_poses(&pairs, px, py, rc),
@@ -124,7 +133,7 @@ impl RegistrationHead {
 
     /// Weighted Kabsch on the kept correspondences, padded to a common count with zero weights.
     fn kabsch_poses(pairs: &[PairMatches], px: &Tensor<3>, py: &Tensor<3>) -> (Tensor<3>, Tensor<2>) {
-        let kmax = pairs.iter().map(|p| p.kept.src.len()).max().unwrap_or(0).max(1);
+        let kmax = pairs.iter().map(|p| p.kept.len()).max().unwrap_or(0).max(1);
         let device = px.device();
         let pad2 = |t: Tensor<2>| {
             let k = t.dims()[0];

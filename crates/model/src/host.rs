@@ -1,13 +1,17 @@
-//! Host access to tensors for the fused CPU kernels. On burn-ndarray the arrays are read and
-//! written directly: going through `TensorData` converts element by element at ~50 ns per
-//! value there (70 ms for a 4 x 4 x 300 x 300 attention map). Other backends transfer through
-//! `TensorData`.
+//! The one place values leave the device for the host. On burn-ndarray the fused CPU kernels
+//! read and write the arrays directly (going through `TensorData` converts element by element
+//! at ~50 ns per value there: 70 ms for a 4 x 4 x 300 x 300 attention map); on every other
+//! backend a read is a device -> host transfer, and each one is counted here ([`transfers`]),
+//! so a test can hold a training step to the reads it is allowed (the Kabsch blocks and the
+//! logged scalars).
 
 // burn-ndarray is deprecated upstream, but it is our fastest CPU backend (see backend.rs).
 #![allow(deprecated)]
 
+use std::sync::atomic::{AtomicU64, Ordering};
+
 use burn::backend::{Backend, TensorMetadata, tensor::FloatTensor};
-use burn::tensor::{Shape, TensorData, try_read_sync};
+use burn::tensor::{Int, Shape, Tensor, TensorData, try_read_sync};
 
 #[cfg(feature = "ndarray")]
 mod nd {
@@ -28,7 +32,39 @@ mod nd {
     }
 }
 
-/// The values of a float tensor in row-major order, as f32.
+static READS: AtomicU64 = AtomicU64::new(0);
+static VALUES: AtomicU64 = AtomicU64::new(0);
+
+/// Device -> host reads since the process started (or since [`reset_transfers`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Transfers {
+    /// Reads, each a synchronisation with the device.
+    pub reads: u64,
+    /// Values read, summed over the reads.
+    pub values: u64,
+}
+
+/// The reads counted so far. The counters are process-wide: a test that asserts on them
+/// runs alone in its binary or takes the difference around single-threaded work.
+pub fn transfers() -> Transfers {
+    Transfers {
+        reads: READS.load(Ordering::SeqCst),
+        values: VALUES.load(Ordering::SeqCst),
+    }
+}
+
+pub fn reset_transfers() {
+    READS.store(0, Ordering::SeqCst);
+    VALUES.store(0, Ordering::SeqCst);
+}
+
+fn count(values: usize) {
+    READS.fetch_add(1, Ordering::SeqCst);
+    VALUES.fetch_add(values as u64, Ordering::SeqCst);
+}
+
+/// The values of a float primitive in row-major order, as f32 (a counted transfer except on
+/// burn-ndarray's f32 arrays, which are host memory already).
 pub fn read<B: Backend>(t: FloatTensor<B>) -> Vec<f32> {
     #[cfg(feature = "ndarray")]
     if let Some(v) = (&t as &dyn std::any::Any)
@@ -39,7 +75,16 @@ pub fn read<B: Backend>(t: FloatTensor<B>) -> Vec<f32> {
     }
     let msg = "reading a tensor to the host failed";
     let data = try_read_sync(B::float_into_data(t)).expect(msg).expect(msg);
+    count(data.num_elements());
     data.convert::<f32>().into_vec::<f32>().expect(msg)
+}
+
+/// [`read`] in f64 (the Kabsch blocks are solved in f64).
+pub fn read_f64<B: Backend>(t: FloatTensor<B>) -> Vec<f64> {
+    let msg = "reading a tensor to the host failed";
+    let data = try_read_sync(B::float_into_data(t)).expect(msg).expect(msg);
+    count(data.num_elements());
+    data.convert::<f64>().into_vec::<f64>().expect(msg)
 }
 
 /// A tensor of `shape` with `values`, on the device and in the float type of `like`.
@@ -53,4 +98,41 @@ pub fn write<B: Backend>(values: Vec<f32>, shape: &[usize], like: &FloatTensor<B
     }
     let data = TensorData::new(values, Shape::from(shape.to_vec())).convert_dtype(like.dtype());
     B::float_from_data(data, &like.device())
+}
+
+/// The values of a float tensor, row-major, as f32 (one counted read).
+pub fn floats<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    let data = t.into_data();
+    count(data.num_elements());
+    data.convert::<f32>()
+        .into_vec::<f32>()
+        .expect("a float tensor reads as f32")
+}
+
+/// [`floats`] in f64.
+pub fn floats_f64<const D: usize>(t: Tensor<D>) -> Vec<f64> {
+    let data = t.into_data();
+    count(data.num_elements());
+    data.convert::<f64>()
+        .into_vec::<f64>()
+        .expect("a float tensor reads as f64")
+}
+
+/// The values of an index tensor (one counted read).
+pub fn indices<const D: usize>(t: Tensor<D, Int>) -> Vec<u32> {
+    let data = t.into_data();
+    count(data.num_elements());
+    let v = data
+        .convert::<i64>()
+        .into_vec::<i64>()
+        .expect("an int tensor reads as i64");
+    v.into_iter().map(|i| i as u32).collect()
+}
+
+/// An index tensor on `device` from host indices (an upload; not counted).
+pub fn index_tensor(values: &[u32], device: &burn::tensor::Device) -> Tensor<1, Int> {
+    Tensor::from_data(
+        TensorData::new(values.iter().map(|&v| v as i64).collect::<Vec<_>>(), [values.len()]),
+        device,
+    )
 }

@@ -13,14 +13,16 @@ use burn::backend::autodiff::checkpoint::{base::Checkpointer, strategy::Checkpoi
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind, unary};
 use burn::backend::{Autodiff, Backend, Dispatch, TensorMetadata, backend_extension, tensor::FloatTensor};
-use burn::tensor::{Shape, Tensor, TensorData, try_read_sync};
+use burn::tensor::{Shape, Tensor, TensorData};
 use nalgebra::Matrix3;
 use superreg_geometry::horn::{HornSolution, horn_backward, horn_rotation};
+
+use crate::host::read_f64;
 
 /// The rotation step of weighted Kabsch: `[B, 3, 3]` cross-covariances in, rotations out.
 #[backend_extension(
     NdArray: cfg(feature = "ndarray"),
-    Cube: cfg(feature = "wgpu"),
+    Cube: cfg(feature = "cube"),
     Autodiff,
 )]
 pub trait KabschOps: Backend {
@@ -33,14 +35,8 @@ pub trait KabschOps: Backend {
 #[cfg(feature = "ndarray")]
 impl KabschOps for burn::backend::NdArray {}
 
-#[cfg(feature = "wgpu")]
+#[cfg(feature = "cube")]
 impl KabschOps for burn::backend::Cube {}
-
-fn read_f64<B: Backend>(t: FloatTensor<B>) -> Vec<f64> {
-    let msg = "weighted_kabsch: reading a 3x3 block to the host failed";
-    let data = try_read_sync(B::float_into_data(t)).expect(msg).expect(msg);
-    data.convert::<f64>().try_into_vec::<f64>().expect(msg)
-}
 
 fn matrices(values: &[f64]) -> Vec<Matrix3<f64>> {
     values.chunks_exact(9).map(Matrix3::from_row_slice).collect()

@@ -3,20 +3,22 @@
 //! whose features sum to a positive value (the reference's normalisation). Computed as the
 //! fused aggregation of [`crate::aggregate`] followed by one matmul with the weights.
 //!
-//! Positions carry no gradient, so the influences `[Q, L, K]` are computed on the host (rayon)
-//! from the pyramid's own arrays: on burn-ndarray the 4-d broadcast of the same computation
-//! took ~2.5 s for a 19k-point level, the host loop tens of milliseconds.
+//! Positions carry no gradient. On burn-ndarray the influences `[Q, L, K]` are computed on
+//! the host (rayon) from the pyramid's own arrays: there the 4-d broadcast of the same
+//! computation took ~2.5 s for a 19k-point level, the host loop tens of milliseconds. On the
+//! Cube backends the same broadcast runs on the device from positions uploaded once per batch
+//! ([`Neighbourhood::Device`]), so nothing is read back.
 
 use burn::module::{Module, Param};
 use std::sync::Arc;
 
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Device, Int, Tensor, TensorData};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use superreg_geometry::kernel_points::kernel_points;
 
-use crate::aggregate::{ConvGeometry, kp_aggregate};
+use crate::aggregate::{ConvGeometry, DeviceConv, device_aggregate, kp_aggregate};
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct KpConvConfig {
@@ -71,11 +73,48 @@ impl KpConvConfig {
     }
 }
 
-/// Appends a zero feature row for the shadow point.
-pub fn with_shadow_row(features: Tensor<2>) -> Tensor<2> {
-    let [_, c] = features.dims();
-    let device = features.device();
-    Tensor::cat(vec![features, Tensor::zeros([1, c], &device)], 0)
+/// Where one convolution gathers: the `[queries, limit]` neighbour indices of its query
+/// points among its support points (index `supports` marks an empty slot).
+#[derive(Debug, Clone)]
+pub enum Neighbourhood<'a> {
+    /// On the host, for the fused host kernels.
+    Host {
+        query: &'a [[f32; 3]],
+        support: &'a [[f32; 3]],
+        neighbors: &'a [u32],
+        limit: usize,
+    },
+    /// On the device, for the composed device path.
+    Device {
+        /// `[queries, 3]`.
+        query: Tensor<2>,
+        /// `[supports + 1, 3]`: the supports, then a shadow point beyond every kernel's reach.
+        support: Tensor<2>,
+        /// `[queries * limit]`.
+        neighbors: Tensor<1, Int>,
+        limit: usize,
+    },
+}
+
+/// Where the shadow point sits: far enough that every influence on it is zero.
+pub const SHADOW_COORDINATE: f32 = 1e6;
+
+/// [`influences`] on the device: `[Q, L, K]` from query points `[Q, 3]`, padded supports
+/// `[S + 1, 3]` (shadow last), neighbour indices `[Q * L]` and the kernel `[K, 3]`.
+pub fn device_influences(
+    query: Tensor<2>,
+    support: Tensor<2>,
+    neighbors: Tensor<1, Int>,
+    limit: usize,
+    kernel: Tensor<2>,
+    extent: f64,
+) -> Tensor<3> {
+    let q = query.dims()[0];
+    let k = kernel.dims()[0];
+    let rel = support.select(0, neighbors).reshape([q, limit, 3]) - query.reshape([q, 1, 3]);
+    let diff = rel.reshape([q, limit, 1, 3]) - kernel.reshape([1, 1, k, 3]);
+    let d = diff.powi_scalar(2).sum_dim(3).sqrt().reshape([q, limit, k]);
+    d.div_scalar(-extent).add_scalar(1.0).clamp_min(0.0)
 }
 
 /// Linear influences `max(0, 1 - |s_j - q - k| / extent)` as `[Q, L, K]` values; shadow
@@ -110,44 +149,50 @@ pub fn influences(
 impl KpConv {
     /// The kernel points on the host.
     pub fn host_kernel(&self) -> Vec<[f32; 3]> {
-        let v: Vec<f32> = self
-            .kernel_points
-            .val()
-            .into_data()
-            .convert::<f32>()
-            .try_into_vec::<f32>()
-            .expect("kernel points");
+        let v = crate::host::floats(self.kernel_points.val());
         v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
     }
 
-    /// The convolution of `features [supports, C_in]` (no shadow row) at `query` points with
-    /// their `[queries, limit]` neighbours among `support` (index `support.len()` = empty) ->
-    /// `[queries, C_out]`: influences on the host, the fused aggregation, one matmul.
-    pub fn forward(
-        &self,
-        features: Tensor<2>,
-        query: &[[f32; 3]],
-        support: &[[f32; 3]],
-        neighbors: &[u32],
-        limit: usize,
-    ) -> Tensor<2> {
+    /// The convolution of `features [supports, C_in]` (no shadow row) at the query points of
+    /// `at` -> `[queries, C_out]`: influences, the aggregation, one matmul with the weights.
+    pub fn forward(&self, features: Tensor<2>, at: Neighbourhood<'_>) -> Tensor<2> {
         let [k, c_in, c_out] = self.weights.dims();
-        let geometry = ConvGeometry {
-            influence: influences(
+        let aggregated = match at {
+            Neighbourhood::Host {
                 query,
                 support,
                 neighbors,
                 limit,
-                &self.host_kernel(),
-                self.extent as f32,
-            ),
-            neighbors: neighbors.to_vec(),
-            queries: query.len(),
-            limit,
-            kernel: k,
-            supports: support.len(),
+            } => {
+                let geometry = ConvGeometry {
+                    influence: influences(
+                        query,
+                        support,
+                        neighbors,
+                        limit,
+                        &self.host_kernel(),
+                        self.extent as f32,
+                    ),
+                    neighbors: neighbors.to_vec(),
+                    queries: query.len(),
+                    limit,
+                    kernel: k,
+                    supports: support.len(),
+                };
+                kp_aggregate(features, Arc::new(geometry))
+            }
+            Neighbourhood::Device {
+                query,
+                support,
+                neighbors,
+                limit,
+            } => {
+                let kernel = self.kernel_points.val().detach();
+                let influence = device_influences(query, support, neighbors.clone(), limit, kernel, self.extent);
+                device_aggregate(features, &DeviceConv { neighbors, influence })
+            }
         };
-        kp_aggregate(features, Arc::new(geometry)).matmul(self.weights.val().reshape([k * c_in, c_out]))
+        aggregated.matmul(self.weights.val().reshape([k * c_in, c_out]))
     }
 }
 
@@ -171,6 +216,95 @@ mod tests {
                 }
             })
             .collect()
+    }
+
+    fn host_site<'a>(
+        query: &'a [[f32; 3]],
+        support: &'a [[f32; 3]],
+        neighbors: &'a [u32],
+        limit: usize,
+    ) -> Neighbourhood<'a> {
+        Neighbourhood::Host {
+            query,
+            support,
+            neighbors,
+            limit,
+        }
+    }
+
+    /// The same neighbourhood uploaded for the device path (shadow point appended).
+    fn device_site(
+        query: &[[f32; 3]],
+        support: &[[f32; 3]],
+        neighbors: &[u32],
+        limit: usize,
+        device: &Device,
+    ) -> Neighbourhood<'static> {
+        let rows = |p: &[[f32; 3]], shadow: bool| {
+            let mut v: Vec<f32> = p.iter().flatten().copied().collect();
+            if shadow {
+                v.extend([SHADOW_COORDINATE; 3]);
+            }
+            let n = v.len() / 3;
+            Tensor::<2>::from_data(TensorData::new(v, [n, 3]), device)
+        };
+        Neighbourhood::Device {
+            query: rows(query, false),
+            support: rows(support, true),
+            neighbors: crate::host::index_tensor(neighbors, device),
+            limit,
+        }
+    }
+
+    /// Both paths of the convolution, forward and the gradients of the features and the
+    /// weights, on the same inputs.
+    #[test]
+    fn host_kernels_and_device_path_agree_with_gradients() {
+        let device = crate::training_device();
+        let (s, q, l, c_in, c_out) = (40, 17, 9, 5, 7);
+        let conv = KpConvConfig {
+            in_channels: c_in,
+            out_channels: c_out,
+            num_kernel_points: 15,
+            radius: 0.3,
+            extent: 0.25,
+            seed: 9,
+        }
+        .init(&device);
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut pts = |n: usize| -> Vec<[f32; 3]> {
+            (0..n)
+                .map(|_| [0; 3].map(|_: i32| rng.random_range(-0.4f32..0.4)))
+                .collect()
+        };
+        let (support, query) = (pts(s), pts(q));
+        let mut rng = ChaCha8Rng::seed_from_u64(6);
+        let nb = random_neighbors(&mut rng, q * l, s, 4);
+        let feats = Tensor::<2>::random([s, c_in], Distribution::Uniform(-0.5, 1.0), &device);
+        let w = Tensor::<2>::random([q, c_out], Distribution::Normal(0.0, 1.0), &device);
+        let run = |site: Neighbourhood<'_>| {
+            let f = feats.clone().require_grad();
+            let out = conv.forward(f.clone(), site);
+            let grads = (out.clone() * w.clone()).sum().backward();
+            let gw: Tensor<3> = conv.weights.grad(&grads).unwrap();
+            (
+                host(out),
+                host(f.grad(&grads).unwrap()),
+                host(gw.reshape([15 * c_in, c_out])),
+            )
+        };
+        let a = run(host_site(&query, &support, &nb, l));
+        let b = run(device_site(&query, &support, &nb, l, &device));
+        let diff = |x: &[f64], y: &[f64]| x.iter().zip(y).map(|(p, q)| (p - q).abs()).fold(0.0, f64::max);
+        assert!(a.0.iter().any(|&v| v != 0.0));
+        for (what, x, y) in [
+            ("output", &a.0, &b.0),
+            ("feature gradient", &a.1, &b.1),
+            ("weight gradient", &a.2, &b.2),
+        ] {
+            assert_eq!(x.len(), y.len());
+            assert!(diff(x, y) < 1e-4, "{what} differs by {}", diff(x, y));
+        }
     }
 
     #[test]
@@ -197,7 +331,8 @@ mod tests {
         let feats = Tensor::<2>::random([s, c_in], Distribution::Uniform(-0.5, 1.0), &device);
         let mut rng = ChaCha8Rng::seed_from_u64(2);
         let nb = random_neighbors(&mut rng, q * l, s, 5);
-        let out = host(conv.forward(feats.clone(), &query, &support, &nb, l));
+        let host_path = host(conv.forward(feats.clone(), host_site(&query, &support, &nb, l)));
+        let device_path = host(conv.forward(feats.clone(), device_site(&query, &support, &nb, l, &device)));
         let sp: Vec<f64> = support.iter().flatten().map(|&v| v as f64).collect();
         let qp: Vec<f64> = query.iter().flatten().map(|&v| v as f64).collect();
         let f = host(feats);
@@ -235,11 +370,13 @@ mod tests {
             }
             for o in 0..c_out {
                 let want = acc[o] / count.max(1) as f64;
-                assert!(
-                    (out[qi * c_out + o] - want).abs() < 1e-4,
-                    "query {qi} channel {o}: {} vs {want}",
-                    out[qi * c_out + o]
-                );
+                for (path, out) in [("host", &host_path), ("device", &device_path)] {
+                    assert!(
+                        (out[qi * c_out + o] - want).abs() < 1e-4,
+                        "{path} path, query {qi} channel {o}: {} vs {want}",
+                        out[qi * c_out + o]
+                    );
+                }
             }
         }
         // The kernel is the scaled disposition, centre first.
@@ -287,7 +424,9 @@ mod tests {
             TensorData::new(nb.iter().map(|&v| v as i64).collect::<Vec<_>>(), [q * l]),
             &device,
         );
-        let nf = with_shadow_row(b.clone()).select(0, idx).reshape([q, l, c]);
+        let nf = crate::aggregate::with_shadow_row(b.clone())
+            .select(0, idx)
+            .reshape([q, l, c]);
         let h = Tensor::<3>::from_data(TensorData::new(influence, [q, l, k]), &device);
         let count = Tensor::<3>::from_data(TensorData::new(counts, [q, 1, 1]), &device);
         let composed = (h.swap_dims(1, 2).matmul(nf) / count).reshape([q, k * c]);

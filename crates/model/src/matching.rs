@@ -153,28 +153,49 @@ fn sinkhorn_plan(affinity: Tensor<3>, cfg: &MatcherConfig) -> Tensor<3> {
     z.slice([0..b, 0..m, 0..n]).exp()
 }
 
-/// One pair's correspondences: superpoint indices and differentiable weights.
+/// One pair's correspondences: superpoint indices and differentiable weights, all on the
+/// device (read them with [`Correspondences::host_indices`] where the host needs them).
 #[derive(Debug, Clone)]
 pub struct Correspondences {
-    pub src: Vec<u32>,
-    pub tgt: Vec<u32>,
+    /// `[K]` source superpoint indices.
+    pub src: Tensor<1, Int>,
+    /// `[K]` target superpoint indices.
+    pub tgt: Tensor<1, Int>,
     /// `[K]`, `C(x_i, y_i)`; carries gradient to the features.
     pub weights: Tensor<1>,
 }
 
-fn int_vec(t: Tensor<1, Int>) -> Vec<u32> {
-    t.into_data()
-        .convert::<i64>()
-        .try_into_vec::<i64>()
-        .expect("indices")
-        .into_iter()
-        .map(|v| v as u32)
-        .collect()
+impl Correspondences {
+    pub fn len(&self) -> usize {
+        self.weights.dims()[0]
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Source and target indices on the host (two counted reads).
+    pub fn host_indices(&self) -> (Vec<u32>, Vec<u32>) {
+        (
+            crate::host::indices(self.src.clone()),
+            crate::host::indices(self.tgt.clone()),
+        )
+    }
+
+    /// The correspondences at `positions` (an index tensor into these), in that order.
+    pub fn select(&self, positions: Tensor<1, Int>) -> Correspondences {
+        Correspondences {
+            src: self.src.clone().select(0, positions.clone()),
+            tgt: self.tgt.clone().select(0, positions.clone()),
+            weights: self.weights.clone().select(0, positions),
+        }
+    }
 }
 
 /// Anchored on the cloud with fewer superpoints: each of its superpoints gets its argmax
-/// partner in `C`.
+/// partner in `C` (computed on the device; nothing is read back).
 pub fn correspondences(c: &Tensor<3>, lengths_x: &[usize], lengths_y: &[usize]) -> Vec<Correspondences> {
+    let device = c.device();
     (0..lengths_x.len())
         .map(|b| {
             let (m, n) = (lengths_x[b], lengths_y[b]);
@@ -182,15 +203,15 @@ pub fn correspondences(c: &Tensor<3>, lengths_x: &[usize], lengths_y: &[usize]) 
             if m <= n {
                 let (w, j) = cb.max_dim_with_indices(1);
                 Correspondences {
-                    src: (0..m as u32).collect(),
-                    tgt: int_vec(j.squeeze_dim(1)),
+                    src: Tensor::arange(0..m as i64, &device),
+                    tgt: j.squeeze_dim(1),
                     weights: w.squeeze_dim(1),
                 }
             } else {
                 let (w, i) = cb.max_dim_with_indices(0);
                 Correspondences {
-                    src: int_vec(i.squeeze_dim(0)),
-                    tgt: (0..n as u32).collect(),
+                    src: i.squeeze_dim(0),
+                    tgt: Tensor::arange(0..n as i64, &device),
                     weights: w.squeeze_dim(0),
                 }
             }

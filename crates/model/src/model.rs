@@ -74,22 +74,15 @@ pub struct Superpoints {
     /// Overlap logits `[B, max_len]`.
     pub overlap_logits: Tensor<2>,
     pub lengths: Vec<usize>,
+    /// Each pair's positions on the host, from the batch (never read back from the device).
+    pub host: Vec<Vec<[f32; 3]>>,
 }
 
 impl Superpoints {
     /// Positions of pair `b`'s superpoints on the host (the ground-truth computations of the
     /// losses and of the labels need them there).
     pub fn host_points(&self, b: usize) -> Vec<[f32; 3]> {
-        let n = self.lengths[b];
-        let v: Vec<f32> = self
-            .points
-            .clone()
-            .slice([b..b + 1, 0..n, 0..3])
-            .into_data()
-            .convert::<f32>()
-            .try_into_vec::<f32>()
-            .expect("superpoint positions");
-        v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
+        self.host[b].clone()
     }
 }
 
@@ -132,10 +125,14 @@ pub struct StageTimes {
     pub solve: f64,
 }
 
-/// Waits until `t` is computed (lazy backends queue work) by reading one element back.
-fn sync<const D: usize>(t: &Tensor<D>) {
+/// Waits until `t` is computed (lazy backends queue work) by reading one element back (a
+/// counted transfer: only timed passes do it).
+pub fn sync<const D: usize>(t: &Tensor<D>) {
+    if t.dims().contains(&0) {
+        return;
+    }
     let ranges: [std::ops::Range<usize>; D] = std::array::from_fn(|_| 0..1);
-    let _ = t.clone().slice(ranges).into_data();
+    let _ = crate::host::floats(t.clone().slice(ranges));
 }
 
 impl RegistrationModel {
@@ -176,6 +173,11 @@ impl RegistrationModel {
             let (st, ln) = (&starts[range.clone()], &last.lengths[range]);
             let p = pad_segments(&points, st, ln);
             let f = pad_segments(&feats, st, ln);
+            let host: Vec<Vec<[f32; 3]>> = st
+                .iter()
+                .zip(ln)
+                .map(|(&s, &n)| last.host_points[s..s + n].to_vec())
+                .collect();
             (
                 Side {
                     pos: sine_encoding(p.clone(), self.d_model),
@@ -184,10 +186,11 @@ impl RegistrationModel {
                 },
                 p,
                 ln.to_vec(),
+                host,
             )
         };
-        let (s, sp, sl) = side(0..b);
-        let (t, tp, tl) = side(b..2 * b);
+        let (s, sp, sl, sh) = side(0..b);
+        let (t, tp, tl, th) = side(b..2 * b);
         let (fs, ft) = self.transformer.forward(s, t);
         if times.is_some() {
             sync(&ft);
@@ -197,7 +200,9 @@ impl RegistrationModel {
             let [bb, m, _] = f.dims();
             self.overlap.forward(f.clone()).reshape([bb, m])
         };
-        let head = self.head.forward(fs.clone(), ft.clone(), &sp, &tp, &sl, &tl);
+        let head = self
+            .head
+            .forward_timed(fs.clone(), ft.clone(), &sp, &tp, &sl, &tl, times.is_some());
         if times.is_some() {
             sync(&head.rotation);
         }
@@ -212,12 +217,14 @@ impl RegistrationModel {
                 points: sp,
                 feats: fs,
                 lengths: sl,
+                host: sh,
             },
             tgt: Superpoints {
                 overlap_logits: logits(&ft),
                 points: tp,
                 feats: ft,
                 lengths: tl,
+                host: th,
             },
             head,
         }

@@ -2,8 +2,9 @@
 //! backward: `out[q, c] = max_l f[n(q, l), c]`, where an empty slot (index = supports) is
 //! KPConv's shadow row of zeros. Composed from a select of `Q x L` rows, a reshape and a
 //! `max_dim`, the same step took about a fifth of a ModelNet-size forward on burn-ndarray.
-//! The pooling indices live on the host already, so it runs there (rayon over queries) on
-//! every backend; the backward sends each output gradient to the row that won the max.
+//! On burn-ndarray the pooling indices live on the host and it runs there (rayon over
+//! queries); the backward sends each output gradient to the row that won the max. On the
+//! Cube backends [`device_max_pool`] composes the same gather and max on the device.
 
 // burn-ndarray is deprecated upstream, but it is our fastest CPU backend (see backend.rs).
 #![allow(deprecated)]
@@ -14,7 +15,7 @@ use burn::backend::autodiff::checkpoint::{base::Checkpointer, strategy::Checkpoi
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind, unary};
 use burn::backend::{Autodiff, Backend, Dispatch, backend_extension, tensor::FloatTensor};
-use burn::tensor::Tensor;
+use burn::tensor::{Int, Tensor};
 use rayon::prelude::*;
 
 use crate::host::{read, write};
@@ -34,7 +35,6 @@ const SHADOW: u32 = u32::MAX;
 
 #[backend_extension(
     NdArray: cfg(feature = "ndarray"),
-    Cube: cfg(feature = "wgpu"),
     Autodiff,
 )]
 pub trait PoolOps: Backend {
@@ -46,9 +46,6 @@ pub trait PoolOps: Backend {
 
 #[cfg(feature = "ndarray")]
 impl PoolOps for burn::backend::NdArray {}
-
-#[cfg(feature = "wgpu")]
-impl PoolOps for burn::backend::Cube {}
 
 /// Forward on the host; also returns the winning support of each output value.
 fn host_forward<B: Backend>(features: FloatTensor<B>, g: &PoolGeometry) -> (FloatTensor<B>, Vec<u32>) {
@@ -130,15 +127,26 @@ pub fn max_pool(features: Tensor<2>, geometry: Arc<PoolGeometry>) -> Tensor<2> {
     Tensor::from_dispatch(<Dispatch as PoolOps>::max_pool(features.into_dispatch(), geometry))
 }
 
+/// The max pool from composed device operations: `features [supports, C]` and
+/// `[queries * limit]` indices (`supports` = the shadow row of zeros) -> `[queries, C]`.
+pub fn device_max_pool(features: Tensor<2>, neighbors: Tensor<1, Int>, limit: usize) -> Tensor<2> {
+    let c = features.dims()[1];
+    let q = neighbors.dims()[0] / limit.max(1);
+    crate::aggregate::with_shadow_row(features)
+        .select(0, neighbors)
+        .reshape([q, limit, c])
+        .max_dim(1)
+        .reshape([q, c])
+}
+
 #[cfg(test)]
 mod tests {
     use burn::tensor::{Distribution, Int, Tensor, TensorData};
 
     use super::*;
-    use crate::kpconv::with_shadow_row;
 
     #[test]
-    fn matches_the_composed_max_pool_forward_and_backward() {
+    fn host_kernel_matches_the_device_path_forward_and_backward() {
         let device = crate::training_device();
         let (s, q, l, c) = (9usize, 5usize, 4usize, 6usize);
         // Every query has a different mix of real and empty (index s) slots, one has none real.
@@ -167,11 +175,7 @@ mod tests {
             TensorData::new(neighbors.iter().map(|&v| v as i64).collect::<Vec<_>>(), [q * l]),
             &device,
         );
-        let composed = with_shadow_row(b.clone())
-            .select(0, idx)
-            .reshape([q, l, c])
-            .max_dim(1)
-            .reshape([q, c]);
+        let composed = device_max_pool(b.clone(), idx, l);
         let gb = (composed.clone() * w).sum().backward();
         let host = |t: Tensor<2>| t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
         assert_eq!(host(fused), host(composed));

@@ -18,7 +18,7 @@ use burn::tensor::{Tensor, TensorData};
 
 #[backend_extension(
     NdArray: cfg(feature = "ndarray"),
-    Cube: cfg(feature = "wgpu"),
+    Cube: cfg(feature = "cube"),
     Autodiff,
 )]
 pub trait FusedSoftmaxOps: Backend {
@@ -134,7 +134,7 @@ impl FusedSoftmaxOps for burn::backend::NdArray {
     }
 }
 
-#[cfg(feature = "wgpu")]
+#[cfg(feature = "cube")]
 impl FusedSoftmaxOps for burn::backend::Cube {}
 
 #[derive(Debug)]

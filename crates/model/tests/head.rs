@@ -104,14 +104,16 @@ fn correspondences_are_anchored_on_the_smaller_cloud() {
     let (lx, ly) = ([5, 8], [8, 3]);
     let c = correlation(fx, fy, &lx, &ly, &MatcherConfig::default(), None);
     let cs = correspondences(&c, &lx, &ly);
-    assert_eq!(cs[0].src, vec![0, 1, 2, 3, 4]);
-    assert!(cs[0].tgt.iter().all(|&j| j < 8));
-    assert_eq!(cs[1].tgt, vec![0, 1, 2]);
-    assert!(cs[1].src.iter().all(|&i| i < 8));
+    let (src0, tgt0) = cs[0].host_indices();
+    let (src1, tgt1) = cs[1].host_indices();
+    assert_eq!(src0, vec![0, 1, 2, 3, 4]);
+    assert!(tgt0.iter().all(|&j| j < 8));
+    assert_eq!(tgt1, vec![0, 1, 2]);
+    assert!(src1.iter().all(|&i| i < 8));
     // Each weight is the winning entry of C.
     let cv = values(c);
     let w = values(cs[0].weights.clone());
-    for (i, &j) in cs[0].tgt.iter().enumerate() {
+    for (i, &j) in tgt0.iter().enumerate() {
         let row = &cv[i * 8..i * 8 + 8];
         assert_eq!(w[i], row[j as usize]);
         assert!(row[..8].iter().all(|&v| v <= w[i]));
@@ -196,12 +198,12 @@ fn head_recovers_the_pose_through_70_percent_outliers() {
         },
         &device,
     );
-    assert_eq!(out.pairs[0].kept.src.len(), 100);
+    assert_eq!(out.pairs[0].kept.len(), 100);
     let (rre, rte) = (rotation_error_deg(&est, &truth), translation_error(&est, &truth));
     assert!(rre < 15.0 && rte < 0.3, "no filter: {rre} deg, {rte}");
     // Top 15 %: only inliers remain, and the solve is exact.
     let (est, out) = estimate(HeadConfig::default(), &device);
-    assert_eq!(out.pairs[0].kept.src.len(), 15);
+    assert_eq!(out.pairs[0].kept.len(), 15);
     assert!(
         rotation_error_deg(&est, &truth) < 0.01 && translation_error(&est, &truth) < 1e-4,
         "{est:?}"

@@ -1,81 +1,13 @@
 //! The whole network on small real-structured pairs: shapes and padding of a batch, and a
-//! non-zero gradient of the total loss for every trainable parameter.
+//! non-zero gradient of the total loss for every trainable parameter; where wgpu is built,
+//! its forward pass and every parameter's gradient against ndarray's.
+
+mod common;
 
 use burn::module::{Module, ModuleVisitor, Param};
-use burn::tensor::{Device, Tensor};
-use superreg_data::pyramid::{Pyramid, PyramidConfig, build_pyramid, stack};
-use superreg_geometry::overlap::overlap_masks;
-use superreg_geometry::transform::Rigid;
-use superreg_model::backbone::{BackboneConfig, BlockKind, LevelInput};
-use superreg_model::loss::{LossConfig, Targets, losses};
-use superreg_model::transformer::TransformerConfig;
-use superreg_model::{Batch, HeadConfig, ModelConfig, training_device};
-
-fn configs() -> (ModelConfig, PyramidConfig) {
-    use BlockKind::*;
-    let backbone = BackboneConfig {
-        architecture: vec![Simple, ResnetB, ResnetBStrided, ResnetB],
-        first_feats_dim: 16,
-        first_subsampling_dl: 0.08,
-        conv_radius: 2.75,
-        kp_extent: 2.0,
-        num_kernel_points: 15,
-        seed: 0,
-    };
-    let pyramid = PyramidConfig {
-        first_subsampling_dl: 0.08,
-        voxelize_input: false,
-        num_levels: backbone.num_levels(),
-        conv_radius: 2.75,
-        neighborhood_limits: vec![25, 25],
-    };
-    let transformer = TransformerConfig {
-        d_model: 32,
-        heads: 4,
-        d_ff: 64,
-        layers: 2,
-    };
-    (
-        ModelConfig {
-            backbone,
-            transformer,
-            head: HeadConfig::default(),
-            seed: 11,
-        },
-        pyramid,
-    )
-}
-
-fn shape(n: usize, seed: f32) -> Vec<[f32; 3]> {
-    (0..n)
-        .map(|i| {
-            let f = i as f32 + seed;
-            let (u, v) = ((f * 0.618_034).fract(), (f * 0.414_214).fract());
-            let (t, p) = (u * std::f32::consts::TAU, v * std::f32::consts::PI);
-            [t.cos() * p.sin(), t.sin() * p.sin() * 0.7, p.cos() * 0.5]
-        })
-        .collect()
-}
-
-fn to_batch(pyramids: &[&Pyramid], pairs: usize, device: &Device) -> Batch {
-    let stacked = stack(pyramids);
-    let levels = stacked
-        .iter()
-        .enumerate()
-        .map(|(l, s)| {
-            let next = stacked.get(l + 1).map_or(0, |x| x.len());
-            LevelInput::new(
-                &s.points,
-                &s.neighbors,
-                s.neighbor_limit,
-                s.pools.as_deref().map(|p| (p, next)),
-                s.lengths.clone(),
-                device,
-            )
-        })
-        .collect();
-    Batch { levels, pairs }
-}
+use burn::tensor::Tensor;
+use common::{configs, loss_of, to_batch, two_pairs};
+use superreg_model::training_device;
 
 struct NoGrad<'a> {
     grads: &'a burn::tensor::Gradients,
@@ -104,20 +36,7 @@ fn forward_shapes_losses_and_gradients_reach_every_parameter() {
     let device = training_device();
     let (cfg, pcfg) = configs();
     let model = cfg.init(&device);
-    let poses = [
-        Rigid::from_euler_xyz(0.2, -0.1, 0.3),
-        Rigid::from_euler_xyz(-0.3, 0.2, 0.1).compose(&Rigid::from_translation([0.1, 0.0, -0.1])),
-    ];
-    let srcs = [shape(600, 0.0), shape(450, 3.0)];
-    let tgts: Vec<Vec<[f32; 3]>> = poses
-        .iter()
-        .map(|p| shape(520, 7.0).iter().map(|q| p.apply_f32(q)).collect())
-        .collect();
-    let pyr: Vec<Pyramid> = srcs
-        .iter()
-        .chain(&tgts)
-        .map(|c| build_pyramid(c, &pcfg).unwrap())
-        .collect();
+    let (pyr, poses) = two_pairs(&pcfg);
     let batch = to_batch(&pyr.iter().collect::<Vec<_>>(), 2, &device);
     let out = model.forward(&batch);
     let last = pyr
@@ -130,32 +49,7 @@ fn forward_shapes_losses_and_gradients_reach_every_parameter() {
     assert_eq!(out.src.feats.dims(), [2, m, 32]);
     assert_eq!(out.src.overlap_logits.dims(), [2, m]);
     assert_eq!(out.head.rotation.dims(), [2, 3, 3]);
-    // Soft labels from the superpoints' overlap under the ground truth.
-    let labels = |side: &superreg_model::model::Superpoints,
-                  other: &superreg_model::model::Superpoints,
-                  b: usize,
-                  pose: &Rigid| {
-        overlap_masks(&side.host_points(b), &other.host_points(b), pose, 0.2)
-            .0
-            .into_iter()
-            .map(|o| o as u8 as f32)
-            .collect::<Vec<f32>>()
-    };
-    let targets = Targets {
-        poses: poses.to_vec(),
-        src_overlap: (0..2).map(|b| labels(&out.src, &out.tgt, b, &poses[b])).collect(),
-        tgt_overlap: (0..2)
-            .map(|b| labels(&out.tgt, &out.src, b, &poses[b].inverse()))
-            .collect(),
-    };
-    let lcfg = LossConfig {
-        transform_weight: 1.0,
-        feature_weight: 0.1,
-        overlap_weight: 1.0,
-        positive_radius: 0.2,
-        negative_radius: 0.4,
-    };
-    let l = losses(&model.info_nce, &out, &targets, &lcfg);
+    let l = loss_of(&model, &out, &poses);
     for (name, v) in [
         ("total", &l.total),
         ("transform", &l.transform),
@@ -176,46 +70,114 @@ fn forward_shapes_losses_and_gradients_reach_every_parameter() {
     assert!(v.missing.is_empty(), "parameters without gradient: {:?}", v.missing);
 }
 
+/// The lavapipe (wgpu) side of the comparisons; `inference_device()` may be CUDA when that
+/// feature is built too.
+#[cfg(all(feature = "ndarray", feature = "wgpu"))]
+fn wgpu() -> burn::tensor::Device {
+    burn::tensor::Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)
+}
+
+#[cfg(all(feature = "ndarray", feature = "wgpu"))]
+fn worst(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max)
+}
+
 /// The same seeded model and batch on wgpu and on ndarray give the same forward pass. Runs
 /// where both backends are built (`--features wgpu`; CI uses a software Vulkan driver).
 #[cfg(all(feature = "ndarray", feature = "wgpu"))]
 #[test]
 #[allow(deprecated)] // burn-ndarray is deprecated upstream; it is the reference here
 fn wgpu_forward_matches_ndarray() {
+    use superreg_model::host::floats;
     let (cfg, pcfg) = configs();
-    let pose = Rigid::from_euler_xyz(0.2, -0.1, 0.3);
-    let src = shape(600, 0.0);
-    let tgt: Vec<[f32; 3]> = shape(520, 7.0).iter().map(|q| pose.apply_f32(q)).collect();
-    let pyr = [build_pyramid(&src, &pcfg).unwrap(), build_pyramid(&tgt, &pcfg).unwrap()];
-    let run = |device: &Device| {
-        let out = cfg.init(device).forward(&to_batch(&[&pyr[0], &pyr[1]], 1, device));
-        let host = |t: Tensor<3>| t.into_data().convert::<f32>().into_vec::<f32>().unwrap();
-        (
-            host(out.src.feats),
-            host(out.tgt.feats),
-            host(out.head.rotation),
-            out.head
-                .translation
-                .into_data()
-                .convert::<f32>()
-                .into_vec::<f32>()
-                .unwrap(),
-        )
+    let (pyr, _) = two_pairs(&pcfg);
+    let pairs = [&pyr[0], &pyr[2]];
+    let run = |device: &burn::tensor::Device| {
+        let out = cfg.init(device).forward(&to_batch(&pairs, 1, device));
+        [
+            floats(out.src.feats),
+            floats(out.tgt.feats),
+            floats(out.head.rotation),
+            floats(out.head.translation),
+        ]
     };
-    let gpu = run(&superreg_model::inference_device());
-    let cpu = run(&Device::ndarray());
-    let worst = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
-    assert_eq!(gpu.0.len(), cpu.0.len());
-    assert!(gpu.0.iter().any(|&v| v != 0.0), "the wgpu features are all zero");
-    let diffs = [
-        ("source features", worst(&gpu.0, &cpu.0)),
-        ("target features", worst(&gpu.1, &cpu.1)),
-        ("rotations", worst(&gpu.2, &cpu.2)),
-        ("translations", worst(&gpu.3, &cpu.3)),
-    ];
+    let gpu = run(&wgpu());
+    let cpu = run(&burn::tensor::Device::ndarray());
+    assert!(gpu[0].iter().any(|&v| v != 0.0), "the wgpu features are all zero");
+    let names = ["source features", "target features", "rotations", "translations"];
+    let diffs: Vec<(&str, f32)> = names
+        .iter()
+        .zip(gpu.iter().zip(&cpu))
+        .map(|(n, (g, c))| (*n, worst(g, c)))
+        .collect();
     eprintln!("wgpu vs ndarray, largest differences: {diffs:?}");
     // Features are LayerNorm outputs (unit scale): f32 reduction order differs only.
     for (what, d) in diffs {
         assert!(d < 1e-4, "{what} differ by {d}");
     }
+}
+
+/// Every parameter's gradient of the total loss, in visiting order, as host values.
+#[cfg(all(feature = "ndarray", feature = "wgpu"))]
+struct AllGrads<'a> {
+    grads: &'a burn::tensor::Gradients,
+    out: Vec<(String, Vec<f32>)>,
+}
+
+#[cfg(all(feature = "ndarray", feature = "wgpu"))]
+impl ModuleVisitor for AllGrads<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if let Some(g) = param.val().grad(self.grads) {
+            let name = format!("#{} {:?}", self.out.len(), param.val().dims());
+            self.out.push((name, superreg_model::host::floats(g)));
+        }
+    }
+}
+
+/// One training step's gradients on wgpu equal ndarray's (fused host kernels against the
+/// composed device path) for every parameter, on two pairs with padding: within 1e-3 of the
+/// parameter's largest gradient (f32 sums in another order, through six attention layers).
+#[cfg(all(feature = "ndarray", feature = "wgpu"))]
+#[test]
+#[allow(deprecated)] // burn-ndarray is deprecated upstream; it is the reference here
+fn wgpu_gradients_match_ndarray() {
+    let (cfg, pcfg) = configs();
+    let (pyr, poses) = two_pairs(&pcfg);
+    let run = |device: burn::tensor::Device| {
+        let device = device.autodiff();
+        let model = cfg.init(&device);
+        let out = model.forward(&to_batch(&pyr.iter().collect::<Vec<_>>(), 2, &device));
+        let l = loss_of(&model, &out, &poses);
+        let total = l.total.clone().into_scalar::<f32>();
+        let grads = l.total.backward();
+        let mut v = AllGrads {
+            grads: &grads,
+            out: Vec::new(),
+        };
+        model.visit(&mut v);
+        (total, v.out)
+    };
+    let (gpu_loss, gpu) = run(wgpu());
+    let (cpu_loss, cpu) = run(burn::tensor::Device::ndarray());
+    assert!(
+        (gpu_loss - cpu_loss).abs() < 1e-4 * cpu_loss.abs().max(1.0),
+        "loss {gpu_loss} vs {cpu_loss}"
+    );
+    assert_eq!(gpu.len(), cpu.len(), "parameters with a gradient");
+    assert!(cpu.len() > 20, "{} gradients compared", cpu.len());
+    let mut worst_rel = 0.0f32;
+    for ((name, g), (_, c)) in gpu.iter().zip(&cpu) {
+        let scale = c.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-6);
+        let rel = worst(g, c) / scale;
+        worst_rel = worst_rel.max(rel);
+        assert!(
+            rel < 1e-3,
+            "parameter {name}: gradients differ by {rel} of their scale {scale}"
+        );
+    }
+    eprintln!(
+        "wgpu vs ndarray: {} gradients, largest relative difference {worst_rel:e}",
+        cpu.len()
+    );
 }

@@ -111,14 +111,15 @@ pub fn run_pairs(
             for (b, r) in scored.into_iter().enumerate() {
                 let m = &o.head.pairs[b].kept;
                 let (sp, tp) = (o.src.host_points(b), o.tgt.host_points(b));
-                let s: Vec<[f32; 3]> = m.src.iter().map(|&i| sp[i as usize]).collect();
-                let t: Vec<[f32; 3]> = m.tgt.iter().map(|&i| tp[i as usize]).collect();
+                let (ms, mt) = m.host_indices();
+                let s: Vec<[f32; 3]> = ms.iter().map(|&i| sp[i as usize]).collect();
+                let t: Vec<[f32; 3]> = mt.iter().map(|&i| tp[i as usize]).collect();
                 let w = host_weights(&m.weights);
                 let all = &o.head.pairs[b].all;
-                let weights = all
-                    .src
+                let (all_src, all_tgt) = all.host_indices();
+                let weights = all_src
                     .iter()
-                    .zip(&all.tgt)
+                    .zip(&all_tgt)
                     .zip(host_weights(&all.weights))
                     .map(|((&i, &j), w)| {
                         let d = p.poses[b].apply_f32(&sp[i as usize]);
@@ -157,11 +158,7 @@ pub fn run_pairs(
 }
 
 pub fn host_weights(t: &burn::tensor::Tensor<1>) -> Vec<f32> {
-    t.clone()
-        .into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .unwrap_or_default()
+    superreg_model::host::floats(t.clone())
 }
 
 fn rigid(m: &[[f64; 4]; 4]) -> Rigid {

@@ -131,7 +131,13 @@ pub fn register(
     let kept = &out.head.pairs[0].kept;
     let w = crate::benchmark::host_weights(&kept.weights);
     let sp = out.src.host_points(0);
-    let kept_points = kept.src.iter().zip(&w).map(|(&i, &wt)| (sp[i as usize], wt)).collect();
+    let kept_points = kept
+        .host_indices()
+        .0
+        .iter()
+        .zip(&w)
+        .map(|(&i, &wt)| (sp[i as usize], wt))
+        .collect();
     let logits = |sp: &superreg_model::model::Superpoints| {
         let n = sp.lengths[0];
         sp.overlap_logits
@@ -157,7 +163,7 @@ pub fn register(
         transform: pose.to_rows4(),
         network_transform: net.to_rows4(),
         superpoints: counts,
-        correspondences: kept.src.len(),
+        correspondences: kept.len(),
         mean_weight: w.iter().map(|&v| v as f64).sum::<f64>() / w.len().max(1) as f64,
         predicted_overlap: [sigmoid_mean(logits(&out.src)), sigmoid_mean(logits(&out.tgt))],
         icp_fitness: fitness,
