@@ -56,6 +56,38 @@ pub struct HeadOutput {
     pub matching_seconds: f64,
 }
 
+impl HeadOutput {
+    /// The transforms as one flat tensor: the `B` rotations row-major, then the `B`
+    /// translations (for reading them with other values in one transfer).
+    pub fn pose_values(&self) -> Tensor<1> {
+        let b = self.rotation.dims()[0];
+        Tensor::cat(
+            vec![
+                self.rotation.clone().reshape([b * 9]),
+                self.translation.clone().reshape([b * 3]),
+            ],
+            0,
+        )
+    }
+
+    /// The transforms on the host (one counted read).
+    pub fn host_poses(&self) -> Vec<superreg_geometry::transform::Rigid> {
+        poses_from_values(&floats_f64(self.pose_values()))
+    }
+}
+
+/// The poses of [`HeadOutput::pose_values`] read back.
+pub fn poses_from_values(v: &[f64]) -> Vec<superreg_geometry::transform::Rigid> {
+    let b = v.len() / 12;
+    (0..b)
+        .map(|i| {
+            let m = nalgebra::Matrix3::from_row_slice(&v[9 * i..9 * i + 9]);
+            let t = &v[9 * b + 3 * i..9 * b + 3 * i + 3];
+            superreg_geometry::transform::Rigid::new(m, nalgebra::Vector3::new(t[0], t[1], t[2]))
+        })
+        .collect()
+}
+
 /// Rows `idx` of pair `b`'s points `[B, N, 3]` -> `[K, 3]`.
 fn rows(points: &Tensor<3>, b: usize, idx: &Tensor<1, Int>) -> Tensor<2> {
     let [_, n, _] = points.dims();

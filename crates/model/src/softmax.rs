@@ -14,7 +14,7 @@ use burn::backend::autodiff::ops::{Backward, Ops, OpsKind, unary};
 use std::sync::Arc;
 
 use burn::backend::{Autodiff, Backend, Dispatch, TensorMetadata, backend_extension, tensor::FloatTensor};
-use burn::tensor::{Tensor, TensorData};
+use burn::tensor::{Shape, Tensor, TensorData};
 
 #[backend_extension(
     NdArray: cfg(feature = "ndarray"),
@@ -39,27 +39,32 @@ pub trait FusedSoftmaxOps: Backend {
     }
 }
 
-/// `0` for valid keys, `-1e9` for padded ones, in the layout of a `[B, ..., M]` tensor.
-fn padding_bias(dims: &[usize], lengths: &[usize]) -> Vec<f32> {
-    let (b, m) = (dims[0], dims[dims.len() - 1]);
-    let rows = dims.iter().product::<usize>() / (b * m).max(1);
-    let mut out = Vec::with_capacity(b * rows * m);
-    for &len in lengths.iter().take(b) {
-        for _ in 0..rows {
-            out.extend((0..m).map(|j| if j < len { 0.0 } else { -1e9 }));
-        }
-    }
-    out
+/// `0` for valid keys, `-1e9` for padded ones: `[B, M]` values for a `[B, 1, ..., 1, M]`
+/// tensor, expanded (not copied) to the scores' shape on the device.
+fn padding_bias(b: usize, m: usize, lengths: &[usize]) -> Vec<f32> {
+    lengths
+        .iter()
+        .take(b)
+        .flat_map(|&len| (0..m).map(move |j| if j < len { 0.0 } else { -1e9 }))
+        .collect()
 }
 
 fn composed_masked<B: Backend>(tensor: FloatTensor<B>, lengths: &[usize]) -> FloatTensor<B> {
     let shape = tensor.shape();
-    let bias = padding_bias(shape.as_slice(), lengths);
+    let dims = shape.as_slice();
+    let (b, m) = (dims[0], dims[dims.len() - 1]);
+    let last = shape.num_dims() - 1;
+    if lengths.iter().take(b).all(|&l| l >= m) {
+        return B::softmax(tensor, last);
+    }
+    let mut small = vec![1; dims.len()];
+    small[0] = b;
+    small[last] = m;
     let bias = B::float_from_data(
-        TensorData::new(bias, shape.clone()).convert_dtype(tensor.dtype()),
+        TensorData::new(padding_bias(b, m, lengths), Shape::from(small)).convert_dtype(tensor.dtype()),
         &tensor.device(),
     );
-    B::softmax(B::float_add(tensor, bias), shape.num_dims() - 1)
+    B::softmax(B::float_add(tensor, B::float_expand(bias, shape.clone())), last)
 }
 
 fn composed_forward<B: Backend>(t: FloatTensor<B>, dim: usize) -> FloatTensor<B> {

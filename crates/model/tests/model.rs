@@ -137,7 +137,9 @@ impl ModuleVisitor for AllGrads<'_> {
 
 /// One training step's gradients on wgpu equal ndarray's (fused host kernels against the
 /// composed device path) for every parameter, on two pairs with padding: within 1e-3 of the
-/// parameter's largest gradient (f32 sums in another order, through six attention layers).
+/// parameter's largest gradient (f32 sums in another order, through the whole network), that
+/// scale floored at 1e-4 of the model's largest gradient (biases in front of a normalisation
+/// have a gradient of zero in exact arithmetic: f32 noise, ~1e-9, is all there is to compare).
 #[cfg(all(feature = "ndarray", feature = "wgpu"))]
 #[test]
 #[allow(deprecated)] // burn-ndarray is deprecated upstream; it is the reference here
@@ -166,9 +168,12 @@ fn wgpu_gradients_match_ndarray() {
     );
     assert_eq!(gpu.len(), cpu.len(), "parameters with a gradient");
     assert!(cpu.len() > 20, "{} gradients compared", cpu.len());
+    let largest = |v: &[f32]| v.iter().fold(0.0f32, |m, x| m.max(x.abs()));
+    let floor = 1e-4 * cpu.iter().map(|(_, c)| largest(c)).fold(0.0f32, f32::max);
+    assert!(floor > 0.0, "all gradients are zero");
     let mut worst_rel = 0.0f32;
     for ((name, g), (_, c)) in gpu.iter().zip(&cpu) {
-        let scale = c.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-6);
+        let scale = largest(c).max(floor);
         let rel = worst(g, c) / scale;
         worst_rel = worst_rel.max(rel);
         assert!(

@@ -26,7 +26,7 @@ use superreg_model::RegistrationModel;
 use superreg_model::model::StageTimes;
 
 use crate::config::{Config, DatasetSection, FragmentFormat};
-use crate::evaluate::{PairResult, eval_seed, predicted_poses, score, summarise};
+use crate::evaluate::{PairResult, eval_seed, score, summarise};
 use crate::loader::{Prepared, prefetch, prepare};
 use crate::pictures;
 use crate::pipeline::batch;
@@ -105,7 +105,7 @@ pub fn run_pairs(
         |_, (p, prep)| {
             let mut st = StageTimes::default();
             let o = model.forward_timed(&batch(&p.pyramids, device), Some(&mut st));
-            let est = predicted_poses(&o);
+            let est = o.head.host_poses();
             let scored = score(cfg, &p.indices, &est, &p.poses);
             let n = p.indices.len() as f64;
             for (b, r) in scored.into_iter().enumerate() {

@@ -43,25 +43,6 @@ pub fn summarise(results: &[PairResult]) -> Summary {
     }
 }
 
-/// The predicted poses of a batch on the host.
-pub fn predicted_poses(out: &ModelOutput) -> Vec<Rigid> {
-    let read = |t: Tensor<2>| -> Vec<f64> {
-        t.into_data()
-            .convert::<f64>()
-            .try_into_vec::<f64>()
-            .expect("pose values")
-    };
-    let [b, _, _] = out.head.rotation.dims();
-    let r = read(out.head.rotation.clone().reshape([b, 9]));
-    let t = read(out.head.translation.clone());
-    (0..b)
-        .map(|i| {
-            let m = nalgebra::Matrix3::from_row_slice(&r[9 * i..9 * i + 9]);
-            Rigid::new(m, nalgebra::Vector3::new(t[3 * i], t[3 * i + 1], t[3 * i + 2]))
-        })
-        .collect()
-}
-
 /// RRE (degrees), RTE and success of estimated against ground-truth poses.
 pub fn score(cfg: &Config, indices: &[usize], est: &[Rigid], gt: &[Rigid]) -> Vec<PairResult> {
     indices

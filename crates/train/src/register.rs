@@ -15,7 +15,6 @@ use superreg_model::RegistrationModel;
 use superreg_model::model::StageTimes;
 
 use crate::config::Config;
-use crate::evaluate::predicted_poses;
 use crate::inspect::density_hint;
 use crate::pipeline::{batch, pyramids};
 
@@ -127,7 +126,7 @@ pub fn register(
     let preprocess = clock.elapsed().as_secs_f64();
     let mut st = StageTimes::default();
     let out = model.forward_timed(&batch(&pyr, device), Some(&mut st));
-    let net = predicted_poses(&out)[0];
+    let net = out.head.host_poses()[0];
     let kept = &out.head.pairs[0].kept;
     let w = crate::benchmark::host_weights(&kept.weights);
     let sp = out.src.host_points(0);

@@ -16,13 +16,14 @@ use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
 use superreg_data::mix_seed;
+use superreg_model::head::poses_from_values;
 use superreg_model::loss::{LossConfig, Targets, losses};
 use superreg_model::{RegistrationModel, inference_device, training_device};
 
 use crate::checkpoint::{self, Position};
 use crate::config::Config;
 use crate::datasets::{Splits, splits};
-use crate::evaluate::{Summary, evaluate, predicted_poses, score, summarise};
+use crate::evaluate::{Summary, evaluate, score, summarise};
 use crate::loader::{Prepared, prefetch, prepare};
 use crate::pipeline::batch;
 
@@ -90,16 +91,17 @@ impl ModuleVisitor for Scale<'_> {
     }
 }
 
-pub fn grad_norm(model: &RegistrationModel, grads: &GradientsParams) -> f64 {
+/// The squared global L2 norm of all gradients, `[1]`, left on the device.
+pub fn squared_grad_norm(model: &RegistrationModel, grads: &GradientsParams, device: &Device) -> Tensor<1> {
     let mut v = SquaredNorm {
         grads,
         parts: Vec::new(),
     };
     model.visit(&mut v);
     if v.parts.is_empty() {
-        return 0.0;
+        return Tensor::zeros([1], device);
     }
-    Tensor::cat(v.parts, 0).sum().into_scalar::<f64>().sqrt()
+    Tensor::cat(v.parts, 0).sum()
 }
 
 fn scale_grads(model: &RegistrationModel, grads: &mut GradientsParams, factor: f64) {
@@ -197,7 +199,9 @@ impl Trainer {
         let b = batch(&p.pyramids, &self.device);
         let t_batch = clock.elapsed().as_secs_f64();
         let mut st = superreg_model::model::StageTimes::default();
-        let out = self.model.forward_timed(&b, Some(&mut st));
+        // Stage times synchronise with the device three times: only when they are logged.
+        let timed = tracing::enabled!(tracing::Level::DEBUG);
+        let out = self.model.forward_timed(&b, timed.then_some(&mut st));
         let t_fwd = clock.elapsed().as_secs_f64();
         let targets = Targets {
             poses: p.poses.clone(),
@@ -205,41 +209,55 @@ impl Trainer {
             tgt_overlap: p.tgt_labels.clone(),
         };
         let l = losses(&self.model.info_nce, &out, &targets, &loss_config(&self.cfg));
-        let scalar = |t: &Tensor<1>| t.clone().into_scalar::<f64>();
-        let results = score(&self.cfg, &p.indices, &predicted_poses(&out), &p.poses);
+        // What the step logs, gathered on the device and read once after the backward pass
+        // (on a GPU every read is a synchronisation): the loss terms, the poses, the norm.
+        let logged = Tensor::cat(
+            vec![
+                l.total.clone(),
+                l.transform,
+                l.feature,
+                l.overlap_src,
+                l.overlap_tgt,
+                out.head.pose_values(),
+            ],
+            0,
+        )
+        .detach();
+        let t_loss = clock.elapsed().as_secs_f64();
+        let mut grads = GradientsParams::from_grads(l.total.backward(), &self.model);
+        let norm2 = squared_grad_norm(&self.model, &grads, &self.device);
+        let v: Vec<f64> = superreg_model::host::floats_f64(Tensor::cat(vec![logged, norm2.detach()], 0));
+        let (losses_v, rest) = v.split_at(5);
+        let (poses_v, norm2_v) = rest.split_at(rest.len() - 1);
+        let results = score(&self.cfg, &p.indices, &poses_from_values(poses_v), &p.poses);
         let mut rec = StepRecord {
-            loss: scalar(&l.total),
-            transform: scalar(&l.transform),
-            feature: scalar(&l.feature),
-            overlap: scalar(&l.overlap_src) + scalar(&l.overlap_tgt),
-            grad_norm: f64::NAN,
+            loss: losses_v[0],
+            transform: losses_v[1],
+            feature: losses_v[2],
+            overlap: losses_v[3] + losses_v[4],
+            grad_norm: norm2_v[0].sqrt(),
             successes: results.iter().filter(|r| r.success).count(),
             pairs: results.len(),
             skipped: true,
         };
-        let t_loss = clock.elapsed().as_secs_f64();
-        if rec.loss.is_finite() {
-            let mut grads = GradientsParams::from_grads(l.total.backward(), &self.model);
-            tracing::debug!(
-                "step times (s): batch {t_batch:.3} forward {:.3} (backbone {:.3} transformer {:.3} head {:.3}) loss {:.3} backward {:.3}; source superpoints {:?}",
-                t_fwd - t_batch,
-                st.backbone,
-                st.transformer,
-                st.head,
-                t_loss - t_fwd,
-                clock.elapsed().as_secs_f64() - t_loss,
-                out.src.lengths
-            );
-            rec.grad_norm = grad_norm(&self.model, &grads);
-            if rec.grad_norm.is_finite() {
-                let clip = self.cfg.optimizer.grad_clip_norm;
-                if clip > 0.0 && rec.grad_norm > clip {
-                    scale_grads(&self.model, &mut grads, clip / rec.grad_norm);
-                }
-                let lr = learning_rate(&self.cfg, self.position.step);
-                self.model = self.optim.step(lr, self.model.clone(), grads);
-                rec.skipped = false;
+        tracing::debug!(
+            "step times (s): batch {t_batch:.3} forward {:.3} (backbone {:.3} transformer {:.3} head {:.3}) loss {:.3} backward {:.3}; source superpoints {:?}",
+            t_fwd - t_batch,
+            st.backbone,
+            st.transformer,
+            st.head,
+            t_loss - t_fwd,
+            clock.elapsed().as_secs_f64() - t_loss,
+            out.src.lengths
+        );
+        if rec.loss.is_finite() && rec.grad_norm.is_finite() {
+            let clip = self.cfg.optimizer.grad_clip_norm;
+            if clip > 0.0 && rec.grad_norm > clip {
+                scale_grads(&self.model, &mut grads, clip / rec.grad_norm);
             }
+            let lr = learning_rate(&self.cfg, self.position.step);
+            self.model = self.optim.step(lr, self.model.clone(), grads);
+            rec.skipped = false;
         }
         self.position.step += 1;
         if rec.skipped {
