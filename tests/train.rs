@@ -132,7 +132,6 @@ fn non_finite_steps_are_skipped_then_stop_the_run() {
 #[test]
 fn the_demo_model_overfits_one_pair() {
     use superreg_geometry::metrics::pose::rotation_error_deg;
-    use superreg_train::evaluate::predicted_poses;
     use superreg_train::pipeline::batch;
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/demo.toml");
     let cfg = Config::load_with(Path::new(path), &["training.batch_size=1".into()]).unwrap();
@@ -143,7 +142,7 @@ fn the_demo_model_overfits_one_pair() {
         let out = t
             .inference_model()
             .forward(&batch(&pair.pyramids, &superreg_model::inference_device()));
-        rotation_error_deg(&predicted_poses(&out)[0], &pair.poses[0])
+        rotation_error_deg(&out.head.host_poses()[0], &pair.poses[0])
     };
     let start = rre(&t);
     let mut best = start;

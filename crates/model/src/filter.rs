@@ -64,7 +64,7 @@ pub fn device_top_k(w: Tensor<1>, count: usize) -> Tensor<1, Int> {
     let rank = beats.int().sum_dim(1).reshape([k]);
     Tensor::<1, Int>::zeros([k], &device)
         .scatter(0, rank, pos, IndexingUpdateOp::Add)
-        .slice([0..count])
+        .narrow(0, 0, count)
 }
 
 /// Host copy of a weight vector (one counted read).

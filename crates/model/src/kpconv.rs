@@ -76,6 +76,7 @@ impl KpConvConfig {
 /// Where one convolution gathers: the `[queries, limit]` neighbour indices of its query
 /// points among its support points (index `supports` marks an empty slot).
 #[derive(Debug, Clone)]
+#[allow(clippy::large_enum_variant)] // one per convolution call, moved once: no box needed
 pub enum Neighbourhood<'a> {
     /// On the host, for the fused host kernels.
     Host {

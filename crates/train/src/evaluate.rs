@@ -2,12 +2,12 @@
 //! and (per dataset protocol) `eval` report.
 
 use anyhow::Result;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Device;
 use serde::Serialize;
 use superreg_data::{PairDataset, mix_seed};
 use superreg_geometry::metrics::pose::{rotation_error_deg, translation_error};
 use superreg_geometry::transform::Rigid;
-use superreg_model::{ModelOutput, RegistrationModel};
+use superreg_model::RegistrationModel;
 
 use crate::config::Config;
 
