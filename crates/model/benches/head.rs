@@ -31,7 +31,7 @@ fn main() {
         let py = Tensor::<3>::random([b, n, 3], Distribution::Uniform(-1.0, 1.0), &device);
         let fx = if train { fx.require_grad() } else { fx };
         median_ms(repeats, || {
-            let out = head.forward(fx.clone(), fy.clone(), &px, &py, &lengths, &lengths);
+            let out = head.forward(fx.clone(), fy.clone(), &px, &py, [&lengths, &lengths], false);
             if train {
                 let grads = (out.rotation.sum() + out.translation.sum()).backward();
                 black_box(fx.grad(&grads));

@@ -14,8 +14,9 @@ use burn::backend::autodiff::checkpoint::{base::Checkpointer, strategy::Checkpoi
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::{Autodiff, Backend, Dispatch, TensorMetadata, backend_extension, tensor::FloatTensor};
-use burn::tensor::{Shape, Tensor};
+use burn::tensor::{FloatDType, Shape, Tensor};
 
+use crate::precision::Precision;
 use crate::softmax::FusedSoftmaxOps;
 
 /// Head count and the valid keys of each pair.
@@ -23,6 +24,8 @@ use crate::softmax::FusedSoftmaxOps;
 pub struct AttentionShape {
     pub heads: usize,
     pub key_lengths: Vec<usize>,
+    /// Of the two matmuls on the composed path (the host kernel computes in f32).
+    pub precision: Precision,
 }
 
 #[backend_extension(
@@ -53,10 +56,18 @@ fn composed<B: Backend + FusedSoftmaxOps>(
     let (h, dh) = (s.heads, d / s.heads);
     let split =
         |x: FloatTensor<B>, len: usize| B::float_swap_dims(B::float_reshape(x, Shape::new([b, len, h, dh])), 1, 2);
+    // Each product in the configured precision, back in f32 for the softmax and the output.
+    let matmul = |a: FloatTensor<B>, b: FloatTensor<B>| match s.precision.half() {
+        None => B::float_matmul(a, b),
+        Some(h) => B::float_cast(
+            B::float_matmul(B::float_cast(a, h), B::float_cast(b, h)),
+            FloatDType::F32,
+        ),
+    };
     let qh = B::float_mul_scalar(split(q, n), (1.0 / (dh as f64).sqrt()).into());
     let kt = B::float_swap_dims(split(k, m), 2, 3);
-    let weights = B::fused_masked_softmax(B::float_matmul(qh, kt), Arc::new(s.key_lengths.clone()));
-    let context = B::float_swap_dims(B::float_matmul(weights, split(v, m)), 1, 2);
+    let weights = B::fused_masked_softmax(matmul(qh, kt), Arc::new(s.key_lengths.clone()));
+    let context = B::float_swap_dims(matmul(weights, split(v, m)), 1, 2);
     B::float_reshape(context, Shape::new([b, n, d]))
 }
 
@@ -344,10 +355,18 @@ impl<B: Backend + AttentionOps + FusedSoftmaxOps, C: CheckpointStrategy> Attenti
 
 /// Multi-head attention of projected `q [B, N, D]` over `k, v [B, M, D]`, where pair `b` has
 /// `key_lengths[b]` valid keys.
-pub fn attention(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, heads: usize, key_lengths: &[usize]) -> Tensor<3> {
+pub fn attention(
+    q: Tensor<3>,
+    k: Tensor<3>,
+    v: Tensor<3>,
+    heads: usize,
+    key_lengths: &[usize],
+    precision: Precision,
+) -> Tensor<3> {
     let shape = Arc::new(AttentionShape {
         heads,
         key_lengths: key_lengths.to_vec(),
+        precision,
     });
     Tensor::from_dispatch(<Dispatch as AttentionOps>::fused_attention(
         q.into_dispatch(),
@@ -385,7 +404,7 @@ mod tests {
         let ref_in = [q, k, v].map(|t| t.require_grad());
         let [fq, fk, fv] = fused_in.clone();
         let [rq, rk, rv] = ref_in.clone();
-        let fused = super::attention(fq, fk, fv, heads, &lengths);
+        let fused = super::attention(fq, fk, fv, heads, &lengths, crate::precision::Precision::F32);
         let composed = reference(rq, rk, rv, heads, &lengths);
         let host = |t: Tensor<3>| t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
         let diff = |a: Vec<f32>, b: Vec<f32>| a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
@@ -414,7 +433,14 @@ mod tests {
         let lengths = [61, 80];
         let rand = |rows: usize| Tensor::<3>::random([b, rows, d], Distribution::Normal(0.0, 1.0), &device);
         let (q, k, v) = (rand(n), rand(m), rand(m));
-        let fused = super::attention(q.clone(), k.clone(), v.clone(), heads, &lengths);
+        let fused = super::attention(
+            q.clone(),
+            k.clone(),
+            v.clone(),
+            heads,
+            &lengths,
+            crate::precision::Precision::F32,
+        );
         let composed = reference(q, k, v, heads, &lengths);
         let diff = (fused - composed).abs().max().into_scalar::<f32>();
         assert!(diff < 1e-5, "differs by {diff}");

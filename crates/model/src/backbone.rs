@@ -15,6 +15,7 @@ use crate::host::index_tensor;
 use crate::init::Seeder;
 use crate::kpconv::{KpConv, KpConvConfig, Neighbourhood, SHADOW_COORDINATE};
 use crate::pool::{PoolGeometry, device_max_pool, max_pool};
+use crate::precision::{Precision, linear};
 
 const SLOPE: f64 = 0.1;
 const NORM_EPS: f64 = 1e-5;
@@ -102,7 +103,10 @@ impl BackboneConfig {
             .into_iter()
             .map(|p| p.init(self, &mut seeder, device))
             .collect();
-        Backbone { blocks }
+        Backbone {
+            blocks,
+            precision: Precision::F32,
+        }
     }
 }
 
@@ -317,35 +321,38 @@ impl Block {
         ][self.kind_code as usize]
     }
 
-    fn forward(&self, x: Tensor<2>, levels: &[LevelInput]) -> Tensor<2> {
+    fn forward(&self, x: Tensor<2>, levels: &[LevelInput], p: Precision) -> Tensor<2> {
         let lv = &levels[self.level];
         let conv = |conv: &KpConv, feats: Tensor<2>| match self.kind() {
             BlockKind::ResnetBStrided => {
                 let next = &levels[self.level + 1];
-                (conv.forward(feats, lv.site(Some(next))), &next.lengths)
+                (conv.forward(feats, lv.site(Some(next)), p), &next.lengths)
             }
-            _ => (conv.forward(feats, lv.site(None)), &lv.lengths),
+            _ => (conv.forward(feats, lv.site(None), p), &lv.lengths),
+        };
+        let unary = |layer: &Option<Linear>, what: &str, x: Tensor<2>| {
+            linear(layer.as_ref().unwrap_or_else(|| panic!("{what} linear")), x, p)
         };
         match self.kind() {
             BlockKind::Simple => {
                 let (y, lengths) = conv(self.conv.as_ref().expect("simple block conv"), x);
                 norm_act(y, lengths)
             }
-            BlockKind::Unary => norm_act(self.unary1.as_ref().expect("unary linear").forward(x), &lv.lengths),
+            BlockKind::Unary => norm_act(unary(&self.unary1, "unary", x), &lv.lengths),
             BlockKind::ResnetB | BlockKind::ResnetBStrided => {
                 let y = match &self.unary1 {
-                    Some(u) => norm_act(u.forward(x.clone()), &lv.lengths),
+                    Some(u) => norm_act(linear(u, x.clone(), p), &lv.lengths),
                     None => x.clone(),
                 };
                 let (y, lengths) = conv(self.conv.as_ref().expect("resnet block conv"), y);
                 let y = norm_act(y, lengths);
-                let y = instance_norm(self.unary2.as_ref().expect("resnet unary2").forward(y), lengths);
+                let y = instance_norm(unary(&self.unary2, "resnet unary2", y), lengths);
                 let sc = match self.kind() {
                     BlockKind::ResnetBStrided => lv.max_pool(x),
                     _ => x,
                 };
                 let sc = match &self.shortcut {
-                    Some(s) => instance_norm(s.forward(sc), lengths),
+                    Some(s) => instance_norm(linear(s, sc, p), lengths),
                     None => sc,
                 };
                 leaky_relu(y + sc, SLOPE)
@@ -357,6 +364,9 @@ impl Block {
 #[derive(Module, Debug)]
 pub struct Backbone {
     pub blocks: Vec<Block>,
+    /// Of the convolutions' and the linear layers' matmuls.
+    #[module(skip)]
+    pub precision: Precision,
 }
 
 impl Backbone {
@@ -364,7 +374,7 @@ impl Backbone {
     pub fn forward(&self, levels: &[LevelInput]) -> Tensor<2> {
         let mut x = Tensor::ones([levels[0].host_points.len(), 1], &levels[0].device);
         for b in &self.blocks {
-            x = b.forward(x, levels);
+            x = b.forward(x, levels, self.precision);
         }
         x
     }

@@ -105,29 +105,15 @@ fn host_rows(points: &Tensor<3>, b: usize, idx: &Tensor<1, Int>) -> Vec<[f64; 3]
 
 impl RegistrationHead {
     /// `fx [B, M, D]`, `fy [B, N, D]` features and `px [B, M, 3]`, `py [B, N, 3]` positions,
-    /// padded; `lengths_*` give each pair's true sizes.
+    /// padded; `[lengths_x, lengths_y]` give each pair's true sizes. With `sync` the matching
+    /// is waited for before it is timed (`matching_seconds`; a synchronisation with the device).
     pub fn forward(
         &self,
         fx: Tensor<3>,
         fy: Tensor<3>,
         px: &Tensor<3>,
         py: &Tensor<3>,
-        lengths_x: &[usize],
-        lengths_y: &[usize],
-    ) -> HeadOutput {
-        self.forward_timed(fx, fy, px, py, lengths_x, lengths_y, false)
-    }
-
-    /// [`Self::forward`]; with `sync`, waits for the matching to finish before timing it.
-    #[allow(clippy::too_many_arguments)]
-    pub fn forward_timed(
-        &self,
-        fx: Tensor<3>,
-        fy: Tensor<3>,
-        px: &Tensor<3>,
-        py: &Tensor<3>,
-        lengths_x: &[usize],
-        lengths_y: &[usize],
+        [lengths_x, lengths_y]: [&[usize]; 2],
         sync: bool,
     ) -> HeadOutput {
         let cfg = &self.config;

@@ -19,6 +19,7 @@ use rayon::prelude::*;
 use superreg_geometry::kernel_points::kernel_points;
 
 use crate::aggregate::{ConvGeometry, DeviceConv, device_aggregate, kp_aggregate};
+use crate::precision::{Precision, matmul};
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct KpConvConfig {
@@ -156,7 +157,8 @@ impl KpConv {
 
     /// The convolution of `features [supports, C_in]` (no shadow row) at the query points of
     /// `at` -> `[queries, C_out]`: influences, the aggregation, one matmul with the weights.
-    pub fn forward(&self, features: Tensor<2>, at: Neighbourhood<'_>) -> Tensor<2> {
+    /// The kernel matmul runs in `precision`.
+    pub fn forward(&self, features: Tensor<2>, at: Neighbourhood<'_>, precision: Precision) -> Tensor<2> {
         let [k, c_in, c_out] = self.weights.dims();
         let aggregated = match at {
             Neighbourhood::Host {
@@ -193,7 +195,7 @@ impl KpConv {
                 device_aggregate(features, &DeviceConv { neighbors, influence })
             }
         };
-        aggregated.matmul(self.weights.val().reshape([k * c_in, c_out]))
+        matmul(aggregated, self.weights.val().reshape([k * c_in, c_out]), precision)
     }
 }
 
@@ -217,6 +219,19 @@ mod tests {
                 }
             })
             .collect()
+    }
+
+    /// 15 kernel points of radius 0.3, extent 0.25.
+    fn test_conv(c_in: usize, c_out: usize, seed: u64, device: &Device) -> KpConv {
+        KpConvConfig {
+            in_channels: c_in,
+            out_channels: c_out,
+            num_kernel_points: 15,
+            radius: 0.3,
+            extent: 0.25,
+            seed,
+        }
+        .init(device)
     }
 
     fn host_site<'a>(
@@ -263,15 +278,7 @@ mod tests {
     fn host_kernels_and_device_path_agree_with_gradients() {
         let device = crate::training_device();
         let (s, q, l, c_in, c_out) = (40, 17, 9, 5, 7);
-        let conv = KpConvConfig {
-            in_channels: c_in,
-            out_channels: c_out,
-            num_kernel_points: 15,
-            radius: 0.3,
-            extent: 0.25,
-            seed: 9,
-        }
-        .init(&device);
+        let conv = test_conv(c_in, c_out, 9, &device);
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let mut pts = |n: usize| -> Vec<[f32; 3]> {
             (0..n)
@@ -285,7 +292,7 @@ mod tests {
         let w = Tensor::<2>::random([q, c_out], Distribution::Normal(0.0, 1.0), &device);
         let run = |site: Neighbourhood<'_>| {
             let f = feats.clone().require_grad();
-            let out = conv.forward(f.clone(), site);
+            let out = conv.forward(f.clone(), site, Precision::F32);
             let grads = (out.clone() * w.clone()).sum().backward();
             let gw: Tensor<3> = conv.weights.grad(&grads).unwrap();
             (
@@ -312,15 +319,7 @@ mod tests {
     fn matches_a_naive_loop() {
         let device = crate::inference_device();
         let (s, q, l, c_in, c_out) = (30, 12, 6, 4, 5);
-        let cfg = KpConvConfig {
-            in_channels: c_in,
-            out_channels: c_out,
-            num_kernel_points: 15,
-            radius: 0.3,
-            extent: 0.25,
-            seed: 5,
-        };
-        let conv = cfg.init(&device);
+        let conv = test_conv(c_in, c_out, 5, &device);
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let mut pts = |n: usize| -> Vec<[f32; 3]> {
             (0..n)
@@ -332,8 +331,12 @@ mod tests {
         let feats = Tensor::<2>::random([s, c_in], Distribution::Uniform(-0.5, 1.0), &device);
         let mut rng = ChaCha8Rng::seed_from_u64(2);
         let nb = random_neighbors(&mut rng, q * l, s, 5);
-        let host_path = host(conv.forward(feats.clone(), host_site(&query, &support, &nb, l)));
-        let device_path = host(conv.forward(feats.clone(), device_site(&query, &support, &nb, l, &device)));
+        let host_path = host(conv.forward(feats.clone(), host_site(&query, &support, &nb, l), Precision::F32));
+        let device_path = host(conv.forward(
+            feats.clone(),
+            device_site(&query, &support, &nb, l, &device),
+            Precision::F32,
+        ));
         let sp: Vec<f64> = support.iter().flatten().map(|&v| v as f64).collect();
         let qp: Vec<f64> = query.iter().flatten().map(|&v| v as f64).collect();
         let f = host(feats);

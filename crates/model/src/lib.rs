@@ -15,6 +15,7 @@ pub mod loss;
 pub mod matching;
 pub mod model;
 pub mod pool;
+pub mod precision;
 pub mod simd;
 pub mod softmax;
 pub mod transformer;

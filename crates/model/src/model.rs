@@ -13,6 +13,7 @@ use crate::backbone::{Backbone, BackboneConfig, LevelInput};
 use crate::head::{HeadConfig, HeadOutput, RegistrationHead};
 use crate::init::Seeder;
 use crate::loss::InfoNce;
+use crate::precision::Precision;
 use crate::transformer::{Side, Transformer, TransformerConfig, sine_encoding};
 
 #[derive(Debug, Clone, PartialEq)]
@@ -21,6 +22,9 @@ pub struct ModelConfig {
     pub transformer: TransformerConfig,
     pub head: HeadConfig,
     pub seed: u64,
+    /// Of the backbone's and the transformer's matmuls (f32: every backend; a half type only
+    /// where [`Precision::supported_on`] says so).
+    pub precision: Precision,
 }
 
 impl ModelConfig {
@@ -32,15 +36,19 @@ impl ModelConfig {
             ..self.backbone.clone()
         }
         .init(device);
+        // The seeder's draws keep their order: projection, transformer, overlap, InfoNCE.
+        let feat_proj = seeder.linear(self.backbone.out_dim(), d, true, device);
+        let transformer = self.transformer.init(&mut seeder, device);
         RegistrationModel {
-            feat_proj: seeder.linear(self.backbone.out_dim(), d, true, device),
-            transformer: self.transformer.init(&mut seeder, device),
+            feat_proj,
+            transformer,
             overlap: seeder.linear(d, 1, true, device),
             head: self.head.init(device),
             info_nce: InfoNce::new(d, &mut seeder, device),
             backbone,
             d_model: d,
         }
+        .with_precision(self.precision)
     }
 }
 
@@ -136,6 +144,14 @@ pub fn sync<const D: usize>(t: &Tensor<D>) {
 }
 
 impl RegistrationModel {
+    /// The same weights with the matmuls in `precision` (an inference choice as much as a
+    /// training one: a checkpoint trained in f32 runs in f16 and back).
+    pub fn with_precision(mut self, precision: Precision) -> Self {
+        self.backbone.precision = precision;
+        self.transformer.precision = precision;
+        self
+    }
+
     pub fn forward(&self, batch: &Batch) -> ModelOutput {
         self.forward_timed(batch, None)
     }
@@ -202,7 +218,7 @@ impl RegistrationModel {
         };
         let head = self
             .head
-            .forward_timed(fs.clone(), ft.clone(), &sp, &tp, &sl, &tl, times.is_some());
+            .forward(fs.clone(), ft.clone(), &sp, &tp, [&sl, &tl], times.is_some());
         if times.is_some() {
             sync(&head.rotation);
         }

@@ -10,6 +10,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::attention::attention;
 use crate::init::Seeder;
+use crate::precision::{Precision, linear};
 
 /// `PositionEmbeddingCoordsSine(3, d)`: per axis `f = d / 3 / 2 * 2` features
 /// `[sin(x / t_0), cos(x / t_1), sin(x / t_2), ...]` with `t_k = 10000^(2 floor(k / 2) / f)`
@@ -78,10 +79,10 @@ impl Attention {
     }
 
     /// `q [B, N, D]` attends to `kv [B, M, D]`, of which batch `b` has `key_lengths[b]` valid rows.
-    pub fn forward(&self, q: Tensor<3>, kv: Tensor<3>, key_lengths: &[usize]) -> Tensor<3> {
-        let (k, v) = (self.key.forward(kv.clone()), self.value.forward(kv));
-        self.output
-            .forward(attention(self.query.forward(q), k, v, self.heads, key_lengths))
+    pub fn forward(&self, q: Tensor<3>, kv: Tensor<3>, key_lengths: &[usize], p: Precision) -> Tensor<3> {
+        let (k, v) = (linear(&self.key, kv.clone(), p), linear(&self.value, kv, p));
+        let context = attention(linear(&self.query, q, p), k, v, self.heads, key_lengths, p);
+        linear(&self.output, context, p)
     }
 }
 
@@ -101,6 +102,7 @@ impl TransformerConfig {
         Transformer {
             layers,
             norm: LayerNormConfig::new(self.d_model).init(device),
+            precision: Precision::F32,
         }
     }
 }
@@ -125,18 +127,18 @@ pub struct Side {
 }
 
 impl CrossLayer {
-    fn forward(&self, s: Side, t: Side) -> (Side, Side) {
+    fn forward(&self, s: Side, t: Side, p: Precision) -> (Side, Side) {
         let sa = |x: &Side| {
             let h = self.norm1.forward(x.feats.clone()) + x.pos.clone();
-            x.feats.clone() + self.self_attn.forward(h.clone(), h, &x.lengths)
+            x.feats.clone() + self.self_attn.forward(h.clone(), h, &x.lengths, p)
         };
         let s1 = sa(&s);
         let t1 = sa(&t);
         let hs = self.norm2.forward(s1.clone()) + s.pos.clone();
         let ht = self.norm2.forward(t1.clone()) + t.pos.clone();
-        let s2 = s1 + self.cross_attn.forward(hs.clone(), ht.clone(), &t.lengths);
-        let t2 = t1 + self.cross_attn.forward(ht, hs, &s.lengths);
-        let ff = |x: Tensor<3>| x.clone() + self.ff2.forward(relu(self.ff1.forward(self.norm3.forward(x))));
+        let s2 = s1 + self.cross_attn.forward(hs.clone(), ht.clone(), &t.lengths, p);
+        let t2 = t1 + self.cross_attn.forward(ht, hs, &s.lengths, p);
+        let ff = |x: Tensor<3>| x.clone() + linear(&self.ff2, relu(linear(&self.ff1, self.norm3.forward(x), p)), p);
         (Side { feats: ff(s2), ..s }, Side { feats: ff(t2), ..t })
     }
 }
@@ -145,13 +147,16 @@ impl CrossLayer {
 pub struct Transformer {
     pub layers: Vec<CrossLayer>,
     pub norm: LayerNorm,
+    /// Of the linear layers' and the attention's matmuls.
+    #[module(skip)]
+    pub precision: Precision,
 }
 
 impl Transformer {
     /// Conditions each cloud's features on the other's; returns the enhanced features.
     pub fn forward(&self, mut s: Side, mut t: Side) -> (Tensor<3>, Tensor<3>) {
         for layer in &self.layers {
-            (s, t) = layer.forward(s, t);
+            (s, t) = layer.forward(s, t, self.precision);
         }
         (self.norm.forward(s.feats), self.norm.forward(t.feats))
     }

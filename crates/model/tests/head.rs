@@ -174,7 +174,7 @@ fn outlier_problem(device: &Device) -> (Tensor<3>, Tensor<3>, Tensor<3>, Tensor<
 fn estimate(cfg: HeadConfig, device: &Device) -> (Rigid, superreg_model::HeadOutput) {
     let (fx, fy, px, py, _) = outlier_problem(device);
     let head = cfg.init(device);
-    let out = head.forward(fx, fy, &px, &py, &[100], &[100]);
+    let out = head.forward(fx, fy, &px, &py, [&[100], &[100]], false);
     let r = values(out.rotation.clone());
     let t = values(out.translation.clone());
     let rows = [
@@ -241,7 +241,7 @@ fn the_pose_is_differentiable_in_the_features() {
             filter: Filter::default(),
         }
         .init(&device);
-        let out = head.forward(fx.clone(), fy.clone(), &px, &py, &[100], &[100]);
+        let out = head.forward(fx.clone(), fy.clone(), &px, &py, [&[100], &[100]], false);
         let grads = (out.rotation.sum() + out.translation.sum()).backward();
         let g = values(fx.grad(&grads).unwrap());
         assert!(

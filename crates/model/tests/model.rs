@@ -186,3 +186,74 @@ fn wgpu_gradients_match_ndarray() {
         cpu.len()
     );
 }
+
+/// Half precision on wgpu (where the adapter has f16): the same seeded model's forward pass
+/// with the backbone's and the transformer's matmuls in f16 stays close to f32 (the bound is
+/// f16's own: ~1e-3 relative per product, through the whole network), and a training step's
+/// loss and gradients reach the f32 parameters, finite and close to f32's.
+#[cfg(all(feature = "ndarray", feature = "wgpu"))]
+#[test]
+fn wgpu_half_precision_forward_is_close_to_f32() {
+    use superreg_model::host::floats;
+    use superreg_model::precision::Precision;
+    let device = wgpu();
+    if !Precision::F16.supported_on(&device) {
+        eprintln!("this wgpu adapter has no f16 arithmetic: nothing to compare");
+        assert!(std::env::var("CI").is_err(), "CI's lavapipe is expected to have f16");
+        return;
+    }
+    let (cfg, pcfg) = configs();
+    let (pyr, _) = two_pairs(&pcfg);
+    let pairs = [&pyr[0], &pyr[2]];
+    let run = |precision: Precision| {
+        let model = superreg_model::ModelConfig {
+            precision,
+            ..cfg.clone()
+        }
+        .init(&device);
+        let out = model.forward(&to_batch(&pairs, 1, &device));
+        [floats(out.src.feats), floats(out.tgt.feats), floats(out.head.rotation)]
+    };
+    let (full, half) = (run(Precision::F32), run(Precision::F16));
+    let d: Vec<f32> = full.iter().zip(&half).map(|(a, b)| worst(a, b)).collect();
+    eprintln!(
+        "f16 against f32 on wgpu: features {} / {}, rotation {}",
+        d[0], d[1], d[2]
+    );
+    assert!(d[0] < 0.05 && d[1] < 0.05, "features differ by {} / {}", d[0], d[1]);
+    assert!(d[2] < 0.02, "rotations differ by {}", d[2]);
+
+    let (pyr, poses) = two_pairs(&pcfg);
+    let train = |precision: Precision| {
+        let device = device.clone().autodiff();
+        let model = superreg_model::ModelConfig {
+            precision,
+            ..cfg.clone()
+        }
+        .init(&device);
+        let out = model.forward(&to_batch(&pyr.iter().collect::<Vec<_>>(), 2, &device));
+        let l = loss_of(&model, &out, &poses);
+        let total = l.total.clone().into_scalar::<f32>();
+        let grads = l.total.backward();
+        let g = model
+            .feat_proj
+            .weight
+            .val()
+            .grad(&grads)
+            .expect("a gradient for the projection");
+        (total, floats(g))
+    };
+    let ((l32, g32), (l16, g16)) = (train(Precision::F32), train(Precision::F16));
+    let scale = g32.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+    eprintln!(
+        "f16 training step: loss {l16} (f32 {l32}), projection gradient within {} of its scale {scale}",
+        worst(&g16, &g32) / scale
+    );
+    assert!(g16.iter().all(|v| v.is_finite()));
+    assert!((l16 - l32).abs() < 0.02 * l32.abs(), "loss {l16} against {l32}");
+    assert!(
+        worst(&g16, &g32) < 0.1 * scale,
+        "projection gradients differ by {}",
+        worst(&g16, &g32)
+    );
+}

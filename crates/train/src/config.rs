@@ -10,6 +10,7 @@ use superreg_geometry::ransac::RansacConfig;
 use superreg_model::backbone::{BackboneConfig, BlockKind};
 use superreg_model::filter::Filter;
 use superreg_model::matching::{MatcherConfig, MatcherKind};
+use superreg_model::precision::Precision;
 use superreg_model::transformer::TransformerConfig;
 use superreg_model::{HeadConfig, ModelConfig};
 
@@ -164,6 +165,10 @@ pub struct ModelSection {
     pub d_ff: usize,
     #[serde(default = "defaults::layers")]
     pub transformer_layers: usize,
+    /// Of the backbone's and the transformer's matmuls: `f32` (default), or `f16` / `bf16`
+    /// with f32 accumulation on GPU backends that have the arithmetic.
+    #[serde(default)]
+    pub precision: Precision,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -429,6 +434,13 @@ impl Config {
         if m.num_kernel_points == 0 {
             bail!("model.num_kernel_points: must be at least 1");
         }
+        if m.precision != Precision::F32 && !m.precision.supported_on(&superreg_model::inference_device()) {
+            bail!(
+                "model.precision: \"{}\" needs a backend with that arithmetic, and this build's `{}` backend has none; use \"f32\" (half precision runs on GPU backends: --features wgpu or cuda)",
+                m.precision.name(),
+                superreg_model::BACKEND
+            );
+        }
         let x = &self.matcher;
         if !(x.top_k_fraction > 0.0 && x.top_k_fraction <= 1.0) {
             bail!("matcher.top_k_fraction: must be in (0, 1], got {}", x.top_k_fraction);
@@ -570,6 +582,7 @@ impl Config {
                 filter,
             },
             seed: self.seed,
+            precision: m.precision,
         }
     }
 }
@@ -587,6 +600,19 @@ mod tests {
             Config::load(&root.join(format!("{name}.toml"))).unwrap();
         }
         assert_eq!(Config::parse(OK).unwrap().preprocessing.num_levels, 3);
+    }
+
+    /// Half precision on a backend without it is refused by name; an unknown precision too.
+    #[test]
+    fn precision_is_checked_against_the_backend() {
+        let with = |p: &str| Config::parse(&format!("{OK}precision = \"{p}\"\n"));
+        assert_eq!(with("f32").unwrap().model().precision, Precision::F32);
+        let e = with("f16x").unwrap_err().to_string();
+        assert!(e.contains("f16x"), "{e}");
+        if superreg_model::backend::uses_host_kernels(&superreg_model::inference_device()) {
+            let e = with("f16").unwrap_err().to_string();
+            assert!(e.contains("model.precision") && e.contains("ndarray"), "{e}");
+        }
     }
 
     #[test]

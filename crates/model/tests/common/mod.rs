@@ -42,6 +42,7 @@ pub fn configs() -> (ModelConfig, PyramidConfig) {
             transformer,
             head: HeadConfig::default(),
             seed: 11,
+            precision: Default::default(),
         },
         pyramid,
     )

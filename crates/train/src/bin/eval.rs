@@ -104,9 +104,17 @@ fn main() -> Result<()> {
     // The model and its preprocessing are the checkpoint's; the dataset, the matcher ablation
     // and the evaluation settings are the given config's.
     let mut cfg = ck.config.clone();
-    if given.model != cfg.model || given.preprocessing != cfg.preprocessing {
+    // The matmul precision is an inference choice: the given config's (`--set model.precision=f16`).
+    let precision = given.model.precision;
+    let model_differs = superreg_train::config::ModelSection {
+        precision: cfg.model.precision,
+        ..given.model.clone()
+    } != cfg.model;
+    if model_differs || given.preprocessing != cfg.preprocessing {
         tracing::warn!("the config's [model] / [preprocessing] differ from the checkpoint's; using the checkpoint's");
     }
+    cfg.model.precision = precision;
+    ck.model = ck.model.with_precision(precision);
     cfg.dataset = given.dataset.clone();
     cfg.evaluation = given.evaluation.clone();
     cfg.matcher = given.matcher.clone();
