@@ -25,11 +25,13 @@ pub struct Working {
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Augment {
-    /// Each cloud keeps the `p_keep` fraction of its points farthest along a random direction
-    /// through its centroid (RPMNet's RandomCrop). Sets the index-based overlap labels: a point
-    /// overlaps when its clean index survives the other cloud's crop.
+    /// Each cloud keeps the points beyond a plane through its centroid normal to a random
+    /// direction: the `p_keep` fraction farthest along it, or at `p_keep = 0.5` exactly the
+    /// half space `dist > 0` (RPMNet's RandomCrop, so ModelLoNet's pairs are the reference's).
+    /// Sets the index-based overlap labels: a point overlaps when its clean index survives the
+    /// other cloud's crop.
     Crop { p_keep: f64 },
-    /// Moves the source by `Rx Ry Rz` with each angle uniform in `[0, max_angle_deg]` and a
+    /// Moves the source by `Rx Ry Rz` (that order) with each angle uniform in `[0, max_angle_deg]` and a
     /// translation uniform in `[-max_translation, max_translation]^3`.
     RandomRigid { max_angle_deg: f64, max_translation: f64 },
     /// Exactly `count` points per cloud: without replacement when there are enough, else all
@@ -41,14 +43,16 @@ pub enum Augment {
     Shuffle,
     /// At most `max` points per cloud, a random subset of larger clouds (3DMatch's 30k cap).
     Cap { max: usize },
-    /// A small random motion of each cloud about its centroid (RegTR's "small" perturbation):
+    /// A small random motion of one cloud (a coin flip: source or target, as the reference)
+    /// about its centroid (RegTR's "small" perturbation):
     /// a rotation vector with each component `N(0, rotation_sigma^2)` (radians) and a
     /// translation with each component `N(0, translation_sigma^2)`.
     Perturb {
         rotation_sigma: f64,
         translation_sigma: f64,
     },
-    /// A large random motion of each cloud (RegTR's "large", KITTI): Euler `zyx` angles uniform
+    /// A large random motion of one cloud (a coin flip, as the reference; RegTR's "large",
+    /// KITTI): Euler `zyx` angles uniform
     /// in `[0, 2 pi)` and a translation uniform in `[-max_translation, max_translation]^3`.
     LargePerturb { max_translation: f64 },
     /// Swaps source and target (inverting the pose) with probability one half.
@@ -84,18 +88,35 @@ fn crop_indices(points: &[[f32; 3]], p_keep: f64, rng: &mut ChaCha8Rng) -> Vec<u
             break d.map(|v| v / n);
         }
     };
-    let count = points.len() as f64;
-    let c: [f64; 3] = std::array::from_fn(|k| points.iter().map(|p| p[k] as f64).sum::<f64>() / count);
+    half_space(points, dir, p_keep)
+}
+
+/// RPMNet's crop rule along unit `dir` through the centroid: at `p_keep = 0.5` the points in
+/// front of the plane (`dist > 0`), otherwise those above the `(1 - p_keep)` percentile of the
+/// distances (numpy's linear interpolation), in input order; at least one point.
+fn half_space(points: &[[f32; 3]], dir: [f64; 3], p_keep: f64) -> Vec<usize> {
+    let c = centroid(points);
     let dist: Vec<f64> = points
         .iter()
         .map(|p| (0..3).map(|k| (p[k] as f64 - c[k]) * dir[k]).sum())
         .collect();
-    let kept = ((p_keep * count).round() as usize).clamp(1, points.len());
-    let mut order: Vec<usize> = (0..points.len()).collect();
-    order.sort_by(|&a, &b| dist[b].total_cmp(&dist[a]).then(a.cmp(&b)));
-    order.truncate(kept);
-    order.sort_unstable();
-    order
+    let threshold = if p_keep == 0.5 {
+        0.0
+    } else {
+        let mut sorted = dist.clone();
+        sorted.sort_by(f64::total_cmp);
+        let at = (1.0 - p_keep) * (sorted.len().max(1) - 1) as f64;
+        let (lo, frac) = (at.floor() as usize, at - at.floor());
+        let hi = (lo + 1).min(sorted.len() - 1);
+        sorted[lo] + frac * (sorted[hi] - sorted[lo])
+    };
+    let kept: Vec<usize> = (0..points.len()).filter(|&i| dist[i] > threshold).collect();
+    if kept.is_empty() {
+        // Every point on the plane (a degenerate cloud): keep the farthest one.
+        let best = (0..points.len()).max_by(|&a, &b| dist[a].total_cmp(&dist[b]));
+        return best.into_iter().collect();
+    }
+    kept
 }
 
 fn resample_indices(n: usize, count: usize, rng: &mut ChaCha8Rng) -> Vec<usize> {
@@ -170,7 +191,7 @@ impl Working {
                 let max = max_angle_deg.to_radians();
                 let angles: [f64; 3] = std::array::from_fn(|_| rng.random::<f64>() * max);
                 let t: [f64; 3] = std::array::from_fn(|_| rng.random_range(-1.0..=1.0) * max_translation);
-                let m = Rigid::from_translation(t).compose(&Rigid::from_euler_xyz(angles[0], angles[1], angles[2]));
+                let m = Rigid::from_translation(t).compose(&Rigid::from_rx_ry_rz(angles[0], angles[1], angles[2]));
                 for p in &mut self.src {
                     *p = m.apply_f32(p);
                 }
@@ -209,6 +230,8 @@ impl Working {
                 rotation_sigma,
                 translation_sigma,
             } => {
+                // The reference moves one cloud, chosen by a coin flip.
+                let source = rng.random::<bool>();
                 let mut draw = |c: [f64; 3]| {
                     let v: [f64; 3] = std::array::from_fn(|_| normal(rng) * rotation_sigma);
                     let t: [f64; 3] = std::array::from_fn(|_| normal(rng) * translation_sigma);
@@ -220,11 +243,11 @@ impl Working {
                     };
                     about(&r, c, t)
                 };
-                let ms = draw(centroid(&self.src));
-                let mt = draw(centroid(&self.tgt));
-                self.move_both(&ms, &mt);
+                let m = draw(centroid(if source { &self.src } else { &self.tgt }));
+                self.move_one(source, &m);
             }
             Augment::LargePerturb { max_translation } => {
+                let source = rng.random::<bool>();
                 let mut draw = || {
                     let a: [f64; 3] = std::array::from_fn(|_| rng.random::<f64>() * std::f64::consts::TAU);
                     let t: [f64; 3] = std::array::from_fn(|_| rng.random_range(-1.0..=1.0) * max_translation);
@@ -233,9 +256,8 @@ impl Working {
                     let x = Rigid::from_axis_angle([1.0, 0.0, 0.0], a[2]);
                     Rigid::from_translation(t).compose(&z.compose(&y).compose(&x))
                 };
-                let ms = draw();
-                let mt = draw();
-                self.move_both(&ms, &mt);
+                let m = draw();
+                self.move_one(source, &m);
             }
             Augment::Swap => {
                 if rng.random::<bool>() {
@@ -248,15 +270,17 @@ impl Working {
         }
     }
 
-    /// Moves the source by `ms` and the target by `mt`, keeping the pose consistent.
-    fn move_both(&mut self, ms: &Rigid, mt: &Rigid) {
-        for p in &mut self.src {
-            *p = ms.apply_f32(p);
+    /// Moves the source (`source`) or the target by `m`, keeping the pose consistent.
+    fn move_one(&mut self, source: bool, m: &Rigid) {
+        let cloud = if source { &mut self.src } else { &mut self.tgt };
+        for p in cloud.iter_mut() {
+            *p = m.apply_f32(p);
         }
-        for p in &mut self.tgt {
-            *p = mt.apply_f32(p);
-        }
-        self.pose = mt.compose(&self.pose).compose(&ms.inverse());
+        self.pose = if source {
+            self.pose.compose(&m.inverse())
+        } else {
+            m.compose(&self.pose)
+        };
     }
 
     /// Runs `steps` in order with one random stream seeded by `seed`.
@@ -374,13 +398,61 @@ mod tests {
         assert_ne!(a.src, Working::from_clean(&clean).run(&modelnet_protocol(0.7), 10).src);
     }
 
+    /// RPMNet's rule: `dist > 0` at 0.5 (ModelLoNet), numpy's percentile otherwise.
+    #[test]
+    fn crop_follows_rpmnets_rule() {
+        let clean = sphere(1000);
+        let dir = [0.48, -0.6, 0.64]; // unit length
+        let c = centroid(&clean);
+        let dist: Vec<f64> = clean
+            .iter()
+            .map(|p| (0..3).map(|k| (p[k] as f64 - c[k]) * dir[k]).sum())
+            .collect();
+        let positive: Vec<usize> = (0..clean.len()).filter(|&i| dist[i] > 0.0).collect();
+        assert_eq!(half_space(&clean, dir, 0.5), positive);
+        // 0.7: the threshold interpolates sorted[299] and sorted[300] (at 0.3 x 999 = 299.7),
+        // so the 700 largest distances stay.
+        let kept = half_space(&clean, dir, 0.7);
+        assert_eq!(kept.len(), 700);
+        let lowest_kept = kept.iter().map(|&i| dist[i]).fold(f64::INFINITY, f64::min);
+        let dropped = (0..clean.len()).filter(|i| !kept.contains(i));
+        assert!(dropped.map(|i| dist[i]).all(|d| d < lowest_kept));
+    }
+
+    /// The ModelNet rotation is `Rx(a) Ry(b) Rz(c)` of the drawn angles, written out here by
+    /// hand, and the pose is its inverse.
+    #[test]
+    fn random_rigid_rotates_by_rx_ry_rz() {
+        let clean = sphere(50);
+        let (max_angle_deg, max_translation) = (45.0f64, 0.5);
+        let mut w = Working::from_clean(&clean);
+        w.apply(
+            &Augment::RandomRigid {
+                max_angle_deg,
+                max_translation,
+            },
+            &mut ChaCha8Rng::seed_from_u64(4),
+        );
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let a: [f64; 3] = std::array::from_fn(|_| rng.random::<f64>() * max_angle_deg.to_radians());
+        let t: [f64; 3] = std::array::from_fn(|_| rng.random_range(-1.0..=1.0) * max_translation);
+        let (s, c) = (a.map(f64::sin), a.map(f64::cos));
+        let rx = nalgebra::Matrix3::new(1.0, 0.0, 0.0, 0.0, c[0], -s[0], 0.0, s[0], c[0]);
+        let ry = nalgebra::Matrix3::new(c[1], 0.0, s[1], 0.0, 1.0, 0.0, -s[1], 0.0, c[1]);
+        let rz = nalgebra::Matrix3::new(c[2], -s[2], 0.0, s[2], c[2], 0.0, 0.0, 0.0, 1.0);
+        let moved = Rigid::new(rx * ry * rz, nalgebra::Vector3::new(t[0], t[1], t[2]));
+        let back = w.pose.compose(&moved);
+        let off = (back.rotation - nalgebra::Matrix3::identity()).norm();
+        assert!(off < 1e-12 && back.translation.norm() < 1e-12, "{back:?}");
+    }
+
     #[test]
     fn crop_keeps_a_half_space_and_labels_match_a_direct_count() {
         let clean = sphere(1000);
         let mut w = Working::from_clean(&clean);
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         w.apply(&Augment::Crop { p_keep: 0.5 }, &mut rng);
-        assert_eq!(w.src.len(), 500);
+        assert!((450..=550).contains(&w.src.len()), "{}", w.src.len());
         let tgt: std::collections::HashSet<u32> = w.tgt_ids.iter().copied().collect();
         let expected: Vec<bool> = w.src_ids.iter().map(|i| tgt.contains(i)).collect();
         assert_eq!(w.src_overlap.as_ref().unwrap(), &expected);
@@ -445,5 +517,18 @@ mod tests {
         .run(&[SMALL_PERTURB], 3);
         let c = centroid(&w.src);
         assert!((c[0] - 10.0).abs() < 0.4 && c[1].abs() < 0.4, "{c:?}");
+        // Each perturbation moves exactly one cloud, the source about half of the time.
+        for step in [SMALL_PERTURB, Augment::LargePerturb { max_translation: 4.0 }] {
+            let moved_source = (0..100)
+                .filter(|&s| {
+                    let w = Working::from_clean(&clean).run(&[step], s);
+                    let (src_moved, tgt_moved) = (w.src != clean, w.tgt != clean);
+                    assert!(src_moved != tgt_moved, "seed {s}: exactly one cloud moves");
+                    assert_consistent(&w, 1e-4);
+                    src_moved
+                })
+                .count();
+            assert!((30..70).contains(&moved_source), "{moved_source} of 100");
+        }
     }
 }

@@ -45,6 +45,15 @@ impl Rigid {
         Self::new(*r.matrix(), Vector3::zeros())
     }
 
+    /// `R = Rx(a) Ry(b) Rz(c)` (radians): the order of RPMNet's `RandomTransformSE3_euler`,
+    /// which the ModelNet protocol draws its rotations in.
+    pub fn from_rx_ry_rz(a: f64, b: f64, c: f64) -> Self {
+        let r = Rotation3::from_axis_angle(&Vector3::x_axis(), a)
+            * Rotation3::from_axis_angle(&Vector3::y_axis(), b)
+            * Rotation3::from_axis_angle(&Vector3::z_axis(), c);
+        Self::new(*r.matrix(), Vector3::zeros())
+    }
+
     /// Reads the upper 3x4 block of a homogeneous matrix.
     pub fn from_matrix4(m: &Matrix4<f64>) -> Self {
         Self::new(

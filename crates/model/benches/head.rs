@@ -22,6 +22,7 @@ fn main() {
         let device = if train { training_device() } else { inference_device() };
         let head = HeadConfig {
             filter,
+            train_filter: filter,
             ..Default::default()
         }
         .init(&device);

@@ -16,7 +16,12 @@ use crate::matching::{Correspondences, MatcherConfig, MatcherKind, SinkhornParam
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct HeadConfig {
     pub matcher: MatcherConfig,
+    /// At inference (`eval`, `register`, validation): the paper's Table 4 treats the filter as
+    /// an inference choice.
     pub filter: Filter,
+    /// In training, i.e. on an autodiff device (the released code trains without one;
+    /// superreg's demo trains better with the top-k filter, see BENCHMARKS.md).
+    pub train_filter: Filter,
 }
 
 impl HeadConfig {
@@ -117,6 +122,11 @@ impl RegistrationHead {
         sync: bool,
     ) -> HeadOutput {
         let cfg = &self.config;
+        let filter = if fx.device().is_autodiff() {
+            cfg.train_filter
+        } else {
+            cfg.filter
+        };
         let clock = std::time::Instant::now();
         let c = correlation(fx, fy, lengths_x, lengths_y, &cfg.matcher, self.sinkhorn.as_ref());
         let all = correspondences(&c, lengths_x, lengths_y);
@@ -124,7 +134,7 @@ impl RegistrationHead {
             .into_iter()
             .map(|a| {
                 let k = a.len();
-                let kept = match cfg.filter {
+                let kept = match filter {
                     Filter::TopK { fraction, min_keep } => keep_top(&a, top_k_count(k, fraction, min_keep)),
                     Filter::Ransac { top_k: Some(f), .. } => keep_top(&a, top_k_count(k, f, 3)),
                     Filter::None | Filter::Ransac { top_k: None, .. } => a.clone(),
@@ -136,7 +146,7 @@ impl RegistrationHead {
             crate::model::sync(&p.kept.weights);
         }
         let matching_seconds = clock.elapsed().as_secs_f64();
-        let (rotation, translation) = match cfg.filter {
+        let (rotation, translation) = match filter {
             Filter::Ransac { ransac: rc, .. } => self.ransac_poses(&pairs, px, py, rc),
             _ => Self::kabsch_poses(&pairs, px, py),
         };
@@ -197,7 +207,22 @@ impl RegistrationHead {
             };
             let pose = match ransac(&src, &tgt, &w, &rc) {
                 Some(r) => r.pose,
-                None => superreg_geometry::kabsch::weighted_kabsch(&src, &tgt, &w).unwrap_or_default(),
+                None => match superreg_geometry::kabsch::weighted_kabsch(&src, &tgt, &w) {
+                    Ok(pose) => {
+                        tracing::warn!(
+                            "pair {b}: RANSAC found no consensus among {} correspondences; using weighted Kabsch",
+                            w.len()
+                        );
+                        pose
+                    }
+                    Err(e) => {
+                        tracing::warn!(
+                            "pair {b}: neither RANSAC nor weighted Kabsch can solve {} correspondences ({e}); the pose is the identity",
+                            w.len()
+                        );
+                        Default::default()
+                    }
+                },
             };
             rs.extend(pose.rotation.transpose().as_slice().iter().copied());
             ts.extend(pose.translation.iter().copied());

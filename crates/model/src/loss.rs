@@ -13,8 +13,20 @@ use superreg_geometry::transform::Rigid;
 use crate::init::Seeder;
 use crate::model::{ModelOutput, Superpoints};
 
+/// How the transformation loss reduces `|T_gt x_i - T_pred x_i|` over a pair's points.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TransformL1 {
+    /// The paper: the L1 norm (summed over x, y, z), averaged over the points.
+    #[default]
+    Paper,
+    /// The released code: averaged over the points and the coordinates (a third of `Paper`).
+    Release,
+}
+
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LossConfig {
+    pub transform_l1: TransformL1,
     pub transform_weight: f64,
     pub feature_weight: f64,
     pub overlap_weight: f64,
@@ -87,8 +99,13 @@ fn pose_tensors(poses: &[Rigid], device: &Device) -> (Tensor<3>, Tensor<2>) {
     )
 }
 
-/// `sum_b mean_{i, xyz} |T_gt x_i - T_pred x_i|` over each pair's source superpoints.
-pub fn transform_loss(out: &ModelOutput, poses: &[Rigid]) -> Tensor<1> {
+/// `sum_b mean_i |T_gt x_i - T_pred x_i|_1` over each pair's source superpoints (`Paper`), or
+/// with the mean over the coordinates too (`Release`).
+pub fn transform_loss(out: &ModelOutput, poses: &[Rigid], reduction: TransformL1) -> Tensor<1> {
+    let per_point = match reduction {
+        TransformL1::Paper => 3.0,
+        TransformL1::Release => 1.0,
+    };
     let device = out.src.points.device();
     let (rg, tg) = pose_tensors(poses, &device);
     let parts: Vec<Tensor<1>> = (0..poses.len())
@@ -101,7 +118,7 @@ pub fn transform_loss(out: &ModelOutput, poses: &[Rigid]) -> Tensor<1> {
             };
             let pred = apply(out.head.rotation.clone(), out.head.translation.clone());
             let gt = apply(rg.clone(), tg.clone());
-            (pred - gt).abs().mean().reshape([1])
+            ((pred - gt).abs().mean() * per_point).reshape([1])
         })
         .collect();
     Tensor::cat(parts, 0).sum()
@@ -156,6 +173,10 @@ pub fn feature_loss(nce: &InfoNce, out: &ModelOutput, poses: &[Rigid], cfg: &Los
             }
         }
         if anchors.is_empty() {
+            tracing::warn!(
+                "InfoNCE: pair {b} has no source superpoint within the positive radius {} of a target one under the ground truth; it adds no feature loss",
+                cfg.positive_radius
+            );
             continue;
         }
         let a = anchors.len();
@@ -179,6 +200,7 @@ pub fn feature_loss(nce: &InfoNce, out: &ModelOutput, poses: &[Rigid], cfg: &Los
         parts.push((lse - pos).mean().reshape([1]));
     }
     if parts.is_empty() {
+        // Warned per pair above; the other losses still train the step.
         return Tensor::zeros([1], &device);
     }
     Tensor::cat(parts, 0).mean()
@@ -186,7 +208,7 @@ pub fn feature_loss(nce: &InfoNce, out: &ModelOutput, poses: &[Rigid], cfg: &Los
 
 /// All losses and their weighted total.
 pub fn losses(nce: &InfoNce, out: &ModelOutput, targets: &Targets, cfg: &LossConfig) -> Losses {
-    let transform = transform_loss(out, &targets.poses);
+    let transform = transform_loss(out, &targets.poses, cfg.transform_l1);
     let feature = feature_loss(nce, out, &targets.poses, cfg);
     let overlap_src = overlap_loss(&out.src, &targets.src_overlap);
     let overlap_tgt = overlap_loss(&out.tgt, &targets.tgt_overlap);

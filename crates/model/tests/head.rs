@@ -227,6 +227,20 @@ fn head_recovers_the_pose_through_70_percent_outliers() {
     assert!(rotation_error_deg(&est, &truth) < 0.01 && translation_error(&est, &truth) < 1e-4);
 }
 
+/// Training and inference filter separately: the autodiff device takes `train_filter`.
+#[test]
+fn training_and_inference_have_their_own_filter() {
+    let cfg = HeadConfig {
+        filter: Filter::None,
+        ..Default::default()
+    };
+    for (device, kept) in [(inference_device(), 100), (training_device(), 15)] {
+        let (fx, fy, px, py, _) = outlier_problem(&device);
+        let out = cfg.init(&device).forward(fx, fy, &px, &py, [&[100], &[100]], false);
+        assert_eq!(out.pairs[0].kept.len(), kept, "autodiff: {}", device.is_autodiff());
+    }
+}
+
 #[test]
 fn the_pose_is_differentiable_in_the_features() {
     let device = training_device();
@@ -238,7 +252,7 @@ fn the_pose_is_differentiable_in_the_features() {
                 kind,
                 ..Default::default()
             },
-            filter: Filter::default(),
+            ..Default::default()
         }
         .init(&device);
         let out = head.forward(fx.clone(), fy.clone(), &px, &py, [&[100], &[100]], false);

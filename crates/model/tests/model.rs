@@ -70,6 +70,41 @@ fn forward_shapes_losses_and_gradients_reach_every_parameter() {
     assert!(v.missing.is_empty(), "parameters without gradient: {:?}", v.missing);
 }
 
+/// The transformation loss is the paper's: per pair the L1 norm of `T_gt x_i - T_pred x_i`
+/// (summed over x, y, z) averaged over the source superpoints, summed over the pairs; the
+/// released code's reduction (a mean over the coordinates too) is a third of it.
+#[test]
+fn the_transformation_loss_is_the_papers_l1_norm() {
+    use superreg_model::loss::{TransformL1, transform_loss};
+    let device = superreg_model::inference_device();
+    let (cfg, pcfg) = configs();
+    let (pyr, poses) = two_pairs(&pcfg);
+    let out = cfg
+        .init(&device)
+        .forward(&to_batch(&pyr.iter().collect::<Vec<_>>(), 2, &device));
+    let est = out.head.host_poses();
+    let want: f64 = (0..2)
+        .map(|b| {
+            let pts = out.src.host_points(b);
+            let l1: f64 = pts
+                .iter()
+                .map(|p| {
+                    let (g, e) = (poses[b].apply_f32(p), est[b].apply_f32(p));
+                    (0..3).map(|k| (g[k] as f64 - e[k] as f64).abs()).sum::<f64>()
+                })
+                .sum();
+            l1 / pts.len() as f64
+        })
+        .sum();
+    let value = |r| superreg_model::host::floats(transform_loss(&out, &poses, r))[0] as f64;
+    let (paper, release) = (value(TransformL1::Paper), value(TransformL1::Release));
+    assert!((paper - want).abs() < 1e-4 * want, "{paper} against {want}");
+    assert!(
+        (3.0 * release - paper).abs() < 1e-5 * paper,
+        "{release} x 3 against {paper}"
+    );
+}
+
 /// The lavapipe (wgpu) side of the comparisons; `inference_device()` may be CUDA when that
 /// feature is built too.
 #[cfg(all(feature = "ndarray", feature = "wgpu"))]

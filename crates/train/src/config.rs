@@ -9,6 +9,7 @@ use superreg_data::pyramid::PyramidConfig;
 use superreg_geometry::ransac::RansacConfig;
 use superreg_model::backbone::{BackboneConfig, BlockKind};
 use superreg_model::filter::Filter;
+use superreg_model::loss::TransformL1;
 use superreg_model::matching::{MatcherConfig, MatcherKind};
 use superreg_model::precision::Precision;
 use superreg_model::transformer::TransformerConfig;
@@ -45,6 +46,9 @@ pub struct Config {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LossSection {
+    /// `paper` (the L1 norm over x, y, z, averaged over points) or `release` (averaged over
+    /// the coordinates too: a third of the paper's weight).
+    pub transform_l1: TransformL1,
     pub transform_weight: f64,
     pub feature_weight: f64,
     pub overlap_weight: f64,
@@ -55,6 +59,7 @@ pub struct LossSection {
 impl Default for LossSection {
     fn default() -> Self {
         Self {
+            transform_l1: TransformL1::Paper,
             transform_weight: 1.0,
             feature_weight: 0.1,
             overlap_weight: 1.0,
@@ -197,7 +202,11 @@ pub struct MatcherSection {
     pub scale: Option<f64>,
     pub sinkhorn_iterations: usize,
     pub sinkhorn_released_sign: bool,
+    /// At inference (`eval`, `register`, validation).
     pub filter: FilterName,
+    /// In training: `top_k` (default; the demo trains better with it, BENCHMARKS.md) or
+    /// `none` (the released code); RANSAC has no gradient.
+    pub train_filter: FilterName,
     pub top_k_fraction: f64,
     pub min_keep: usize,
     pub ransac_iterations: usize,
@@ -214,6 +223,7 @@ impl Default for MatcherSection {
             sinkhorn_iterations: 3,
             sinkhorn_released_sign: false,
             filter: FilterName::TopK,
+            train_filter: FilterName::TopK,
             top_k_fraction: 0.15,
             min_keep: 3,
             ransac_iterations: 1000,
@@ -442,6 +452,9 @@ impl Config {
             );
         }
         let x = &self.matcher;
+        if x.train_filter == FilterName::Ransac {
+            bail!("matcher.train_filter: \"ransac\" has no gradient; use \"top_k\" or \"none\" in training");
+        }
         if !(x.top_k_fraction > 0.0 && x.top_k_fraction <= 1.0) {
             bail!("matcher.top_k_fraction: must be in (0, 1], got {}", x.top_k_fraction);
         }
@@ -541,7 +554,7 @@ impl Config {
             MatcherName::DualSoftmax => MatcherKind::DualSoftmax,
             MatcherName::Sinkhorn => MatcherKind::Sinkhorn,
         };
-        let filter = match x.filter {
+        let filter = |name: FilterName| match name {
             FilterName::TopK => Filter::TopK {
                 fraction: x.top_k_fraction,
                 min_keep: x.min_keep,
@@ -579,7 +592,8 @@ impl Config {
                     sinkhorn_iterations: x.sinkhorn_iterations,
                     sinkhorn_released_sign: x.sinkhorn_released_sign,
                 },
-                filter,
+                filter: filter(x.filter),
+                train_filter: filter(x.train_filter),
             },
             seed: self.seed,
             precision: m.precision,

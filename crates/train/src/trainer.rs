@@ -121,6 +121,7 @@ fn optimizer(cfg: &Config) -> ModuleOptimizer {
 fn loss_config(cfg: &Config) -> LossConfig {
     let (positive_radius, negative_radius) = cfg.loss_radii();
     LossConfig {
+        transform_l1: cfg.loss.transform_l1,
         transform_weight: cfg.loss.transform_weight,
         feature_weight: cfg.loss.feature_weight,
         overlap_weight: cfg.loss.overlap_weight,

@@ -120,6 +120,7 @@ pub fn targets(out: &ModelOutput, poses: &[Rigid]) -> Targets {
 /// The paper's loss weights at this test's scale.
 pub fn loss_of(model: &RegistrationModel, out: &ModelOutput, poses: &[Rigid]) -> Losses {
     let lcfg = LossConfig {
+        transform_l1: Default::default(),
         transform_weight: 1.0,
         feature_weight: 0.1,
         overlap_weight: 1.0,
