@@ -11,6 +11,7 @@ pub mod loader;
 pub mod logging;
 pub mod pictures;
 pub mod pipeline;
+pub mod progress;
 pub mod protocol_eval;
 pub mod register;
 pub mod trainer;

@@ -27,6 +27,62 @@ pub struct RegisterOptions {
     pub refine_icp: bool,
     /// Refuse clouds with more superpoints than this.
     pub max_superpoints: usize,
+    /// Register in the unit sphere of both clouds ([`Normalization`]) and map the transform
+    /// back to the input units (the default for object-scale checkpoints: [`object_scale`]).
+    pub normalize: bool,
+}
+
+/// Whether a checkpoint's dataset is object-scale (its clouds live in the unit sphere: the
+/// demo shapes, ModelNet / ModelLoNet), so a user's part in millimetres needs normalising.
+pub fn object_scale(cfg: &Config) -> bool {
+    matches!(cfg.dataset.as_ref().map(|d| d.name()), Some("demo" | "modelnet"))
+}
+
+/// One centre and scale for both clouds, as the ModelNet release normalises its shapes into
+/// the unit sphere: the centroid of the two clouds' points together, and the largest distance
+/// from it. `x -> (x - centre) / scale`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Normalization {
+    pub centre: [f64; 3],
+    pub scale: f64,
+}
+
+impl Normalization {
+    pub fn of(src: &[[f32; 3]], tgt: &[[f32; 3]]) -> Normalization {
+        let all = || src.iter().chain(tgt);
+        let n = (src.len() + tgt.len()).max(1) as f64;
+        let centre: [f64; 3] = std::array::from_fn(|k| all().map(|p| p[k] as f64).sum::<f64>() / n);
+        let scale = all()
+            .map(|p| (0..3).map(|k| (p[k] as f64 - centre[k]).powi(2)).sum::<f64>().sqrt())
+            .fold(0.0, f64::max);
+        Normalization {
+            centre,
+            scale: if scale > 0.0 { scale } else { 1.0 },
+        }
+    }
+
+    fn apply(&self, points: &[[f32; 3]]) -> Vec<[f32; 3]> {
+        let c = self.centre;
+        points
+            .iter()
+            .map(|p| std::array::from_fn(|k| ((p[k] as f64 - c[k]) / self.scale) as f32))
+            .collect()
+    }
+
+    fn restore(&self, p: [f32; 3]) -> [f32; 3] {
+        std::array::from_fn(|k| (p[k] as f64 * self.scale + self.centre[k]) as f32)
+    }
+
+    /// A transform between normalised clouds, `(R, t')`, in the input units:
+    /// `x -> R x + scale t' + c - R c`.
+    fn restore_transform(&self, m: &[[f64; 4]; 4]) -> [[f64; 4]; 4] {
+        let mut out = *m;
+        for (i, row) in out.iter_mut().enumerate().take(3) {
+            let rc: f64 = (0..3).map(|k| m[i][k] * self.centre[k]).sum();
+            row[3] = self.scale * m[i][3] + self.centre[i] - rc;
+        }
+        out
+    }
 }
 
 #[derive(Debug, Clone, Default, Serialize)]
@@ -51,6 +107,8 @@ pub struct Registration {
     /// Mean predicted overlap probability of the source and target superpoints.
     pub predicted_overlap: [f64; 2],
     pub icp_fitness: Option<f64>,
+    /// The centre and scale the clouds were registered at, when normalised.
+    pub normalization: Option<Normalization>,
     pub warnings: Vec<String>,
     pub times: RegisterTimes,
     /// The kept correspondences' source superpoints (source frame) and weights.
@@ -76,8 +134,35 @@ fn sigmoid_mean(logits: Vec<f32>) -> f64 {
     logits.iter().map(|&z| 1.0 / (1.0 + (-z as f64).exp())).sum::<f64>() / logits.len().max(1) as f64
 }
 
-/// Registers `src` onto `tgt` with `model` (trained with `cfg`).
+/// Registers `src` onto `tgt` with `model` (trained with `cfg`); with `opts.normalize`, in
+/// the clouds' common unit sphere, the transform (and the kept points) back in input units.
 pub fn register(
+    cfg: &Config,
+    model: &RegistrationModel,
+    device: &Device,
+    src: &[[f32; 3]],
+    tgt: &[[f32; 3]],
+    opts: &RegisterOptions,
+) -> Result<Registration> {
+    if !opts.normalize {
+        return register_as_given(cfg, model, device, src, tgt, opts);
+    }
+    let n = Normalization::of(src, tgt);
+    let inner = RegisterOptions {
+        voxel: opts.voxel.map(|v| v / n.scale),
+        ..opts.clone()
+    };
+    let mut r = register_as_given(cfg, model, device, &n.apply(src), &n.apply(tgt), &inner)?;
+    r.transform = n.restore_transform(&r.transform);
+    r.network_transform = n.restore_transform(&r.network_transform);
+    for (p, _) in &mut r.kept_points {
+        *p = n.restore(*p);
+    }
+    r.normalization = Some(n);
+    Ok(r)
+}
+
+fn register_as_given(
     cfg: &Config,
     model: &RegistrationModel,
     device: &Device,
@@ -139,13 +224,7 @@ pub fn register(
         .collect();
     let logits = |sp: &superreg_model::model::Superpoints| {
         let n = sp.lengths[0];
-        sp.overlap_logits
-            .clone()
-            .slice([0..1, 0..n])
-            .into_data()
-            .convert::<f32>()
-            .try_into_vec::<f32>()
-            .unwrap_or_default()
+        superreg_model::host::floats(sp.overlap_logits.clone().slice([0..1, 0..n]))
     };
     let clock = Instant::now();
     let (pose, fitness) = if opts.refine_icp {
@@ -166,6 +245,7 @@ pub fn register(
         mean_weight: w.iter().map(|&v| v as f64).sum::<f64>() / w.len().max(1) as f64,
         predicted_overlap: [sigmoid_mean(logits(&out.src)), sigmoid_mean(logits(&out.tgt))],
         icp_fitness: fitness,
+        normalization: None,
         warnings,
         times: RegisterTimes {
             preprocess,
@@ -181,4 +261,56 @@ pub fn register(
         },
         kept_points,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use superreg_data::PairDataset;
+    use superreg_data::demo::{DemoDataset, Split};
+
+    /// A pair scaled by 1000 and shifted registers, normalised, to the same rotation as the
+    /// pair itself, with the translation in its own units: `t' = 1000 t + d - R d`.
+    #[test]
+    fn normalised_registration_is_invariant_to_units_and_position() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/demo.toml");
+        let cfg = Config::load(std::path::Path::new(path)).unwrap();
+        assert!(object_scale(&cfg));
+        let device = superreg_model::inference_device();
+        let model = cfg.model().init(&device);
+        let pair = DemoDataset::new(Split::Test, 4, cfg.seed, 0.7).get(2, 7).unwrap();
+        let d = [120.0, -35.5, 980.25];
+        let far = |c: &[[f32; 3]]| -> Vec<[f32; 3]> {
+            c.iter()
+                .map(|p| std::array::from_fn(|k| (p[k] as f64 * 1000.0 + d[k]) as f32))
+                .collect()
+        };
+        let opts = RegisterOptions {
+            max_superpoints: 10_000,
+            normalize: true,
+            ..Default::default()
+        };
+        let a = register(&cfg, &model, &device, &pair.src, &pair.tgt, &opts).unwrap();
+        let b = register(&cfg, &model, &device, &far(&pair.src), &far(&pair.tgt), &opts).unwrap();
+        let (ra, rb) = (a.transform, b.transform);
+        for i in 0..3 {
+            for k in 0..3 {
+                assert!(
+                    (ra[i][k] - rb[i][k]).abs() < 1e-4,
+                    "R[{i}][{k}]: {} vs {}",
+                    ra[i][k],
+                    rb[i][k]
+                );
+            }
+            let rd: f64 = (0..3).map(|k| ra[i][k] * d[k]).sum();
+            let want = 1000.0 * ra[i][3] + d[i] - rd;
+            assert!(
+                (rb[i][3] - want).abs() < 0.2,
+                "t[{i}]: {} vs {want} (in thousandths of a unit)",
+                rb[i][3]
+            );
+        }
+        let n = b.normalization.expect("normalised");
+        assert!((n.scale / a.normalization.unwrap().scale - 1000.0).abs() < 1e-2);
+    }
 }

@@ -10,7 +10,6 @@ use anyhow::{Context, Result, bail};
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor};
-use indicatif::{ProgressBar, ProgressStyle};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
@@ -26,6 +25,7 @@ use crate::datasets::{Splits, splits};
 use crate::evaluate::{Summary, evaluate, score, summarise};
 use crate::loader::{Prepared, prefetch, prepare};
 use crate::pipeline::batch;
+use crate::progress::Progress;
 
 /// Files of a run folder.
 pub struct RunPaths {
@@ -329,23 +329,12 @@ pub fn validate(
     overlap_radius: f32,
     label: &str,
 ) -> Result<Summary> {
-    let bar = bar(dataset.len() as u64, label);
+    let bar = Progress::new(dataset.len() as u64, label);
     let results = evaluate(cfg, model, dataset, overlap_radius, &inference_device(), |n| {
         bar.inc(n as u64)
     })?;
     bar.finish_and_clear();
     Ok(summarise(&results))
-}
-
-pub fn bar(len: u64, label: &str) -> ProgressBar {
-    let b = ProgressBar::new(len);
-    b.set_style(
-        ProgressStyle::with_template("{prefix:>10} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta} {msg}")
-            .expect("a valid template")
-            .progress_chars("=> "),
-    );
-    b.set_prefix(label.to_string());
-    b
 }
 
 /// Validates the trainer's model, logs the figures and keeps `best.ckpt` when the success
@@ -425,7 +414,7 @@ pub fn train(cfg: &Config, run_dir: &Path, resume: Option<&Path>) -> Result<Trai
         total_steps,
         bs
     );
-    let progress = bar(total_steps as u64, "train");
+    let progress = Progress::new(total_steps as u64, "train");
     progress.set_position(trainer.position.step as u64);
     let pcfg = cfg.pyramid();
     let mut window: std::collections::VecDeque<(usize, usize)> = Default::default();

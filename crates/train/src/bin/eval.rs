@@ -17,8 +17,8 @@ use superreg_train::benchmark::{assemble, run_pairs, write_outputs};
 use superreg_train::checkpoint;
 use superreg_train::config::Config;
 use superreg_train::datasets::splits;
+use superreg_train::progress::Progress;
 use superreg_train::protocol_eval::{Report, evaluate_3dmatch, render};
-use superreg_train::trainer::bar;
 
 #[derive(Clone, Copy, ValueEnum)]
 enum Protocol {
@@ -140,7 +140,7 @@ fn main() -> Result<()> {
             .join(format!("eval-{name}-{label}"))
     });
     std::fs::create_dir_all(&out).with_context(|| format!("{}: cannot create", out.display()))?;
-    let progress = bar(dataset.len() as u64, label);
+    let progress = Progress::new(dataset.len() as u64, label);
     let records = run_pairs(&cfg, &ck.model, dataset, s.overlap_radius, &device, |n| {
         progress.inc(n as u64)
     })?;

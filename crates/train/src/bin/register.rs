@@ -13,7 +13,7 @@ use superreg_geometry::transform::Rigid;
 use superreg_model::inference_device;
 use superreg_train::checkpoint;
 use superreg_train::pictures::{SOURCE_RGB, TARGET_RGB, colored_ply, pair_picture};
-use superreg_train::register::{RegisterOptions, register};
+use superreg_train::register::{RegisterOptions, object_scale, register};
 
 #[derive(Parser)]
 #[command(about = "Register two point clouds with a trained checkpoint")]
@@ -48,6 +48,11 @@ struct Args {
     /// correspondences' source superpoints coloured by weight (dark purple low, yellow the strongest).
     #[arg(long)]
     picture: Option<PathBuf>,
+    /// Register the clouds as given, also with an object-scale checkpoint (demo, ModelNet),
+    /// which by default registers them in their common unit sphere (one centre and scale for
+    /// both) and maps the transform back to the input units.
+    #[arg(long)]
+    no_normalize: bool,
 }
 
 #[derive(Clone, Copy, PartialEq, clap::ValueEnum)]
@@ -62,10 +67,17 @@ fn main() -> Result<()> {
     let ck = checkpoint::load(&args.checkpoint, &device)?;
     let src = read_cloud(&args.src, args.format)?.finite_only();
     let tgt = read_cloud(&args.tgt, args.format)?.finite_only();
+    let normalize = object_scale(&ck.config) && !args.no_normalize;
+    if normalize {
+        tracing::info!(
+            "object-scale checkpoint: both clouds are registered in their common unit sphere (--no-normalize to turn it off)"
+        );
+    }
     let opts = RegisterOptions {
         voxel: args.voxel,
         refine_icp: args.refine == Some(Refine::Icp),
         max_superpoints: args.max_superpoints,
+        normalize,
     };
     let r = register(&ck.config, &ck.model, &device, &src.points, &tgt.points, &opts)?;
     for w in &r.warnings {
