@@ -221,6 +221,13 @@ mod tests {
             .collect()
     }
 
+    /// `n` points uniform in the cube `[-half, half]^3`.
+    fn random_points(rng: &mut ChaCha8Rng, n: usize, half: f32) -> Vec<[f32; 3]> {
+        (0..n)
+            .map(|_| [0; 3].map(|_: i32| rng.random_range(-half..half)))
+            .collect()
+    }
+
     /// 15 kernel points of radius 0.3, extent 0.25.
     fn test_conv(c_in: usize, c_out: usize, seed: u64, device: &Device) -> KpConv {
         KpConvConfig {
@@ -280,12 +287,8 @@ mod tests {
         let (s, q, l, c_in, c_out) = (40, 17, 9, 5, 7);
         let conv = test_conv(c_in, c_out, 9, &device);
         let mut rng = ChaCha8Rng::seed_from_u64(3);
-        let mut pts = |n: usize| -> Vec<[f32; 3]> {
-            (0..n)
-                .map(|_| [0; 3].map(|_: i32| rng.random_range(-0.4f32..0.4)))
-                .collect()
-        };
-        let (support, query) = (pts(s), pts(q));
+        let support = random_points(&mut rng, s, 0.4);
+        let query = random_points(&mut rng, q, 0.4);
         let mut rng = ChaCha8Rng::seed_from_u64(6);
         let nb = random_neighbors(&mut rng, q * l, s, 4);
         let feats = Tensor::<2>::random([s, c_in], Distribution::Uniform(-0.5, 1.0), &device);
@@ -321,12 +324,8 @@ mod tests {
         let (s, q, l, c_in, c_out) = (30, 12, 6, 4, 5);
         let conv = test_conv(c_in, c_out, 5, &device);
         let mut rng = ChaCha8Rng::seed_from_u64(1);
-        let mut pts = |n: usize| -> Vec<[f32; 3]> {
-            (0..n)
-                .map(|_| [0; 3].map(|_: i32| rng.random_range(-0.5f32..0.5)))
-                .collect()
-        };
-        let (support, query) = (pts(s), pts(q));
+        let support = random_points(&mut rng, s, 0.5);
+        let query = random_points(&mut rng, q, 0.5);
         // Some features negative so the positive-sum count differs from the neighbour count.
         let feats = Tensor::<2>::random([s, c_in], Distribution::Uniform(-0.5, 1.0), &device);
         let mut rng = ChaCha8Rng::seed_from_u64(2);

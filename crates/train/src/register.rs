@@ -144,32 +144,13 @@ pub fn register(
     tgt: &[[f32; 3]],
     opts: &RegisterOptions,
 ) -> Result<Registration> {
-    if !opts.normalize {
-        return register_as_given(cfg, model, device, src, tgt, opts);
-    }
-    let n = Normalization::of(src, tgt);
-    let inner = RegisterOptions {
-        voxel: opts.voxel.map(|v| v / n.scale),
-        ..opts.clone()
+    let norm = opts.normalize.then(|| Normalization::of(src, tgt));
+    let normalised = norm.map(|n| (n.apply(src), n.apply(tgt)));
+    let (src, tgt) = match &normalised {
+        Some((s, t)) => (s.as_slice(), t.as_slice()),
+        None => (src, tgt),
     };
-    let mut r = register_as_given(cfg, model, device, &n.apply(src), &n.apply(tgt), &inner)?;
-    r.transform = n.restore_transform(&r.transform);
-    r.network_transform = n.restore_transform(&r.network_transform);
-    for (p, _) in &mut r.kept_points {
-        *p = n.restore(*p);
-    }
-    r.normalization = Some(n);
-    Ok(r)
-}
-
-fn register_as_given(
-    cfg: &Config,
-    model: &RegistrationModel,
-    device: &Device,
-    src: &[[f32; 3]],
-    tgt: &[[f32; 3]],
-    opts: &RegisterOptions,
-) -> Result<Registration> {
+    let unit = norm.map_or(1.0, |n| n.scale);
     if src.len() < 3 || tgt.len() < 3 {
         bail!(
             "each cloud needs at least 3 finite points (source {}, target {})",
@@ -179,7 +160,10 @@ fn register_as_given(
     }
     let clock = Instant::now();
     let dl = cfg.preprocessing.first_subsampling_dl;
-    let voxel = opts.voxel.or(cfg.preprocessing.voxelize_input.then_some(dl));
+    let voxel = opts
+        .voxel
+        .map(|v| v / unit)
+        .or(cfg.preprocessing.voxelize_input.then_some(dl));
     let (s, t) = match voxel {
         Some(v) => (voxel_subsample(src, v as f32), voxel_subsample(tgt, v as f32)),
         None => (src.to_vec(), tgt.to_vec()),
@@ -237,7 +221,7 @@ fn register_as_given(
     } else {
         (net, None)
     };
-    Ok(Registration {
+    let mut r = Registration {
         transform: pose.to_rows4(),
         network_transform: net.to_rows4(),
         superpoints: counts,
@@ -245,7 +229,7 @@ fn register_as_given(
         mean_weight: w.iter().map(|&v| v as f64).sum::<f64>() / w.len().max(1) as f64,
         predicted_overlap: [sigmoid_mean(logits(&out.src)), sigmoid_mean(logits(&out.tgt))],
         icp_fitness: fitness,
-        normalization: None,
+        normalization: norm,
         warnings,
         times: RegisterTimes {
             preprocess,
@@ -260,7 +244,15 @@ fn register_as_given(
             },
         },
         kept_points,
-    })
+    };
+    if let Some(n) = norm {
+        r.transform = n.restore_transform(&r.transform);
+        r.network_transform = n.restore_transform(&r.network_transform);
+        for (p, _) in &mut r.kept_points {
+            *p = n.restore(*p);
+        }
+    }
+    Ok(r)
 }
 
 #[cfg(test)]
