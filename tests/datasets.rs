@@ -122,7 +122,7 @@ fn threedmatch_trains_on_the_release_layout() {
     let ck = checkpoint::load(&dir.join("run/best.ckpt"), &device).unwrap();
     let records = run_pairs(&cfg, &ck.model, s.test.as_ref(), s.overlap_radius, &device, |_| {}).unwrap();
     let out = dir.join("eval");
-    let report = assemble(&cfg, s.test.as_ref(), &records, &out).unwrap();
+    let report = assemble(&cfg, s.test.as_ref(), &records, &out, true).unwrap();
     let log = read_log(&out.join("est/7-scenes-redkitchen/est.log")).unwrap();
     assert_eq!(log.len(), 5);
     for (e, r) in log.iter().zip(&records) {
@@ -133,6 +133,21 @@ fn threedmatch_trains_on_the_release_layout() {
     let rr = report.json["protocol"]["recall"]["mean"]["rr"].as_f64();
     assert_eq!(rr, Some(again.recall), "{}", report.json);
     assert!(report.table.contains("FMR"), "{}", report.table);
+    // The validation split is not the benchmark's pair list: no est.log against gt.log (this
+    // once scored validation pairs as the benchmark's pairs of the same index).
+    let val = run_pairs(&cfg, &ck.model, s.val.as_ref(), s.overlap_radius, &device, |_| {}).unwrap();
+    let val_out = dir.join("eval-val");
+    let val_report = assemble(&cfg, s.val.as_ref(), &val, &val_out, false).unwrap();
+    assert!(
+        !val_out.join("est").exists(),
+        "validation pairs written as benchmark estimates"
+    );
+    assert_eq!(
+        val_report.json["protocol"]["protocol"], "3dmatch-split",
+        "{}",
+        val_report.json
+    );
+    assert_eq!(val_report.json["protocol"]["pairs"], 5);
     // A missing benchmark is an error that names the folder and the README.
     let bad = config(
         &format!("kind = \"3dmatch\"\nroot = \"{root}\"\nbenchmark = \"3DLoMatch\""),

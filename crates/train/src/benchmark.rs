@@ -268,10 +268,24 @@ pub fn protocol_report(
     dataset: &dyn PairDataset,
     records: &[PairRecord],
     out: &Path,
+    benchmark: bool,
 ) -> Result<(Value, String)> {
     let kind = cfg.dataset.as_ref().map_or("none", DatasetSection::name);
     Ok(match kind {
-        "3dmatch" => threedmatch_report(cfg, records, out)?,
+        // The benchmark's est.log / gt.log protocol indexes the benchmark's own pairs: only
+        // the test split is that list.
+        "3dmatch" if benchmark => threedmatch_report(cfg, records, out)?,
+        "3dmatch" => {
+            let ratios: Vec<f64> = records.iter().map(|r| r.inlier_ratio).collect();
+            let m = scene_match_stats(&ratios, FMR_THRESHOLD);
+            let line = format!(
+                "3DMatch split pairs: IR {:.1} %  FMR {:.1} % (registration recall is the benchmark's protocol: --split test)\n",
+                100.0 * m.inlier_ratio,
+                100.0 * m.feature_matching_recall
+            );
+            let j = json!({"protocol": "3dmatch-split", "pairs": records.len(), "ir": m.inlier_ratio, "fmr": m.feature_matching_recall});
+            (j, line)
+        }
         "kitti" => {
             let pairs: Vec<_> = records
                 .iter()
@@ -357,8 +371,16 @@ pub fn pairs_csv(records: &[PairRecord]) -> String {
 
 /// Puts the report together: the protocol figures, the config's success summary and the mean
 /// stage times.
-pub fn assemble(cfg: &Config, dataset: &dyn PairDataset, records: &[PairRecord], out: &Path) -> Result<EvalOutput> {
-    let (protocol, lines) = protocol_report(cfg, dataset, records, out)?;
+/// The report of `records` of `dataset`; `benchmark` when they are the config's test split
+/// (the 3DMatch benchmark protocol runs on its own pair list only).
+pub fn assemble(
+    cfg: &Config,
+    dataset: &dyn PairDataset,
+    records: &[PairRecord],
+    out: &Path,
+    benchmark: bool,
+) -> Result<EvalOutput> {
+    let (protocol, lines) = protocol_report(cfg, dataset, records, out, benchmark)?;
     let results: Vec<PairResult> = records.iter().map(PairRecord::result).collect();
     let summary = summarise(&results);
     let times = mean_times(records);

@@ -145,7 +145,7 @@ fn main() -> Result<()> {
         progress.inc(n as u64)
     })?;
     progress.finish_and_clear();
-    let report = assemble(&cfg, dataset, &records, &out)?;
+    let report = assemble(&cfg, dataset, &records, &out, matches!(args.split, Split::Test))?;
     let files = write_outputs(&out, &report, &records, &format!("{name} {label}"))?;
     print!("{}", report.table);
     println!("{}", files[0].display());
