@@ -20,28 +20,20 @@ use crate::precision::{Precision, linear};
 const SLOPE: f64 = 0.1;
 const NORM_EPS: f64 = 1e-5;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum BlockKind {
-    Simple,
-    ResnetB,
-    ResnetBStrided,
-    Unary,
-}
+/// Rigid kernel points per KPConv (every reference config: method-notes §1).
+pub const DEFAULT_KERNEL_POINTS: usize = 15;
 
-impl BlockKind {
-    pub fn parse(name: &str) -> Result<BlockKind, String> {
-        Ok(match name {
-            "simple" => BlockKind::Simple,
-            "resnetb" => BlockKind::ResnetB,
-            "resnetb_strided" => BlockKind::ResnetBStrided,
-            "unary" => BlockKind::Unary,
-            other => {
-                return Err(format!(
-                    "unknown block `{other}`; expected simple, resnetb, resnetb_strided or unary"
-                ));
-            }
-        })
-    }
+/// A KPConv block by its config name (`model.architecture`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum BlockKind {
+    #[serde(rename = "simple")]
+    Simple,
+    #[serde(rename = "resnetb")]
+    ResnetB,
+    #[serde(rename = "resnetb_strided")]
+    ResnetBStrided,
+    #[serde(rename = "unary")]
+    Unary,
 }
 
 #[derive(Debug, Clone, PartialEq)]

@@ -8,6 +8,16 @@ use superreg_geometry::ransac::RansacConfig;
 use crate::backend::uses_host_kernels;
 use crate::matching::Correspondences;
 
+/// A filter by name (`[matcher] filter` and `train_filter` in a config); its parameters sit
+/// beside it in the config and complete it into a [`Filter`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FilterKind {
+    TopK,
+    None,
+    Ransac,
+}
+
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Filter {
     /// Keep the `fraction` with the highest weights (`floor(fraction K)`, at least `min_keep`):

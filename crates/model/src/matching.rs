@@ -13,8 +13,9 @@ use crate::softmax::softmax;
 /// Stand-in for minus infinity in masked logits (keeps softmax free of NaN).
 const MASKED: f64 = -1e9;
 
-/// How `C` is normalised.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// How `C` is normalised; `[matcher] kind` in a config, by these names in snake case.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum MatcherKind {
     /// `softmax(F_x F_y^T s)` over target superpoints: the paper's Eq. 1.
     GlobalSoftmax,

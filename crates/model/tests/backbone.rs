@@ -83,7 +83,6 @@ fn channel_plan_follows_the_kpconv_rule() {
     b.architecture = vec![Simple, ResnetB, ResnetB, ResnetBStrided, ResnetB, ResnetB];
     b.first_feats_dim = 512;
     assert_eq!((b.num_levels(), b.out_dim()), (2, 1024));
-    assert!(BlockKind::parse("deformable").is_err());
 }
 
 #[test]

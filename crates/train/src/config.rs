@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use superreg_data::pyramid::PyramidConfig;
 use superreg_geometry::ransac::RansacConfig;
 use superreg_model::backbone::{BackboneConfig, BlockKind};
-use superreg_model::filter::Filter;
+use superreg_model::filter::{Filter, FilterKind};
 use superreg_model::loss::TransformL1;
 use superreg_model::matching::{MatcherConfig, MatcherKind};
 use superreg_model::precision::Precision;
@@ -69,8 +69,19 @@ impl Default for LossSection {
     }
 }
 
-/// AdamW with global gradient-norm clipping and a step decay of the learning rate per
-/// iteration. Epsilon defaults to PyTorch's 1e-8 (burn's own default is 1e-5).
+/// How the learning rate moves over a run (per iteration, after the warm-up).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LrSchedule {
+    /// Multiplied by `lr_gamma` every `lr_step` iterations (the released code's StepLR).
+    Step,
+    /// Half a cosine from `lr` down to 0 at the run's last step.
+    Cosine,
+}
+
+/// AdamW with global gradient-norm clipping and a per-iteration learning-rate schedule (the
+/// released step decay by default). Epsilon defaults to PyTorch's 1e-8 (burn's own default is
+/// 1e-5).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct OptimizerSection {
@@ -81,9 +92,39 @@ pub struct OptimizerSection {
     pub epsilon: f64,
     /// Global L2 norm the gradients are scaled down to (0 disables clipping).
     pub grad_clip_norm: f64,
-    /// The learning rate is multiplied by `lr_gamma` every `lr_step` iterations.
+    pub schedule: LrSchedule,
+    /// `step`: the learning rate is multiplied by `lr_gamma` every `lr_step` iterations.
     pub lr_step: usize,
     pub lr_gamma: f64,
+    /// Iterations of a linear ramp from `lr / warmup_steps` up to `lr` (0: none).
+    pub warmup_steps: usize,
+}
+
+impl OptimizerSection {
+    /// burn's AdamW with this section's moments, epsilon and decoupled weight decay (the
+    /// learning rate and the clipping are applied per step by the trainer).
+    pub fn adamw(&self) -> burn::optim::AdamWConfig {
+        burn::optim::AdamWConfig::new()
+            .with_beta_1(self.beta1 as f32)
+            .with_beta_2(self.beta2 as f32)
+            .with_epsilon(self.epsilon as f32)
+            .with_weight_decay(self.weight_decay as f32)
+    }
+
+    /// The learning rate of iteration `step` (0-based) of a run of `total_steps`.
+    pub fn learning_rate(&self, step: usize, total_steps: usize) -> f64 {
+        if step < self.warmup_steps {
+            return self.lr * (step + 1) as f64 / self.warmup_steps as f64;
+        }
+        match self.schedule {
+            LrSchedule::Step => self.lr * self.lr_gamma.powi((step / self.lr_step) as i32),
+            LrSchedule::Cosine => {
+                let span = total_steps.saturating_sub(self.warmup_steps).max(1) as f64;
+                let done = ((step - self.warmup_steps) as f64 / span).min(1.0);
+                0.5 * self.lr * (1.0 + (std::f64::consts::PI * done).cos())
+            }
+        }
+    }
 }
 
 impl Default for OptimizerSection {
@@ -95,8 +136,10 @@ impl Default for OptimizerSection {
             beta2: 0.999,
             epsilon: 1e-8,
             grad_clip_norm: 0.1,
+            schedule: LrSchedule::Step,
             lr_step: 127_800,
             lr_gamma: 0.5,
+            warmup_steps: 0,
         }
     }
 }
@@ -153,12 +196,13 @@ impl Default for EvaluationSection {
     }
 }
 
-/// The network (method-notes §1-§2).
+/// The network (method-notes §1-§2). Keys left out take the model crate's defaults (the
+/// paper's transformer).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelSection {
     /// KPConv blocks: `simple`, `resnetb`, `resnetb_strided`, `unary`.
-    pub architecture: Vec<String>,
+    pub architecture: Vec<BlockKind>,
     pub first_feats_dim: usize,
     #[serde(default = "defaults::kernel_points")]
     pub num_kernel_points: usize,
@@ -176,37 +220,21 @@ pub struct ModelSection {
     pub precision: Precision,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum MatcherName {
-    GlobalSoftmax,
-    DualSoftmax,
-    Sinkhorn,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum FilterName {
-    TopK,
-    None,
-    Ransac,
-}
-
 /// Matching and outlier filtering (the paper's defaults; the ablations by name). Keys left
 /// out take the defaults.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MatcherSection {
-    pub kind: MatcherName,
+    pub kind: MatcherKind,
     /// Multiplies `F_x F_y^T`; absent means `1 / sqrt(d_model)`.
     pub scale: Option<f64>,
     pub sinkhorn_iterations: usize,
     pub sinkhorn_released_sign: bool,
     /// At inference (`eval`, `register`, validation).
-    pub filter: FilterName,
+    pub filter: FilterKind,
     /// In training: `top_k` (default; the demo trains better with it, BENCHMARKS.md) or
     /// `none` (the released code); RANSAC has no gradient.
-    pub train_filter: FilterName,
+    pub train_filter: FilterKind,
     pub top_k_fraction: f64,
     pub min_keep: usize,
     pub ransac_iterations: usize,
@@ -218,12 +246,12 @@ pub struct MatcherSection {
 impl Default for MatcherSection {
     fn default() -> Self {
         Self {
-            kind: MatcherName::GlobalSoftmax,
+            kind: MatcherKind::GlobalSoftmax,
             scale: None,
             sinkhorn_iterations: 3,
             sinkhorn_released_sign: false,
-            filter: FilterName::TopK,
-            train_filter: FilterName::TopK,
+            filter: FilterKind::TopK,
+            train_filter: FilterKind::TopK,
             top_k_fraction: 0.15,
             min_keep: 3,
             ransac_iterations: 1000,
@@ -233,21 +261,25 @@ impl Default for MatcherSection {
     }
 }
 
+/// The model crate's defaults, for the keys a `[model]` section leaves out.
 mod defaults {
+    use superreg_model::backbone::DEFAULT_KERNEL_POINTS;
+    use superreg_model::transformer::TransformerConfig;
+
     pub fn kernel_points() -> usize {
-        15
+        DEFAULT_KERNEL_POINTS
     }
     pub fn d_model() -> usize {
-        256
+        TransformerConfig::default().d_model
     }
     pub fn heads() -> usize {
-        8
+        TransformerConfig::default().heads
     }
     pub fn d_ff() -> usize {
-        1024
+        TransformerConfig::default().d_ff
     }
     pub fn layers() -> usize {
-        6
+        TransformerConfig::default().layers
     }
 }
 
@@ -360,6 +392,20 @@ impl Config {
         toml::to_string_pretty(self).expect("a config serialises")
     }
 
+    /// The model crate's loss settings: `[loss]` with its radii resolved.
+    pub fn loss_config(&self) -> superreg_model::loss::LossConfig {
+        let (positive_radius, negative_radius) = self.loss_radii();
+        let l = &self.loss;
+        superreg_model::loss::LossConfig {
+            transform_l1: l.transform_l1,
+            transform_weight: l.transform_weight,
+            feature_weight: l.feature_weight,
+            overlap_weight: l.overlap_weight,
+            positive_radius,
+            negative_radius,
+        }
+    }
+
     /// InfoNCE radii: the config's, or 2 and 4 superpoint grid cells.
     pub fn loss_radii(&self) -> (f64, f64) {
         let cell = self.preprocessing.first_subsampling_dl * 2f64.powi(self.preprocessing.num_levels as i32 - 1);
@@ -414,11 +460,10 @@ impl Config {
         }
         let m = &self.model;
         let mut strided = 0;
-        for name in &m.architecture {
-            let kind = BlockKind::parse(name).map_err(|e| anyhow::anyhow!("model.architecture: {e}"))?;
+        for &kind in &m.architecture {
             strided += (kind == BlockKind::ResnetBStrided) as usize;
         }
-        if m.architecture.first().map(String::as_str) != Some("simple") {
+        if m.architecture.first() != Some(&BlockKind::Simple) {
             bail!("model.architecture: must start with `simple` (the first block convolves the input)");
         }
         if strided + 1 != p.num_levels {
@@ -452,7 +497,7 @@ impl Config {
             );
         }
         let x = &self.matcher;
-        if x.train_filter == FilterName::Ransac {
+        if x.train_filter == FilterKind::Ransac {
             bail!("matcher.train_filter: \"ransac\" has no gradient; use \"top_k\" or \"none\" in training");
         }
         if !(x.top_k_fraction > 0.0 && x.top_k_fraction <= 1.0) {
@@ -544,23 +589,13 @@ impl Config {
     /// The network this config describes (validated configs only).
     pub fn model(&self) -> ModelConfig {
         let (p, m, x) = (&self.preprocessing, &self.model, &self.matcher);
-        let architecture = m
-            .architecture
-            .iter()
-            .map(|n| BlockKind::parse(n).expect("validated"))
-            .collect();
-        let kind = match x.kind {
-            MatcherName::GlobalSoftmax => MatcherKind::GlobalSoftmax,
-            MatcherName::DualSoftmax => MatcherKind::DualSoftmax,
-            MatcherName::Sinkhorn => MatcherKind::Sinkhorn,
-        };
-        let filter = |name: FilterName| match name {
-            FilterName::TopK => Filter::TopK {
+        let filter = |kind: FilterKind| match kind {
+            FilterKind::TopK => Filter::TopK {
                 fraction: x.top_k_fraction,
                 min_keep: x.min_keep,
             },
-            FilterName::None => Filter::None,
-            FilterName::Ransac => Filter::Ransac {
+            FilterKind::None => Filter::None,
+            FilterKind::Ransac => Filter::Ransac {
                 ransac: RansacConfig {
                     iterations: x.ransac_iterations,
                     inlier_threshold: x.ransac_threshold,
@@ -571,7 +606,7 @@ impl Config {
         };
         ModelConfig {
             backbone: BackboneConfig {
-                architecture,
+                architecture: m.architecture.clone(),
                 first_feats_dim: m.first_feats_dim,
                 first_subsampling_dl: p.first_subsampling_dl,
                 conv_radius: p.conv_radius,
@@ -587,7 +622,7 @@ impl Config {
             },
             head: HeadConfig {
                 matcher: MatcherConfig {
-                    kind,
+                    kind: x.kind,
                     scale: x.scale,
                     sinkhorn_iterations: x.sinkhorn_iterations,
                     sinkhorn_released_sign: x.sinkhorn_released_sign,
@@ -614,6 +649,38 @@ mod tests {
             Config::load(&root.join(format!("{name}.toml"))).unwrap();
         }
         assert_eq!(Config::parse(OK).unwrap().preprocessing.num_levels, 3);
+    }
+
+    /// The released StepLR by default; warm-up ramps linearly; the cosine reaches lr / 2 half
+    /// way through what follows the warm-up and 0 at the last step.
+    #[test]
+    fn learning_rate_schedules() {
+        let step = OptimizerSection {
+            lr: 1e-3,
+            lr_step: 10,
+            lr_gamma: 0.5,
+            ..Default::default()
+        };
+        assert_eq!(step.learning_rate(9, 100), 1e-3);
+        assert_eq!(step.learning_rate(10, 100), 5e-4);
+        assert_eq!(step.learning_rate(25, 100), 2.5e-4);
+        let cos = OptimizerSection {
+            schedule: LrSchedule::Cosine,
+            warmup_steps: 4,
+            ..step
+        };
+        assert_eq!(cos.learning_rate(0, 104), 2.5e-4);
+        assert_eq!(cos.learning_rate(3, 104), 1e-3);
+        assert_eq!(cos.learning_rate(4, 104), 1e-3);
+        assert!((cos.learning_rate(54, 104) - 5e-4).abs() < 1e-15);
+        assert!((cos.learning_rate(29, 104) - 0.5e-3 * (1.0 + (0.25 * std::f64::consts::PI).cos())).abs() < 1e-15);
+        assert_eq!(cos.learning_rate(104, 104), 0.0);
+        let parsed = Config::parse(&format!("{OK}[optimizer]\nschedule = \"cosine\"\nwarmup_steps = 4\n")).unwrap();
+        assert_eq!(parsed.optimizer.schedule, LrSchedule::Cosine);
+        let e = Config::parse(&format!("{OK}[optimizer]\nschedule = \"cosin\"\n"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("cosin"), "{e}");
     }
 
     /// Half precision on a backend without it is refused by name; an unknown precision too.
@@ -692,7 +759,7 @@ mod tests {
         let c = Config::parse_with(OK, &sets).unwrap();
         assert_eq!(c.training.batch_size, 3);
         assert_eq!(c.model.d_model, 128);
-        assert_eq!(c.matcher.kind, MatcherName::Sinkhorn);
+        assert_eq!(c.matcher.kind, MatcherKind::Sinkhorn);
         let e = Config::parse_with(OK, &["training.bach=1".into()])
             .unwrap_err()
             .to_string();

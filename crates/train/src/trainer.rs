@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use burn::module::{Module, ModuleVisitor, Param};
-use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::optim::{GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
@@ -16,7 +16,7 @@ use rand_chacha::ChaCha8Rng;
 use serde_json::json;
 use superreg_data::mix_seed;
 use superreg_model::head::poses_from_values;
-use superreg_model::loss::{LossConfig, Targets, losses};
+use superreg_model::loss::{Targets, losses};
 use superreg_model::{RegistrationModel, inference_device, training_device};
 
 use crate::checkpoint::{self, Position};
@@ -45,12 +45,6 @@ impl RunPaths {
     pub fn config(&self) -> PathBuf {
         self.dir.join("config.toml")
     }
-}
-
-/// The learning rate of step `step` (0-based): StepLR stepped per iteration.
-pub fn learning_rate(cfg: &Config, step: usize) -> f64 {
-    let o = &cfg.optimizer;
-    o.lr * o.lr_gamma.powi((step / o.lr_step) as i32)
 }
 
 /// The shuffled order of the train split in `epoch`.
@@ -108,28 +102,6 @@ fn scale_grads(model: &RegistrationModel, grads: &mut GradientsParams, factor: f
     model.visit(&mut Scale { grads, factor });
 }
 
-fn optimizer(cfg: &Config) -> ModuleOptimizer {
-    let o = &cfg.optimizer;
-    AdamWConfig::new()
-        .with_beta_1(o.beta1 as f32)
-        .with_beta_2(o.beta2 as f32)
-        .with_epsilon(o.epsilon as f32)
-        .with_weight_decay(o.weight_decay as f32)
-        .init()
-}
-
-fn loss_config(cfg: &Config) -> LossConfig {
-    let (positive_radius, negative_radius) = cfg.loss_radii();
-    LossConfig {
-        transform_l1: cfg.loss.transform_l1,
-        transform_weight: cfg.loss.transform_weight,
-        feature_weight: cfg.loss.feature_weight,
-        overlap_weight: cfg.loss.overlap_weight,
-        positive_radius,
-        negative_radius,
-    }
-}
-
 /// What one optimisation step did.
 #[derive(Debug, Clone)]
 pub struct StepRecord {
@@ -157,7 +129,7 @@ impl Trainer {
         let device = training_device();
         Trainer {
             model: cfg.model().init(&device),
-            optim: optimizer(&cfg),
+            optim: cfg.optimizer.adamw().init(),
             position: Position {
                 step: 0,
                 epoch: 0,
@@ -179,7 +151,7 @@ impl Trainer {
             bail!("{}: the checkpoint comes from another config: {m}", path.display());
         }
         let optim = match ck.optimizer {
-            Some(r) => optimizer(&cfg).load_record(r),
+            Some(r) => cfg.optimizer.adamw().init().load_record(r),
             None => bail!(
                 "{}: an inference checkpoint has no optimizer state to resume from",
                 path.display()
@@ -194,8 +166,8 @@ impl Trainer {
         })
     }
 
-    /// One optimisation step on a prepared batch.
-    pub fn step(&mut self, p: &Prepared) -> Result<StepRecord> {
+    /// One optimisation step on a prepared batch at learning rate `lr`.
+    pub fn step(&mut self, p: &Prepared, lr: f64) -> Result<StepRecord> {
         let clock = std::time::Instant::now();
         let b = batch(&p.pyramids, &self.device);
         let t_batch = clock.elapsed().as_secs_f64();
@@ -209,7 +181,7 @@ impl Trainer {
             src_overlap: p.src_labels.clone(),
             tgt_overlap: p.tgt_labels.clone(),
         };
-        let l = losses(&self.model.info_nce, &out, &targets, &loss_config(&self.cfg));
+        let l = losses(&self.model.info_nce, &out, &targets, &self.cfg.loss_config());
         // What the step logs, gathered on the device and read once after the backward pass
         // (on a GPU every read is a synchronisation): the loss terms, the poses, the norm.
         let logged = Tensor::cat(
@@ -256,7 +228,6 @@ impl Trainer {
             if clip > 0.0 && rec.grad_norm > clip {
                 scale_grads(&self.model, &mut grads, clip / rec.grad_norm);
             }
-            let lr = learning_rate(&self.cfg, self.position.step);
             self.model = self.optim.step(lr, self.model.clone(), grads);
             rec.skipped = false;
         }
@@ -432,7 +403,8 @@ pub fn train(cfg: &Config, run_dir: &Path, resume: Option<&Path>) -> Result<Trai
             prepare(train_set.as_ref(), &items, &pcfg, overlap_radius)
         };
         prefetch(jobs, t.workers, t.queue, make, |_, prepared| {
-            let rec = trainer.step(&prepared)?;
+            let lr = cfg.optimizer.learning_rate(trainer.position.step, total_steps);
+            let rec = trainer.step(&prepared, lr)?;
             trainer.position.batch_in_epoch += 1;
             let step = trainer.position.step;
             window.push_back((rec.successes, rec.pairs));
@@ -444,7 +416,7 @@ pub fn train(cfg: &Config, run_dir: &Path, resume: Option<&Path>) -> Result<Trai
                 &paths.metrics(),
                 json!({"step": step, "epoch": epoch + 1, "loss": rec.loss, "transform": rec.transform,
                        "feature": rec.feature, "overlap": rec.overlap, "grad_norm": rec.grad_norm,
-                       "lr": learning_rate(cfg, step - 1), "success": rec.successes as f64 / rec.pairs.max(1) as f64,
+                       "lr": lr, "success": rec.successes as f64 / rec.pairs.max(1) as f64,
                        "skipped": rec.skipped}),
             )?;
             progress.set_position(step as u64);
