@@ -157,6 +157,31 @@ pub fn run_pairs(
     Ok(out)
 }
 
+/// Writes every pair of `dataset` exactly as `run_pairs` gives it to the model (the same
+/// per-index seeds): `<index>_src.ply`, `<index>_tgt.ply` and `pairs.json`, a list of
+/// `{index, src, tgt, gt}` with `gt` the 4x4 pose that maps the source into the target. Another
+/// method (FPFH + RANSAC: `scripts/fpfh_ransac.py`) can then be scored on the same pairs.
+pub fn export_pairs(cfg: &Config, dataset: &dyn PairDataset, dir: &Path) -> Result<PathBuf> {
+    std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+    let mut list = Vec::with_capacity(dataset.len());
+    for i in 0..dataset.len() {
+        let pair = dataset
+            .get(i, eval_seed(cfg, i))
+            .map_err(|e| anyhow::anyhow!("pair {i}: {e}"))?;
+        let (src, tgt) = (format!("{i:04}_src.ply"), format!("{i:04}_tgt.ply"));
+        for (name, points) in [(&src, pair.src), (&tgt, pair.tgt)] {
+            let path = dir.join(name);
+            superreg_geometry::io::ply::write(&path, &superreg_geometry::PointCloud::from_points(points))
+                .with_context(|| format!("{}: cannot write", path.display()))?;
+        }
+        list.push(json!({"index": i, "src": src, "tgt": tgt, "gt": pair.pose.to_rows4()}));
+    }
+    let path = dir.join("pairs.json");
+    write_atomic(&path, serde_json::to_string_pretty(&list)?.as_bytes())
+        .with_context(|| format!("{}: cannot write", path.display()))?;
+    Ok(path)
+}
+
 pub fn host_weights(t: &burn::tensor::Tensor<1>) -> Vec<f32> {
     superreg_model::host::floats(t.clone())
 }

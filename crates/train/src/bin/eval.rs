@@ -13,7 +13,7 @@ use clap::{Parser, ValueEnum};
 use superreg_geometry::io::atomic::write_atomic;
 use superreg_model::inference_device;
 use superreg_model::matching::MatcherKind;
-use superreg_train::benchmark::{assemble, run_pairs, write_outputs};
+use superreg_train::benchmark::{assemble, export_pairs, run_pairs, write_outputs};
 use superreg_train::checkpoint;
 use superreg_train::config::Config;
 use superreg_train::datasets::splits;
@@ -52,6 +52,10 @@ struct Args {
     /// Outlier filter ablation: top_k, none or ransac.
     #[arg(long)]
     filter: Option<String>,
+    /// Also write the split's pairs as given to the model (`<index>_src.ply`, `<index>_tgt.ply`,
+    /// `pairs.json` with the ground truth) into this folder, to score another method on them.
+    #[arg(long)]
+    export_pairs: Option<PathBuf>,
     /// Config overrides, `section.key=value`.
     #[arg(long = "set")]
     sets: Vec<String>,
@@ -140,6 +144,10 @@ fn main() -> Result<()> {
             .join(format!("eval-{name}-{label}"))
     });
     std::fs::create_dir_all(&out).with_context(|| format!("{}: cannot create", out.display()))?;
+    if let Some(dir) = &args.export_pairs {
+        let list = export_pairs(&cfg, dataset, dir)?;
+        tracing::info!("wrote the {} {label} pairs and {}", dataset.len(), list.display());
+    }
     let progress = Progress::new(dataset.len() as u64, label);
     let records = run_pairs(&cfg, &ck.model, dataset, s.overlap_radius, &device, |n| {
         progress.inc(n as u64)
