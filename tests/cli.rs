@@ -384,14 +384,16 @@ fn eval_and_register_agree(cfg: &superreg_train::config::Config, run_dir: &Path,
     );
     let pairs: Value = serde_json::from_str(&std::fs::read_to_string(out_dir.join("pairs.json")).unwrap()).unwrap();
     let est = &pairs[1]["est"];
-    let Some(superreg_train::config::DatasetSection::Demo {
-        test_shapes, p_keep, ..
-    }) = &cfg.dataset
+    let Some(superreg_train::config::DatasetSection::Demo(superreg_train::datasets::demo::DemoSection {
+        test_shapes,
+        p_keep,
+        ..
+    })) = &cfg.dataset
     else {
         panic!()
     };
     let pair = DemoDataset::new(Split::Test, *test_shapes, cfg.seed, *p_keep)
-        .get(1, superreg_train::evaluate::eval_seed(cfg, 1))
+        .get(1, superreg_train::score::eval_seed(cfg.seed, 1))
         .unwrap();
     let (src, tgt) = (run_dir.join("src.ply"), run_dir.join("tgt.npy"));
     std::fs::write(&src, ply::to_bytes(&PointCloud::from_points(pair.src))).unwrap();

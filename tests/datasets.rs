@@ -13,8 +13,7 @@ use superreg_model::inference_device;
 use superreg_train::benchmark::{assemble, run_pairs};
 use superreg_train::checkpoint;
 use superreg_train::config::Config;
-use superreg_train::datasets::splits;
-use superreg_train::protocol_eval::evaluate_3dmatch;
+use superreg_train::threedmatch_protocol::evaluate_3dmatch;
 use superreg_train::trainer::train;
 
 /// A tiny model on a pyramid of `levels` levels at `dl`, 2 steps of batch 1, with `dataset`.
@@ -74,7 +73,7 @@ fn modelnet_h5_and_off_train() {
         false,
         (10.0, 0.1),
     );
-    let s = splits(&cfg).unwrap();
+    let s = cfg.splits().unwrap();
     assert_eq!((s.train.len(), s.val.len(), s.test.len()), (2, 2, 2));
     trains_and_validates(&cfg, &dir.join("run-h5"), 2);
     // The real meshes of the shared data, through the OFF path.
@@ -109,7 +108,7 @@ fn threedmatch_trains_on_the_release_layout() {
         false,
         (10.0, 0.1),
     );
-    let s = splits(&cfg).unwrap();
+    let s = cfg.splits().unwrap();
     assert_eq!((s.train.len(), s.val.len(), s.test.len()), (3, 5, 5));
     trains_and_validates(&cfg, &dir.join("run"), 2);
     assert!(
@@ -155,7 +154,7 @@ fn threedmatch_trains_on_the_release_layout() {
         false,
         (10.0, 0.1),
     );
-    let e = format!("{:#}", splits(&bad).err().unwrap());
+    let e = format!("{:#}", bad.splits().err().unwrap());
     assert!(e.contains("3DLoMatch") && e.contains("datasets/README.md"), "{e}");
 }
 
@@ -165,7 +164,7 @@ fn kitti_trains_on_the_odometry_layout() {
     layouts::kitti_drives(&dir, 12, 1.2, 3000);
     let root = dir.display().to_string();
     let cfg = config(&format!("kind = \"kitti\"\nroot = \"{root}\""), 0.6, true, (5.0, 2.0));
-    let s = splits(&cfg).unwrap();
+    let s = cfg.splits().unwrap();
     assert_eq!((s.train.len(), s.val.len(), s.test.len()), (6, 2, 3));
     trains_and_validates(&cfg, &dir.join("run"), 2);
     assert!(dir.join("icp/0_0_8.npy").is_file());

@@ -115,17 +115,17 @@ fn non_finite_steps_are_skipped_then_stop_the_run() {
     bad.poses[0] = Rigid::from_translation([f64::NAN, 0.0, 0.0]);
     let mut t = Trainer::new(cfg);
     let before = t.model.feat_proj.weight.val().into_data();
-    let r = t.step(&bad).unwrap();
+    let r = t.step(&bad, 1e-4).unwrap();
     assert!(r.skipped && !r.loss.is_finite());
     assert_eq!(
         t.model.feat_proj.weight.val().into_data(),
         before,
         "a skipped step changes nothing"
     );
-    assert!(!t.step(&good).unwrap().skipped, "a finite step resets the count");
-    assert!(!t.step(&good).unwrap().skipped);
-    t.step(&bad).unwrap();
-    let e = t.step(&bad).err().unwrap().to_string();
+    assert!(!t.step(&good, 1e-4).unwrap().skipped, "a finite step resets the count");
+    assert!(!t.step(&good, 1e-4).unwrap().skipped);
+    t.step(&bad, 1e-4).unwrap();
+    let e = t.step(&bad, 1e-4).err().unwrap().to_string();
     assert!(e.contains("non-finite") && e.contains("max_nonfinite_steps"), "{e}");
 }
 
@@ -149,7 +149,7 @@ fn the_demo_model_overfits_one_pair() {
     let mut steps = 0;
     for step in 1..=400 {
         steps = step;
-        t.step(&pair).unwrap();
+        t.step(&pair, t.cfg.optimizer.learning_rate(step - 1, 400)).unwrap();
         if step % 20 == 0 {
             best = rre(&t);
             if best < 2.0 {

@@ -22,7 +22,6 @@ use superreg_geometry::io::npy::{self, Dtype};
 use superreg_geometry::io::read_cloud;
 use superreg_geometry::transform::Rigid;
 use superreg_train::config::Config;
-use superreg_train::datasets::splits;
 use superreg_train::loader::{prefetch, prepare};
 
 fn config(name: &str, root: &Path) -> Config {
@@ -32,7 +31,7 @@ fn config(name: &str, root: &Path) -> Config {
 
 /// Pairs per second over `batches` training batches with `workers` threads.
 fn throughput(cfg: &Config, batches: usize, workers: usize) -> f64 {
-    let s = splits(cfg).unwrap();
+    let s = cfg.splits().unwrap();
     let b = cfg.training.batch_size;
     let pcfg = cfg.pyramid();
     let clock = Instant::now();

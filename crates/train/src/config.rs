@@ -15,8 +15,9 @@ use superreg_model::precision::Precision;
 use superreg_model::transformer::TransformerConfig;
 use superreg_model::{HeadConfig, ModelConfig};
 
-mod dataset;
-pub use dataset::{DatasetSection, FragmentFormat, ModelNetSource};
+pub use crate::datasets::DatasetSection;
+use crate::datasets::SplitContext;
+pub use crate::score::EvaluationSection;
 
 /// A whole config file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -175,23 +176,6 @@ impl Default for TrainingSection {
             max_nonfinite_steps: 10,
             checkpoint_every: 500,
             validate_every: 1,
-        }
-    }
-}
-
-/// The success criterion of validation and of the `train` summary.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct EvaluationSection {
-    pub success_rre_deg: f64,
-    pub success_rte: f64,
-}
-
-impl Default for EvaluationSection {
-    fn default() -> Self {
-        Self {
-            success_rre_deg: 10.0,
-            success_rte: 0.1,
         }
     }
 }
@@ -392,6 +376,22 @@ impl Config {
         toml::to_string_pretty(self).expect("a config serialises")
     }
 
+    /// What the dataset takes from the rest of the config.
+    pub fn split_context(&self) -> SplitContext {
+        SplitContext {
+            seed: self.seed,
+            first_subsampling_dl: self.preprocessing.first_subsampling_dl,
+        }
+    }
+
+    /// The config's splits (a `[dataset]` section is needed).
+    pub fn splits(&self) -> Result<crate::datasets::Splits> {
+        match &self.dataset {
+            Some(d) => d.splits(self.split_context()),
+            None => bail!("dataset: this command needs a [dataset] section in the config"),
+        }
+    }
+
     /// The model crate's loss settings: `[loss]` with its radii resolved.
     pub fn loss_config(&self) -> superreg_model::loss::LossConfig {
         let (positive_radius, negative_radius) = self.loss_radii();
@@ -511,7 +511,7 @@ impl Config {
         }
         positive(x.ransac_threshold, "matcher.ransac_threshold")?;
         if let Some(d) = &self.dataset {
-            d.validate()?;
+            d.benchmark().validate()?;
         }
         let l = &self.loss;
         for (v, k) in [

@@ -35,7 +35,7 @@ pub struct RegisterOptions {
 /// Whether a checkpoint's dataset is object-scale (its clouds live in the unit sphere: the
 /// demo shapes, ModelNet / ModelLoNet), so a user's part in millimetres needs normalising.
 pub fn object_scale(cfg: &Config) -> bool {
-    matches!(cfg.dataset.as_ref().map(|d| d.name()), Some("demo" | "modelnet"))
+    cfg.dataset.as_ref().is_some_and(|d| d.benchmark().object_scale())
 }
 
 /// One centre and scale for both clouds, as the ModelNet release normalises its shapes into

@@ -19,13 +19,14 @@ use superreg_model::head::poses_from_values;
 use superreg_model::loss::{Targets, losses};
 use superreg_model::{RegistrationModel, inference_device, training_device};
 
+use crate::benchmark::evaluate;
 use crate::checkpoint::{self, Position};
 use crate::config::Config;
-use crate::datasets::{Splits, splits};
-use crate::evaluate::{Summary, evaluate, score, summarise};
+use crate::datasets::Splits;
 use crate::loader::{Prepared, prefetch, prepare};
 use crate::pipeline::batch;
 use crate::progress::Progress;
+use crate::score::{Summary, score, summarise};
 
 /// Files of a run folder.
 pub struct RunPaths {
@@ -202,7 +203,7 @@ impl Trainer {
         let v: Vec<f64> = superreg_model::host::floats_f64(Tensor::cat(vec![logged, norm2.detach()], 0));
         let (losses_v, rest) = v.split_at(5);
         let (poses_v, norm2_v) = rest.split_at(rest.len() - 1);
-        let results = score(&self.cfg, &p.indices, &poses_from_values(poses_v), &p.poses);
+        let results = score(&self.cfg.evaluation, &p.indices, &poses_from_values(poses_v), &p.poses);
         let mut rec = StepRecord {
             loss: losses_v[0],
             transform: losses_v[1],
@@ -354,7 +355,7 @@ pub fn train(cfg: &Config, run_dir: &Path, resume: Option<&Path>) -> Result<Trai
         val,
         overlap_radius,
         ..
-    } = splits(cfg)?;
+    } = cfg.splits()?;
     let mut trainer = match resume {
         Some(p) => {
             let t = Trainer::resume(cfg.clone(), p)?;

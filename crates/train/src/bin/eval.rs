@@ -16,9 +16,8 @@ use superreg_model::matching::MatcherKind;
 use superreg_train::benchmark::{assemble, export_pairs, run_pairs, write_outputs};
 use superreg_train::checkpoint;
 use superreg_train::config::Config;
-use superreg_train::datasets::splits;
 use superreg_train::progress::Progress;
-use superreg_train::protocol_eval::{Report, evaluate_3dmatch, render};
+use superreg_train::threedmatch_protocol::{Report, evaluate_3dmatch, render};
 
 #[derive(Clone, Copy, ValueEnum)]
 enum Protocol {
@@ -131,7 +130,7 @@ fn main() -> Result<()> {
         );
     }
     ck.model.head.config = head;
-    let s = splits(&cfg)?;
+    let s = cfg.splits()?;
     let (dataset, label) = match args.split {
         Split::Test => (s.test.as_ref(), "test"),
         Split::Val => (s.val.as_ref(), "val"),

@@ -11,7 +11,6 @@ use serde_json::json;
 use superreg_model::inference_device;
 use superreg_train::checkpoint;
 use superreg_train::config::Config;
-use superreg_train::datasets::splits;
 use superreg_train::trainer::{RunPaths, train, validate};
 
 #[derive(Parser)]
@@ -47,7 +46,7 @@ fn main() -> Result<()> {
     let resume = args.resume.as_ref().map(|d| RunPaths { dir: d.clone() }.last());
     train(&cfg, &run_dir, resume.as_deref())?;
     let paths = RunPaths { dir: run_dir.clone() };
-    let s = splits(&cfg)?;
+    let s = cfg.splits()?;
     let device = inference_device();
     let untrained = validate(
         &cfg,
