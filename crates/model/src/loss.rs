@@ -5,13 +5,12 @@
 //! The transformation loss is summed over the pairs of a batch and the others averaged, as the
 //! reference does, so the paper's weights (1, 0.1, 1) keep their balance.
 
-use burn::module::{Module, Param};
 use burn::tensor::{Bool, Device, Tensor, TensorData};
 use superreg_geometry::neighbors::KdIndex;
 use superreg_geometry::transform::Rigid;
 
-use crate::init::Seeder;
-use crate::model::{ModelOutput, Superpoints};
+use crate::info_nce::InfoNce;
+use crate::output::{ModelOutput, Superpoints};
 
 /// How the transformation loss reduces `|T_gt x_i - T_pred x_i|` over a pair's points.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
@@ -54,26 +53,6 @@ pub struct Losses {
     pub feature: Tensor<1>,
     pub overlap_src: Tensor<1>,
     pub overlap_tgt: Tensor<1>,
-}
-
-/// The bilinear form of InfoNCE, a model parameter (it receives weight decay).
-#[derive(Module, Debug)]
-pub struct InfoNce {
-    pub u: Param<Tensor<2>>,
-}
-
-impl InfoNce {
-    pub fn new(d: usize, seeder: &mut Seeder, device: &Device) -> Self {
-        Self {
-            u: Param::from_tensor(seeder.normal([d, d], 0.1, device)),
-        }
-    }
-
-    /// `W = triu(U) + triu(U)^T` (the diagonal counts twice).
-    pub fn w(&self) -> Tensor<2> {
-        let t = self.u.val().triu(0);
-        t.clone() + t.transpose()
-    }
 }
 
 fn pose_tensors(poses: &[Rigid], device: &Device) -> (Tensor<3>, Tensor<2>) {

@@ -10,9 +10,10 @@ use burn::nn::Linear;
 use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::backbone::{Backbone, BackboneConfig, LevelInput};
-use crate::head::{HeadConfig, HeadOutput, RegistrationHead};
+use crate::head::{HeadConfig, RegistrationHead};
+use crate::info_nce::InfoNce;
 use crate::init::Seeder;
-use crate::loss::InfoNce;
+use crate::output::{ModelOutput, Superpoints};
 use crate::precision::Precision;
 use crate::transformer::{Side, Transformer, TransformerConfig, sine_encoding};
 
@@ -70,35 +71,6 @@ pub struct RegistrationModel {
 pub struct Batch {
     pub levels: Vec<LevelInput>,
     pub pairs: usize,
-}
-
-/// One side's superpoints, padded.
-#[derive(Debug, Clone)]
-pub struct Superpoints {
-    /// `[B, max_len, 3]`.
-    pub points: Tensor<3>,
-    /// Enhanced features `[B, max_len, D]`.
-    pub feats: Tensor<3>,
-    /// Overlap logits `[B, max_len]`.
-    pub overlap_logits: Tensor<2>,
-    pub lengths: Vec<usize>,
-    /// Each pair's positions on the host, from the batch (never read back from the device).
-    pub host: Vec<Vec<[f32; 3]>>,
-}
-
-impl Superpoints {
-    /// Positions of pair `b`'s superpoints on the host (the ground-truth computations of the
-    /// losses and of the labels need them there).
-    pub fn host_points(&self, b: usize) -> Vec<[f32; 3]> {
-        self.host[b].clone()
-    }
-}
-
-#[derive(Debug, Clone)]
-pub struct ModelOutput {
-    pub src: Superpoints,
-    pub tgt: Superpoints,
-    pub head: HeadOutput,
 }
 
 /// Rows `[start, start + len)` of each segment, zero-padded to `max_len`, stacked.

@@ -206,7 +206,7 @@ pub fn register(
         .zip(&w)
         .map(|(&i, &wt)| (sp[i as usize], wt))
         .collect();
-    let logits = |sp: &superreg_model::model::Superpoints| {
+    let logits = |sp: &superreg_model::output::Superpoints| {
         let n = sp.lengths[0];
         superreg_model::host::floats(sp.overlap_logits.clone().slice([0..1, 0..n]))
     };

@@ -8,7 +8,7 @@ use superreg_geometry::overlap::overlap_masks;
 use superreg_geometry::transform::Rigid;
 use superreg_model::backbone::{BackboneConfig, BlockKind, LevelInput};
 use superreg_model::loss::{LossConfig, Losses, Targets, losses};
-use superreg_model::model::{ModelOutput, Superpoints};
+use superreg_model::output::{ModelOutput, Superpoints};
 use superreg_model::transformer::TransformerConfig;
 use superreg_model::{Batch, HeadConfig, ModelConfig, RegistrationModel};
 
