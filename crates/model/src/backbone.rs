@@ -14,7 +14,7 @@ use crate::backend::uses_host_kernels;
 use crate::host::index_tensor;
 use crate::init::Seeder;
 use crate::kpconv::{KpConv, KpConvConfig, Neighbourhood, SHADOW_COORDINATE};
-use crate::pool::{PoolGeometry, device_max_pool, max_pool};
+use crate::ops::pool::{PoolGeometry, device_max_pool, max_pool};
 use crate::precision::{Precision, linear};
 
 const SLOPE: f64 = 0.1;

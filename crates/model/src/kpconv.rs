@@ -1,7 +1,7 @@
 //! Rigid kernel point convolution (KPConv): linear influence `max(0, 1 - d / extent)` of each
 //! of the kernel points on each neighbour, summed, then divided by the number of neighbours
 //! whose features sum to a positive value (the reference's normalisation). Computed as the
-//! fused aggregation of [`crate::aggregate`] followed by one matmul with the weights.
+//! fused aggregation of [`crate::ops::aggregate`] followed by one matmul with the weights.
 //!
 //! Positions carry no gradient. On burn-ndarray the influences `[Q, L, K]` are computed on
 //! the host (rayon) from the pyramid's own arrays: there the 4-d broadcast of the same
@@ -18,7 +18,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use superreg_geometry::kernel_points::kernel_points;
 
-use crate::aggregate::{ConvGeometry, DeviceConv, device_aggregate, kp_aggregate};
+use crate::ops::aggregate::{ConvGeometry, DeviceConv, device_aggregate, kp_aggregate};
 use crate::precision::{Precision, matmul};
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -427,7 +427,7 @@ mod tests {
             TensorData::new(nb.iter().map(|&v| v as i64).collect::<Vec<_>>(), [q * l]),
             &device,
         );
-        let nf = crate::aggregate::with_shadow_row(b.clone())
+        let nf = crate::ops::aggregate::with_shadow_row(b.clone())
             .select(0, idx)
             .reshape([q, l, c]);
         let h = Tensor::<3>::from_data(TensorData::new(influence, [q, l, k]), &device);

@@ -1,8 +1,6 @@
 //! Burn modules of the superpoint-matching registration network. The compute backend is
 //! chosen in one place, [`backend`], by cargo feature.
 
-pub mod aggregate;
-pub mod attention;
 pub mod backbone;
 pub mod backend;
 pub mod filter;
@@ -15,11 +13,9 @@ pub mod kpconv;
 pub mod loss;
 pub mod matching;
 pub mod model;
+pub mod ops;
 pub mod output;
-pub mod pool;
 pub mod precision;
-pub mod simd;
-pub mod softmax;
 pub mod transformer;
 
 pub use backend::{BACKEND, inference_device, training_device};

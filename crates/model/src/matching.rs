@@ -8,7 +8,7 @@ use burn::module::{Module, Param};
 use burn::tensor::activation::softplus;
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 
-use crate::softmax::softmax;
+use crate::ops::softmax::softmax;
 
 /// Stand-in for minus infinity in masked logits (keeps softmax free of NaN).
 const MASKED: f64 = -1e9;

@@ -8,8 +8,8 @@ use burn::nn::{LayerNorm, LayerNormConfig, Linear};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor, TensorData};
 
-use crate::attention::attention;
 use crate::init::Seeder;
+use crate::ops::attention::attention;
 use crate::precision::{Precision, linear};
 
 /// `PositionEmbeddingCoordsSine(3, d)`: per axis `f = d / 3 / 2 * 2` features

@@ -85,7 +85,7 @@ mod rows {
     use rayon::prelude::*;
 
     use crate::host::{read, write};
-    use crate::simd::{softmax_backward_row, softmax_row};
+    use crate::ops::simd::{softmax_backward_row, softmax_row};
 
     /// Values and row length when `dim` is the last dimension of an f32 tensor.
     fn last(t: &FloatTensor<NdArray>, dim: usize) -> Option<(Vec<f32>, usize)> {

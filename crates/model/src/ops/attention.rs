@@ -16,8 +16,8 @@ use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::{Autodiff, Backend, Dispatch, TensorMetadata, backend_extension, tensor::FloatTensor};
 use burn::tensor::{FloatDType, Shape, Tensor};
 
+use crate::ops::softmax::FusedSoftmaxOps;
 use crate::precision::Precision;
-use crate::softmax::FusedSoftmaxOps;
 
 /// Head count and the valid keys of each pair.
 #[derive(Debug, Clone)]
@@ -103,7 +103,7 @@ mod host {
 
     use super::AttentionShape;
     use crate::host::{read, write};
-    use crate::simd::{softmax_backward_row, softmax_row};
+    use crate::ops::simd::{softmax_backward_row, softmax_row};
 
     /// A pointer the (pair, head) tasks share; each writes its own disjoint blocks.
     #[derive(Clone, Copy)]
@@ -380,7 +380,7 @@ pub fn attention(
 mod tests {
     use burn::tensor::{Distribution, Tensor};
 
-    use crate::softmax::masked_softmax;
+    use crate::ops::softmax::masked_softmax;
 
     /// The attention from reshapes, swaps, batched matmuls and the masked softmax.
     fn reference(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, heads: usize, lengths: &[usize]) -> Tensor<3> {

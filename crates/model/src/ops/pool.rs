@@ -132,7 +132,7 @@ pub fn max_pool(features: Tensor<2>, geometry: Arc<PoolGeometry>) -> Tensor<2> {
 pub fn device_max_pool(features: Tensor<2>, neighbors: Tensor<1, Int>, limit: usize) -> Tensor<2> {
     let c = features.dims()[1];
     let q = neighbors.dims()[0] / limit.max(1);
-    crate::aggregate::with_shadow_row(features)
+    crate::ops::aggregate::with_shadow_row(features)
         .select(0, neighbors)
         .reshape([q, limit, c])
         .max_dim(1)

@@ -1,0 +1,10 @@
+//! The fused operations beneath the learned layers: each module holds one op's host kernel
+//! (burn-ndarray, AVX-512 / AVX2 / portable where it pays), its device composition for the
+//! Cube backends and its hand-written backward. The layers (`kpconv`, `backbone`,
+//! `transformer`, `matching`) call these; nothing here imports a layer.
+
+pub mod aggregate;
+pub mod attention;
+pub mod pool;
+pub mod simd;
+pub mod softmax;
