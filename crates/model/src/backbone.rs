@@ -125,27 +125,28 @@ impl BlockPlan {
             }
             .init(device)
         };
-        let (i, o) = (self.in_dim, self.out_dim);
-        let mut b = Block {
-            kind_code: self.kind as u8,
-            level: self.level,
-            conv: None,
-            unary1: None,
-            unary2: None,
-            shortcut: None,
-        };
+        let (i, o, level) = (self.in_dim, self.out_dim, self.level);
         match self.kind {
-            BlockKind::Simple => b.conv = Some(conv(i, o)),
-            BlockKind::Unary => b.unary1 = Some(seeder.linear(i, o, false, device)),
+            BlockKind::Simple => Block::Simple(SimpleBlock {
+                level,
+                conv: conv(i, o),
+            }),
+            BlockKind::Unary => Block::Unary(UnaryBlock {
+                level,
+                linear: seeder.linear(i, o, false, device),
+            }),
             BlockKind::ResnetB | BlockKind::ResnetBStrided => {
                 let q = o / 4;
-                b.unary1 = (i != q).then(|| seeder.linear(i, q, false, device));
-                b.conv = Some(conv(q, q));
-                b.unary2 = Some(seeder.linear(q, o, false, device));
-                b.shortcut = (i != o).then(|| seeder.linear(i, o, false, device));
+                Block::Resnet(ResnetBlock {
+                    level,
+                    strided: self.kind == BlockKind::ResnetBStrided,
+                    unary1: (i != q).then(|| seeder.linear(i, q, false, device)),
+                    conv: conv(q, q),
+                    unary2: seeder.linear(q, o, false, device),
+                    shortcut: (i != o).then(|| seeder.linear(i, o, false, device)),
+                })
             }
         }
-        b
     }
 }
 
@@ -292,64 +293,88 @@ fn norm_act(x: Tensor<2>, lengths: &[usize]) -> Tensor<2> {
     leaky_relu(instance_norm(x, lengths), SLOPE)
 }
 
+/// A KPConv block: one module per kind, in burn-nn's module-enum shape (the record names the
+/// variant, so what a checkpoint holds does not hang on a declaration order).
 #[derive(Module, Debug)]
-pub struct Block {
-    /// `BlockKind as u8`, kept as a plain number so the record stays simple.
-    pub kind_code: u8,
-    pub level: usize,
-    pub conv: Option<KpConv>,
-    pub unary1: Option<Linear>,
-    pub unary2: Option<Linear>,
-    pub shortcut: Option<Linear>,
+pub enum Block {
+    Simple(SimpleBlock),
+    Unary(UnaryBlock),
+    Resnet(ResnetBlock),
 }
 
 impl Block {
-    fn kind(&self) -> BlockKind {
-        [
-            BlockKind::Simple,
-            BlockKind::ResnetB,
-            BlockKind::ResnetBStrided,
-            BlockKind::Unary,
-        ][self.kind_code as usize]
+    fn forward(&self, x: Tensor<2>, levels: &[LevelInput], p: Precision) -> Tensor<2> {
+        match self {
+            Block::Simple(b) => b.forward(x, levels, p),
+            Block::Unary(b) => b.forward(x, levels, p),
+            Block::Resnet(b) => b.forward(x, levels, p),
+        }
     }
+}
 
+/// KPConv, instance norm and LeakyReLU (the first block, on the input features).
+#[derive(Module, Debug)]
+pub struct SimpleBlock {
+    pub level: usize,
+    pub conv: KpConv,
+}
+
+impl SimpleBlock {
     fn forward(&self, x: Tensor<2>, levels: &[LevelInput], p: Precision) -> Tensor<2> {
         let lv = &levels[self.level];
-        let conv = |conv: &KpConv, feats: Tensor<2>| match self.kind() {
-            BlockKind::ResnetBStrided => {
-                let next = &levels[self.level + 1];
-                (conv.forward(feats, lv.site(Some(next)), p), &next.lengths)
-            }
-            _ => (conv.forward(feats, lv.site(None), p), &lv.lengths),
+        norm_act(self.conv.forward(x, lv.site(None), p), &lv.lengths)
+    }
+}
+
+/// A linear layer, instance norm and LeakyReLU.
+#[derive(Module, Debug)]
+pub struct UnaryBlock {
+    pub level: usize,
+    pub linear: Linear,
+}
+
+impl UnaryBlock {
+    fn forward(&self, x: Tensor<2>, levels: &[LevelInput], p: Precision) -> Tensor<2> {
+        norm_act(linear(&self.linear, x, p), &levels[self.level].lengths)
+    }
+}
+
+/// The bottleneck: unary to a quarter of the width, KPConv, unary back up, plus a shortcut
+/// (a unary where the widths differ). Strided, the convolution reads this level and writes the
+/// next one, and the shortcut max-pools into it.
+#[derive(Module, Debug)]
+pub struct ResnetBlock {
+    pub level: usize,
+    pub strided: bool,
+    pub unary1: Option<Linear>,
+    pub conv: KpConv,
+    pub unary2: Linear,
+    pub shortcut: Option<Linear>,
+}
+
+impl ResnetBlock {
+    fn forward(&self, x: Tensor<2>, levels: &[LevelInput], p: Precision) -> Tensor<2> {
+        let lv = &levels[self.level];
+        let y = match &self.unary1 {
+            Some(u) => norm_act(linear(u, x.clone(), p), &lv.lengths),
+            None => x.clone(),
         };
-        let unary = |layer: &Option<Linear>, what: &str, x: Tensor<2>| {
-            linear(layer.as_ref().unwrap_or_else(|| panic!("{what} linear")), x, p)
+        let (y, lengths, sc) = if self.strided {
+            let next = &levels[self.level + 1];
+            (
+                self.conv.forward(y, lv.site(Some(next)), p),
+                &next.lengths,
+                lv.max_pool(x),
+            )
+        } else {
+            (self.conv.forward(y, lv.site(None), p), &lv.lengths, x)
         };
-        match self.kind() {
-            BlockKind::Simple => {
-                let (y, lengths) = conv(self.conv.as_ref().expect("simple block conv"), x);
-                norm_act(y, lengths)
-            }
-            BlockKind::Unary => norm_act(unary(&self.unary1, "unary", x), &lv.lengths),
-            BlockKind::ResnetB | BlockKind::ResnetBStrided => {
-                let y = match &self.unary1 {
-                    Some(u) => norm_act(linear(u, x.clone(), p), &lv.lengths),
-                    None => x.clone(),
-                };
-                let (y, lengths) = conv(self.conv.as_ref().expect("resnet block conv"), y);
-                let y = norm_act(y, lengths);
-                let y = instance_norm(unary(&self.unary2, "resnet unary2", y), lengths);
-                let sc = match self.kind() {
-                    BlockKind::ResnetBStrided => lv.max_pool(x),
-                    _ => x,
-                };
-                let sc = match &self.shortcut {
-                    Some(s) => instance_norm(linear(s, sc, p), lengths),
-                    None => sc,
-                };
-                leaky_relu(y + sc, SLOPE)
-            }
-        }
+        let y = instance_norm(linear(&self.unary2, norm_act(y, lengths), p), lengths);
+        let sc = match &self.shortcut {
+            Some(s) => instance_norm(linear(s, sc, p), lengths),
+            None => sc,
+        };
+        leaky_relu(y + sc, SLOPE)
     }
 }
 

@@ -2,7 +2,7 @@
 //! `register` load with no other input.
 //!
 //! Layout (integers little-endian):
-//! `b"SUPERREG-CKPT\n"`, `u32` format version (1), then three length-prefixed (`u64`) blocks:
+//! `b"SUPERREG-CKPT\n"`, `u32` format version ([`FORMAT_VERSION`]), then three length-prefixed (`u64`) blocks:
 //! the JSON header ([`Header`]: resolved config as TOML text, training position, metadata),
 //! the model's burnpack record, and the optimizer's burnpack record (empty when absent).
 //! Written atomically (temp file + rename), so a crash never leaves a torn checkpoint.
@@ -21,7 +21,9 @@ use superreg_model::RegistrationModel;
 use crate::config::Config;
 
 const MAGIC: &[u8] = b"SUPERREG-CKPT\n";
-pub const FORMAT_VERSION: u32 = 1;
+/// 2: KPConv blocks are a module enum (`Block::{Simple, Unary, Resnet}`), so the record names
+/// each block's kind. Version 1 (a `u8` kind code) is refused: its records do not fit.
+pub const FORMAT_VERSION: u32 = 2;
 
 /// Where training stands, so `--resume` continues exactly there.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -147,8 +149,14 @@ pub fn read_header(path: &Path) -> Result<(Header, Config, Vec<u8>)> {
     }
     let version = u32::from_le_bytes(r.take(4, "the version")?.try_into().expect("4 bytes"));
     if version != FORMAT_VERSION {
+        let why = match version {
+            1 => {
+                " (version 1 stored the KPConv blocks by a kind code, from before superreg's block modules; retrain it, or evaluate it with a superreg built before the change)"
+            }
+            _ => "",
+        };
         bail!(
-            "{}: checkpoint format version {version}, this build reads {FORMAT_VERSION}",
+            "{}: checkpoint format version {version}, this build reads {FORMAT_VERSION}{why}",
             path.display()
         );
     }
@@ -192,4 +200,53 @@ pub fn load(path: &Path, device: &Device) -> Result<Checkpoint> {
         model,
         optimizer,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A checkpoint round-trips to the same parameters; one of another format version is
+    /// refused by a message that names both versions.
+    #[test]
+    fn round_trip_and_version_refusal() {
+        let cfg = Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/demo.toml")).unwrap();
+        let device = superreg_model::inference_device();
+        let model = cfg.model().init(&device);
+        let dir = std::env::temp_dir().join(format!("superreg-ckpt-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("a.ckpt");
+        let position = Position {
+            step: 3,
+            epoch: 1,
+            batch_in_epoch: 3,
+            nonfinite_run: 0,
+            best_success: None,
+            best_epoch: None,
+        };
+        save(&path, &cfg, &model, None, position).unwrap();
+        let back = load(&path, &device).unwrap();
+        let flat = |m: &RegistrationModel| -> Vec<f32> {
+            let mut v = Vec::new();
+            for b in &m.backbone.blocks {
+                if let superreg_model::backbone::Block::Resnet(r) = b {
+                    v.extend(superreg_model::host::floats(r.unary2.weight.val().flatten::<1>(0, 1)));
+                }
+            }
+            v
+        };
+        assert!(!flat(&model).is_empty());
+        assert_eq!(flat(&model), flat(&back.model));
+        assert_eq!(back.header.position.step, 3);
+        let mut bytes = std::fs::read(&path).unwrap();
+        bytes[MAGIC.len()..MAGIC.len() + 4].copy_from_slice(&1u32.to_le_bytes());
+        let old = dir.join("old.ckpt");
+        std::fs::write(&old, bytes).unwrap();
+        let e = format!("{:#}", load(&old, &device).err().unwrap());
+        assert!(
+            e.contains("version 1") && e.contains(&format!("reads {FORMAT_VERSION}")),
+            "{e}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }
