@@ -200,11 +200,8 @@ impl RegistrationHead {
             let src = host_rows(px, b, &p.kept.src);
             let tgt = host_rows(py, b, &p.kept.tgt);
             let w = host_weights(&p.kept.weights);
-            // A seed per pair keeps pairs independent and the batch deterministic.
-            let rc = superreg_geometry::ransac::RansacConfig {
-                seed: rc.seed.wrapping_add(b as u64),
-                ..rc
-            };
+            // The same seed for every pair: a pair's estimate does not depend on its place in
+            // a batch (eval batches pairs, register runs one).
             let pose = match ransac(&src, &tgt, &w, &rc) {
                 Some(r) => r.pose,
                 None => match superreg_geometry::kabsch::weighted_kabsch(&src, &tgt, &w) {
