@@ -14,6 +14,8 @@ The parameters follow Open3D's global-registration tutorial, in multiples of `--
 from 2 voxels (30 neighbours at most), FPFH from 5 (100 at most), a RANSAC inlier distance of
 1.5 voxels, 4-point hypotheses, edge-length and distance checkers, 100,000 iterations at
 confidence 0.999, mutual filter off. `--voxel` accepts several sizes; each is reported.
+Open3D runs RANSAC on several threads, so its figures move by a few points from run to run
+even with the seed set.
 """
 
 import argparse
