@@ -295,6 +295,8 @@ fn norm_act(x: Tensor<2>, lengths: &[usize]) -> Tensor<2> {
 
 /// A KPConv block: one module per kind, in burn-nn's module-enum shape (the record names the
 /// variant, so what a checkpoint holds does not hang on a declaration order).
+// A backbone holds a handful of blocks: the size difference of the variants costs nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Module, Debug)]
 pub enum Block {
     Simple(SimpleBlock),
