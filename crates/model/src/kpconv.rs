@@ -205,7 +205,7 @@ mod tests {
     use burn::tensor::Distribution;
 
     fn host(t: Tensor<2>) -> Vec<f64> {
-        t.into_data().convert::<f64>().try_into_vec::<f64>().unwrap()
+        crate::host::floats_f64(t)
     }
 
     /// `n` random neighbour indices into `supports` points, every `shadow_every`-th the shadow.
@@ -340,13 +340,7 @@ mod tests {
         let qp: Vec<f64> = query.iter().flatten().map(|&v| v as f64).collect();
         let f = host(feats);
         let kp = host(conv.kernel_points.val());
-        let w: Vec<f64> = conv
-            .weights
-            .val()
-            .into_data()
-            .convert::<f64>()
-            .try_into_vec::<f64>()
-            .unwrap();
+        let w: Vec<f64> = crate::host::floats_f64(conv.weights.val());
         for qi in 0..q {
             let mut acc = vec![0.0f64; c_out];
             let mut count = 0;

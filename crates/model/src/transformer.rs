@@ -170,11 +170,7 @@ mod tests {
     fn sine_encoding_layout() {
         let device = crate::inference_device();
         let xyz = Tensor::<3>::from_data(TensorData::new(vec![0.1f32, -0.2, 0.3], [1, 1, 3]), &device);
-        let e: Vec<f32> = sine_encoding(xyz, 256)
-            .into_data()
-            .convert::<f32>()
-            .try_into_vec::<f32>()
-            .unwrap();
+        let e: Vec<f32> = crate::host::floats(sine_encoding(xyz, 256));
         assert_eq!(e.len(), 256);
         let f = 84;
         for (axis, v) in [0.1f64, -0.2, 0.3].into_iter().enumerate() {

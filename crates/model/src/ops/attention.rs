@@ -406,7 +406,7 @@ mod tests {
         let [rq, rk, rv] = ref_in.clone();
         let fused = super::attention(fq, fk, fv, heads, &lengths, crate::precision::Precision::F32);
         let composed = reference(rq, rk, rv, heads, &lengths);
-        let host = |t: Tensor<3>| t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
+        let host = crate::host::floats::<3>;
         let diff = |a: Vec<f32>, b: Vec<f32>| a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
         assert!(diff(host(fused.clone()), host(composed.clone())) < 1e-5);
         let gf = (fused * w.clone()).sum().backward();

@@ -177,7 +177,7 @@ mod tests {
         );
         let composed = device_max_pool(b.clone(), idx, l);
         let gb = (composed.clone() * w).sum().backward();
-        let host = |t: Tensor<2>| t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
+        let host = crate::host::floats::<2>;
         assert_eq!(host(fused), host(composed));
         assert_eq!(host(a.grad(&ga).unwrap()), host(b.grad(&gb).unwrap()));
     }

@@ -218,15 +218,7 @@ mod tests {
             let b = x.clone().require_grad();
             let ya = super::softmax(a.clone(), dim);
             let yb = burn::tensor::activation::softmax(b.clone(), dim);
-            let diff = |p: Tensor<3>, q: Tensor<3>| {
-                p.sub(q)
-                    .abs()
-                    .max()
-                    .into_data()
-                    .convert::<f64>()
-                    .try_into_vec::<f64>()
-                    .unwrap()[0]
-            };
+            let diff = |p: Tensor<3>, q: Tensor<3>| crate::host::floats_f64(p.sub(q).abs().max())[0];
             // Loose enough for GPU backends that reduce in another order or lack f64.
             let fwd = diff(ya.clone(), yb.clone());
             let tol = if dtype == DType::F32 { 1e-5 } else { 1e-6 };
@@ -253,7 +245,7 @@ mod tests {
         let loss = (p0.clone() * w.clone().slice([0..1, 0..3, 0..4, 0..6])).sum()
             + (p1.clone() * w.clone().slice([1..2, 0..3, 0..4, 0..4])).sum();
         let gb = loss.backward();
-        let host = |t: Tensor<4>| t.into_data().convert::<f64>().try_into_vec::<f64>().unwrap();
+        let host = crate::host::floats_f64::<4>;
         let close = |p: Vec<f64>, q: Vec<f64>| p.iter().zip(&q).all(|(a, b)| (a - b).abs() < 1e-5);
         assert!(close(host(y.clone().slice([0..1, 0..3, 0..4, 0..6])), host(p0)));
         assert!(close(host(y.clone().slice([1..2, 0..3, 0..4, 0..4])), host(p1)));
