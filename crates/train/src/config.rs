@@ -227,19 +227,25 @@ pub struct MatcherSection {
     pub ransac_top_k: Option<f64>,
 }
 
+/// The model crate's and the geometry crate's defaults (the paper's global softmax and top 15 %).
 impl Default for MatcherSection {
     fn default() -> Self {
+        let m = MatcherConfig::default();
+        let Filter::TopK { fraction, min_keep } = Filter::default() else {
+            unreachable!("the default filter is the paper's top-k")
+        };
+        let r = RansacConfig::default();
         Self {
-            kind: MatcherKind::GlobalSoftmax,
-            scale: None,
-            sinkhorn_iterations: 3,
-            sinkhorn_released_sign: false,
+            kind: m.kind,
+            scale: m.scale,
+            sinkhorn_iterations: m.sinkhorn_iterations,
+            sinkhorn_released_sign: m.sinkhorn_released_sign,
             filter: FilterKind::TopK,
             train_filter: FilterKind::TopK,
-            top_k_fraction: 0.15,
-            min_keep: 3,
-            ransac_iterations: 1000,
-            ransac_threshold: 0.1,
+            top_k_fraction: fraction,
+            min_keep,
+            ransac_iterations: r.iterations,
+            ransac_threshold: r.inlier_threshold,
             ransac_top_k: None,
         }
     }
