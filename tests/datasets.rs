@@ -30,14 +30,7 @@ num_levels = 2
 conv_radius = 2.5
 kp_extent = 2.0
 neighborhood_limits = [16, 16]
-[model]
-architecture = ["simple", "resnetb_strided", "resnetb"]
-first_feats_dim = 8
-d_model = 16
-heads = 2
-d_ff = 32
-transformer_layers = 1
-[training]
+{model}[training]
 epochs = 1
 batch_size = 1
 max_steps = 2
@@ -46,7 +39,9 @@ workers = 1
 success_rre_deg = {}
 success_rte = {}
 "#,
-        success.0, success.1
+        success.0,
+        success.1,
+        model = common::TINY_MODEL,
     );
     Config::parse(&toml).unwrap()
 }

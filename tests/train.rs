@@ -13,7 +13,10 @@ use superreg_train::config::Config;
 use superreg_train::loader::prepare;
 use superreg_train::trainer::{Trainer, train};
 
-const TINY: &str = r#"
+/// The demo on a tiny network: 6 pairs, two epochs of batch 2.
+fn tiny() -> String {
+    format!(
+        r#"
 seed = 3
 [dataset]
 kind = "demo"
@@ -27,14 +30,7 @@ num_levels = 2
 conv_radius = 2.5
 kp_extent = 2.0
 neighborhood_limits = [16, 16]
-[model]
-architecture = ["simple", "resnetb_strided", "resnetb"]
-first_feats_dim = 8
-d_model = 16
-heads = 2
-d_ff = 32
-transformer_layers = 1
-[optimizer]
+{model}[optimizer]
 lr = 1e-3
 lr_step = 4
 lr_gamma = 0.5
@@ -44,7 +40,10 @@ batch_size = 2
 workers = 2
 queue = 2
 checkpoint_every = 100
-"#;
+"#,
+        model = common::TINY_MODEL
+    )
+}
 
 fn lines(dir: &Path) -> Vec<Value> {
     std::fs::read_to_string(dir.join("metrics.jsonl"))
@@ -57,12 +56,12 @@ fn lines(dir: &Path) -> Vec<Value> {
 #[test]
 fn resumed_run_equals_the_uninterrupted_one() {
     let dir = common::temp_dir("resume");
-    let cfg = Config::parse(TINY).unwrap();
+    let cfg = Config::parse(&tiny()).unwrap();
     let full = dir.join("full");
     let end = train(&cfg, &full, None).unwrap();
     assert_eq!(end.position.step, 6);
     let part = dir.join("part");
-    let stopped = Config::parse_with(TINY, &["training.max_steps=4".into()]).unwrap();
+    let stopped = Config::parse_with(&tiny(), &["training.max_steps=4".into()]).unwrap();
     assert_eq!(train(&stopped, &part, None).unwrap().position.step, 4);
     let resumed = train(&cfg, &part, Some(&part.join("last.ckpt"))).unwrap();
     assert_eq!(resumed.position.step, 6);
@@ -86,7 +85,7 @@ fn resumed_run_equals_the_uninterrupted_one() {
         assert!(full.join(f).is_file(), "{f}");
     }
     // Resuming under another model is refused with the key that differs.
-    let other = Config::parse_with(TINY, &["model.d_model=32".into(), "model.d_ff=64".into()]).unwrap();
+    let other = Config::parse_with(&tiny(), &["model.d_model=32".into(), "model.d_ff=64".into()]).unwrap();
     let e = train(&other, &dir.join("other"), Some(&full.join("last.ckpt")))
         .err()
         .unwrap();
@@ -108,7 +107,7 @@ fn resumed_run_equals_the_uninterrupted_one() {
 
 #[test]
 fn non_finite_steps_are_skipped_then_stop_the_run() {
-    let cfg = Config::parse_with(TINY, &["training.max_nonfinite_steps=2".into()]).unwrap();
+    let cfg = Config::parse_with(&tiny(), &["training.max_nonfinite_steps=2".into()]).unwrap();
     let data = DemoDataset::new(Split::Train, 6, 3, 0.7);
     let good = prepare(&data, &[(0, 1), (1, 2)], &cfg.pyramid(), 0.04).unwrap();
     let mut bad = good.clone();
@@ -134,7 +133,10 @@ fn the_demo_model_overfits_one_pair() {
     use superreg_geometry::metrics::pose::rotation_error_deg;
     use superreg_train::pipeline::batch;
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/demo.toml");
-    let cfg = Config::load_with(Path::new(path), &["training.batch_size=1".into()]).unwrap();
+    // Scored with the paper's top-k weighted Kabsch: the demo's RANSAC inference stops at
+    // the precision of its 0.1 inlier distance on superpoints.
+    let sets = ["training.batch_size=1".into(), "matcher.filter=\"top_k\"".into()];
+    let cfg = Config::load_with(Path::new(path), &sets).unwrap();
     let data = DemoDataset::new(Split::Train, 1, 0, 0.7);
     let pair = prepare(&data, &[(0, 5)], &cfg.pyramid(), 0.04).unwrap();
     let mut t = Trainer::new(cfg);
@@ -149,7 +151,7 @@ fn the_demo_model_overfits_one_pair() {
     let mut steps = 0;
     for step in 1..=400 {
         steps = step;
-        t.step(&pair, t.cfg.optimizer.learning_rate(step - 1, 400)).unwrap();
+        t.step(&pair, t.cfg.optimizer.lr).unwrap();
         if step % 20 == 0 {
             best = rre(&t);
             if best < 2.0 {

@@ -24,6 +24,17 @@ pub fn shared_data() -> Option<PathBuf> {
 }
 
 /// A fresh empty temporary folder for one test.
+/// The `[model]` section of the tests' tiny network (two levels, 8 -> 32 channels, d = 16).
+#[allow(dead_code)]
+pub const TINY_MODEL: &str = r#"[model]
+architecture = ["simple", "resnetb_strided", "resnetb"]
+first_feats_dim = 8
+d_model = 16
+heads = 2
+d_ff = 32
+transformer_layers = 1
+"#;
+
 pub fn temp_dir(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("superreg-test-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
