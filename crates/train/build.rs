@@ -14,7 +14,11 @@ fn main() {
         .unwrap_or_else(|| "unknown".into());
     println!("cargo:rustc-env=SUPERREG_COMMIT={commit}");
     // A new commit moves HEAD's branch ref (or packed-refs); uncommitted edits are not seen.
+    // Only paths that exist: cargo counts a missing one as changed, which reran this script
+    // and rebuilt the crate on every build.
     for f in ["../../.git/HEAD", "../../.git/refs/heads", "../../.git/packed-refs"] {
-        println!("cargo:rerun-if-changed={f}");
+        if std::path::Path::new(f).exists() {
+            println!("cargo:rerun-if-changed={f}");
+        }
     }
 }
