@@ -1,7 +1,7 @@
-//! `eval CONFIG --checkpoint CKPT [--split test|val] [--out DIR] [--matcher M] [--filter F]`:
-//! a checkpoint on the config's benchmark with its protocol; writes `report.json`,
-//! `pairs.csv`, `pairs.json` (and 3DMatch's `est/<scene>/est.log`) and prints the report's
-//! path last.
+//! `eval CONFIG --checkpoint CKPT [--split test|val] [--out DIR] [--matcher M] [--filter F]
+//! [--export-pairs DIR]`: a checkpoint on the config's benchmark with its protocol; writes
+//! `report.json`, `pairs.csv`, `pairs.json` (and 3DMatch's `est/<scene>/est.log`) and prints
+//! the report's path last; `--export-pairs` also writes the pairs themselves, for a baseline.
 //!
 //! `eval --protocol 3dmatch --benchmark DIR --estimates DIR [--json FILE]`: registration
 //! recall, RRE and RTE of estimates in the benchmark's own `est.log` format (no model).
