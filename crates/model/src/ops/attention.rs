@@ -17,6 +17,8 @@ use burn::backend::{Autodiff, Backend, Dispatch, TensorMetadata, backend_extensi
 use burn::tensor::{FloatDType, Shape, Tensor};
 
 use crate::ops::softmax::FusedSoftmaxOps;
+
+mod avx512;
 use crate::precision::Precision;
 
 /// Head count and the valid keys of each pair.
@@ -101,7 +103,7 @@ mod host {
     use gemm::{Parallelism, gemm};
     use rayon::prelude::*;
 
-    use super::AttentionShape;
+    use super::{AttentionShape, avx512};
     use crate::host::{read, write};
     use crate::ops::simd::{softmax_backward_row, softmax_row};
 
@@ -169,13 +171,26 @@ mod host {
     const ROWS: usize = 64;
 
     /// The attention output, and with `keep_probs` the probabilities `[B, H, N, M]` (zero on
-    /// padded keys) that the backward pass needs.
+    /// padded keys) that the backward pass needs. The blocks run on AVX-512 where the CPU has
+    /// it, otherwise on `gemm` and the vectorised softmax rows.
     pub fn forward<B: Backend>(
         q: FloatTensor<B>,
         k: FloatTensor<B>,
         v: FloatTensor<B>,
         s: &AttentionShape,
         keep_probs: bool,
+    ) -> (FloatTensor<B>, Option<Vec<f32>>) {
+        forward_on::<B>(q, k, v, s, keep_probs, avx512::available())
+    }
+
+    /// [`forward`] on the AVX-512 kernels (`avx512`, which the CPU must have) or the portable ones.
+    pub fn forward_on<B: Backend>(
+        q: FloatTensor<B>,
+        k: FloatTensor<B>,
+        v: FloatTensor<B>,
+        s: &AttentionShape,
+        keep_probs: bool,
+        use_avx512: bool,
     ) -> (FloatTensor<B>, Option<Vec<f32>>) {
         let (b, n, m, d) = dims::<B>(&q, &k);
         let (h, dh) = (s.heads, d / s.heads);
@@ -187,11 +202,52 @@ mod host {
         }
         let (qv, kv, vv) = (read::<B>(q), read::<B>(k), read::<B>(v));
         let out_ptr = Shared(out.as_mut_ptr());
+        // The AVX-512 blocks read each (pair, head)'s keys and values packed.
+        let (kt_len, vp_len) = (avx512::packed_keys_len(m, dh), m * dh);
+        let heads_packed = if use_avx512 { b * h } else { 0 };
+        let (mut kt, mut vp) = (vec![0.0f32; heads_packed * kt_len], vec![0.0f32; heads_packed * vp_len]);
+        if use_avx512 {
+            kt.par_chunks_mut(kt_len)
+                .zip(vp.par_chunks_mut(vp_len))
+                .enumerate()
+                .for_each(|(bh, (kt, vp))| {
+                    let (bi, hi) = (bh / h, bh % h);
+                    let (len, o) = (s.key_lengths[bi].min(m), bi * m * d + hi * dh);
+                    avx512::pack_keys(&kv[o..], d, dh, len, kt);
+                    avx512::pack_values(&vv[o..], d, dh, len, vp);
+                });
+        }
         // Rows `r0..r0 + p.len() / m` of head `hi` of pair `bi`, their scores in `p`.
         let block = |bi: usize, hi: usize, r0: usize, p: &mut [f32]| {
             let rows = p.len() / m.max(1);
             let len = s.key_lengths[bi].min(m);
             let (qo, ko) = ((bi * n + r0) * d + hi * dh, bi * m * d + hi * dh);
+            #[cfg(target_arch = "x86_64")]
+            if use_avx512 {
+                let head = avx512::Head {
+                    kt: kt[(bi * h + hi) * kt_len..].as_ptr(),
+                    v: vp[(bi * h + hi) * vp_len..].as_ptr(),
+                    dh,
+                    len,
+                };
+                // SAFETY: the CPU has AVX-512F (the caller's choice); the blocks are in
+                // bounds as below, and this task alone writes its rows of `out`.
+                unsafe {
+                    avx512::block(
+                        qv[qo..].as_ptr(),
+                        d,
+                        rows,
+                        scale,
+                        head,
+                        p,
+                        m,
+                        keep_probs,
+                        out_ptr.at(qo),
+                        d,
+                    );
+                }
+                return;
+            }
             // SAFETY: blocks of `qv`, `kv`, `vv` and `p` in bounds; this task alone writes
             // these rows of pair `bi`'s columns `hi * dh..(hi + 1) * dh` of `out`.
             unsafe {
@@ -423,6 +479,97 @@ mod tests {
         // Padded keys of pair 1 (rows 5..9) get no gradient.
         let gk = host(fused_in[1].grad(&gf).unwrap());
         assert!(gk[(m + 5) * d..].iter().all(|&x| x == 0.0));
+    }
+
+    /// Both kernel levels this CPU has against an f64 attention, on sizes with tails: 70 query
+    /// rows (8-row tiles and a 6-row rest), 45 keys of which 37 and 45 are valid (32-column
+    /// tiles with masked tails), heads of 40 columns (a 32 + 8 output tile) and of 16.
+    #[cfg(feature = "ndarray")]
+    #[test]
+    fn host_kernels_match_an_f64_attention() {
+        #![allow(deprecated)]
+        use burn::backend::{Backend, NdArray};
+        use burn::tensor::TensorData;
+
+        let device = Default::default();
+        let (b, n, m) = (2, 70, 45);
+        let lengths = vec![37, 45];
+        for (d, heads) in [(80, 2), (48, 3)] {
+            let dh = d / heads;
+            let values = |rows: usize, seed: usize| -> Vec<f32> {
+                (0..b * rows * d)
+                    .map(|i| (((i * 7919 + seed * 104_729) % 2003) as f32 / 1001.0 - 1.0) * 1.7)
+                    .collect()
+            };
+            let (q, k, v) = (values(n, 1), values(m, 2), values(m, 3));
+            let mut want = vec![0.0f64; b * n * d];
+            let mut want_p = vec![0.0f64; b * heads * n * m];
+            for bi in 0..b {
+                for hi in 0..heads {
+                    for i in 0..n {
+                        let qi = |c: usize| q[(bi * n + i) * d + hi * dh + c] as f64;
+                        let sc: Vec<f64> = (0..lengths[bi])
+                            .map(|j| {
+                                (0..dh)
+                                    .map(|c| qi(c) * k[(bi * m + j) * d + hi * dh + c] as f64)
+                                    .sum::<f64>()
+                                    / (dh as f64).sqrt()
+                            })
+                            .collect();
+                        let mx = sc.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                        let e: Vec<f64> = sc.iter().map(|x| (x - mx).exp()).collect();
+                        let z: f64 = e.iter().sum();
+                        for (j, e) in e.iter().enumerate() {
+                            want_p[((bi * heads + hi) * n + i) * m + j] = e / z;
+                            for c in 0..dh {
+                                want[(bi * n + i) * d + hi * dh + c] +=
+                                    e / z * v[(bi * m + j) * d + hi * dh + c] as f64;
+                            }
+                        }
+                    }
+                }
+            }
+            let shape = super::AttentionShape {
+                heads,
+                key_lengths: lengths.clone(),
+                precision: crate::precision::Precision::F32,
+            };
+            fn from_data<B: Backend>(data: TensorData, device: &B::Device) -> burn::backend::tensor::FloatTensor<B> {
+                B::float_from_data(data, device)
+            }
+            let tensor =
+                |x: &Vec<f32>, rows: usize| from_data::<NdArray>(TensorData::new(x.clone(), [b, rows, d]), &device);
+            let levels = [false, true]
+                .into_iter()
+                .filter(|&fast| !fast || super::avx512::available());
+            for fast in levels {
+                for keep in [false, true] {
+                    let (out, probs) = super::host::forward_on::<NdArray>(
+                        tensor(&q, n),
+                        tensor(&k, m),
+                        tensor(&v, m),
+                        &shape,
+                        keep,
+                        fast,
+                    );
+                    let out = crate::host::read::<NdArray>(out);
+                    let err = out
+                        .iter()
+                        .zip(&want)
+                        .map(|(a, b)| (*a as f64 - b).abs())
+                        .fold(0.0, f64::max);
+                    assert!(err < 2e-6, "d {d} avx512 {fast} keep {keep}: output off by {err}");
+                    if let Some(p) = probs {
+                        let err = p
+                            .iter()
+                            .zip(&want_p)
+                            .map(|(a, b)| (*a as f64 - b).abs())
+                            .fold(0.0, f64::max);
+                        assert!(err < 1e-6, "d {d} avx512 {fast}: probabilities off by {err}");
+                    }
+                }
+            }
+        }
     }
 
     #[test]
