@@ -27,6 +27,11 @@ mod nd {
         })
     }
 
+    pub fn as_slice(t: &NdArrayTensor) -> Option<&[f32]> {
+        let NdArrayTensor::F32(storage) = t else { return None };
+        storage.view().to_slice()
+    }
+
     pub fn from_vec(values: Vec<f32>, shape: &[usize]) -> NdArrayTensor {
         NdArrayTensor::from(ArcArray::from_shape_vec(IxDyn(shape), values).expect("values match the shape"))
     }
@@ -77,6 +82,19 @@ pub fn read<B: Backend>(t: FloatTensor<B>) -> Vec<f32> {
     let data = try_read_sync(B::float_into_data(t)).expect(msg).expect(msg);
     count(data.num_elements());
     data.convert::<f32>().into_vec::<f32>().expect(msg)
+}
+
+/// The values of a float primitive in row-major order, borrowed where they are burn-ndarray's
+/// contiguous f32 array (no copy), otherwise [`read`] of a clone.
+pub fn values<B: Backend>(t: &FloatTensor<B>) -> std::borrow::Cow<'_, [f32]> {
+    #[cfg(feature = "ndarray")]
+    if let Some(v) = (t as &dyn std::any::Any)
+        .downcast_ref::<burn_ndarray::NdArrayTensor>()
+        .and_then(nd::as_slice)
+    {
+        return std::borrow::Cow::Borrowed(v);
+    }
+    std::borrow::Cow::Owned(read::<B>(t.clone()))
 }
 
 /// [`read`] in f64 (the Kabsch blocks are solved in f64).

@@ -19,7 +19,7 @@ use rayon::prelude::*;
 use superreg_geometry::kernel_points::kernel_points;
 
 use crate::ops::aggregate::{ConvGeometry, DeviceConv, device_aggregate, kp_aggregate};
-use crate::precision::{Precision, matmul};
+use crate::precision::{Precision, dense_matmul};
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct KpConvConfig {
@@ -195,7 +195,7 @@ impl KpConv {
                 device_aggregate(features, &DeviceConv { neighbors, influence })
             }
         };
-        matmul(aggregated, self.weights.val().reshape([k * c_in, c_out]), precision)
+        dense_matmul(aggregated, self.weights.val().reshape([k * c_in, c_out]), precision)
     }
 }
 

@@ -3,10 +3,17 @@
 //! (the backend's matmul accumulates in f32 for half inputs). Parameters stay f32 (master
 //! weights, so AdamW updates at full precision); LayerNorm and instance norm, the softmax
 //! statistics, the matching, the Kabsch solve and the losses stay f32.
+//!
+//! On burn-ndarray the dense products go to the host GEMM kernels (`ops::dense`) where the
+//! CPU has them: f32 on AVX-512, bf16 (inputs rounded, f32 accumulation) on AVX-512 BF16.
+//! Elsewhere they are the backend's matmul.
 
 use burn::nn::Linear;
 use burn::tensor::{DType, Device, FloatDType, Tensor};
 use serde::{Deserialize, Serialize};
+
+use crate::ops::dense::dense;
+use crate::ops::gemm::Arith;
 
 /// Arithmetic precision of the matmuls.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -36,15 +43,35 @@ impl Precision {
         }
     }
 
-    /// Whether `device` has the arithmetic (f32 everywhere; a half type where the backend
-    /// reports it: the Cube backends on hardware with it, not burn-ndarray's host kernels).
+    /// Whether `device` has the arithmetic: f32 everywhere; a half type where the backend
+    /// reports it (the Cube backends on hardware with it) and, on burn-ndarray, bf16 where the
+    /// CPU has AVX-512 BF16 (the host kernels; f16 is not among them).
     pub fn supported_on(self, device: &Device) -> bool {
         match self.half() {
             None => true,
-            Some(_) if crate::backend::uses_host_kernels(device) => false,
+            Some(_) if crate::backend::uses_host_kernels(device) => host_arith(self).is_some(),
             Some(FloatDType::F16) => device.supports_dtype(DType::F16),
             Some(_) => device.supports_dtype(DType::BF16),
         }
+    }
+}
+
+/// The host kernels' arithmetic for `p`, where this CPU runs it.
+pub fn host_arith(p: Precision) -> Option<Arith> {
+    let arith = match p {
+        Precision::F32 => Arith::F32,
+        Precision::Bf16 => Arith::Bf16,
+        Precision::F16 => return None,
+    };
+    arith.available().then_some(arith)
+}
+
+/// The host kernels' arithmetic for a product on `device` in `p`, if they run it.
+fn on_host(device: &Device, p: Precision) -> Option<Arith> {
+    if crate::backend::uses_host_kernels(device) {
+        host_arith(p)
+    } else {
+        None
     }
 }
 
@@ -56,8 +83,19 @@ pub fn matmul<const D: usize>(a: Tensor<D>, b: Tensor<D>, p: Precision) -> Tenso
     }
 }
 
+/// `x [.., K] w [K, N]` in `p`: the host kernels where they run, otherwise [`matmul`].
+pub fn dense_matmul<const D: usize>(x: Tensor<D>, w: Tensor<2>, p: Precision) -> Tensor<D> {
+    match on_host(&x.device(), p) {
+        Some(arith) => dense(x, w, None, arith),
+        None => matmul(x, w.unsqueeze::<D>(), p),
+    }
+}
+
 /// `layer(x)` with its matmul computed in `p`; the bias is added in f32.
 pub fn linear<const D: usize>(layer: &Linear, x: Tensor<D>, p: Precision) -> Tensor<D> {
+    if let Some(arith) = on_host(&x.device(), p) {
+        return dense(x, layer.weight.val(), layer.bias.as_ref().map(|b| b.val()), arith);
+    }
     if p.half().is_none() {
         return layer.forward(x);
     }
@@ -74,16 +112,28 @@ mod tests {
     use burn::tensor::Distribution;
 
     #[test]
-    fn f32_is_the_layer_itself_and_halves_are_refused_on_the_host_kernels() {
+    fn f32_is_the_layer_itself_and_the_host_kernels_have_bf16_only() {
         let device = crate::inference_device();
         let layer = crate::init::Seeder::new(3).linear(8, 5, true, &device);
         let x = Tensor::<3>::random([2, 4, 8], Distribution::Normal(0.0, 1.0), &device);
         let a = crate::host::floats(linear(&layer, x.clone(), Precision::F32));
-        let b = crate::host::floats(layer.forward(x));
-        assert_eq!(a, b);
+        let b = crate::host::floats(layer.forward(x.clone()));
+        let err = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        assert!(err < 1e-5, "f32 linear differs from the layer by {err}");
         assert!(Precision::F32.supported_on(&device));
         if crate::backend::uses_host_kernels(&device) {
-            assert!(!Precision::F16.supported_on(&device) && !Precision::Bf16.supported_on(&device));
+            assert!(!Precision::F16.supported_on(&device));
+            assert_eq!(Precision::Bf16.supported_on(&device), Arith::Bf16.available());
+            if Arith::Bf16.available() {
+                // bf16 inputs (8 significant bits): within a few parts in 1e3 of f32.
+                let h = crate::host::floats(linear(&layer, x, Precision::Bf16));
+                let err = h.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+                let scale = b.iter().fold(0.0f32, |s, x| s.max(x.abs()));
+                assert!(
+                    err > 0.0 && err < 1e-2 * scale,
+                    "bf16 linear off by {err} (scale {scale})"
+                );
+            }
         }
     }
 }

@@ -5,6 +5,8 @@
 
 pub mod aggregate;
 pub mod attention;
+pub mod dense;
+pub mod gemm;
 pub mod pool;
 pub mod simd;
 pub mod softmax;

@@ -13,7 +13,7 @@
 use std::arch::x86_64::*;
 
 /// Query rows of a micro-tile (8 rows x 2 vectors: 16 accumulators of the 32 registers).
-const MR: usize = 8;
+const MR: usize = 12;
 
 /// Whether the CPU runs these kernels.
 pub fn available() -> bool {
@@ -100,6 +100,10 @@ pub unsafe fn block(
             while j < len {
                 let masks = tail_masks(len - j);
                 match mr {
+                    12 => scores_tile::<12>(qr, q_stride, scale, head, j, masks, pr, p_stride),
+                    11 => scores_tile::<11>(qr, q_stride, scale, head, j, masks, pr, p_stride),
+                    10 => scores_tile::<10>(qr, q_stride, scale, head, j, masks, pr, p_stride),
+                    9 => scores_tile::<9>(qr, q_stride, scale, head, j, masks, pr, p_stride),
                     8 => scores_tile::<8>(qr, q_stride, scale, head, j, masks, pr, p_stride),
                     7 => scores_tile::<7>(qr, q_stride, scale, head, j, masks, pr, p_stride),
                     6 => scores_tile::<6>(qr, q_stride, scale, head, j, masks, pr, p_stride),
@@ -125,6 +129,10 @@ pub unsafe fn block(
             while c < head.dh {
                 let masks = tail_masks(head.dh - c);
                 match mr {
+                    12 => output_tile::<12>(pr, p_stride, head, c, masks, &inv, o, out_stride),
+                    11 => output_tile::<11>(pr, p_stride, head, c, masks, &inv, o, out_stride),
+                    10 => output_tile::<10>(pr, p_stride, head, c, masks, &inv, o, out_stride),
+                    9 => output_tile::<9>(pr, p_stride, head, c, masks, &inv, o, out_stride),
                     8 => output_tile::<8>(pr, p_stride, head, c, masks, &inv, o, out_stride),
                     7 => output_tile::<7>(pr, p_stride, head, c, masks, &inv, o, out_stride),
                     6 => output_tile::<6>(pr, p_stride, head, c, masks, &inv, o, out_stride),

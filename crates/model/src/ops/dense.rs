@@ -1,0 +1,234 @@
+//! Dense products `x W (+ b)` (the linear layers and KPConv's kernel matmul) on the host GEMM
+//! kernels (`gemm`), as one operation with a hand-written backward: `dx = dy W^T`,
+//! `dW = x^T dy`, `db = sum(dy)`, each a strided product of the same kernels in f32.
+//! Only on burn-ndarray and where the CPU has AVX-512 ([`host_available`]); elsewhere the
+//! layers keep the backend's own matmul (see `precision`).
+
+// burn-ndarray is deprecated upstream, but it is our fastest CPU backend (see backend.rs).
+#![allow(deprecated)]
+
+use burn::backend::autodiff::checkpoint::{base::Checkpointer, strategy::CheckpointStrategy};
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::{Autodiff, Backend, Dispatch, TensorMetadata, backend_extension, tensor::FloatTensor};
+use burn::tensor::Tensor;
+
+use crate::host::{values, write};
+use crate::ops::gemm::{Arith, Epilogue, Strided, matmul};
+
+#[backend_extension(
+    NdArray: cfg(feature = "ndarray"),
+    Autodiff,
+)]
+pub trait DenseOps: Backend {
+    /// `x [.., K] w [K, N] + bias [N]` -> `[.., N]` in `arith`.
+    fn dense(x: FloatTensor<Self>, w: FloatTensor<Self>, bias: FloatTensor<Self>, arith: Arith) -> FloatTensor<Self> {
+        forward::<Self>(x, w, Some(bias), arith)
+    }
+
+    /// `x [.., K] w [K, N]` -> `[.., N]` in `arith`.
+    fn dense_no_bias(x: FloatTensor<Self>, w: FloatTensor<Self>, arith: Arith) -> FloatTensor<Self> {
+        forward::<Self>(x, w, None, arith)
+    }
+}
+
+#[cfg(feature = "ndarray")]
+impl DenseOps for burn::backend::NdArray {}
+
+/// Whether the host kernels run `arith` on this CPU.
+pub fn host_available(arith: Arith) -> bool {
+    arith.available()
+}
+
+fn forward<B: Backend>(
+    x: FloatTensor<B>,
+    w: FloatTensor<B>,
+    bias: Option<FloatTensor<B>>,
+    arith: Arith,
+) -> FloatTensor<B> {
+    let (xs, ws) = (x.shape(), w.shape());
+    let (k, n) = (ws[0], ws[1]);
+    let m = xs.num_elements() / k.max(1);
+    let (xv, wv, bv) = (values::<B>(&x), values::<B>(&w), bias.as_ref().map(values::<B>));
+    let mut out = vec![0.0f32; m * n];
+    let ep = Epilogue {
+        bias: bv.as_deref(),
+        relu: false,
+    };
+    let (a, b) = (Strided::row_major(&xv, k), Strided::row_major(&wv, n));
+    matmul(arith, (m, n, k), a, b, &mut out, ep);
+    let mut dims = xs.to_vec();
+    *dims.last_mut().expect("x has a feature axis") = n;
+    write::<B>(out, &dims, &x)
+}
+
+/// `dx`, `dW` and `db` (when there is a bias) from `dy`, in f32.
+fn backward<B: Backend>(
+    grad: FloatTensor<B>,
+    x: FloatTensor<B>,
+    w: FloatTensor<B>,
+    with_bias: bool,
+) -> (FloatTensor<B>, FloatTensor<B>, Option<FloatTensor<B>>) {
+    let (xs, ws) = (x.shape(), w.shape());
+    let (k, n) = (ws[0], ws[1]);
+    let m = xs.num_elements() / k.max(1);
+    let (gv, xv, wv) = (values::<B>(&grad), values::<B>(&x), values::<B>(&w));
+    let dy = Strided::row_major(&gv, n);
+    let mut dx = vec![0.0f32; m * k];
+    matmul(
+        Arith::F32,
+        (m, k, n),
+        dy,
+        Strided::row_major(&wv, n).t(),
+        &mut dx,
+        Epilogue::default(),
+    );
+    let mut dw = vec![0.0f32; k * n];
+    matmul(
+        Arith::F32,
+        (k, n, m),
+        Strided::row_major(&xv, k).t(),
+        dy,
+        &mut dw,
+        Epilogue::default(),
+    );
+    let db = with_bias.then(|| {
+        let mut db = vec![0.0f32; n];
+        for row in gv.chunks_exact(n.max(1)) {
+            db.iter_mut().zip(row).for_each(|(s, g)| *s += g);
+        }
+        write::<B>(db, &[n], &w)
+    });
+    (write::<B>(dx, &xs, &x), write::<B>(dw, &[k, n], &w), db)
+}
+
+#[derive(Debug)]
+struct DenseBackward;
+
+impl<B: Backend> Backward<B, 3> for DenseBackward {
+    /// `x` and `w`.
+    type State = (FloatTensor<B>, FloatTensor<B>);
+
+    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let grad = grads.consume::<B>(&ops.node);
+        let (x, w) = ops.state;
+        let (dx, dw, db) = backward::<B>(grad, x, w, true);
+        let [px, pw, pb] = ops.parents;
+        for (parent, g) in [(px, Some(dx)), (pw, Some(dw)), (pb, db)] {
+            if let (Some(node), Some(g)) = (parent, g) {
+                grads.register::<B>(node.id, g);
+            }
+        }
+    }
+}
+
+#[derive(Debug)]
+struct DenseNoBiasBackward;
+
+impl<B: Backend> Backward<B, 2> for DenseNoBiasBackward {
+    type State = (FloatTensor<B>, FloatTensor<B>);
+
+    fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let grad = grads.consume::<B>(&ops.node);
+        let (x, w) = ops.state;
+        let (dx, dw, _) = backward::<B>(grad, x, w, false);
+        let [px, pw] = ops.parents;
+        for (parent, g) in [(px, dx), (pw, dw)] {
+            if let Some(node) = parent {
+                grads.register::<B>(node.id, g);
+            }
+        }
+    }
+}
+
+impl<B: Backend + DenseOps, C: CheckpointStrategy> DenseOps for Autodiff<B, C> {
+    fn dense(x: FloatTensor<Self>, w: FloatTensor<Self>, bias: FloatTensor<Self>, arith: Arith) -> FloatTensor<Self> {
+        let guards = [x.node(), w.node(), bias.node()];
+        let (xp, wp) = (x.into_primitive(), w.into_primitive());
+        let out = forward::<B>(xp.clone(), wp.clone(), Some(bias.into_primitive()), arith);
+        match DenseBackward.prepare::<C>(guards).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => prep.finish((xp, wp), out),
+            OpsKind::UnTracked(prep) => prep.finish(out),
+        }
+    }
+
+    fn dense_no_bias(x: FloatTensor<Self>, w: FloatTensor<Self>, arith: Arith) -> FloatTensor<Self> {
+        let guards = [x.node(), w.node()];
+        let (xp, wp) = (x.into_primitive(), w.into_primitive());
+        let out = forward::<B>(xp.clone(), wp.clone(), None, arith);
+        match DenseNoBiasBackward.prepare::<C>(guards).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => prep.finish((xp, wp), out),
+            OpsKind::UnTracked(prep) => prep.finish(out),
+        }
+    }
+}
+
+/// `x [.., K] w [K, N] (+ bias [N])` on the host kernels in `arith` (the caller checks
+/// [`host_available`] and that `x` lives on burn-ndarray).
+pub fn dense<const D: usize>(x: Tensor<D>, w: Tensor<2>, bias: Option<Tensor<1>>, arith: Arith) -> Tensor<D> {
+    let (x, w) = (x.into_dispatch(), w.into_dispatch());
+    Tensor::from_dispatch(match bias {
+        Some(bias) => <Dispatch as DenseOps>::dense(x, w, bias.into_dispatch(), arith),
+        None => <Dispatch as DenseOps>::dense_no_bias(x, w, arith),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::{Distribution, Tensor};
+
+    use super::*;
+
+    /// Forward and backward against burn's own matmul on the training device, with and
+    /// without a bias, on a 3-D input with row tails.
+    #[test]
+    fn matches_the_backend_matmul_forward_and_backward() {
+        if !crate::backend::uses_host_kernels(&crate::training_device()) || !host_available(Arith::F32) {
+            eprintln!("no host kernels here: skipped");
+            return;
+        }
+        let device = crate::training_device();
+        let (b, rows, k, n) = (2, 29, 37, 45);
+        let x = Tensor::<3>::random([b, rows, k], Distribution::Normal(0.0, 1.0), &device);
+        let w = Tensor::<2>::random([k, n], Distribution::Normal(0.0, 1.0), &device);
+        let bias = Tensor::<1>::random([n], Distribution::Normal(0.0, 1.0), &device);
+        let probe = Tensor::<3>::random([b, rows, n], Distribution::Normal(0.0, 1.0), &device);
+        let host = crate::host::floats::<3>;
+        let diff = |a: Vec<f32>, b: Vec<f32>| a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        for with_bias in [true, false] {
+            let ours_in = (
+                x.clone().require_grad(),
+                w.clone().require_grad(),
+                bias.clone().require_grad(),
+            );
+            let ref_in = (
+                x.clone().require_grad(),
+                w.clone().require_grad(),
+                bias.clone().require_grad(),
+            );
+            let ours = dense(
+                ours_in.0.clone(),
+                ours_in.1.clone(),
+                with_bias.then(|| ours_in.2.clone()),
+                Arith::F32,
+            );
+            let mut reference = ref_in.0.clone().matmul(ref_in.1.clone().unsqueeze::<3>());
+            if with_bias {
+                reference = reference + ref_in.2.clone().unsqueeze::<3>();
+            }
+            assert!(diff(host(ours.clone()), host(reference.clone())) < 1e-4);
+            let go = (ours * probe.clone()).sum().backward();
+            let gr = (reference * probe.clone()).sum().backward();
+            let g = |t: &Tensor<3>, gr: &_| host(t.grad(gr).unwrap());
+            assert!(diff(g(&ours_in.0, &go), g(&ref_in.0, &gr)) < 1e-4, "dx");
+            let gw = |t: &Tensor<2>, gr: &_| crate::host::floats(t.grad(gr).unwrap());
+            assert!(diff(gw(&ours_in.1, &go), gw(&ref_in.1, &gr)) < 1e-3, "dw");
+            if with_bias {
+                let gb = |t: &Tensor<1>, gr: &_| crate::host::floats(t.grad(gr).unwrap());
+                assert!(diff(gb(&ours_in.2, &go), gb(&ref_in.2, &gr)) < 1e-3, "db");
+            } else {
+                assert!(ours_in.2.grad(&go).is_none());
+            }
+        }
+    }
+}

@@ -1,0 +1,453 @@
+//! Host matrix products on AVX-512, in f32 and in bf16 (AVX-512 BF16's `vdpbf16ps`: bf16
+//! inputs, f32 accumulation), with the bias and ReLU applied as the tile is stored.
+//!
+//! Why our own: burn-ndarray's matmul (`matrixmultiply`) reached ~125 GFLOP/s on the
+//! transformer's linear layers here, about half of the machine's f32 ceiling, and the `gemm`
+//! crate's AVX-512 kernels need its nightly feature; neither has bf16. The scheme is the usual
+//! one: `B` is packed once into 32-column panels (zero-padded), each task packs its block of
+//! 48 rows of `A` into 12-row panels, and a 12 x 32 register tile (24 accumulators) runs over
+//! 256-deep slices of `k`, so a panel slice (32 KiB) stays in L1 across the task's four tiles.
+//! Rows of `A` and `B` may have any strides (a transposed operand is a stride swap), which the
+//! backward passes use.
+
+#[cfg(target_arch = "x86_64")]
+use std::arch::x86_64::*;
+
+use rayon::prelude::*;
+
+/// Rows of a register tile.
+const MR: usize = 12;
+/// Columns of a register tile and of a packed panel of `B` (two vectors).
+const NR: usize = 32;
+/// Tiles of rows per task.
+const MB: usize = 4;
+/// Depth of a slice of `k` (in f32 elements; bf16 slices hold the same number of pairs / 2).
+const KC: usize = 256;
+
+/// The arithmetic of a product.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Arith {
+    F32,
+    /// Inputs rounded to bf16 (nearest even), products accumulated in f32.
+    Bf16,
+}
+
+impl Arith {
+    /// Whether this CPU runs the kernels of `self`.
+    pub fn available(self) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            let f = std::is_x86_feature_detected!("avx512f");
+            match self {
+                Arith::F32 => f,
+                Arith::Bf16 => f && std::is_x86_feature_detected!("avx512bf16"),
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            false
+        }
+    }
+}
+
+/// A matrix operand: element `(i, j)` is `data[i * rows + j * cols]`.
+#[derive(Debug, Clone, Copy)]
+pub struct Strided<'a> {
+    pub data: &'a [f32],
+    pub rows: usize,
+    pub cols: usize,
+}
+
+impl<'a> Strided<'a> {
+    /// A row-major `[_, width]` matrix.
+    pub fn row_major(data: &'a [f32], width: usize) -> Self {
+        Strided {
+            data,
+            rows: width,
+            cols: 1,
+        }
+    }
+
+    /// The transpose (a stride swap).
+    pub fn t(self) -> Self {
+        Strided {
+            rows: self.cols,
+            cols: self.rows,
+            ..self
+        }
+    }
+
+    #[inline]
+    fn at(&self, i: usize, j: usize) -> f32 {
+        self.data[i * self.rows + j * self.cols]
+    }
+
+    fn covers(&self, r: usize, c: usize) -> bool {
+        r == 0 || c == 0 || (r - 1) * self.rows + (c - 1) * self.cols < self.data.len()
+    }
+}
+
+/// What is applied to each output value as it is stored: `+ bias[col]`, then ReLU.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Epilogue<'a> {
+    pub bias: Option<&'a [f32]>,
+    pub relu: bool,
+}
+
+/// `c [m, n] (row-major) = a [m, k] b [k, n]`, then the epilogue, in `arith`.
+///
+/// # Panics
+/// When the CPU lacks the arithmetic ([`Arith::available`]) or an operand is smaller than its
+/// dimensions say: callers check availability and pass consistent shapes.
+pub fn matmul(arith: Arith, (m, n, k): (usize, usize, usize), a: Strided, b: Strided, c: &mut [f32], ep: Epilogue) {
+    assert!(arith.available(), "{arith:?} kernels are not available on this CPU");
+    assert!(
+        a.covers(m, k) && b.covers(k, n) && c.len() >= m * n,
+        "operands smaller than their dimensions"
+    );
+    assert!(
+        ep.bias.is_none_or(|bias| bias.len() >= n),
+        "bias shorter than the output width"
+    );
+    if m == 0 || n == 0 {
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    match arith {
+        Arith::F32 => driver::<f32>(m, n, k, a, b, c, ep),
+        Arith::Bf16 => driver::<Bf16>(m, n, k, a, b, c, ep),
+    }
+}
+
+/// bf16 of `x`, rounded to nearest even (NaN stays NaN).
+#[inline]
+pub fn to_bf16(x: f32) -> u16 {
+    let bits = x.to_bits();
+    if x.is_nan() {
+        return ((bits >> 16) | 0x40) as u16;
+    }
+    let round = 0x7fff + ((bits >> 16) & 1);
+    (bits.wrapping_add(round) >> 16) as u16
+}
+
+/// The packed element type and the micro-kernel of one arithmetic.
+trait Kernel: Copy + Default + Send + Sync + 'static {
+    /// Depth of `k` one packed element covers (1 for f32, a pair for bf16).
+    const DEPTH: usize;
+    /// Packs `values[0..DEPTH]` (zero past the end) into one element.
+    fn pack(values: [f32; 2]) -> Self;
+    /// `acc[r] += a[kk, r] * b[kk, 0..32]` over `kc` packed depths (see [`tile`]).
+    ///
+    /// # Safety
+    /// The CPU has the arithmetic; `a` holds `kc * MR` and `b` `kc * NR` elements.
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn tile<const R: usize>(kc: usize, a: *const Self, b: *const Self, acc: &mut [[__m512; 2]; R]);
+}
+
+impl Kernel for f32 {
+    const DEPTH: usize = 1;
+    fn pack(values: [f32; 2]) -> Self {
+        values[0]
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[inline]
+    unsafe fn tile<const R: usize>(kc: usize, a: *const f32, b: *const f32, acc: &mut [[__m512; 2]; R]) {
+        // SAFETY: the caller's contract.
+        unsafe { tile_f32::<R>(kc, a, b, acc) }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn tile_f32<const R: usize>(kc: usize, a: *const f32, b: *const f32, acc: &mut [[__m512; 2]; R]) {
+    let mut t = *acc;
+    // SAFETY: the caller's contract.
+    unsafe {
+        for kk in 0..kc {
+            let (b0, b1) = (_mm512_loadu_ps(b.add(kk * NR)), _mm512_loadu_ps(b.add(kk * NR + 16)));
+            for (r, t) in t.iter_mut().enumerate() {
+                let x = _mm512_set1_ps(*a.add(kk * MR + r));
+                t[0] = _mm512_fmadd_ps(x, b0, t[0]);
+                t[1] = _mm512_fmadd_ps(x, b1, t[1]);
+            }
+        }
+    }
+    *acc = t;
+}
+
+/// A pair of bf16 values along `k` (the even one in the low half), as `vdpbf16ps` reads them.
+#[derive(Debug, Clone, Copy, Default)]
+#[repr(transparent)]
+struct Bf16(u32);
+
+impl Kernel for Bf16 {
+    const DEPTH: usize = 2;
+    fn pack(values: [f32; 2]) -> Self {
+        Bf16(to_bf16(values[0]) as u32 | (to_bf16(values[1]) as u32) << 16)
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[inline]
+    unsafe fn tile<const R: usize>(kc: usize, a: *const Bf16, b: *const Bf16, acc: &mut [[__m512; 2]; R]) {
+        // SAFETY: the caller's contract.
+        unsafe { tile_bf16::<R>(kc, a, b, acc) }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16")]
+#[inline]
+unsafe fn tile_bf16<const R: usize>(kc: usize, a: *const Bf16, b: *const Bf16, acc: &mut [[__m512; 2]; R]) {
+    let mut t = *acc;
+    // SAFETY: the caller's contract; `Bf16` is a `u32`, and a vector of 16 of them is the
+    // 32 bf16 values `vdpbf16ps` takes.
+    unsafe {
+        for kk in 0..kc {
+            let bp = b.add(kk * NR) as *const i32;
+            let b0: __m512bh = std::mem::transmute(_mm512_loadu_si512(bp as *const __m512i));
+            let b1: __m512bh = std::mem::transmute(_mm512_loadu_si512(bp.add(16) as *const __m512i));
+            for (r, t) in t.iter_mut().enumerate() {
+                let x: __m512bh = std::mem::transmute(_mm512_set1_epi32((*a.add(kk * MR + r)).0 as i32));
+                t[0] = _mm512_dpbf16_ps(t[0], x, b0);
+                t[1] = _mm512_dpbf16_ps(t[1], x, b1);
+            }
+        }
+    }
+    *acc = t;
+}
+
+/// Packs `b [k, n]` into `ceil(n / 32)` panels of `[ceil(k / DEPTH), 32]` elements.
+fn pack_b<K: Kernel>(k: usize, n: usize, b: Strided) -> Vec<K> {
+    let kd = k.div_ceil(K::DEPTH);
+    let mut packed = vec![K::default(); n.div_ceil(NR) * kd * NR];
+    packed.par_chunks_mut(kd * NR).enumerate().for_each(|(p, panel)| {
+        for (kk, row) in panel.chunks_mut(NR).enumerate() {
+            for (l, e) in row.iter_mut().enumerate() {
+                let col = p * NR + l;
+                if col < n {
+                    let at = |d: usize| if d < k { b.at(d, col) } else { 0.0 };
+                    *e = K::pack([at(kk * K::DEPTH), at(kk * K::DEPTH + 1)]);
+                }
+            }
+        }
+    });
+    packed
+}
+
+/// Packs rows `r0..r0 + MB * MR` of `a [m, k]` into `MB` panels of `[ceil(k / DEPTH), MR]`.
+fn pack_a<K: Kernel>(r0: usize, m: usize, k: usize, a: Strided, out: &mut [K]) {
+    let kd = k.div_ceil(K::DEPTH);
+    for (t, panel) in out.chunks_mut(kd * MR).enumerate() {
+        for (kk, row) in panel.chunks_mut(MR).enumerate() {
+            for (r, e) in row.iter_mut().enumerate() {
+                let i = r0 + t * MR + r;
+                let at = |d: usize| if d < k && i < m { a.at(i, d) } else { 0.0 };
+                *e = K::pack([at(kk * K::DEPTH), at(kk * K::DEPTH + 1)]);
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+fn driver<K: Kernel>(m: usize, n: usize, k: usize, a: Strided, b: Strided, c: &mut [f32], ep: Epilogue) {
+    let kd = k.div_ceil(K::DEPTH);
+    let kc = (KC / K::DEPTH).max(1);
+    let bp = pack_b::<K>(k, n, b);
+    let panels = n.div_ceil(NR);
+    c[..m * n]
+        .par_chunks_mut(MB * MR * n)
+        .enumerate()
+        .for_each_init(Vec::new, |ap: &mut Vec<K>, (task, c_rows)| {
+            let r0 = task * MB * MR;
+            ap.resize(MB * kd * MR, K::default());
+            pack_a::<K>(r0, m, k, a, ap);
+            let tiles = (m - r0).div_ceil(MR).min(MB);
+            for k0 in (0..kd.max(1)).step_by(kc) {
+                let (depth, first, last) = (kc.min(kd - k0.min(kd)), k0 == 0, k0 + kc >= kd);
+                for p in 0..panels {
+                    let cols = (n - p * NR).min(NR);
+                    for t in 0..tiles {
+                        let rows = (m - r0 - t * MR).min(MR);
+                        // SAFETY: the panels hold `kd` depths of `MR` / `NR` elements; the
+                        // tile's rows and columns lie in this task's rows of `c`.
+                        unsafe {
+                            let a_slice = ap.as_ptr().add((t * kd + k0) * MR);
+                            let b_slice = bp.as_ptr().add((p * kd + k0) * NR);
+                            let c_tile = c_rows.as_mut_ptr().add(t * MR * n + p * NR);
+                            let tile = TileOut {
+                                c: c_tile,
+                                ldc: n,
+                                rows,
+                                cols,
+                                first,
+                                last,
+                            };
+                            run_tile::<K>(depth, a_slice, b_slice, tile, ep, p * NR);
+                        }
+                    }
+                }
+            }
+        });
+}
+
+/// Where a register tile goes: `rows x cols` values at `c` (row stride `ldc`), the first
+/// slice of `k` (overwrite) and the last (apply the epilogue).
+struct TileOut {
+    c: *mut f32,
+    ldc: usize,
+    rows: usize,
+    cols: usize,
+    first: bool,
+    last: bool,
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn run_tile<K: Kernel>(depth: usize, a: *const K, b: *const K, out: TileOut, ep: Epilogue, col0: usize) {
+    // SAFETY: the caller's contract (see `driver`).
+    unsafe {
+        match out.rows {
+            12 => tile_rows::<K, 12>(depth, a, b, out, ep, col0),
+            11 => tile_rows::<K, 11>(depth, a, b, out, ep, col0),
+            10 => tile_rows::<K, 10>(depth, a, b, out, ep, col0),
+            9 => tile_rows::<K, 9>(depth, a, b, out, ep, col0),
+            8 => tile_rows::<K, 8>(depth, a, b, out, ep, col0),
+            7 => tile_rows::<K, 7>(depth, a, b, out, ep, col0),
+            6 => tile_rows::<K, 6>(depth, a, b, out, ep, col0),
+            5 => tile_rows::<K, 5>(depth, a, b, out, ep, col0),
+            4 => tile_rows::<K, 4>(depth, a, b, out, ep, col0),
+            3 => tile_rows::<K, 3>(depth, a, b, out, ep, col0),
+            2 => tile_rows::<K, 2>(depth, a, b, out, ep, col0),
+            _ => tile_rows::<K, 1>(depth, a, b, out, ep, col0),
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn tile_rows<K: Kernel, const R: usize>(
+    depth: usize,
+    a: *const K,
+    b: *const K,
+    out: TileOut,
+    ep: Epilogue,
+    col0: usize,
+) {
+    let bits = |n: usize| if n >= 16 { 0xffff } else { ((1u32 << n) - 1) as u16 };
+    let (m0, m1) = (bits(out.cols), bits(out.cols.saturating_sub(16)));
+    let mut acc = [[_mm512_setzero_ps(); 2]; R];
+    // SAFETY: the caller's contract; every access to `c` and the bias is masked to the
+    // tile's columns.
+    unsafe {
+        K::tile::<R>(depth, a, b, &mut acc);
+        let (bias0, bias1) = match ep.bias.filter(|_| out.last) {
+            Some(bias) => (
+                _mm512_maskz_loadu_ps(m0, bias.as_ptr().add(col0)),
+                _mm512_maskz_loadu_ps(m1, bias.as_ptr().add(col0 + 16)),
+            ),
+            None => (_mm512_setzero_ps(), _mm512_setzero_ps()),
+        };
+        for (r, acc) in acc.iter().enumerate() {
+            let dst = out.c.add(r * out.ldc);
+            let (mut v0, mut v1) = (_mm512_add_ps(acc[0], bias0), _mm512_add_ps(acc[1], bias1));
+            if !out.first {
+                v0 = _mm512_add_ps(v0, _mm512_maskz_loadu_ps(m0, dst));
+                v1 = _mm512_add_ps(v1, _mm512_maskz_loadu_ps(m1, dst.add(16)));
+            }
+            if out.last && ep.relu {
+                v0 = _mm512_max_ps(v0, _mm512_setzero_ps());
+                v1 = _mm512_max_ps(v1, _mm512_setzero_ps());
+            }
+            _mm512_mask_storeu_ps(dst, m0, v0);
+            _mm512_mask_storeu_ps(dst.add(16), m1, v1);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `a b (+ bias, relu)` in f64, from values already rounded as the kernel sees them.
+    fn reference(
+        (m, n, k): (usize, usize, usize),
+        a: Strided,
+        b: Strided,
+        ep: Epilogue,
+        round: impl Fn(f32) -> f32,
+    ) -> Vec<f64> {
+        let mut c = vec![0.0f64; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                let mut s: f64 = (0..k)
+                    .map(|d| round(a.at(i, d)) as f64 * round(b.at(d, j)) as f64)
+                    .sum();
+                s += ep.bias.map_or(0.0, |bias| bias[j] as f64);
+                c[i * n + j] = if ep.relu { s.max(0.0) } else { s };
+            }
+        }
+        c
+    }
+
+    fn values(len: usize, seed: usize) -> Vec<f32> {
+        (0..len)
+            .map(|i| (((i * 7919 + seed * 104_729) % 2003) as f32 / 1001.0 - 1.0) * 1.3)
+            .collect()
+    }
+
+    /// Sizes with every kind of tail: rows past a tile and a task, columns past a vector and
+    /// a panel, depths past a slice of `k` and odd (a bf16 pair half empty); transposed
+    /// operands; bias and ReLU.
+    #[test]
+    fn products_match_f64_on_tails_strides_and_epilogues() {
+        let bf16 = |x: f32| f32::from_bits((to_bf16(x) as u32) << 16);
+        for arith in [Arith::F32, Arith::Bf16] {
+            if !arith.available() {
+                eprintln!("{arith:?} kernels unavailable on this CPU: skipped");
+                continue;
+            }
+            for (m, n, k) in [(1, 1, 1), (13, 17, 5), (61, 33, 257), (50, 70, 600), (12, 32, 256)] {
+                for (transposed, relu) in [(false, false), (true, true), (false, true)] {
+                    let (av, bv, bias) = (values(m * k, 1), values(k * n, 2), values(n, 3));
+                    let (a, b) = if transposed {
+                        (Strided::row_major(&av, m).t(), Strided::row_major(&bv, k).t())
+                    } else {
+                        (Strided::row_major(&av, k), Strided::row_major(&bv, n))
+                    };
+                    let ep = Epilogue {
+                        bias: relu.then_some(&bias[..]),
+                        relu,
+                    };
+                    let mut c = vec![f32::NAN; m * n];
+                    matmul(arith, (m, n, k), a, b, &mut c, ep);
+                    let want = match arith {
+                        Arith::F32 => reference((m, n, k), a, b, ep, |x| x),
+                        Arith::Bf16 => reference((m, n, k), a, b, ep, bf16),
+                    };
+                    let scale = (k as f64).sqrt();
+                    let err = c
+                        .iter()
+                        .zip(&want)
+                        .map(|(x, y)| (*x as f64 - y).abs())
+                        .fold(0.0, f64::max);
+                    assert!(
+                        err < 1e-5 * scale,
+                        "{arith:?} {m}x{n}x{k} transposed {transposed}: off by {err}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn bf16_rounds_to_nearest_even() {
+        assert_eq!(to_bf16(1.0), 0x3f80);
+        // 1 + 2^-8 is halfway between 1 and 1 + 2^-7: ties go to the even mantissa (1).
+        assert_eq!(to_bf16(1.0 + 1.0 / 256.0), 0x3f80);
+        assert_eq!(to_bf16(1.0 + 3.0 / 256.0), 0x3f82);
+        assert_eq!(to_bf16(-2.5), 0xc020);
+        assert!(f32::from_bits((to_bf16(f32::NAN) as u32) << 16).is_nan());
+        assert_eq!(to_bf16(f32::INFINITY), 0x7f80);
+    }
+}
