@@ -5,8 +5,10 @@
 //! statistics, the matching, the Kabsch solve and the losses stay f32.
 //!
 //! On burn-ndarray the dense products go to the host GEMM kernels (`ops::dense`) where the
-//! CPU has them: f32 on AVX-512, bf16 (inputs rounded, f32 accumulation) on AVX-512 BF16.
-//! Elsewhere they are the backend's matmul.
+//! CPU has them: f32 on AVX-512, bf16 (inputs rounded, f32 accumulation) on AMX where the CPU
+//! has it and on AVX-512 BF16 otherwise (no faster than f32 there: it only rounds). The
+//! attention's products run in bf16 on AMX (inference, heads of 32k columns) and in f32
+//! otherwise. Elsewhere the products are the backend's matmul.
 
 use burn::nn::Linear;
 use burn::tensor::{DType, Device, FloatDType, Tensor};
@@ -53,6 +55,18 @@ impl Precision {
             Some(FloatDType::F16) => device.supports_dtype(DType::F16),
             Some(_) => device.supports_dtype(DType::BF16),
         }
+    }
+}
+
+impl std::str::FromStr for Precision {
+    type Err = String;
+
+    /// By name: `f32`, `f16` or `bf16` (the command lines' `--precision`).
+    fn from_str(s: &str) -> Result<Self, String> {
+        [Precision::F32, Precision::F16, Precision::Bf16]
+            .into_iter()
+            .find(|p| p.name() == s)
+            .ok_or_else(|| format!("unknown precision {s:?}: expected f32, f16 or bf16"))
     }
 }
 

@@ -199,7 +199,9 @@ pub struct ModelSection {
     #[serde(default = "defaults::layers")]
     pub transformer_layers: usize,
     /// Of the backbone's and the transformer's matmuls: `f32` (default), or `f16` / `bf16`
-    /// with f32 accumulation on GPU backends that have the arithmetic.
+    /// with f32 accumulation on GPU backends that have the arithmetic; on the CPU backend
+    /// `bf16` where the CPU has AVX-512 BF16 (fast with AMX). An inference choice: `eval`,
+    /// `register` and `bench` take `--precision`.
     #[serde(default)]
     pub precision: Precision,
 }
@@ -497,7 +499,7 @@ impl Config {
         }
         if m.precision != Precision::F32 && !m.precision.supported_on(&superreg_model::inference_device()) {
             bail!(
-                "model.precision: \"{}\" needs a backend with that arithmetic, and this build's `{}` backend has none; use \"f32\" (half precision runs on GPU backends: --features wgpu or cuda)",
+                "model.precision: \"{}\" needs a backend with that arithmetic, and this build's `{}` backend on this CPU has none; use \"f32\" (on the CPU, bf16 needs AVX-512 BF16; f16 runs on GPU backends: --features wgpu or cuda)",
                 m.precision.name(),
                 superreg_model::BACKEND
             );

@@ -18,6 +18,7 @@ use burn::tensor::{FloatDType, Shape, Tensor};
 
 use crate::ops::softmax::FusedSoftmaxOps;
 
+mod amx;
 mod avx512;
 use crate::precision::Precision;
 
@@ -103,7 +104,32 @@ mod host {
     use gemm::{Parallelism, gemm};
     use rayon::prelude::*;
 
-    use super::{AttentionShape, avx512};
+    use super::{AttentionShape, amx, avx512};
+    use crate::precision::Precision;
+
+    /// The kernels a forward pass runs on.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+    pub enum Level {
+        /// `gemm` and the vectorised softmax rows.
+        Portable,
+        /// f32 AVX-512 row blocks.
+        Avx512,
+        /// bf16 products on AMX (inference in bf16 with heads a multiple of 32 wide).
+        Amx,
+    }
+
+    impl Level {
+        /// The fastest this CPU has for the shape: AMX for bf16 at inference, else AVX-512.
+        pub fn best(s: &AttentionShape, dh: usize, keep_probs: bool) -> Level {
+            if !keep_probs && s.precision == Precision::Bf16 && amx::available(dh) {
+                Level::Amx
+            } else if avx512::available() {
+                Level::Avx512
+            } else {
+                Level::Portable
+            }
+        }
+    }
     use crate::host::{read, write};
     use crate::ops::simd::{softmax_backward_row, softmax_row};
 
@@ -180,20 +206,23 @@ mod host {
         s: &AttentionShape,
         keep_probs: bool,
     ) -> (FloatTensor<B>, Option<Vec<f32>>) {
-        forward_on::<B>(q, k, v, s, keep_probs, avx512::available())
+        let dh = q.shape()[2] / s.heads;
+        forward_on::<B>(q, k, v, s, keep_probs, Level::best(s, dh, keep_probs))
     }
 
-    /// [`forward`] on the AVX-512 kernels (`avx512`, which the CPU must have) or the portable ones.
+    /// [`forward`] on the kernels of `level`, which the CPU must have (AMX: without
+    /// `keep_probs`, heads a multiple of 32 wide).
     pub fn forward_on<B: Backend>(
         q: FloatTensor<B>,
         k: FloatTensor<B>,
         v: FloatTensor<B>,
         s: &AttentionShape,
         keep_probs: bool,
-        use_avx512: bool,
+        level: Level,
     ) -> (FloatTensor<B>, Option<Vec<f32>>) {
         let (b, n, m, d) = dims::<B>(&q, &k);
         let (h, dh) = (s.heads, d / s.heads);
+        let use_avx512 = level == Level::Avx512;
         let scale = 1.0 / (dh as f32).sqrt();
         let like = q.clone();
         let mut out = vec![0.0f32; b * n * d];
@@ -202,6 +231,34 @@ mod host {
         }
         let (qv, kv, vv) = (read::<B>(q), read::<B>(k), read::<B>(v));
         let out_ptr = Shared(out.as_mut_ptr());
+        #[cfg(target_arch = "x86_64")]
+        if level == Level::Amx {
+            assert!(
+                !keep_probs && amx::available(dh),
+                "AMX attention: inference, heads of 32k"
+            );
+            let packed: Vec<amx::PackedHead> = (0..b * h)
+                .into_par_iter()
+                .map(|bh| {
+                    let (bi, hi) = (bh / h, bh % h);
+                    let (len, o) = (s.key_lengths[bi].min(m), bi * m * d + hi * dh);
+                    amx::pack_head(&kv[o..], &vv[o..], d, dh, len)
+                })
+                .collect();
+            let blocks = n.div_ceil(amx::ROWS);
+            (0..b * h * blocks)
+                .into_par_iter()
+                .for_each_init(amx::Scratch::default, |scratch, t| {
+                    let (bh, r0) = (t / blocks, t % blocks * amx::ROWS);
+                    let (bi, hi) = (bh / h, bh % h);
+                    let qo = (bi * n + r0) * d + hi * dh;
+                    let rows = amx::ROWS.min(n - r0);
+                    // SAFETY: AMX is granted for this width (asserted); this task alone
+                    // writes rows `r0..r0 + rows` of pair `bi`'s head `hi` columns of `out`.
+                    unsafe { amx::attend(&qv[qo..], d, rows, scale, &packed[bh], scratch, out_ptr.at(qo), d) };
+                });
+            return (write::<B>(out, &[b, n, d], &like), None);
+        }
         // The AVX-512 blocks read each (pair, head)'s keys and values packed.
         let (kt_len, vp_len) = (avx512::packed_keys_len(m, dh), m * dh);
         let heads_packed = if use_avx512 { b * h } else { 0 };
@@ -481,9 +538,10 @@ mod tests {
         assert!(gk[(m + 5) * d..].iter().all(|&x| x == 0.0));
     }
 
-    /// Both kernel levels this CPU has against an f64 attention, on sizes with tails: 70 query
-    /// rows (8-row tiles and a 6-row rest), 45 keys of which 37 and 45 are valid (32-column
-    /// tiles with masked tails), heads of 40 columns (a 32 + 8 output tile) and of 16.
+    /// Every kernel level this CPU has against an f64 attention, on sizes with tails: 70 query
+    /// rows (8-row tiles and a 6-row rest; 32-row AMX blocks and a 6-row rest), 45 keys of
+    /// which 37 and 45 are valid (32-column tiles with masked tails), heads of 40 columns (a
+    /// 32 + 8 output tile), 16 and 32 (the width AMX takes).
     #[cfg(feature = "ndarray")]
     #[test]
     fn host_kernels_match_an_f64_attention() {
@@ -491,10 +549,13 @@ mod tests {
         use burn::backend::{Backend, NdArray};
         use burn::tensor::TensorData;
 
+        use super::host::Level;
+        use crate::precision::Precision;
+
         let device = Default::default();
         let (b, n, m) = (2, 70, 45);
         let lengths = vec![37, 45];
-        for (d, heads) in [(80, 2), (48, 3)] {
+        for (d, heads) in [(80, 2), (48, 3), (64, 2)] {
             let dh = d / heads;
             let values = |rows: usize, seed: usize| -> Vec<f32> {
                 (0..b * rows * d)
@@ -529,28 +590,31 @@ mod tests {
                     }
                 }
             }
-            let shape = super::AttentionShape {
-                heads,
-                key_lengths: lengths.clone(),
-                precision: crate::precision::Precision::F32,
-            };
             fn from_data<B: Backend>(data: TensorData, device: &B::Device) -> burn::backend::tensor::FloatTensor<B> {
                 B::float_from_data(data, device)
             }
             let tensor =
                 |x: &Vec<f32>, rows: usize| from_data::<NdArray>(TensorData::new(x.clone(), [b, rows, d]), &device);
-            let levels = [false, true]
-                .into_iter()
-                .filter(|&fast| !fast || super::avx512::available());
-            for fast in levels {
-                for keep in [false, true] {
+            // bf16 on AMX rounds queries, keys, probabilities and values to 8 significant bits.
+            let cases = [
+                (Level::Portable, Precision::F32, false, 2e-6),
+                (Level::Avx512, Precision::F32, super::avx512::available(), 2e-6),
+                (Level::Amx, Precision::Bf16, super::amx::available(dh), 2e-2),
+            ];
+            for (level, precision, _, tolerance) in cases.into_iter().filter(|c| c.0 == Level::Portable || c.2) {
+                let shape = super::AttentionShape {
+                    heads,
+                    key_lengths: lengths.clone(),
+                    precision,
+                };
+                for keep in [false, true].into_iter().filter(|&keep| !keep || level != Level::Amx) {
                     let (out, probs) = super::host::forward_on::<NdArray>(
                         tensor(&q, n),
                         tensor(&k, m),
                         tensor(&v, m),
                         &shape,
                         keep,
-                        fast,
+                        level,
                     );
                     let out = crate::host::read::<NdArray>(out);
                     let err = out
@@ -558,14 +622,14 @@ mod tests {
                         .zip(&want)
                         .map(|(a, b)| (*a as f64 - b).abs())
                         .fold(0.0, f64::max);
-                    assert!(err < 2e-6, "d {d} avx512 {fast} keep {keep}: output off by {err}");
+                    assert!(err < tolerance, "d {d} {level:?} keep {keep}: output off by {err}");
                     if let Some(p) = probs {
                         let err = p
                             .iter()
                             .zip(&want_p)
                             .map(|(a, b)| (*a as f64 - b).abs())
                             .fold(0.0, f64::max);
-                        assert!(err < 1e-6, "d {d} avx512 {fast}: probabilities off by {err}");
+                        assert!(err < 1e-6, "d {d} {level:?}: probabilities off by {err}");
                     }
                 }
             }

@@ -15,6 +15,8 @@ use std::arch::x86_64::*;
 
 use rayon::prelude::*;
 
+pub(crate) mod amx;
+
 /// Rows of a register tile.
 const MR: usize = 12;
 /// Columns of a register tile and of a packed panel of `B` (two vectors).
@@ -99,7 +101,20 @@ pub struct Epilogue<'a> {
 /// # Panics
 /// When the CPU lacks the arithmetic ([`Arith::available`]) or an operand is smaller than its
 /// dimensions say: callers check availability and pass consistent shapes.
-pub fn matmul(arith: Arith, (m, n, k): (usize, usize, usize), a: Strided, b: Strided, c: &mut [f32], ep: Epilogue) {
+pub fn matmul(arith: Arith, dims: (usize, usize, usize), a: Strided, b: Strided, c: &mut [f32], ep: Epilogue) {
+    matmul_on(arith, arith == Arith::Bf16 && amx::available(), dims, a, b, c, ep)
+}
+
+/// [`matmul`] with bf16 on AMX (`amx`, which the CPU must have) or on AVX-512 BF16.
+fn matmul_on(
+    arith: Arith,
+    amx: bool,
+    (m, n, k): (usize, usize, usize),
+    a: Strided,
+    b: Strided,
+    c: &mut [f32],
+    ep: Epilogue,
+) {
     assert!(arith.available(), "{arith:?} kernels are not available on this CPU");
     assert!(
         a.covers(m, k) && b.covers(k, n) && c.len() >= m * n,
@@ -115,6 +130,7 @@ pub fn matmul(arith: Arith, (m, n, k): (usize, usize, usize), a: Strided, b: Str
     #[cfg(target_arch = "x86_64")]
     match arith {
         Arith::F32 => driver::<f32>(m, n, k, a, b, c, ep),
+        Arith::Bf16 if amx => amx::matmul(m, n, k, a, b, c, ep),
         Arith::Bf16 => driver::<Bf16>(m, n, k, a, b, c, ep),
     }
 }
@@ -216,9 +232,9 @@ unsafe fn tile_bf16<const R: usize>(kc: usize, a: *const Bf16, b: *const Bf16, a
     *acc = t;
 }
 
-/// Packs `b [k, n]` into `ceil(n / 32)` panels of `[ceil(k / DEPTH), 32]` elements.
+/// Packs `b [k, n]` into `ceil(n / 32)` panels of `[max(1, ceil(k / DEPTH)), 32]` elements.
 fn pack_b<K: Kernel>(k: usize, n: usize, b: Strided) -> Vec<K> {
-    let kd = k.div_ceil(K::DEPTH);
+    let kd = k.div_ceil(K::DEPTH).max(1);
     let mut packed = vec![K::default(); n.div_ceil(NR) * kd * NR];
     packed.par_chunks_mut(kd * NR).enumerate().for_each(|(p, panel)| {
         for (kk, row) in panel.chunks_mut(NR).enumerate() {
@@ -234,9 +250,9 @@ fn pack_b<K: Kernel>(k: usize, n: usize, b: Strided) -> Vec<K> {
     packed
 }
 
-/// Packs rows `r0..r0 + MB * MR` of `a [m, k]` into `MB` panels of `[ceil(k / DEPTH), MR]`.
+/// Packs rows `r0..r0 + MB * MR` of `a [m, k]` into `MB` panels of `[max(1, ceil(k / DEPTH)), MR]`.
 fn pack_a<K: Kernel>(r0: usize, m: usize, k: usize, a: Strided, out: &mut [K]) {
-    let kd = k.div_ceil(K::DEPTH);
+    let kd = k.div_ceil(K::DEPTH).max(1);
     for (t, panel) in out.chunks_mut(kd * MR).enumerate() {
         for (kk, row) in panel.chunks_mut(MR).enumerate() {
             for (r, e) in row.iter_mut().enumerate() {
@@ -250,7 +266,8 @@ fn pack_a<K: Kernel>(r0: usize, m: usize, k: usize, a: Strided, out: &mut [K]) {
 
 #[cfg(target_arch = "x86_64")]
 fn driver<K: Kernel>(m: usize, n: usize, k: usize, a: Strided, b: Strided, c: &mut [f32], ep: Epilogue) {
-    let kd = k.div_ceil(K::DEPTH);
+    // An empty `k` packs one depth of zeros (the output is the epilogue of zero).
+    let kd = k.div_ceil(K::DEPTH).max(1);
     let kc = (KC / K::DEPTH).max(1);
     let bp = pack_b::<K>(k, n, b);
     let panels = n.div_ceil(NR);
@@ -262,8 +279,8 @@ fn driver<K: Kernel>(m: usize, n: usize, k: usize, a: Strided, b: Strided, c: &m
             ap.resize(MB * kd * MR, K::default());
             pack_a::<K>(r0, m, k, a, ap);
             let tiles = (m - r0).div_ceil(MR).min(MB);
-            for k0 in (0..kd.max(1)).step_by(kc) {
-                let (depth, first, last) = (kc.min(kd - k0.min(kd)), k0 == 0, k0 + kc >= kd);
+            for k0 in (0..kd).step_by(kc) {
+                let (depth, first, last) = (kc.min(kd - k0), k0 == 0, k0 + kc >= kd);
                 for p in 0..panels {
                     let cols = (n - p * NR).min(NR);
                     for t in 0..tiles {
@@ -402,12 +419,20 @@ mod tests {
     #[test]
     fn products_match_f64_on_tails_strides_and_epilogues() {
         let bf16 = |x: f32| f32::from_bits((to_bf16(x) as u32) << 16);
-        for arith in [Arith::F32, Arith::Bf16] {
-            if !arith.available() {
-                eprintln!("{arith:?} kernels unavailable on this CPU: skipped");
+        for (arith, amx) in [(Arith::F32, false), (Arith::Bf16, false), (Arith::Bf16, true)] {
+            if !arith.available() || amx && !amx::available() {
+                eprintln!("{arith:?} kernels (AMX {amx}) unavailable on this CPU: skipped");
                 continue;
             }
-            for (m, n, k) in [(1, 1, 1), (13, 17, 5), (61, 33, 257), (50, 70, 600), (12, 32, 256)] {
+            for (m, n, k) in [
+                (1, 1, 1),
+                (13, 17, 5),
+                (61, 33, 257),
+                (50, 70, 600),
+                (12, 32, 256),
+                (64, 48, 64),
+                (3, 5, 0),
+            ] {
                 for (transposed, relu) in [(false, false), (true, true), (false, true)] {
                     let (av, bv, bias) = (values(m * k, 1), values(k * n, 2), values(n, 3));
                     let (a, b) = if transposed {
@@ -420,12 +445,12 @@ mod tests {
                         relu,
                     };
                     let mut c = vec![f32::NAN; m * n];
-                    matmul(arith, (m, n, k), a, b, &mut c, ep);
+                    matmul_on(arith, amx, (m, n, k), a, b, &mut c, ep);
                     let want = match arith {
                         Arith::F32 => reference((m, n, k), a, b, ep, |x| x),
                         Arith::Bf16 => reference((m, n, k), a, b, ep, bf16),
                     };
-                    let scale = (k as f64).sqrt();
+                    let scale = (k as f64).sqrt().max(1.0);
                     let err = c
                         .iter()
                         .zip(&want)

@@ -1,5 +1,5 @@
-//! `bench --config CONFIG SRC TGT [--repeat N] [--json]`: median time of each stage of one
-//! registration (preprocessing, backbone, transformer, head) and the peak memory. The model
+//! `bench --config CONFIG SRC TGT [--precision P] [--repeat N] [--json]`: median time of each
+//! stage of one registration (preprocessing, backbone, transformer, head) and the peak memory. The model
 //! has the config's architecture with seeded random weights: speed does not depend on them.
 
 use std::path::PathBuf;
@@ -10,6 +10,7 @@ use clap::Parser;
 use serde_json::json;
 use superreg_geometry::io::{Format, read_cloud};
 use superreg_model::model::StageTimes;
+use superreg_model::precision::Precision;
 use superreg_model::{BACKEND, inference_device};
 use superreg_train::config::Config;
 use superreg_train::pipeline::{batch, pyramids};
@@ -23,6 +24,9 @@ struct Args {
     tgt: PathBuf,
     #[arg(long)]
     format: Option<Format>,
+    /// Arithmetic of the matmuls: f32 (default), bf16 or f16 (see `eval --help`).
+    #[arg(long)]
+    precision: Option<Precision>,
     /// Timed runs after one warm-up run.
     #[arg(long, default_value_t = 5)]
     repeat: usize,
@@ -46,7 +50,12 @@ fn peak_rss_mb() -> Option<f64> {
 fn main() -> Result<()> {
     superreg_train::logging::init();
     let args = Args::parse();
-    let cfg = Config::load(&args.config)?;
+    let sets: Vec<String> = args
+        .precision
+        .iter()
+        .map(|p| format!("model.precision=\"{}\"", p.name()))
+        .collect();
+    let cfg = Config::load_with(&args.config, &sets)?;
     let src = read_cloud(&args.src, args.format)?.finite_only().points;
     let tgt = read_cloud(&args.tgt, args.format)?.finite_only().points;
     let device = inference_device();

@@ -13,6 +13,7 @@ use clap::{Parser, ValueEnum};
 use superreg_geometry::io::atomic::write_atomic;
 use superreg_model::inference_device;
 use superreg_model::matching::MatcherKind;
+use superreg_model::precision::Precision;
 use superreg_train::benchmark::{assemble, export_pairs, run_pairs, write_outputs};
 use superreg_train::checkpoint;
 use superreg_train::config::Config;
@@ -55,6 +56,10 @@ struct Args {
     /// `pairs.json` with the ground truth) into this folder, to score another method on them.
     #[arg(long)]
     export_pairs: Option<PathBuf>,
+    /// Arithmetic of the matmuls: f32 (default), bf16 (with f32 accumulation; on the CPU where
+    /// it has AVX-512 BF16, fast with AMX) or f16 (GPU backends). Same as `--set model.precision=P`.
+    #[arg(long)]
+    precision: Option<Precision>,
     /// Config overrides, `section.key=value`.
     #[arg(long = "set")]
     sets: Vec<String>,
@@ -100,6 +105,11 @@ fn main() -> Result<()> {
     let mut sets = args.sets.clone();
     sets.extend(args.matcher.iter().map(|m| format!("matcher.kind=\"{m}\"")));
     sets.extend(args.filter.iter().map(|f| format!("matcher.filter=\"{f}\"")));
+    sets.extend(
+        args.precision
+            .iter()
+            .map(|p| format!("model.precision=\"{}\"", p.name())),
+    );
     let given = match &args.config {
         Some(p) => Config::load_with(p, &sets)?,
         None => Config::parse_with(&ck.config.to_toml(), &sets)?,
@@ -107,7 +117,7 @@ fn main() -> Result<()> {
     // The model and its preprocessing are the checkpoint's; the dataset, the matcher ablation
     // and the evaluation settings are the given config's.
     let mut cfg = ck.config.clone();
-    // The matmul precision is an inference choice: the given config's (`--set model.precision=f16`).
+    // The matmul precision is an inference choice: the given config's (`--precision bf16`).
     let precision = given.model.precision;
     let model_differs = superreg_train::config::ModelSection {
         precision: cfg.model.precision,

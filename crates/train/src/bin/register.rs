@@ -1,16 +1,18 @@
 //! `register SRC TGT --checkpoint CKPT`: the transform taking SRC onto TGT, from any supported
 //! point cloud formats. Prints the 4x4 matrix, the kept correspondences, their mean weight,
 //! the predicted overlap and the timings (`--json` for one JSON object); `--out` writes the
-//! aligned source as PLY, `--colored-ply` both clouds coloured, `--picture` a PNG rendering.
+//! aligned source as PLY, `--colored-ply` both clouds coloured, `--picture` a PNG rendering;
+//! `--precision bf16` runs the matmuls in bf16.
 
 use std::path::PathBuf;
 
-use anyhow::Result;
+use anyhow::{Result, bail};
 use clap::Parser;
 use superreg_geometry::io::atomic::write_atomic;
 use superreg_geometry::io::{Format, ply, read_cloud};
 use superreg_geometry::transform::Rigid;
-use superreg_model::inference_device;
+use superreg_model::precision::Precision;
+use superreg_model::{BACKEND, inference_device};
 use superreg_train::checkpoint;
 use superreg_train::pictures::{SOURCE_RGB, TARGET_RGB, colored_ply, pair_picture};
 use superreg_train::register::{RegisterOptions, object_scale, register};
@@ -53,6 +55,10 @@ struct Args {
     /// both) and maps the transform back to the input units.
     #[arg(long)]
     no_normalize: bool,
+    /// Arithmetic of the matmuls: f32 (default), bf16 (with f32 accumulation; on the CPU where
+    /// it has AVX-512 BF16, fast with AMX) or f16 (GPU backends).
+    #[arg(long)]
+    precision: Option<Precision>,
 }
 
 #[derive(Clone, Copy, PartialEq, clap::ValueEnum)]
@@ -64,7 +70,17 @@ fn main() -> Result<()> {
     superreg_train::logging::init();
     let args = Args::parse();
     let device = inference_device();
-    let ck = checkpoint::load(&args.checkpoint, &device)?;
+    let mut ck = checkpoint::load(&args.checkpoint, &device)?;
+    if let Some(p) = args.precision {
+        if !p.supported_on(&device) {
+            bail!(
+                "--precision {}: this build's `{BACKEND}` backend has no such arithmetic on this machine; use f32 (on the CPU, bf16 needs AVX-512 BF16; f16 runs on GPU backends)",
+                p.name()
+            );
+        }
+        ck.model = ck.model.with_precision(p);
+        ck.config.model.precision = p;
+    }
     let src = read_cloud(&args.src, args.format)?.finite_only();
     let tgt = read_cloud(&args.tgt, args.format)?.finite_only();
     let normalize = object_scale(&ck.config) && !args.no_normalize;

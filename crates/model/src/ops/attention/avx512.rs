@@ -118,7 +118,8 @@ pub unsafe fn block(
             for (r, inv) in inv.iter_mut().enumerate().take(mr) {
                 let row = std::slice::from_raw_parts_mut(pr.add(r * p_stride), len);
                 let sum = exp_shifted(row);
-                *inv = 1.0 / sum;
+                // No valid keys (an empty cloud): a zero output, not 0 / 0.
+                *inv = if sum > 0.0 { 1.0 / sum } else { 0.0 };
                 if keep {
                     scale_row(row, *inv);
                     *inv = 1.0;
@@ -238,7 +239,7 @@ unsafe fn output_tile<const R: usize>(
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]
-unsafe fn exp_shifted(row: &mut [f32]) -> f32 {
+pub(super) unsafe fn exp_shifted(row: &mut [f32]) -> f32 {
     let n = row.len();
     let ptr = row.as_mut_ptr();
     // SAFETY: every access is under a mask of the valid lanes.

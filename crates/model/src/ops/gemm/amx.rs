@@ -1,0 +1,330 @@
+//! The bf16 product on AMX (Sapphire Rapids and later): `tdpbf16ps` multiplies a 16 x 32 bf16
+//! tile by a 32 x 16 one into a 16 x 16 f32 tile, 16x the multiply-adds of an AVX-512
+//! instruction. AVX-512 BF16's `vdpbf16ps` gave no speed over f32 here (it issues on one port,
+//! f32 FMAs on two), so bf16 pays only through AMX.
+//!
+//! Rust's AMX intrinsics are unstable; the tile instructions are inline assembly, which stable
+//! Rust has. Linux hands out the tile state only on request (`arch_prctl`), once per process.
+//! Each task configures its thread's tiles (eight of 16 rows x 64 bytes), keeps a 32 x 32 output
+//! block in four of them over the whole of `k` (2 x 2 tiles; two of `A`, two of `B` loaded per
+//! 32-deep step), stores it to a scratch block and applies the epilogue with AVX-512 masks.
+//! Operands are packed as the tiles load them: `A` in row-major 16 x 32 blocks, `B` in the
+//! VNNI layout (row `r` of a block holds the pairs `(B[2r, j], B[2r + 1, j])`), zero-padded.
+
+#[cfg(target_arch = "x86_64")]
+use std::arch::asm;
+#[cfg(target_arch = "x86_64")]
+use std::arch::x86_64::*;
+
+use rayon::prelude::*;
+
+use super::{Epilogue, Strided, to_bf16};
+
+/// Depth of one tile product (bf16 elements), rows of an `A` tile, columns of a `B` tile.
+pub(crate) const TK: usize = 32;
+pub(crate) const T: usize = 16;
+/// u16 values in one packed tile (16 rows x 64 bytes).
+pub(crate) const TILE: usize = T * TK;
+
+/// Whether the CPU has AMX-BF16 and the OS granted the tile state (asked once).
+pub fn available() -> bool {
+    static GRANTED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *GRANTED.get_or_init(|| cpu_has_amx_bf16() && request_tile_state())
+}
+
+#[cfg(target_arch = "x86_64")]
+fn cpu_has_amx_bf16() -> bool {
+    // CPUID leaf 7: EDX bit 22 is AMX-BF16, bit 24 AMX-TILE.
+    #[allow(unused_unsafe)]
+    // SAFETY: CPUID leaf 7 exists on every x86-64 CPU with AVX-512 (checked first).
+    let edx = std::is_x86_feature_detected!("avx512f").then(|| unsafe { __cpuid_count(7, 0) }.edx);
+    edx.is_some_and(|edx| edx >> 22 & 1 == 1 && edx >> 24 & 1 == 1)
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn cpu_has_amx_bf16() -> bool {
+    false
+}
+
+/// `arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`: 0 when Linux grants the tile data.
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+fn request_tile_state() -> bool {
+    const SYS_ARCH_PRCTL: i64 = 158;
+    const ARCH_REQ_XCOMP_PERM: i64 = 0x1023;
+    const XFEATURE_XTILEDATA: i64 = 18;
+    let ret: i64;
+    // SAFETY: a plain system call; it changes only this process's permitted xsave features.
+    unsafe {
+        asm!(
+            "syscall",
+            inlateout("rax") SYS_ARCH_PRCTL => ret,
+            in("rdi") ARCH_REQ_XCOMP_PERM,
+            in("rsi") XFEATURE_XTILEDATA,
+            lateout("rcx") _,
+            lateout("r11") _,
+            options(nostack),
+        );
+    }
+    ret == 0
+}
+
+#[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
+fn request_tile_state() -> bool {
+    false
+}
+
+/// Packs `b [k, n]` into column groups of 16, each `max(1, ceil(k / 32))` VNNI tiles (groups
+/// rounded up to an even count, so every 32-column block has two).
+pub(crate) fn pack_b(k: usize, n: usize, b: Strided) -> Vec<u16> {
+    let kb = k.div_ceil(TK).max(1);
+    let groups = n.div_ceil(2 * T) * 2;
+    let mut packed = vec![0u16; groups * kb * TILE];
+    #[cfg(target_arch = "x86_64")]
+    if b.cols == 1 {
+        // Contiguous rows: two rows of 16 values converted and interleaved per tile row.
+        packed.par_chunks_mut(kb * TILE).enumerate().for_each(|(g, group)| {
+            let (c0, width) = (g * T, n.saturating_sub(g * T).min(T));
+            if width == 0 {
+                return;
+            }
+            for (r2, row) in group.chunks_mut(2 * T).enumerate() {
+                let (blk, r) = (r2 / T, r2 % T);
+                let d = blk * TK + 2 * r;
+                let line = |d: usize| (d < k).then(|| &b.data[d * b.rows + c0..d * b.rows + c0 + width]);
+                // SAFETY: as in `pack_a`; each line holds `width <= 16` values, `row` 32.
+                unsafe { interleave_rows(line(d), line(d + 1), row) };
+            }
+        });
+        return packed;
+    }
+    packed.par_chunks_mut(kb * TILE).enumerate().for_each(|(g, group)| {
+        for (blk, tile) in group.chunks_mut(TILE).enumerate() {
+            for (r, row) in tile.chunks_mut(2 * T).enumerate() {
+                for (c, pair) in row.chunks_mut(2).enumerate() {
+                    let col = g * T + c;
+                    for (e, v) in pair.iter_mut().enumerate() {
+                        let d = blk * TK + 2 * r + e;
+                        if col < n && d < k {
+                            *v = to_bf16(b.at(d, col));
+                        }
+                    }
+                }
+            }
+        }
+    });
+    packed
+}
+
+/// Packs rows `r0..r0 + 32` of `a [m, k]` into two row groups of `max(1, ceil(k / 32))` tiles.
+pub(crate) fn pack_a(r0: usize, m: usize, k: usize, a: Strided, out: &mut [u16]) {
+    let kb = k.div_ceil(TK).max(1);
+    #[cfg(target_arch = "x86_64")]
+    if a.cols == 1 {
+        // Contiguous rows: 32 values at a time through `vcvtneps2bf16` (nearest even, as
+        // `to_bf16`, except that it flushes subnormal inputs to zero).
+        for (g, group) in out.chunks_mut(kb * TILE).enumerate() {
+            for r in 0..T {
+                let i = r0 + g * T + r;
+                for blk in 0..kb {
+                    let dst = &mut group[blk * TILE + r * TK..blk * TILE + (r + 1) * TK];
+                    let (d0, width) = (blk * TK, k.saturating_sub(blk * TK).min(TK));
+                    if i >= m {
+                        dst.fill(0);
+                    } else {
+                        let src = &a.data[i * a.rows + d0..i * a.rows + d0 + width];
+                        // SAFETY: AVX-512 BF16 comes with AMX-BF16 (`available`); `src` holds
+                        // `width <= 32` values, `dst` 32.
+                        unsafe { convert_row(src, dst) };
+                    }
+                }
+            }
+        }
+        return;
+    }
+    for (g, group) in out.chunks_mut(kb * TILE).enumerate() {
+        for (blk, tile) in group.chunks_mut(TILE).enumerate() {
+            for (r, row) in tile.chunks_mut(TK).enumerate() {
+                let i = r0 + g * T + r;
+                for (t, v) in row.iter_mut().enumerate() {
+                    let d = blk * TK + t;
+                    *v = if i < m && d < k { to_bf16(a.at(i, d)) } else { 0 };
+                }
+            }
+        }
+    }
+}
+
+/// `dst[..32] = bf16(src)`, zero past `src.len() <= 32`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16,avx512vl")]
+pub(crate) unsafe fn convert_row(src: &[f32], dst: &mut [u16]) {
+    let bits = |n: usize| if n >= 16 { 0xffff } else { ((1u32 << n) - 1) as u16 };
+    let n = src.len();
+    // SAFETY: masked loads stay within `src`; `dst` holds 32 values (64 bytes).
+    unsafe {
+        let lo = _mm512_maskz_loadu_ps(bits(n), src.as_ptr());
+        let hi = _mm512_maskz_loadu_ps(bits(n.saturating_sub(16)), src.as_ptr().add(16.min(n)));
+        let packed: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
+        _mm512_storeu_si512(dst.as_mut_ptr() as *mut __m512i, packed);
+    }
+}
+
+/// `dst[2j] = bf16(even[j])`, `dst[2j + 1] = bf16(odd[j])` for `j < 16` (zero past the
+/// lines' ends or for a missing line): one VNNI row.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16,avx512vl")]
+unsafe fn interleave_rows(even: Option<&[f32]>, odd: Option<&[f32]>, dst: &mut [u16]) {
+    let bits = |n: usize| if n >= 16 { 0xffff } else { ((1u32 << n) - 1) as u16 };
+    // SAFETY: masked loads stay within the lines; `dst` holds 32 values (64 bytes).
+    unsafe {
+        let load = |line: Option<&[f32]>| match line {
+            Some(l) => _mm512_maskz_loadu_ps(bits(l.len()), l.as_ptr()),
+            None => _mm512_setzero_ps(),
+        };
+        let widen = |x: __m512| -> __m512i {
+            let h: __m256i = std::mem::transmute(_mm512_cvtneps_pbh(x));
+            _mm512_cvtepu16_epi32(h)
+        };
+        let pairs = _mm512_or_si512(widen(load(even)), _mm512_slli_epi32::<16>(widen(load(odd))));
+        _mm512_storeu_si512(dst.as_mut_ptr() as *mut __m512i, pairs);
+    }
+}
+
+/// `c = a b` (then the epilogue) in bf16 with f32 accumulation.
+///
+/// # Panics
+/// Without [`available`]; the caller (`gemm::matmul`) has checked the shapes.
+#[cfg(target_arch = "x86_64")]
+pub fn matmul(m: usize, n: usize, k: usize, a: Strided, b: Strided, c: &mut [f32], ep: Epilogue) {
+    assert!(available(), "AMX is not available");
+    let kb = k.div_ceil(TK).max(1);
+    let bp = pack_b(k, n, b);
+    c[..m * n].par_chunks_mut(2 * T * n).enumerate().for_each_init(
+        || (vec![0u16; 2 * kb * TILE], [0.0f32; 4 * T * T]),
+        |(ap, scratch), (task, c_rows)| {
+            let r0 = task * 2 * T;
+            let rows = (m - r0).min(2 * T);
+            pack_a(r0, m, k, a, ap);
+            // SAFETY: AMX is available and granted; the packed operands hold `kb` tiles per
+            // group; the scratch block is 32 x 32 f32; the epilogue writes this task's rows.
+            unsafe {
+                configure_tiles();
+                for cb in 0..n.div_ceil(2 * T) {
+                    let b0 = bp.as_ptr().add(2 * cb * kb * TILE);
+                    block(
+                        kb,
+                        [ap.as_ptr(), ap.as_ptr().add(kb * TILE)],
+                        [b0, b0.add(kb * TILE)],
+                        scratch,
+                    );
+                    let cols = (n - cb * 2 * T).min(2 * T);
+                    epilogue(
+                        scratch,
+                        rows,
+                        cols,
+                        c_rows.as_mut_ptr().add(cb * 2 * T),
+                        n,
+                        ep,
+                        cb * 2 * T,
+                    );
+                }
+                asm!("tilerelease", options(nostack));
+            }
+        },
+    );
+}
+
+/// Eight tiles of 16 rows x 64 bytes (palette 1).
+#[cfg(target_arch = "x86_64")]
+pub(crate) unsafe fn configure_tiles() {
+    let mut cfg = [0u8; 64];
+    cfg[0] = 1;
+    for t in 0..8 {
+        cfg[16 + 2 * t] = 64;
+        cfg[48 + t] = T as u8;
+    }
+    // SAFETY: a valid palette-1 configuration; AMX is available (the caller's contract).
+    unsafe { asm!("ldtilecfg [{}]", in(reg) cfg.as_ptr(), options(nostack)) };
+}
+
+/// The 32 x 32 block `A_g B_h` over `kb` depth tiles into `scratch` (row stride 32 floats).
+#[cfg(target_arch = "x86_64")]
+pub(crate) unsafe fn block(kb: usize, a: [*const u16; 2], b: [*const u16; 2], scratch: &mut [f32; 4 * T * T]) {
+    const STRIDE: usize = 64;
+    // SAFETY: each pointer covers `kb` packed tiles; the tiles are configured.
+    unsafe {
+        asm!(
+            "tilezero tmm0",
+            "tilezero tmm1",
+            "tilezero tmm2",
+            "tilezero tmm3",
+            options(nostack)
+        );
+        for blk in 0..kb {
+            asm!(
+                "tileloadd tmm4, [{a0} + {s}*1]",
+                "tileloadd tmm5, [{a1} + {s}*1]",
+                "tileloadd tmm6, [{b0} + {s}*1]",
+                "tileloadd tmm7, [{b1} + {s}*1]",
+                "tdpbf16ps tmm0, tmm4, tmm6",
+                "tdpbf16ps tmm1, tmm4, tmm7",
+                "tdpbf16ps tmm2, tmm5, tmm6",
+                "tdpbf16ps tmm3, tmm5, tmm7",
+                a0 = in(reg) a[0].add(blk * TILE),
+                a1 = in(reg) a[1].add(blk * TILE),
+                b0 = in(reg) b[0].add(blk * TILE),
+                b1 = in(reg) b[1].add(blk * TILE),
+                s = in(reg) STRIDE,
+                options(nostack, readonly),
+            );
+        }
+        let s = scratch.as_mut_ptr();
+        asm!(
+            "tilestored [{c00} + {s}*1], tmm0",
+            "tilestored [{c01} + {s}*1], tmm1",
+            "tilestored [{c10} + {s}*1], tmm2",
+            "tilestored [{c11} + {s}*1], tmm3",
+            c00 = in(reg) s,
+            c01 = in(reg) s.add(T),
+            c10 = in(reg) s.add(T * 2 * T),
+            c11 = in(reg) s.add(T * 2 * T + T),
+            s = in(reg) 2 * T * 4,
+            options(nostack),
+        );
+    }
+}
+
+/// `c[r, col] = scratch[r, col] (+ bias) (ReLU)` for the block's valid rows and columns.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn epilogue(
+    scratch: &[f32; 4 * T * T],
+    rows: usize,
+    cols: usize,
+    c: *mut f32,
+    ldc: usize,
+    ep: Epilogue,
+    col0: usize,
+) {
+    let bits = |n: usize| if n >= 16 { 0xffff } else { ((1u32 << n) - 1) as u16 };
+    let masks = [bits(cols), bits(cols.saturating_sub(16))];
+    // SAFETY: loads and stores are masked to the valid columns; rows < `rows`.
+    unsafe {
+        let mut bias = [_mm512_setzero_ps(); 2];
+        if let Some(b) = ep.bias {
+            for h in 0..2 {
+                bias[h] = _mm512_maskz_loadu_ps(masks[h], b.as_ptr().add(col0 + h * T));
+            }
+        }
+        for r in 0..rows {
+            for h in 0..2 {
+                let at = r * 2 * T + h * T;
+                let mut v = _mm512_add_ps(_mm512_loadu_ps(scratch.as_ptr().add(at)), bias[h]);
+                if ep.relu {
+                    v = _mm512_max_ps(v, _mm512_setzero_ps());
+                }
+                _mm512_mask_storeu_ps(c.add(r * ldc + h * T), masks[h], v);
+            }
+        }
+    }
+}
