@@ -9,6 +9,21 @@
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
+/// Tells mimalloc to keep freed memory instead of returning it to the system after 10 ms
+/// (its default), for the same reason as above: a forward pass frees and reallocates tens of
+/// MiB per layer, and every page handed back comes back as a zeroed page fault (`perf` gave
+/// the kernel's page clearing ~16 % of a 3DMatch pair). The resident size stays at the
+/// process's peak instead of shrinking between passes. `MIMALLOC_PURGE_DELAY` in the
+/// environment still overrides it. Every binary calls it first.
+pub fn keep_freed_memory() {
+    /// `mi_option_purge_delay` in mimalloc's `mi_option_t` (v2 and v3).
+    const PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
+        // SAFETY: sets one of mimalloc's options; -1 means "never purge".
+        unsafe { libmimalloc_sys::mi_option_set(PURGE_DELAY, -1) };
+    }
+}
+
 pub mod benchmark;
 pub mod checkpoint;
 pub mod config;

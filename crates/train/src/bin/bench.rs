@@ -48,6 +48,7 @@ fn peak_rss_mb() -> Option<f64> {
 }
 
 fn main() -> Result<()> {
+    superreg_train::keep_freed_memory();
     superreg_train::logging::init();
     let args = Args::parse();
     let sets: Vec<String> = args

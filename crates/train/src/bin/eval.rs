@@ -92,6 +92,7 @@ fn protocol_only(args: &Args) -> Result<()> {
 }
 
 fn main() -> Result<()> {
+    superreg_train::keep_freed_memory();
     superreg_train::logging::init();
     let args = Args::parse();
     if args.protocol.is_some() {

@@ -26,6 +26,7 @@ struct Args {
 }
 
 fn main() -> Result<()> {
+    superreg_train::keep_freed_memory();
     superreg_train::logging::init();
     let args = Args::parse();
     let dl = match &args.config {

@@ -67,6 +67,7 @@ enum Refine {
 }
 
 fn main() -> Result<()> {
+    superreg_train::keep_freed_memory();
     superreg_train::logging::init();
     let args = Args::parse();
     let device = inference_device();

@@ -30,6 +30,7 @@ struct Args {
 }
 
 fn main() -> Result<()> {
+    superreg_train::keep_freed_memory();
     superreg_train::logging::init();
     let args = Args::parse();
     let start = Instant::now();
