@@ -11,7 +11,11 @@ use superreg_geometry::ransac::ransac;
 
 use crate::filter::{Filter, host_weights, keep_top, top_k_count};
 use crate::kabsch::weighted_kabsch;
-use crate::matching::{Correspondences, MatcherConfig, MatcherKind, SinkhornParams, correlation, correspondences};
+use crate::matching::{
+    Correspondences, MatcherConfig, MatcherKind, SinkhornParams, correlation, correspondences,
+    global_softmax_correspondences, scores,
+};
+use crate::precision::Precision;
 
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct HeadConfig {
@@ -29,6 +33,7 @@ impl HeadConfig {
         RegistrationHead {
             sinkhorn: (self.matcher.kind == MatcherKind::Sinkhorn).then(|| SinkhornParams::new(device)),
             config: *self,
+            precision: Precision::F32,
         }
     }
 }
@@ -38,6 +43,9 @@ pub struct RegistrationHead {
     pub sinkhorn: Option<SinkhornParams>,
     #[module(skip)]
     pub config: HeadConfig,
+    /// Of the correlation's product.
+    #[module(skip)]
+    pub precision: Precision,
 }
 
 /// One pair's matches after filtering.
@@ -51,7 +59,9 @@ pub struct PairMatches {
 
 #[derive(Debug, Clone)]
 pub struct HeadOutput {
-    pub correlation: Tensor<3>,
+    /// `C [B, M', N']`; `None` where the correspondences came from the scores without forming
+    /// it (the global softmax at inference on burn-ndarray).
+    pub correlation: Option<Tensor<3>>,
     pub pairs: Vec<PairMatches>,
     /// `[B, 3, 3]` and `[B, 3]`: source into target.
     pub rotation: Tensor<3>,
@@ -128,8 +138,25 @@ impl RegistrationHead {
             cfg.filter
         };
         let clock = std::time::Instant::now();
-        let c = correlation(fx, fy, lengths_x, lengths_y, &cfg.matcher, self.sinkhorn.as_ref());
-        let all = correspondences(&c, lengths_x, lengths_y);
+        let from_scores = cfg.matcher.kind == MatcherKind::GlobalSoftmax
+            && !fx.device().is_autodiff()
+            && crate::backend::uses_host_kernels(&fx.device());
+        let (c, all) = if from_scores {
+            let s = scores(fx, fy, &cfg.matcher, self.precision);
+            (None, global_softmax_correspondences(&s, lengths_x, lengths_y))
+        } else {
+            let c = correlation(
+                fx,
+                fy,
+                lengths_x,
+                lengths_y,
+                &cfg.matcher,
+                self.sinkhorn.as_ref(),
+                self.precision,
+            );
+            let all = correspondences(&c, lengths_x, lengths_y);
+            (Some(c), all)
+        };
         let pairs: Vec<PairMatches> = all
             .into_iter()
             .map(|a| {

@@ -8,7 +8,10 @@ use burn::module::{Module, Param};
 use burn::tensor::activation::softplus;
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 
+use crate::host::index_tensor;
+use crate::ops::argmax::{block_max, softmax_block_max};
 use crate::ops::softmax::softmax;
+use crate::precision::{Precision, matmul_abt};
 
 /// Stand-in for minus infinity in masked logits (keeps softmax free of NaN).
 const MASKED: f64 = -1e9;
@@ -74,7 +77,39 @@ fn logsumexp(x: Tensor<3>, dim: usize) -> Tensor<3> {
     (x - m.clone()).exp().sum_dim(dim).log() + m
 }
 
-/// The normalised correlation `[B, M, N]` of features `fx [B, M, D]` and `fy [B, N, D]`.
+/// The scaled similarities `F_x F_y^T s` `[B, M, N]` before normalisation, the product in
+/// `precision`.
+pub fn scores(fx: Tensor<3>, fy: Tensor<3>, cfg: &MatcherConfig, precision: Precision) -> Tensor<3> {
+    let d = fx.dims()[2];
+    let scale = cfg.scale.unwrap_or(1.0 / (d as f64).sqrt());
+    // Scaling the smaller operand first: M x D values, not M x N.
+    matmul_abt(fx * scale, fy, precision)
+}
+
+/// The global softmax's correspondences straight from the [`scores`], without forming `C`:
+/// on burn-ndarray at inference (no gradient), where each weight is a row statistic
+/// (`ops::argmax::softmax_block_max`). The same correspondences as [`correspondences`] of the
+/// [`correlation`].
+pub fn global_softmax_correspondences(
+    scores: &Tensor<3>,
+    lengths_x: &[usize],
+    lengths_y: &[usize],
+) -> Vec<Correspondences> {
+    let device = scores.device();
+    (0..lengths_x.len())
+        .map(|b| {
+            let (m, n) = (lengths_x[b], lengths_y[b]);
+            let (weights, best) = softmax_block_max(scores, b, m, n, m <= n);
+            let best = index_tensor(&best, &device);
+            let all = Tensor::arange(0..m.min(n) as i64, &device);
+            let (src, tgt) = if m <= n { (all, best) } else { (best, all) };
+            Correspondences { src, tgt, weights }
+        })
+        .collect()
+}
+
+/// The normalised correlation `[B, M, N]` of features `fx [B, M, D]` and `fy [B, N, D]`; the
+/// product in `precision` (as the model's other matmuls), the normalisation in f32.
 pub fn correlation(
     fx: Tensor<3>,
     fy: Tensor<3>,
@@ -82,12 +117,12 @@ pub fn correlation(
     lengths_y: &[usize],
     cfg: &MatcherConfig,
     sinkhorn: Option<&SinkhornParams>,
+    precision: Precision,
 ) -> Tensor<3> {
-    let [b, m, d] = fx.dims();
+    let [b, m, _] = fx.dims();
     let n = fy.dims()[1];
     let device = fx.device();
-    let scale = cfg.scale.unwrap_or(1.0 / (d as f64).sqrt());
-    let scores = fx.matmul(fy.swap_dims(1, 2)) * scale;
+    let scores = scores(fx, fy, cfg, precision);
     // Masks cost full passes over [B, M, N]: build them only when some pair is padded.
     let rows = lengths_x.iter().any(|&l| l < m).then(|| {
         valid_mask(lengths_x, m, &device)
@@ -197,9 +232,18 @@ impl Correspondences {
 /// partner in `C` (computed on the device; nothing is read back).
 pub fn correspondences(c: &Tensor<3>, lengths_x: &[usize], lengths_y: &[usize]) -> Vec<Correspondences> {
     let device = c.device();
+    let host = crate::backend::uses_host_kernels(&device);
     (0..lengths_x.len())
         .map(|b| {
             let (m, n) = (lengths_x[b], lengths_y[b]);
+            if host {
+                // The block scanned in place (`ops::argmax`); the positions are host values.
+                let (weights, best) = block_max(c, b, m, n, m <= n);
+                let best = index_tensor(&best, &device);
+                let all = Tensor::arange(0..m.min(n) as i64, &device);
+                let (src, tgt) = if m <= n { (all, best) } else { (best, all) };
+                return Correspondences { src, tgt, weights };
+            }
             let cb: Tensor<2> = c.clone().slice([b..b + 1, 0..m, 0..n]).squeeze_dim(0);
             if m <= n {
                 let (w, j) = cb.max_dim_with_indices(1);

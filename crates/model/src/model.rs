@@ -121,6 +121,7 @@ impl RegistrationModel {
     pub fn with_precision(mut self, precision: Precision) -> Self {
         self.backbone.precision = precision;
         self.transformer.precision = precision;
+        self.head.precision = precision;
         self
     }
 

@@ -14,7 +14,7 @@ use burn::nn::Linear;
 use burn::tensor::{DType, Device, FloatDType, Tensor};
 use serde::{Deserialize, Serialize};
 
-use crate::ops::dense::dense;
+use crate::ops::dense::{batched_abt, dense};
 use crate::ops::gemm::Arith;
 
 /// Arithmetic precision of the matmuls.
@@ -102,6 +102,15 @@ pub fn dense_matmul<const D: usize>(x: Tensor<D>, w: Tensor<2>, p: Precision) ->
     match on_host(&x.device(), p) {
         Some(arith) => dense(x, w, None, arith),
         None => matmul(x, w.unsqueeze::<D>(), p),
+    }
+}
+
+/// `x [B, M, K] y [B, N, K]^T` in `p`: the host kernels where they run, otherwise the
+/// backend's batched matmul.
+pub fn matmul_abt(x: Tensor<3>, y: Tensor<3>, p: Precision) -> Tensor<3> {
+    match on_host(&x.device(), p) {
+        Some(arith) => batched_abt(x, y, arith),
+        None => matmul(x, y.swap_dims(1, 2), p),
     }
 }
 

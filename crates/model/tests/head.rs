@@ -8,7 +8,10 @@ use superreg_geometry::metrics::pose::{rotation_error_deg, translation_error};
 use superreg_geometry::ransac::RansacConfig;
 use superreg_geometry::transform::Rigid;
 use superreg_model::filter::Filter;
-use superreg_model::matching::{MatcherConfig, MatcherKind, SinkhornParams, correlation, correspondences};
+use superreg_model::matching::{
+    MatcherConfig, MatcherKind, SinkhornParams, correlation, correspondences, global_softmax_correspondences, scores,
+};
+use superreg_model::precision::Precision;
 use superreg_model::{HeadConfig, inference_device, training_device};
 
 fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
@@ -29,7 +32,15 @@ fn corr(kind: MatcherKind, fx: &Tensor<3>, fy: &Tensor<3>, lx: &[usize], ly: &[u
         ..Default::default()
     };
     let p = SinkhornParams::new(device);
-    values(correlation(fx.clone(), fy.clone(), lx, ly, &cfg, Some(&p)))
+    values(correlation(
+        fx.clone(),
+        fy.clone(),
+        lx,
+        ly,
+        &cfg,
+        Some(&p),
+        Precision::F32,
+    ))
 }
 
 #[test]
@@ -102,7 +113,7 @@ fn correspondences_are_anchored_on_the_smaller_cloud() {
     let fx = Tensor::<3>::random([2, 8, 4], Distribution::Normal(0.0, 1.0), &device);
     let fy = Tensor::<3>::random([2, 8, 4], Distribution::Normal(0.0, 1.0), &device);
     let (lx, ly) = ([5, 8], [8, 3]);
-    let c = correlation(fx, fy, &lx, &ly, &MatcherConfig::default(), None);
+    let c = correlation(fx, fy, &lx, &ly, &MatcherConfig::default(), None, Precision::F32);
     let cs = correspondences(&c, &lx, &ly);
     let (src0, tgt0) = cs[0].host_indices();
     let (src1, tgt1) = cs[1].host_indices();
@@ -117,6 +128,32 @@ fn correspondences_are_anchored_on_the_smaller_cloud() {
         let row = &cv[i * 8..i * 8 + 8];
         assert_eq!(w[i], row[j as usize]);
         assert!(row[..8].iter().all(|&v| v <= w[i]));
+    }
+}
+
+/// At inference the global softmax's correspondences come from the scores without forming
+/// `C` (`global_softmax_correspondences`): the same pairs and weights as the argmax of `C`,
+/// for either anchor and with padding.
+#[test]
+fn correspondences_from_scores_equal_those_of_the_formed_correlation() {
+    let device = inference_device();
+    let fx = Tensor::<3>::random([2, 8, 4], Distribution::Normal(0.0, 2.0), &device);
+    let fy = Tensor::<3>::random([2, 8, 4], Distribution::Normal(0.0, 2.0), &device);
+    let (lx, ly) = ([5, 8], [8, 3]);
+    let cfg = MatcherConfig::default();
+    let formed = correspondences(
+        &correlation(fx.clone(), fy.clone(), &lx, &ly, &cfg, None, Precision::F32),
+        &lx,
+        &ly,
+    );
+    let direct = global_softmax_correspondences(&scores(fx, fy, &cfg, Precision::F32), &lx, &ly);
+    for (a, b) in formed.iter().zip(&direct) {
+        assert_eq!(a.host_indices(), b.host_indices());
+        let (wa, wb) = (values(a.weights.clone()), values(b.weights.clone()));
+        assert!(
+            wa.iter().zip(&wb).all(|(x, y)| (x - y).abs() < 1e-6),
+            "{wa:?} vs {wb:?}"
+        );
     }
 }
 

@@ -19,7 +19,7 @@ use burn::tensor::{FloatDType, Shape, Tensor};
 use crate::ops::softmax::FusedSoftmaxOps;
 
 mod amx;
-mod avx512;
+pub(crate) mod avx512;
 use crate::precision::Precision;
 
 /// Head count and the valid keys of each pair.

@@ -1,6 +1,7 @@
-//! Dense products `x W (+ b)` (the linear layers and KPConv's kernel matmul) on the host GEMM
-//! kernels (`gemm`), as one operation with a hand-written backward: `dx = dy W^T`,
-//! `dW = x^T dy`, `db = sum(dy)`, each a strided product of the same kernels in f32.
+//! Dense products `x W (+ b)` (the linear layers and KPConv's kernel matmul) and the batched
+//! `x y^T` (the matching's correlation) on the host GEMM kernels (`gemm`), each one operation
+//! with a hand-written backward (`dx = dy W^T`, `dW = x^T dy`, `db = sum(dy)`; `dx = dc y`,
+//! `dy = dc^T x`), strided products of the same kernels in f32.
 //! Only on burn-ndarray and where the CPU has AVX-512 ([`host_available`]); elsewhere the
 //! layers keep the backend's own matmul (see `precision`).
 
@@ -29,6 +30,69 @@ pub trait DenseOps: Backend {
     /// `x [.., K] w [K, N]` -> `[.., N]` in `arith`.
     fn dense_no_bias(x: FloatTensor<Self>, w: FloatTensor<Self>, arith: Arith) -> FloatTensor<Self> {
         forward::<Self>(x, w, None, arith)
+    }
+
+    /// `x [B, M, K] y [B, N, K]^T` -> `[B, M, N]` in `arith` (the matching's correlation).
+    fn batched_abt(x: FloatTensor<Self>, y: FloatTensor<Self>, arith: Arith) -> FloatTensor<Self> {
+        abt_forward::<Self>(x, y, arith)
+    }
+}
+
+fn abt_forward<B: Backend>(x: FloatTensor<B>, y: FloatTensor<B>, arith: Arith) -> FloatTensor<B> {
+    let (xs, ys) = (x.shape(), y.shape());
+    let (b, m, k, n) = (xs[0], xs[1], xs[2], ys[1]);
+    let (xv, yv) = (values::<B>(&x), values::<B>(&y));
+    let mut out = vec![0.0f32; b * m * n];
+    for (bi, c) in out.chunks_mut((m * n).max(1)).enumerate().take(b) {
+        let a = Strided::row_major(&xv[bi * m * k..], k);
+        let yt = Strided::row_major(&yv[bi * n * k..], k).t();
+        matmul(arith, (m, n, k), a, yt, c, Epilogue::default());
+    }
+    write::<B>(out, &[b, m, n], &x)
+}
+
+/// `dx = dc y`, `dy = dc^T x` per batch, in f32.
+fn abt_backward<B: Backend>(grad: FloatTensor<B>, x: FloatTensor<B>, y: FloatTensor<B>) -> [FloatTensor<B>; 2] {
+    let (xs, ys) = (x.shape(), y.shape());
+    let (b, m, k, n) = (xs[0], xs[1], xs[2], ys[1]);
+    let (gv, xv, yv) = (values::<B>(&grad), values::<B>(&x), values::<B>(&y));
+    let (mut dx, mut dy) = (vec![0.0f32; b * m * k], vec![0.0f32; b * n * k]);
+    for bi in 0..b {
+        let g = Strided::row_major(&gv[bi * m * n..], n);
+        let (xb, yb) = (
+            Strided::row_major(&xv[bi * m * k..], k),
+            Strided::row_major(&yv[bi * n * k..], k),
+        );
+        let ep = Epilogue::default();
+        matmul(Arith::F32, (m, k, n), g, yb, &mut dx[bi * m * k..(bi + 1) * m * k], ep);
+        matmul(
+            Arith::F32,
+            (n, k, m),
+            g.t(),
+            xb,
+            &mut dy[bi * n * k..(bi + 1) * n * k],
+            ep,
+        );
+    }
+    [write::<B>(dx, &[b, m, k], &x), write::<B>(dy, &[b, n, k], &y)]
+}
+
+#[derive(Debug)]
+struct AbtBackward;
+
+impl<B: Backend> Backward<B, 2> for AbtBackward {
+    type State = (FloatTensor<B>, FloatTensor<B>);
+
+    fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let grad = grads.consume::<B>(&ops.node);
+        let (x, y) = ops.state;
+        let [dx, dy] = abt_backward::<B>(grad, x, y);
+        let [px, py] = ops.parents;
+        for (parent, g) in [(px, dx), (py, dy)] {
+            if let Some(node) = parent {
+                grads.register::<B>(node.id, g);
+            }
+        }
     }
 }
 
@@ -152,6 +216,16 @@ impl<B: Backend + DenseOps, C: CheckpointStrategy> DenseOps for Autodiff<B, C> {
         }
     }
 
+    fn batched_abt(x: FloatTensor<Self>, y: FloatTensor<Self>, arith: Arith) -> FloatTensor<Self> {
+        let guards = [x.node(), y.node()];
+        let (xp, yp) = (x.into_primitive(), y.into_primitive());
+        let out = abt_forward::<B>(xp.clone(), yp.clone(), arith);
+        match AbtBackward.prepare::<C>(guards).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => prep.finish((xp, yp), out),
+            OpsKind::UnTracked(prep) => prep.finish(out),
+        }
+    }
+
     fn dense_no_bias(x: FloatTensor<Self>, w: FloatTensor<Self>, arith: Arith) -> FloatTensor<Self> {
         let guards = [x.node(), w.node()];
         let (xp, wp) = (x.into_primitive(), w.into_primitive());
@@ -171,6 +245,16 @@ pub fn dense<const D: usize>(x: Tensor<D>, w: Tensor<2>, bias: Option<Tensor<1>>
         Some(bias) => <Dispatch as DenseOps>::dense(x, w, bias.into_dispatch(), arith),
         None => <Dispatch as DenseOps>::dense_no_bias(x, w, arith),
     })
+}
+
+/// `x [B, M, K] y [B, N, K]^T` on the host kernels in `arith` (the caller checks as for
+/// [`dense`]).
+pub fn batched_abt(x: Tensor<3>, y: Tensor<3>, arith: Arith) -> Tensor<3> {
+    Tensor::from_dispatch(<Dispatch as DenseOps>::batched_abt(
+        x.into_dispatch(),
+        y.into_dispatch(),
+        arith,
+    ))
 }
 
 #[cfg(test)]
@@ -230,5 +314,35 @@ mod tests {
                 assert!(ours_in.2.grad(&go).is_none());
             }
         }
+    }
+
+    #[test]
+    fn batched_abt_matches_the_backend_forward_and_backward() {
+        if !crate::backend::uses_host_kernels(&crate::training_device()) || !host_available(Arith::F32) {
+            eprintln!("no host kernels here: skipped");
+            return;
+        }
+        let device = crate::training_device();
+        let (b, m, n, k) = (2, 23, 35, 19);
+        let x = Tensor::<3>::random([b, m, k], Distribution::Normal(0.0, 1.0), &device);
+        let y = Tensor::<3>::random([b, n, k], Distribution::Normal(0.0, 1.0), &device);
+        let probe = Tensor::<3>::random([b, m, n], Distribution::Normal(0.0, 1.0), &device);
+        let host = crate::host::floats::<3>;
+        let diff = |a: Vec<f32>, b: Vec<f32>| a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        let (ox, oy) = (x.clone().require_grad(), y.clone().require_grad());
+        let (rx, ry) = (x.require_grad(), y.require_grad());
+        let ours = batched_abt(ox.clone(), oy.clone(), Arith::F32);
+        let reference = rx.clone().matmul(ry.clone().swap_dims(1, 2));
+        assert!(diff(host(ours.clone()), host(reference.clone())) < 1e-4);
+        let go = (ours * probe.clone()).sum().backward();
+        let gr = (reference * probe).sum().backward();
+        assert!(
+            diff(host(ox.grad(&go).unwrap()), host(rx.grad(&gr).unwrap())) < 1e-4,
+            "dx"
+        );
+        assert!(
+            diff(host(oy.grad(&go).unwrap()), host(ry.grad(&gr).unwrap())) < 1e-4,
+            "dy"
+        );
     }
 }

@@ -236,6 +236,19 @@ unsafe fn tile_bf16<const R: usize>(kc: usize, a: *const Bf16, b: *const Bf16, a
 fn pack_b<K: Kernel>(k: usize, n: usize, b: Strided) -> Vec<K> {
     let kd = k.div_ceil(K::DEPTH).max(1);
     let mut packed = vec![K::default(); n.div_ceil(NR) * kd * NR];
+    if b.rows == 1 && K::DEPTH == 1 {
+        // `b` transposed in memory (each column contiguous, as `y^T` of a row-major `y`): read
+        // each column once and scatter it down its panel.
+        packed.par_chunks_mut(kd * NR).enumerate().for_each(|(p, panel)| {
+            for l in 0..NR.min(n - p * NR) {
+                let col = &b.data[(p * NR + l) * b.cols..(p * NR + l) * b.cols + k];
+                for (d, &x) in col.iter().enumerate() {
+                    panel[d * NR + l] = K::pack([x, 0.0]);
+                }
+            }
+        });
+        return packed;
+    }
     packed.par_chunks_mut(kd * NR).enumerate().for_each(|(p, panel)| {
         for (kk, row) in panel.chunks_mut(NR).enumerate() {
             for (l, e) in row.iter_mut().enumerate() {

@@ -4,6 +4,7 @@
 //! `transformer`, `matching`) call these; nothing here imports a layer.
 
 pub mod aggregate;
+pub mod argmax;
 pub mod attention;
 pub mod dense;
 pub mod gemm;

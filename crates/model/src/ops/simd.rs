@@ -72,6 +72,28 @@ fn softmax_row_avx2(row: &mut [f32]) {
     softmax_row_body(row)
 }
 
+#[inline(always)]
+fn row_stats_body(row: &[f32]) -> (f32, f32) {
+    let m = lane_max(row);
+    (m, lane_sum(|i| exp_nonpositive(row[i] - m), row.len()))
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn row_stats_avx2(row: &[f32]) -> (f32, f32) {
+    row_stats_body(row)
+}
+
+/// The maximum of a row and `sum(exp(x - max))`: the softmax's statistics without writing it.
+pub fn row_stats(row: &[f32]) -> (f32, f32) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2() {
+        // SAFETY: the CPU has the features the function is compiled for.
+        return unsafe { row_stats_avx2(row) };
+    }
+    row_stats_body(row)
+}
+
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 fn softmax_backward_avx2(g: &mut [f32], y: &[f32]) {
@@ -133,6 +155,9 @@ mod tests {
             let z: f64 = e.iter().sum();
             let y64: Vec<f64> = e.iter().map(|v| v / z).collect();
             let s: f64 = g.iter().zip(&y64).map(|(a, b)| *a as f64 * b).sum();
+            let (mx, z64) = row_stats(&x);
+            assert_eq!(mx as f64, m, "n {n}: row maximum");
+            assert!((z64 as f64 - z).abs() < 1e-5 * z, "n {n}: row sum");
             let mut y = x.clone();
             softmax_row(&mut y);
             let mut gx = g.clone();

@@ -63,6 +63,7 @@ fn main() -> Result<()> {
     let model = cfg.model().init(&device);
     let pcfg = cfg.pyramid();
     let (mut pre, mut bb, mut tr, mut hd, mut total) = (vec![], vec![], vec![], vec![], vec![]);
+    let mut hm = vec![];
     let mut superpoints = [0usize; 2];
     for run in 0..=args.repeat.max(1) {
         let start = Instant::now();
@@ -78,6 +79,7 @@ fn main() -> Result<()> {
             bb.push(st.backbone);
             tr.push(st.transformer);
             hd.push(st.head);
+            hm.push(st.matching);
             total.push(all);
         }
         tracing::info!("run {run}: {all:.3} s");
@@ -87,6 +89,7 @@ fn main() -> Result<()> {
     if args.json {
         let report = json!({
             "stages": { "preprocess": pre, "backbone": bb, "transformer": tr, "head": hd },
+            "head_matching": median(hm),
             "total": total,
             "peak_rss_mb": peak,
             "superpoints": superpoints,

@@ -265,6 +265,37 @@ pub(super) unsafe fn exp_shifted(row: &mut [f32]) -> f32 {
     }
 }
 
+/// The maximum of `row` and `sum(exp(row - max))` (the softmax's statistics), unwritten.
+///
+/// # Safety
+/// The CPU has AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+pub(crate) unsafe fn row_stats(row: &[f32]) -> (f32, f32) {
+    let (n, ptr) = (row.len(), row.as_ptr());
+    // SAFETY: every access is under a mask of the valid lanes.
+    unsafe {
+        let mut mx = _mm512_set1_ps(f32::NEG_INFINITY);
+        let mut i = 0;
+        while i < n {
+            let m = tail_masks(n - i).0;
+            mx = _mm512_mask_max_ps(mx, m, mx, _mm512_maskz_loadu_ps(m, ptr.add(i)));
+            i += 16;
+        }
+        let top = _mm512_reduce_max_ps(mx);
+        let shift = _mm512_set1_ps(top);
+        let mut sum = _mm512_setzero_ps();
+        let mut i = 0;
+        while i < n {
+            let m = tail_masks(n - i).0;
+            let e = exp512(_mm512_sub_ps(_mm512_maskz_loadu_ps(m, ptr.add(i)), shift));
+            sum = _mm512_mask_add_ps(sum, m, sum, e);
+            i += 16;
+        }
+        (top, _mm512_reduce_add_ps(sum))
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]
