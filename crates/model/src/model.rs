@@ -23,8 +23,8 @@ pub struct ModelConfig {
     pub transformer: TransformerConfig,
     pub head: HeadConfig,
     pub seed: u64,
-    /// Of the backbone's and the transformer's matmuls (f32: every backend; a half type only
-    /// where [`Precision::supported_on`] says so).
+    /// Of the backbone's, the transformer's and the correlation's matmuls (f32: every backend;
+    /// a half type only where [`Precision::supported_on`] says so).
     pub precision: Precision,
 }
 

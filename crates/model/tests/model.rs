@@ -292,3 +292,54 @@ fn wgpu_half_precision_forward_is_close_to_f32() {
         worst(&g16, &g32)
     );
 }
+
+/// bf16 on the host kernels (AMX where the CPU has it, else AVX-512 BF16): the same seeded
+/// model's forward pass stays close to f32. Heads are 32 wide so that the attention's products
+/// run in bf16 too. bf16 keeps 8 significant bits (~4e-3 relative per product, 8x f16's), so
+/// the bound is on the mean: features within 2 % of their mean magnitude on average, rotation
+/// entries within 3e-2.
+#[cfg(feature = "ndarray")]
+#[test]
+fn host_bf16_forward_is_close_to_f32() {
+    use superreg_model::host::floats;
+    use superreg_model::precision::Precision;
+    let device = superreg_model::inference_device();
+    if !Precision::Bf16.supported_on(&device) {
+        eprintln!("no bf16 arithmetic on this CPU: nothing to compare");
+        return;
+    }
+    let (cfg, pcfg) = configs();
+    let cfg = superreg_model::ModelConfig {
+        transformer: superreg_model::transformer::TransformerConfig {
+            d_model: 64,
+            heads: 2,
+            ..cfg.transformer
+        },
+        ..cfg
+    };
+    let (pyr, _) = two_pairs(&pcfg);
+    let pairs = [&pyr[0], &pyr[2]];
+    let run = |precision: Precision| {
+        let model = superreg_model::ModelConfig {
+            precision,
+            ..cfg.clone()
+        }
+        .init(&device);
+        let out = model.forward(&to_batch(&pairs, 1, &device));
+        [floats(out.src.feats), floats(out.tgt.feats), floats(out.head.rotation)]
+    };
+    let (full, half) = (run(Precision::F32), run(Precision::Bf16));
+    // Mean absolute difference over the mean magnitude, and the largest difference.
+    let mean = |v: &[f32]| v.iter().map(|x| x.abs()).sum::<f32>() / v.len() as f32;
+    let rel = |a: &[f32], b: &[f32]| {
+        let diff: Vec<f32> = a.iter().zip(b).map(|(x, y)| x - y).collect();
+        mean(&diff) / mean(a)
+    };
+    let worst = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+    let (rs, rt) = (rel(&full[0], &half[0]), rel(&full[1], &half[1]));
+    let (ws, wt, wr) = (worst(&full[0], &half[0]), worst(&full[1], &half[1]), worst(&full[2], &half[2]));
+    eprintln!("bf16 against f32 on the host: features {rs:.2e} / {rt:.2e} relative (largest {ws} / {wt}), rotation {wr}");
+    assert!(ws > 0.0, "bf16 gave f32's features exactly: it did not run");
+    assert!(rs < 0.02 && rt < 0.02, "features differ by {rs} / {rt} of their mean magnitude");
+    assert!(wr < 0.03, "rotations differ by {wr}");
+}

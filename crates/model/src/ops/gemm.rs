@@ -364,8 +364,7 @@ unsafe fn tile_rows<K: Kernel, const R: usize>(
     ep: Epilogue,
     col0: usize,
 ) {
-    let bits = |n: usize| if n >= 16 { 0xffff } else { ((1u32 << n) - 1) as u16 };
-    let (m0, m1) = (bits(out.cols), bits(out.cols.saturating_sub(16)));
+    let (m0, m1) = crate::ops::simd::tile_masks(out.cols);
     let mut acc = [[_mm512_setzero_ps(); 2]; R];
     // SAFETY: the caller's contract; every access to `c` and the bias is masked to the
     // tile's columns.

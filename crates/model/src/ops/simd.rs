@@ -5,6 +5,19 @@
 
 const LANES: usize = 16;
 
+/// The mask of the first `min(n, 16)` lanes of a 16-lane vector (AVX-512's `__mmask16`), for
+/// the masked loads and stores of the AVX-512 kernels' tails.
+#[inline]
+pub(crate) fn lane_mask(n: usize) -> u16 {
+    if n >= 16 { 0xffff } else { ((1u32 << n) - 1) as u16 }
+}
+
+/// The masks of a 32-wide tile (two vectors) of which `n` columns are valid.
+#[inline]
+pub(crate) fn tile_masks(n: usize) -> (u16, u16) {
+    (lane_mask(n), lane_mask(n.saturating_sub(16)))
+}
+
 /// `e^x` for `x <= 0` (softmax arguments once the row maximum is subtracted), within 2e-7
 /// relative error of the true value down to `x = -87`, where it stops at ~1.6e-38.
 #[inline(always)]

@@ -154,8 +154,7 @@ pub unsafe fn block(
 #[cfg(target_arch = "x86_64")]
 #[inline]
 fn tail_masks(left: usize) -> (__mmask16, __mmask16) {
-    let bits = |n: usize| if n >= 16 { 0xffff } else { ((1u32 << n) - 1) as u16 };
-    (bits(left), bits(left.saturating_sub(16)))
+    crate::ops::simd::tile_masks(left)
 }
 
 /// `p[r, j..j + 32] = scale * q[r, :dh] . k[j..j + 32, :dh]` for `R` rows (masked columns
@@ -241,17 +240,10 @@ unsafe fn output_tile<const R: usize>(
 #[inline]
 pub(super) unsafe fn exp_shifted(row: &mut [f32]) -> f32 {
     let n = row.len();
-    let ptr = row.as_mut_ptr();
     // SAFETY: every access is under a mask of the valid lanes.
     unsafe {
-        let mut mx = _mm512_set1_ps(f32::NEG_INFINITY);
-        let mut i = 0;
-        while i < n {
-            let m = tail_masks(n - i).0;
-            mx = _mm512_mask_max_ps(mx, m, mx, _mm512_maskz_loadu_ps(m, ptr.add(i)));
-            i += 16;
-        }
-        let shift = _mm512_set1_ps(_mm512_reduce_max_ps(mx));
+        let shift = _mm512_set1_ps(row_max(row));
+        let ptr = row.as_mut_ptr();
         let mut sum = _mm512_setzero_ps();
         let mut i = 0;
         while i < n {
@@ -265,13 +257,11 @@ pub(super) unsafe fn exp_shifted(row: &mut [f32]) -> f32 {
     }
 }
 
-/// The maximum of `row` and `sum(exp(row - max))` (the softmax's statistics), unwritten.
-///
-/// # Safety
-/// The CPU has AVX-512F.
+/// The maximum of `row` (`-inf` when empty).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-pub(crate) unsafe fn row_stats(row: &[f32]) -> (f32, f32) {
+#[inline]
+unsafe fn row_max(row: &[f32]) -> f32 {
     let (n, ptr) = (row.len(), row.as_ptr());
     // SAFETY: every access is under a mask of the valid lanes.
     unsafe {
@@ -282,7 +272,21 @@ pub(crate) unsafe fn row_stats(row: &[f32]) -> (f32, f32) {
             mx = _mm512_mask_max_ps(mx, m, mx, _mm512_maskz_loadu_ps(m, ptr.add(i)));
             i += 16;
         }
-        let top = _mm512_reduce_max_ps(mx);
+        _mm512_reduce_max_ps(mx)
+    }
+}
+
+/// The maximum of `row` and `sum(exp(row - max))` (the softmax's statistics), unwritten.
+///
+/// # Safety
+/// The CPU has AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+pub(crate) unsafe fn row_stats(row: &[f32]) -> (f32, f32) {
+    let (n, ptr) = (row.len(), row.as_ptr());
+    // SAFETY: every access is under a mask of the valid lanes.
+    unsafe {
+        let top = row_max(row);
         let shift = _mm512_set1_ps(top);
         let mut sum = _mm512_setzero_ps();
         let mut i = 0;

@@ -19,6 +19,7 @@ use std::arch::x86_64::*;
 use rayon::prelude::*;
 
 use super::{Epilogue, Strided, to_bf16};
+use crate::ops::simd::{lane_mask, tile_masks};
 
 /// Depth of one tile product (bf16 elements), rows of an `A` tile, columns of a `B` tile.
 pub(crate) const TK: usize = 32;
@@ -158,12 +159,12 @@ pub(crate) fn pack_a(r0: usize, m: usize, k: usize, a: Strided, out: &mut [u16])
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bf16,avx512vl")]
 pub(crate) unsafe fn convert_row(src: &[f32], dst: &mut [u16]) {
-    let bits = |n: usize| if n >= 16 { 0xffff } else { ((1u32 << n) - 1) as u16 };
     let n = src.len();
+    let (m0, m1) = tile_masks(n);
     // SAFETY: masked loads stay within `src`; `dst` holds 32 values (64 bytes).
     unsafe {
-        let lo = _mm512_maskz_loadu_ps(bits(n), src.as_ptr());
-        let hi = _mm512_maskz_loadu_ps(bits(n.saturating_sub(16)), src.as_ptr().add(16.min(n)));
+        let lo = _mm512_maskz_loadu_ps(m0, src.as_ptr());
+        let hi = _mm512_maskz_loadu_ps(m1, src.as_ptr().add(16.min(n)));
         let packed: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
         _mm512_storeu_si512(dst.as_mut_ptr() as *mut __m512i, packed);
     }
@@ -174,11 +175,10 @@ pub(crate) unsafe fn convert_row(src: &[f32], dst: &mut [u16]) {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bf16,avx512vl")]
 unsafe fn interleave_rows(even: Option<&[f32]>, odd: Option<&[f32]>, dst: &mut [u16]) {
-    let bits = |n: usize| if n >= 16 { 0xffff } else { ((1u32 << n) - 1) as u16 };
     // SAFETY: masked loads stay within the lines; `dst` holds 32 values (64 bytes).
     unsafe {
         let load = |line: Option<&[f32]>| match line {
-            Some(l) => _mm512_maskz_loadu_ps(bits(l.len()), l.as_ptr()),
+            Some(l) => _mm512_maskz_loadu_ps(lane_mask(l.len()), l.as_ptr()),
             None => _mm512_setzero_ps(),
         };
         let widen = |x: __m512| -> __m512i {
@@ -306,8 +306,8 @@ unsafe fn epilogue(
     ep: Epilogue,
     col0: usize,
 ) {
-    let bits = |n: usize| if n >= 16 { 0xffff } else { ((1u32 << n) - 1) as u16 };
-    let masks = [bits(cols), bits(cols.saturating_sub(16))];
+    let (m0, m1) = tile_masks(cols);
+    let masks = [m0, m1];
     // SAFETY: loads and stores are masked to the valid columns; rows < `rows`.
     unsafe {
         let mut bias = [_mm512_setzero_ps(); 2];
