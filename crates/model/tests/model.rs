@@ -337,9 +337,18 @@ fn host_bf16_forward_is_close_to_f32() {
     };
     let worst = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
     let (rs, rt) = (rel(&full[0], &half[0]), rel(&full[1], &half[1]));
-    let (ws, wt, wr) = (worst(&full[0], &half[0]), worst(&full[1], &half[1]), worst(&full[2], &half[2]));
-    eprintln!("bf16 against f32 on the host: features {rs:.2e} / {rt:.2e} relative (largest {ws} / {wt}), rotation {wr}");
+    let (ws, wt, wr) = (
+        worst(&full[0], &half[0]),
+        worst(&full[1], &half[1]),
+        worst(&full[2], &half[2]),
+    );
+    eprintln!(
+        "bf16 against f32 on the host: features {rs:.2e} / {rt:.2e} relative (largest {ws} / {wt}), rotation {wr}"
+    );
     assert!(ws > 0.0, "bf16 gave f32's features exactly: it did not run");
-    assert!(rs < 0.02 && rt < 0.02, "features differ by {rs} / {rt} of their mean magnitude");
+    assert!(
+        rs < 0.02 && rt < 0.02,
+        "features differ by {rs} / {rt} of their mean magnitude"
+    );
     assert!(wr < 0.03, "rotations differ by {wr}");
 }
