@@ -100,12 +100,18 @@ pub fn global_softmax_correspondences(
         .map(|b| {
             let (m, n) = (lengths_x[b], lengths_y[b]);
             let (weights, best) = softmax_block_max(scores, b, m, n, m <= n);
-            let best = index_tensor(&best, &device);
-            let all = Tensor::arange(0..m.min(n) as i64, &device);
-            let (src, tgt) = if m <= n { (all, best) } else { (best, all) };
-            Correspondences { src, tgt, weights }
+            anchored(weights, &best, m, n, &device)
         })
         .collect()
+}
+
+/// The correspondences of one pair from the anchor cloud's partners (`best`, host indices into
+/// the other cloud) and their weights; the anchor is the smaller cloud (`m <= n`: the source).
+fn anchored(weights: Tensor<1>, best: &[u32], m: usize, n: usize, device: &Device) -> Correspondences {
+    let best = index_tensor(best, device);
+    let all = Tensor::arange(0..m.min(n) as i64, device);
+    let (src, tgt) = if m <= n { (all, best) } else { (best, all) };
+    Correspondences { src, tgt, weights }
 }
 
 /// The normalised correlation `[B, M, N]` of features `fx [B, M, D]` and `fy [B, N, D]`; the
@@ -239,10 +245,7 @@ pub fn correspondences(c: &Tensor<3>, lengths_x: &[usize], lengths_y: &[usize]) 
             if host {
                 // The block scanned in place (`ops::argmax`); the positions are host values.
                 let (weights, best) = block_max(c, b, m, n, m <= n);
-                let best = index_tensor(&best, &device);
-                let all = Tensor::arange(0..m.min(n) as i64, &device);
-                let (src, tgt) = if m <= n { (all, best) } else { (best, all) };
-                return Correspondences { src, tgt, weights };
+                return anchored(weights, &best, m, n, &device);
             }
             let cb: Tensor<2> = c.clone().slice([b..b + 1, 0..m, 0..n]).squeeze_dim(0);
             if m <= n {

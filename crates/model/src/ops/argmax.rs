@@ -182,17 +182,32 @@ impl<B: Backend + BlockMaxOps, C: CheckpointStrategy> BlockMaxOps for Autodiff<B
 /// The maxima of `C[pair, ..rows, ..cols]` per row (`per_row`) or per column, and their
 /// positions (column, resp. row indices) on the host. Host kernels only (burn-ndarray).
 pub fn block_max(c: &Tensor<3>, pair: usize, rows: usize, cols: usize, per_row: bool) -> (Tensor<1>, Vec<u32>) {
-    let spec = Arc::new(BlockMax {
-        pair,
-        rows,
-        cols,
-        per_row,
-        positions: Mutex::new(Vec::new()),
-    });
-    let out = Tensor::from_dispatch(<Dispatch as BlockMaxOps>::block_max(
-        c.clone().into_dispatch(),
-        spec.clone(),
-    ));
+    with_positions(
+        c,
+        BlockMax::new(pair, rows, cols, per_row),
+        <Dispatch as BlockMaxOps>::block_max,
+    )
+}
+
+impl BlockMax {
+    fn new(pair: usize, rows: usize, cols: usize, per_row: bool) -> Arc<Self> {
+        Arc::new(BlockMax {
+            pair,
+            rows,
+            cols,
+            per_row,
+            positions: Mutex::new(Vec::new()),
+        })
+    }
+}
+
+/// Runs one of the ops on `t` and takes the positions it left in its spec.
+fn with_positions(
+    t: &Tensor<3>,
+    spec: Arc<BlockMax>,
+    op: impl FnOnce(FloatTensor<Dispatch>, Arc<BlockMax>) -> FloatTensor<Dispatch>,
+) -> (Tensor<1>, Vec<u32>) {
+    let out = Tensor::from_dispatch(op(t.clone().into_dispatch(), spec.clone()));
     let positions = std::mem::take(&mut *spec.positions.lock().expect("positions lock"));
     (out, positions)
 }
@@ -207,16 +222,8 @@ pub fn softmax_block_max(
     cols: usize,
     per_row: bool,
 ) -> (Tensor<1>, Vec<u32>) {
-    let spec = Arc::new(BlockMax {
-        pair,
-        rows,
-        cols,
-        per_row,
-        positions: Mutex::new(Vec::new()),
-    });
-    let out = <Dispatch as SoftmaxMaxOps>::softmax_block_max(scores.clone().into_dispatch(), spec.clone());
-    let positions = std::mem::take(&mut *spec.positions.lock().expect("positions lock"));
-    (Tensor::from_dispatch(out), positions)
+    let op = <Dispatch as SoftmaxMaxOps>::softmax_block_max;
+    with_positions(scores, BlockMax::new(pair, rows, cols, per_row), op)
 }
 
 #[cfg(test)]
