@@ -222,6 +222,27 @@ fn wgpu_gradients_match_ndarray() {
     );
 }
 
+/// The seeded model's forward pass on the first pair of [`two_pairs`] with the matmuls in
+/// `precision`: source and target features and the rotation, on the host.
+#[cfg(feature = "ndarray")]
+fn forward_in(
+    cfg: &superreg_model::ModelConfig,
+    pcfg: &superreg_data::pyramid::PyramidConfig,
+    precision: superreg_model::precision::Precision,
+    device: &burn::tensor::Device,
+) -> [Vec<f32>; 3] {
+    use superreg_model::host::floats;
+    let (pyr, _) = two_pairs(pcfg);
+    let pairs = [&pyr[0], &pyr[2]];
+    let model = superreg_model::ModelConfig {
+        precision,
+        ..cfg.clone()
+    }
+    .init(device);
+    let out = model.forward(&to_batch(&pairs, 1, device));
+    [floats(out.src.feats), floats(out.tgt.feats), floats(out.head.rotation)]
+}
+
 /// Half precision on wgpu (where the adapter has f16): the same seeded model's forward pass
 /// with the backbone's and the transformer's matmuls in f16 stays close to f32 (the bound is
 /// f16's own: ~1e-3 relative per product, through the whole network), and a training step's
@@ -238,17 +259,7 @@ fn wgpu_half_precision_forward_is_close_to_f32() {
         return;
     }
     let (cfg, pcfg) = configs();
-    let (pyr, _) = two_pairs(&pcfg);
-    let pairs = [&pyr[0], &pyr[2]];
-    let run = |precision: Precision| {
-        let model = superreg_model::ModelConfig {
-            precision,
-            ..cfg.clone()
-        }
-        .init(&device);
-        let out = model.forward(&to_batch(&pairs, 1, &device));
-        [floats(out.src.feats), floats(out.tgt.feats), floats(out.head.rotation)]
-    };
+    let run = |precision| forward_in(&cfg, &pcfg, precision, &device);
     let (full, half) = (run(Precision::F32), run(Precision::F16));
     let d: Vec<f32> = full.iter().zip(&half).map(|(a, b)| worst(a, b)).collect();
     eprintln!(
@@ -301,7 +312,6 @@ fn wgpu_half_precision_forward_is_close_to_f32() {
 #[cfg(feature = "ndarray")]
 #[test]
 fn host_bf16_forward_is_close_to_f32() {
-    use superreg_model::host::floats;
     use superreg_model::precision::Precision;
     let device = superreg_model::inference_device();
     if !Precision::Bf16.supported_on(&device) {
@@ -317,17 +327,7 @@ fn host_bf16_forward_is_close_to_f32() {
         },
         ..cfg
     };
-    let (pyr, _) = two_pairs(&pcfg);
-    let pairs = [&pyr[0], &pyr[2]];
-    let run = |precision: Precision| {
-        let model = superreg_model::ModelConfig {
-            precision,
-            ..cfg.clone()
-        }
-        .init(&device);
-        let out = model.forward(&to_batch(&pairs, 1, &device));
-        [floats(out.src.feats), floats(out.tgt.feats), floats(out.head.rotation)]
-    };
+    let run = |precision| forward_in(&cfg, &pcfg, precision, &device);
     let (full, half) = (run(Precision::F32), run(Precision::Bf16));
     // Mean absolute difference over the mean magnitude, and the largest difference.
     let mean = |v: &[f32]| v.iter().map(|x| x.abs()).sum::<f32>() / v.len() as f32;
