@@ -2,7 +2,7 @@
 //! `x y^T` (the matching's correlation) on the host GEMM kernels (`gemm`), each one operation
 //! with a hand-written backward (`dx = dy W^T`, `dW = x^T dy`, `db = sum(dy)`; `dx = dc y`,
 //! `dy = dc^T x`), strided products of the same kernels in f32.
-//! Only on burn-ndarray and where the CPU has AVX-512 ([`host_available`]); elsewhere the
+//! Only on burn-ndarray and where the CPU has AVX-512 ([`Arith::available`]); elsewhere the
 //! layers keep the backend's own matmul (see `precision`).
 
 // burn-ndarray is deprecated upstream, but it is our fastest CPU backend (see backend.rs).
@@ -98,11 +98,6 @@ impl<B: Backend> Backward<B, 2> for AbtBackward {
 
 #[cfg(feature = "ndarray")]
 impl DenseOps for burn::backend::NdArray {}
-
-/// Whether the host kernels run `arith` on this CPU.
-pub fn host_available(arith: Arith) -> bool {
-    arith.available()
-}
 
 fn forward<B: Backend>(
     x: FloatTensor<B>,
@@ -238,7 +233,7 @@ impl<B: Backend + DenseOps, C: CheckpointStrategy> DenseOps for Autodiff<B, C> {
 }
 
 /// `x [.., K] w [K, N] (+ bias [N])` on the host kernels in `arith` (the caller checks
-/// [`host_available`] and that `x` lives on burn-ndarray).
+/// [`Arith::available`] and that `x` lives on burn-ndarray).
 pub fn dense<const D: usize>(x: Tensor<D>, w: Tensor<2>, bias: Option<Tensor<1>>, arith: Arith) -> Tensor<D> {
     let (x, w) = (x.into_dispatch(), w.into_dispatch());
     Tensor::from_dispatch(match bias {
@@ -267,7 +262,7 @@ mod tests {
     /// without a bias, on a 3-D input with row tails.
     #[test]
     fn matches_the_backend_matmul_forward_and_backward() {
-        if !crate::backend::uses_host_kernels(&crate::training_device()) || !host_available(Arith::F32) {
+        if !crate::backend::uses_host_kernels(&crate::training_device()) || !Arith::F32.available() {
             eprintln!("no host kernels here: skipped");
             return;
         }
@@ -318,7 +313,7 @@ mod tests {
 
     #[test]
     fn batched_abt_matches_the_backend_forward_and_backward() {
-        if !crate::backend::uses_host_kernels(&crate::training_device()) || !host_available(Arith::F32) {
+        if !crate::backend::uses_host_kernels(&crate::training_device()) || !Arith::F32.available() {
             eprintln!("no host kernels here: skipped");
             return;
         }
