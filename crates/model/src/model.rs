@@ -130,7 +130,11 @@ impl RegistrationModel {
     }
 
     /// The forward pass; with `times`, each stage is synchronised and timed.
-    pub fn forward_timed(&self, batch: &Batch, mut times: Option<&mut StageTimes>) -> ModelOutput {
+    pub fn forward_timed(&self, batch: &Batch, times: Option<&mut StageTimes>) -> ModelOutput {
+        crate::host::on_pool(|| self.forward_stages(batch, times))
+    }
+
+    fn forward_stages(&self, batch: &Batch, mut times: Option<&mut StageTimes>) -> ModelOutput {
         let mut clock = std::time::Instant::now();
         let mut lap = |t: &mut Option<&mut StageTimes>, f: fn(&mut StageTimes) -> &mut f64| {
             if let Some(st) = t.as_deref_mut() {

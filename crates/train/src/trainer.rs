@@ -167,8 +167,13 @@ impl Trainer {
         })
     }
 
-    /// One optimisation step on a prepared batch at learning rate `lr`.
+    /// One optimisation step on a prepared batch at learning rate `lr` (on rayon's pool: see
+    /// [`superreg_model::host::on_pool`]).
     pub fn step(&mut self, p: &Prepared, lr: f64) -> Result<StepRecord> {
+        superreg_model::host::on_pool(|| self.step_here(p, lr))
+    }
+
+    fn step_here(&mut self, p: &Prepared, lr: f64) -> Result<StepRecord> {
         let clock = std::time::Instant::now();
         let b = batch(&p.pyramids, &self.device);
         let t_batch = clock.elapsed().as_secs_f64();
