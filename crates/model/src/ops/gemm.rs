@@ -249,6 +249,18 @@ fn pack_b<K: Kernel>(k: usize, n: usize, b: Strided) -> Vec<K> {
         });
         return packed;
     }
+    if b.cols == 1 && K::DEPTH == 1 {
+        // `b` row-major (a weight matrix): each panel row is a run of up to 32 contiguous values.
+        packed.par_chunks_mut(kd * NR).enumerate().for_each(|(p, panel)| {
+            let w = NR.min(n - p * NR);
+            for (d, row) in panel.chunks_mut(NR).take(k).enumerate() {
+                for (e, &x) in row.iter_mut().zip(&b.data[d * b.rows + p * NR..][..w]) {
+                    *e = K::pack([x, 0.0]);
+                }
+            }
+        });
+        return packed;
+    }
     packed.par_chunks_mut(kd * NR).enumerate().for_each(|(p, panel)| {
         for (kk, row) in panel.chunks_mut(NR).enumerate() {
             for (l, e) in row.iter_mut().enumerate() {
@@ -266,6 +278,23 @@ fn pack_b<K: Kernel>(k: usize, n: usize, b: Strided) -> Vec<K> {
 /// Packs rows `r0..r0 + MB * MR` of `a [m, k]` into `MB` panels of `[max(1, ceil(k / DEPTH)), MR]`.
 fn pack_a<K: Kernel>(r0: usize, m: usize, k: usize, a: Strided, out: &mut [K]) {
     let kd = k.div_ceil(K::DEPTH).max(1);
+    if a.cols == 1 && K::DEPTH == 1 {
+        // `a` row-major (activations): read each row once and scatter it down its panel
+        // (`out` is reused across tasks, so the padding rows are written too).
+        for (t, panel) in out.chunks_mut(kd * MR).enumerate() {
+            for r in 0..MR {
+                let i = r0 + t * MR + r;
+                if i < m && k > 0 {
+                    for (d, &x) in a.data[i * a.rows..][..k].iter().enumerate() {
+                        panel[d * MR + r] = K::pack([x, 0.0]);
+                    }
+                } else {
+                    (0..kd).for_each(|d| panel[d * MR + r] = K::default());
+                }
+            }
+        }
+        return;
+    }
     for (t, panel) in out.chunks_mut(kd * MR).enumerate() {
         for (kk, row) in panel.chunks_mut(MR).enumerate() {
             for (r, e) in row.iter_mut().enumerate() {
@@ -445,12 +474,15 @@ mod tests {
                 (64, 48, 64),
                 (3, 5, 0),
             ] {
-                for (transposed, relu) in [(false, false), (true, true), (false, true)] {
-                    let (av, bv, bias) = (values(m * k, 1), values(k * n, 2), values(n, 3));
+                // `pad`: rows longer than the operand's width (a view into a wider matrix).
+                for (transposed, relu, pad) in [(false, false, 0), (true, true, 0), (false, true, 0), (false, false, 3)]
+                {
+                    let (av, bv) = (values(m * (k + pad), 1), values(k * (n + pad), 2));
+                    let bias = values(n, 3);
                     let (a, b) = if transposed {
                         (Strided::row_major(&av, m).t(), Strided::row_major(&bv, k).t())
                     } else {
-                        (Strided::row_major(&av, k), Strided::row_major(&bv, n))
+                        (Strided::row_major(&av, k + pad), Strided::row_major(&bv, n + pad))
                     };
                     let ep = Epilogue {
                         bias: relu.then_some(&bias[..]),
@@ -470,7 +502,7 @@ mod tests {
                         .fold(0.0, f64::max);
                     assert!(
                         err < 1e-5 * scale,
-                        "{arith:?} {m}x{n}x{k} transposed {transposed}: off by {err}"
+                        "{arith:?} {m}x{n}x{k} transposed {transposed} pad {pad}: off by {err}"
                     );
                 }
             }
