@@ -10,6 +10,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::init::Seeder;
 use crate::ops::attention::attention;
+use crate::ops::layer_norm::{EPSILON, layer_norm};
 use crate::precision::{Precision, linear};
 
 /// `PositionEmbeddingCoordsSine(3, d)`: per axis `f = d / 3 / 2 * 2` features
@@ -92,16 +93,16 @@ impl TransformerConfig {
             .map(|_| CrossLayer {
                 self_attn: Attention::new(self, seeder, device),
                 cross_attn: Attention::new(self, seeder, device),
-                norm1: LayerNormConfig::new(self.d_model).init(device),
-                norm2: LayerNormConfig::new(self.d_model).init(device),
-                norm3: LayerNormConfig::new(self.d_model).init(device),
+                norm1: LayerNormConfig::new(self.d_model).with_epsilon(EPSILON).init(device),
+                norm2: LayerNormConfig::new(self.d_model).with_epsilon(EPSILON).init(device),
+                norm3: LayerNormConfig::new(self.d_model).with_epsilon(EPSILON).init(device),
                 ff1: seeder.linear(self.d_model, self.d_ff, true, device),
                 ff2: seeder.linear(self.d_ff, self.d_model, true, device),
             })
             .collect();
         Transformer {
             layers,
-            norm: LayerNormConfig::new(self.d_model).init(device),
+            norm: LayerNormConfig::new(self.d_model).with_epsilon(EPSILON).init(device),
             precision: Precision::F32,
         }
     }
@@ -129,16 +130,23 @@ pub struct Side {
 impl CrossLayer {
     fn forward(&self, s: Side, t: Side, p: Precision) -> (Side, Side) {
         let sa = |x: &Side| {
-            let h = self.norm1.forward(x.feats.clone()) + x.pos.clone();
+            let h = layer_norm(&self.norm1, x.feats.clone(), Some(x.pos.clone()));
             x.feats.clone() + self.self_attn.forward(h.clone(), h, &x.lengths, p)
         };
         let s1 = sa(&s);
         let t1 = sa(&t);
-        let hs = self.norm2.forward(s1.clone()) + s.pos.clone();
-        let ht = self.norm2.forward(t1.clone()) + t.pos.clone();
+        let hs = layer_norm(&self.norm2, s1.clone(), Some(s.pos.clone()));
+        let ht = layer_norm(&self.norm2, t1.clone(), Some(t.pos.clone()));
         let s2 = s1 + self.cross_attn.forward(hs.clone(), ht.clone(), &t.lengths, p);
         let t2 = t1 + self.cross_attn.forward(ht, hs, &s.lengths, p);
-        let ff = |x: Tensor<3>| x.clone() + linear(&self.ff2, relu(linear(&self.ff1, self.norm3.forward(x), p)), p);
+        let ff = |x: Tensor<3>| {
+            x.clone()
+                + linear(
+                    &self.ff2,
+                    relu(linear(&self.ff1, layer_norm(&self.norm3, x, None), p)),
+                    p,
+                )
+        };
         (Side { feats: ff(s2), ..s }, Side { feats: ff(t2), ..t })
     }
 }
@@ -158,7 +166,10 @@ impl Transformer {
         for layer in &self.layers {
             (s, t) = layer.forward(s, t, self.precision);
         }
-        (self.norm.forward(s.feats), self.norm.forward(t.feats))
+        (
+            layer_norm(&self.norm, s.feats, None),
+            layer_norm(&self.norm, t.feats, None),
+        )
     }
 }
 
