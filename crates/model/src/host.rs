@@ -40,8 +40,8 @@ mod nd {
 /// Runs `f` on a worker of rayon's pool, the calling thread waiting for it. A forward or
 /// backward pass is thousands of small parallel ops (a demo pair's are a few microseconds
 /// each): called from a thread outside the pool, each op is injected into the pool and the
-/// caller sleeps on a futex until it ends, two wake-ups an op and a third of a demo training
-/// step in the kernel; from a worker they fork and join on rayon's fast path. On a worker
+/// caller sleeps on a futex until it ends (a fifth of a demo training step was the kernel's
+/// scheduler); from a worker they fork and join on rayon's fast path. On a worker
 /// already, `f` runs in place.
 pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     rayon::scope(|_| f())

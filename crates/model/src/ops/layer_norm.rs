@@ -49,6 +49,10 @@ fn forward<B: Backend>(
     let shape = x.shape();
     let (xv, g, b) = (values::<B>(&x), values::<B>(&gamma), values::<B>(&beta));
     let addv = add.as_ref().map(|a| values::<B>(a));
+    assert!(
+        addv.as_ref().is_none_or(|a| a.len() == xv.len()),
+        "layer_norm_add: the sum must have the input's shape"
+    );
     let d = g.len().max(1);
     let mut out = vec![0.0f32; xv.len()];
     out.par_chunks_mut(d).enumerate().for_each(|(r, o)| {
