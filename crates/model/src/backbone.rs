@@ -7,18 +7,17 @@ use std::sync::Arc;
 
 use burn::module::Module;
 use burn::nn::Linear;
-use burn::tensor::activation::leaky_relu;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use crate::backend::uses_host_kernels;
 use crate::host::index_tensor;
 use crate::init::Seeder;
 use crate::kpconv::{KpConv, KpConvConfig, Neighbourhood, SHADOW_COORDINATE};
+use crate::ops::instance_norm::instance_norm;
 use crate::ops::pool::{PoolGeometry, device_max_pool, max_pool};
 use crate::precision::{Precision, linear};
 
 const SLOPE: f64 = 0.1;
-const NORM_EPS: f64 = 1e-5;
 
 /// Rigid kernel points per KPConv (every reference config: method-notes §1).
 pub const DEFAULT_KERNEL_POINTS: usize = 15;
@@ -273,24 +272,9 @@ impl LevelInput {
     }
 }
 
-/// Instance norm over the points of each cloud (per channel, biased variance, no affine).
-pub fn instance_norm(x: Tensor<2>, lengths: &[usize]) -> Tensor<2> {
-    let c = x.dims()[1];
-    let mut parts = Vec::with_capacity(lengths.len());
-    let mut start = 0;
-    for &n in lengths {
-        let seg = x.clone().slice([start..start + n, 0..c]);
-        let mean = seg.clone().mean_dim(0);
-        let centred = seg - mean;
-        let var = centred.clone().powi_scalar(2).mean_dim(0);
-        parts.push(centred / var.add_scalar(NORM_EPS).sqrt());
-        start += n;
-    }
-    Tensor::cat(parts, 0)
-}
-
+/// Instance norm and LeakyReLU.
 fn norm_act(x: Tensor<2>, lengths: &[usize]) -> Tensor<2> {
-    leaky_relu(instance_norm(x, lengths), SLOPE)
+    instance_norm(x, lengths, None, Some(SLOPE))
 }
 
 /// A KPConv block: one module per kind, in burn-nn's module-enum shape (the record names the
@@ -371,12 +355,16 @@ impl ResnetBlock {
         } else {
             (self.conv.forward(y, lv.site(None), p), &lv.lengths, x)
         };
-        let y = instance_norm(linear(&self.unary2, norm_act(y, lengths), p), lengths);
         let sc = match &self.shortcut {
-            Some(s) => instance_norm(linear(s, sc, p), lengths),
+            Some(s) => instance_norm(linear(s, sc, p), lengths, None, None),
             None => sc,
         };
-        leaky_relu(y + sc, SLOPE)
+        instance_norm(
+            linear(&self.unary2, norm_act(y, lengths), p),
+            lengths,
+            Some(sc),
+            Some(SLOPE),
+        )
     }
 }
 

@@ -8,6 +8,7 @@ pub mod argmax;
 pub mod attention;
 pub mod dense;
 pub mod gemm;
+pub mod instance_norm;
 pub mod layer_norm;
 pub mod pool;
 pub mod simd;
