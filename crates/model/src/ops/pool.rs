@@ -40,7 +40,11 @@ const SHADOW: u32 = u32::MAX;
 pub trait PoolOps: Backend {
     /// `features [supports, C]` -> `[queries, C]`.
     fn max_pool(features: FloatTensor<Self>, geometry: Arc<PoolGeometry>) -> FloatTensor<Self> {
-        host_forward::<Self>(features, &geometry).0
+        // Without autodiff no gradient is routed: skip the winners.
+        let like = features.clone();
+        let f = read::<Self>(features);
+        let (out, _) = pool::<false>(&f, &geometry);
+        write::<Self>(out, &[geometry.queries, f.len() / geometry.supports.max(1)], &like)
     }
 }
 
@@ -51,41 +55,58 @@ impl PoolOps for burn::backend::NdArray {}
 fn host_forward<B: Backend>(features: FloatTensor<B>, g: &PoolGeometry) -> (FloatTensor<B>, Vec<u32>) {
     let like = features.clone();
     let f = read::<B>(features);
+    let (out, arg) = pool::<true>(&f, g);
+    (write::<B>(out, &[g.queries, f.len() / g.supports.max(1)], &like), arg)
+}
+
+/// The maxima, and with `TRACK` the winning support of each (else an empty vector). Slots
+/// are taken in order and a later one wins only when strictly greater, as `max_dim` does;
+/// the comparisons are selects, so the channel loops vectorise.
+fn pool<const TRACK: bool>(f: &[f32], g: &PoolGeometry) -> (Vec<f32>, Vec<u32>) {
     let c = f.len() / g.supports.max(1);
     let mut out = vec![0.0f32; g.queries * c];
-    let mut arg = vec![SHADOW; g.queries * c];
-    out.par_chunks_mut(c.max(1))
-        .zip(arg.par_chunks_mut(c.max(1)))
-        .enumerate()
-        .for_each(|(q, (row, arg_row))| {
-            let slots = &g.neighbors[q * g.limit..(q + 1) * g.limit];
-            let mut first = true;
-            for &j in slots {
-                if j as usize >= g.supports {
-                    // The shadow row of zeros takes part in the max.
-                    if first {
-                        first = false;
-                    } else {
-                        for (o, a) in row.iter_mut().zip(arg_row.iter_mut()) {
-                            if 0.0 > *o {
-                                *o = 0.0;
-                                *a = SHADOW;
-                            }
-                        }
-                    }
-                    continue;
+    let mut arg = vec![SHADOW; if TRACK { g.queries * c } else { 0 }];
+    let zeros = vec![0.0f32; c];
+    let take = |q: usize, row: &mut [f32], mut arg_row: Option<&mut [u32]>| {
+        let slots = &g.neighbors[q * g.limit..(q + 1) * g.limit];
+        for (i, &j) in slots.iter().enumerate() {
+            // The shadow row of zeros takes part in the max.
+            let (fj, j) = match (j as usize) < g.supports {
+                true => (&f[j as usize * c..(j as usize + 1) * c], j),
+                false => (&zeros[..], SHADOW),
+            };
+            match (i, arg_row.as_deref_mut()) {
+                (0, Some(a)) => {
+                    row.copy_from_slice(fj);
+                    a.fill(j);
                 }
-                let fj = &f[j as usize * c..(j as usize + 1) * c];
-                for ((o, a), &v) in row.iter_mut().zip(arg_row.iter_mut()).zip(fj) {
-                    if first || v > *o {
-                        *o = v;
-                        *a = j;
+                (0, None) => row.copy_from_slice(fj),
+                (_, Some(a)) => {
+                    for ((o, a), &v) in row.iter_mut().zip(a.iter_mut()).zip(fj) {
+                        let wins = v > *o;
+                        *o = if wins { v } else { *o };
+                        *a = if wins { j } else { *a };
                     }
                 }
-                first = false;
+                (_, None) => {
+                    for (o, &v) in row.iter_mut().zip(fj) {
+                        *o = if v > *o { v } else { *o };
+                    }
+                }
             }
-        });
-    (write::<B>(out, &[g.queries, c], &like), arg)
+        }
+    };
+    if TRACK {
+        out.par_chunks_mut(c.max(1))
+            .zip(arg.par_chunks_mut(c.max(1)))
+            .enumerate()
+            .for_each(|(q, (row, a))| take(q, row, Some(a)));
+    } else {
+        out.par_chunks_mut(c.max(1))
+            .enumerate()
+            .for_each(|(q, row)| take(q, row, None));
+    }
+    (out, arg)
 }
 
 #[derive(Debug)]
@@ -165,7 +186,9 @@ mod tests {
             limit: l,
             supports: s,
         });
+        let geometry_copy = (*geometry).clone();
         let feats = Tensor::<2>::random([s, c], Distribution::Normal(0.0, 1.0), &device);
+        let feats_copy = feats.clone();
         let w = Tensor::<2>::random([q, c], Distribution::Normal(0.0, 1.0), &device);
         let a = feats.clone().require_grad();
         let fused = max_pool(a.clone(), geometry);
@@ -178,7 +201,12 @@ mod tests {
         let composed = device_max_pool(b.clone(), idx, l);
         let gb = (composed.clone() * w).sum().backward();
         let host = crate::host::floats::<2>;
-        assert_eq!(host(fused), host(composed));
+        assert_eq!(host(fused.clone()), host(composed));
         assert_eq!(host(a.grad(&ga).unwrap()), host(b.grad(&gb).unwrap()));
+        // The inference path (no winners kept) gives the same maxima.
+        let inference = crate::inference_device();
+        let feats = Tensor::<2>::from_data(TensorData::new(host(feats_copy), [s, c]), &inference);
+        let untracked = max_pool(feats, Arc::new(geometry_copy));
+        assert_eq!(host(untracked), host(fused));
     }
 }
