@@ -18,7 +18,9 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use superreg_geometry::kernel_points::kernel_points;
 
-use crate::ops::aggregate::{ConvGeometry, DeviceConv, device_aggregate, kp_aggregate};
+use crate::ops::aggregate::{
+    ConvGeometry, ConvSites, DeviceConv, device_aggregate, influence_row, kp_aggregate, kp_aggregate_sites,
+};
 use crate::precision::{Precision, dense_matmul};
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -119,8 +121,8 @@ pub fn device_influences(
     d.div_scalar(-extent).add_scalar(1.0).clamp_min(0.0)
 }
 
-/// Linear influences `max(0, 1 - |s_j - q - k| / extent)` as `[Q, L, K]` values; shadow
-/// slots (index `support.len()`) get zero.
+/// [`influence_row`] of every query: `[Q, L, K]` values; shadow slots (index
+/// `support.len()`) get zero.
 pub fn influences(
     query: &[[f32; 3]],
     support: &[[f32; 3]],
@@ -135,15 +137,14 @@ pub fn influences(
         .zip(query.par_iter())
         .enumerate()
         .for_each(|(qi, (row, q))| {
-            for li in 0..limit {
-                let j = neighbors[qi * limit + li] as usize;
-                let Some(s) = support.get(j) else { continue };
-                let rel = [s[0] - q[0], s[1] - q[1], s[2] - q[2]];
-                for (ki, kp) in kernel.iter().enumerate() {
-                    let d = ((rel[0] - kp[0]).powi(2) + (rel[1] - kp[1]).powi(2) + (rel[2] - kp[2]).powi(2)).sqrt();
-                    row[li * k + ki] = (1.0 - d / extent).max(0.0);
-                }
-            }
+            influence_row(
+                q,
+                support,
+                &neighbors[qi * limit..(qi + 1) * limit],
+                kernel,
+                extent,
+                row,
+            )
         });
     out
 }
@@ -161,6 +162,23 @@ impl KpConv {
     pub fn forward(&self, features: Tensor<2>, at: Neighbourhood<'_>, precision: Precision) -> Tensor<2> {
         let [k, c_in, c_out] = self.weights.dims();
         let aggregated = match at {
+            Neighbourhood::Host {
+                query,
+                support,
+                neighbors,
+                limit,
+            } if !features.device().is_autodiff() && crate::backend::uses_host_kernels(&features.device()) => {
+                // Inference: the influences are computed inside the aggregation.
+                let sites = ConvSites {
+                    query: query.to_vec(),
+                    support: support.to_vec(),
+                    neighbors: neighbors.to_vec(),
+                    limit,
+                    kernel: self.host_kernel(),
+                    extent: self.extent as f32,
+                };
+                kp_aggregate_sites(features, Arc::new(sites))
+            }
             Neighbourhood::Host {
                 query,
                 support,

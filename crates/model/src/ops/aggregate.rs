@@ -26,6 +26,36 @@ use rayon::prelude::*;
 
 use crate::host::{read, write};
 
+mod avx512;
+mod inference;
+
+pub use inference::{ConvSites, kp_aggregate_sites};
+
+/// KPConv's linear influences `max(0, 1 - |s_j - q - k| / extent)` of the kernel points on
+/// the neighbours `nb` of query point `q`, as `h [nb.len(), K]`; empty slots (an index past
+/// `support`) get zero.
+pub fn influence_row(q: &[f32; 3], support: &[[f32; 3]], nb: &[u32], kernel: &[[f32; 3]], extent: f32, h: &mut [f32]) {
+    let k = kernel.len();
+    for (li, &j) in nb.iter().enumerate() {
+        let row = &mut h[li * k..(li + 1) * k];
+        let Some(s) = support.get(j as usize) else {
+            row.fill(0.0);
+            continue;
+        };
+        let rel = [s[0] - q[0], s[1] - q[1], s[2] - q[2]];
+        for (o, kp) in row.iter_mut().zip(kernel) {
+            let d = ((rel[0] - kp[0]).powi(2) + (rel[1] - kp[1]).powi(2) + (rel[2] - kp[2]).powi(2)).sqrt();
+            *o = (1.0 - d / extent).max(0.0);
+        }
+    }
+}
+
+/// Whether each row of `f [rows, c]` sums above zero: the neighbours KPConv's normalisation
+/// counts.
+fn positive_rows(f: &[f32], c: usize) -> Vec<bool> {
+    f.chunks_exact(c.max(1)).map(|r| r.iter().sum::<f32>() > 0.0).collect()
+}
+
 /// Neighbourhoods and kernel influences of one convolution, on the host.
 #[derive(Debug, Clone)]
 pub struct ConvGeometry {
@@ -58,7 +88,7 @@ fn host_forward<B: Backend>(features: FloatTensor<B>, g: &ConvGeometry) -> (Floa
     let like = features.clone();
     let f = read::<B>(features);
     let c = f.len() / g.supports.max(1);
-    let positive: Vec<bool> = f.chunks_exact(c.max(1)).map(|r| r.iter().sum::<f32>() > 0.0).collect();
+    let positive = positive_rows(&f, c);
     let (k, l) = (g.kernel, g.limit);
     let mut out = vec![0.0f32; g.queries * k * c];
     let mut inv = vec![0.0f32; g.queries];

@@ -1,0 +1,231 @@
+//! KPConv's aggregation at inference on the host, with the kernel influences computed inside
+//! it, query by query, instead of first written out as `[Q, L, K]` (91 MB at a 3DMatch pair's
+//! first level, as much written as the aggregation itself reads). Nothing is kept for a
+//! backward pass; training uses the op of the parent module. On AVX-512 a query's influences
+//! are one vector per neighbour and its `[K, C]` output is accumulated in registers
+//! ([`super::avx512`]); elsewhere the portable loop below, the test's reference.
+
+// burn-ndarray is deprecated upstream, but it is our fastest CPU backend (see backend.rs).
+#![allow(deprecated)]
+
+use std::sync::Arc;
+
+use burn::backend::{Backend, Dispatch, backend_extension, tensor::FloatTensor};
+use burn::tensor::Tensor;
+use rayon::prelude::*;
+
+use super::{influence_row, positive_rows};
+use crate::host::{read, write};
+
+/// One convolution's geometry as points: queries, supports, the `[queries, limit]` neighbour
+/// indices (`supports` marks an empty slot) and the kernel.
+#[derive(Debug, Clone)]
+pub struct ConvSites {
+    pub query: Vec<[f32; 3]>,
+    pub support: Vec<[f32; 3]>,
+    pub neighbors: Vec<u32>,
+    pub limit: usize,
+    pub kernel: Vec<[f32; 3]>,
+    pub extent: f32,
+}
+
+#[backend_extension(NdArray: cfg(feature = "ndarray"))]
+pub trait SiteAggregateOps: Backend {
+    /// `features [supports, C]` -> `[queries, kernel * C]`.
+    fn kp_aggregate_sites(features: FloatTensor<Self>, sites: Arc<ConvSites>) -> FloatTensor<Self> {
+        let like = features.clone();
+        let f = read::<Self>(features);
+        let out = aggregate(&f, &sites, Level::best());
+        let width = sites.kernel.len() * f.len() / sites.support.len().max(1);
+        write::<Self>(out, &[sites.query.len(), width], &like)
+    }
+}
+
+#[cfg(feature = "ndarray")]
+impl SiteAggregateOps for burn::backend::NdArray {}
+
+/// The aggregation on tensors (burn-ndarray, no gradient): `features [supports, C]` ->
+/// `[queries, kernel * C]`.
+pub fn kp_aggregate_sites(features: Tensor<2>, sites: Arc<ConvSites>) -> Tensor<2> {
+    Tensor::from_dispatch(<Dispatch as SiteAggregateOps>::kp_aggregate_sites(
+        features.into_dispatch(),
+        sites,
+    ))
+}
+
+/// Which kernel runs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) enum Level {
+    Portable,
+    Avx512,
+}
+
+impl Level {
+    fn best() -> Level {
+        if super::avx512::available() {
+            Level::Avx512
+        } else {
+            Level::Portable
+        }
+    }
+}
+
+/// Queries per task: enough to amortise the task and its scratch buffer.
+const QUERIES_PER_TASK: usize = 32;
+
+/// `[queries, K * C]` from features `f [supports, C]`.
+pub(crate) fn aggregate(f: &[f32], s: &ConvSites, level: Level) -> Vec<f32> {
+    let (k, l) = (s.kernel.len(), s.limit);
+    let c = f.len() / s.support.len().max(1);
+    let positive = positive_rows(f, c);
+    let mut out = vec![0.0f32; s.query.len() * k * c];
+    if c == 0 || k == 0 {
+        return out;
+    }
+    let vector = level == Level::Avx512 && super::avx512::fits(k);
+    out.par_chunks_mut(QUERIES_PER_TASK * k * c)
+        .enumerate()
+        .for_each(|(t, rows)| {
+            let mut scratch = vec![0.0f32; l * 16.max(k)];
+            let mut slots = Vec::with_capacity(l);
+            for (i, row) in rows.chunks_exact_mut(k * c).enumerate() {
+                let q = t * QUERIES_PER_TASK + i;
+                let nb = &s.neighbors[q * l..(q + 1) * l];
+                if vector {
+                    // SAFETY: `fits` and `available` hold; the slices have the sizes it reads.
+                    unsafe { super::avx512::query(s, q, nb, f, c, &positive, row, &mut scratch, &mut slots) };
+                } else {
+                    portable_query(s, q, nb, f, c, &positive, row, &mut scratch);
+                }
+            }
+        });
+    out
+}
+
+/// One query: influences into `h [limit, K]`, then the weighted sums, then the division by
+/// the count of positive neighbours.
+#[allow(clippy::too_many_arguments)]
+fn portable_query(
+    s: &ConvSites,
+    q: usize,
+    nb: &[u32],
+    f: &[f32],
+    c: usize,
+    positive: &[bool],
+    row: &mut [f32],
+    h: &mut [f32],
+) {
+    let k = s.kernel.len();
+    influence_row(&s.query[q], &s.support, nb, &s.kernel, s.extent, &mut h[..nb.len() * k]);
+    let mut count = 0usize;
+    for (li, &j) in nb.iter().enumerate() {
+        let j = j as usize;
+        if j >= s.support.len() {
+            continue;
+        }
+        count += positive[j] as usize;
+        let fj = &f[j * c..(j + 1) * c];
+        for (ki, &w) in h[li * k..(li + 1) * k].iter().enumerate() {
+            if w != 0.0 {
+                for (o, &v) in row[ki * c..(ki + 1) * c].iter_mut().zip(fj) {
+                    *o += w * v;
+                }
+            }
+        }
+    }
+    let inv = 1.0 / count.max(1) as f32;
+    row.iter_mut().for_each(|v| *v *= inv);
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+    use superreg_geometry::kernel_points::kernel_points;
+
+    use super::*;
+
+    /// Each level the machine has against an f64 evaluation of the definition, on channel
+    /// counts with vector tails (1, 7, 16, 33), queries whose neighbours include empty slots,
+    /// supports beyond every kernel point's reach, and a query with no neighbour at all.
+    #[test]
+    fn every_level_matches_f64() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let (s, q, l) = (60usize, 45usize, 9usize);
+        let point = |rng: &mut ChaCha8Rng| [0; 3].map(|_: i32| rng.random_range(-0.6f32..0.6));
+        let support: Vec<[f32; 3]> = (0..s).map(|_| point(&mut rng)).collect();
+        let query: Vec<[f32; 3]> = (0..q).map(|_| point(&mut rng)).collect();
+        let neighbors: Vec<u32> = (0..q * l)
+            .map(|i| match (i / l, i % 4) {
+                (7, _) | (_, 3) => s as u32,
+                _ => rng.random_range(0..s as u32),
+            })
+            .collect();
+        let kernel: Vec<[f32; 3]> = kernel_points(15, 0)
+            .iter()
+            .map(|p| [p[0] as f32 * 0.3, p[1] as f32 * 0.3, p[2] as f32 * 0.3])
+            .collect();
+        let sites = ConvSites {
+            query,
+            support,
+            neighbors,
+            limit: l,
+            kernel,
+            extent: 0.25,
+        };
+        let mut levels = vec![Level::Portable];
+        if super::super::avx512::available() {
+            levels.push(Level::Avx512);
+        }
+        for c in [1usize, 7, 16, 33] {
+            let f: Vec<f32> = (0..s * c).map(|_| rng.random_range(-0.5f32..1.0)).collect();
+            let want = reference(&f, c, &sites);
+            for &level in &levels {
+                let got = aggregate(&f, &sites, level);
+                assert_eq!(got.len(), want.len());
+                let err = got
+                    .iter()
+                    .zip(&want)
+                    .map(|(a, b)| (*a as f64 - b).abs())
+                    .fold(0.0, f64::max);
+                assert!(err < 1e-5, "{level:?}, {c} channels: off by {err}");
+                assert!(got.iter().any(|&v| v != 0.0));
+                let empty = 7 * 15 * c..8 * 15 * c;
+                assert!(
+                    got[empty].iter().all(|&v| v == 0.0),
+                    "{level:?}: the query without neighbours"
+                );
+            }
+        }
+    }
+
+    fn reference(f: &[f32], c: usize, s: &ConvSites) -> Vec<f64> {
+        let k = s.kernel.len();
+        let mut out = vec![0.0f64; s.query.len() * k * c];
+        for (qi, q) in s.query.iter().enumerate() {
+            let mut count = 0;
+            for li in 0..s.limit {
+                let j = s.neighbors[qi * s.limit + li] as usize;
+                if j >= s.support.len() {
+                    continue;
+                }
+                let fj: Vec<f64> = f[j * c..(j + 1) * c].iter().map(|&v| v as f64).collect();
+                count += (fj.iter().sum::<f64>() > 0.0) as usize;
+                for (ki, kp) in s.kernel.iter().enumerate() {
+                    let d = (0..3)
+                        .map(|a| (s.support[j][a] as f64 - q[a] as f64 - kp[a] as f64).powi(2))
+                        .sum::<f64>()
+                        .sqrt();
+                    let h = (1.0 - d / s.extent as f64).max(0.0);
+                    for ch in 0..c {
+                        out[(qi * k + ki) * c + ch] += h * fj[ch];
+                    }
+                }
+            }
+            for v in &mut out[qi * k * c..(qi + 1) * k * c] {
+                *v /= count.max(1) as f64;
+            }
+        }
+        out
+    }
+}
