@@ -2,17 +2,18 @@
 //! are tile products (`ops::gemm::amx`), the softmax between them stays f32 on AVX-512.
 //!
 //! Per (pair, head) the keys are packed once as the `B` of `Q K^T` (VNNI tiles of `K^T`) and
-//! the values as the `B` of `P V`. A task takes 32 query rows: their scores (32 x len, f32,
-//! scaled), the exponentials and row sums, the probabilities rounded to bf16 as the `A` of
-//! `P V`, and the output scaled by the inverse sums. Heads must be a multiple of 32 wide (one
+//! the values as the `B` of `P V`. A task takes 32 query rows: their raw scores (32 x len,
+//! f32, stored by the tiles into the rows), then per row one pass for the scaled exponentials,
+//! their sum and their bf16 rounding, written straight into the `A` tiles of `P V`, and the
+//! output scaled by the inverse sums. Heads must be a multiple of 32 wide (one
 //! tile depth); other widths use the f32 kernels.
 
 #[cfg(target_arch = "x86_64")]
-use super::avx512::exp_shifted;
+use super::avx512::exp_to_tiles;
 use crate::ops::gemm::Strided;
 use crate::ops::gemm::amx::{T, TILE, TK, pack_b};
 #[cfg(target_arch = "x86_64")]
-use crate::ops::gemm::amx::{block, configure_tiles, convert_row, pack_a};
+use crate::ops::gemm::amx::{block, block_to, configure_tiles, convert_row, pack_a};
 
 /// Rows of queries per task (two tiles).
 pub const ROWS: usize = 2 * 16;
@@ -142,27 +143,25 @@ pub unsafe fn attend(
     unsafe {
         configure_tiles();
         let (qa, pa) = ([0, db * TILE], [0, kb * TILE]);
+        // Raw scores straight from the tiles into their rows (the scale goes into the
+        // exponentials), then per row one pass to the probabilities' A tiles.
         for j in 0..kb {
             let kt = head.keys.as_ptr().add(2 * j * db * TILE);
             let a = qa.map(|o| s.queries.as_ptr().add(o));
-            block(db, a, [kt, kt.add(db * TILE)], block_out);
-            for r in 0..rows {
-                let dst = &mut s.scores[r * stride + j * TK..r * stride + (j + 1) * TK];
-                dst.iter_mut()
-                    .zip(&block_out[r * TK..(r + 1) * TK])
-                    .for_each(|(d, &x)| *d = x * scale);
-            }
+            block_to(
+                db,
+                a,
+                [kt, kt.add(db * TILE)],
+                s.scores.as_mut_ptr().add(j * TK),
+                stride,
+            );
         }
         for (r, inv) in inv.iter_mut().enumerate().take(rows) {
-            let sum = exp_shifted(&mut s.scores[r * stride..r * stride + len]);
+            let (g, rr) = (r / T, r % T);
+            let dst = s.probs.as_mut_ptr().add(g * kb * TILE + rr * TK);
+            let sum = exp_to_tiles(&s.scores[r * stride..r * stride + len], scale, dst, TILE);
             *inv = if sum > 0.0 { 1.0 / sum } else { 0.0 };
         }
-        let p = Strided {
-            data: &s.scores,
-            rows: stride,
-            cols: 1,
-        };
-        pack_a(0, rows, len, p, &mut s.probs);
         for c in 0..dh / TK {
             let vb = head.values.as_ptr().add(2 * c * kb * TILE);
             let a = pa.map(|o| s.probs.as_ptr().add(o));

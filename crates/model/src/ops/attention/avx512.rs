@@ -257,6 +257,39 @@ pub(super) unsafe fn exp_shifted(row: &mut [f32]) -> f32 {
     }
 }
 
+/// `e = exp((x - max(row)) * scale)` (`scale > 0`) rounded to bf16 into `dst`, 32 values per
+/// 32-column block with block `j` at `dst + j * block_stride` (zero past the row's end, as an
+/// `A` tile wants), and `sum(e)` before the rounding. The softmax's f32 exponentials are never
+/// stored.
+///
+/// # Safety
+/// The CPU has AVX-512 BF16; `dst` covers `ceil(len / 32)` blocks of 32 values.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16,avx512vl")]
+pub(super) unsafe fn exp_to_tiles(row: &[f32], scale: f32, dst: *mut u16, block_stride: usize) -> f32 {
+    let n = row.len();
+    // SAFETY: loads are under masks of the valid lanes; each block store is 64 bytes inside
+    // `dst`'s blocks (the caller's contract).
+    unsafe {
+        let scale_v = _mm512_set1_ps(scale);
+        let shift = _mm512_set1_ps(row_max(row) * scale);
+        let ptr = row.as_ptr();
+        let mut sum = _mm512_setzero_ps();
+        for (j, i) in (0..n).step_by(32).enumerate() {
+            let (m0, m1) = tail_masks(n - i);
+            let e = |m: __mmask16, at: usize| {
+                let x = _mm512_maskz_loadu_ps(m, ptr.add(at));
+                _mm512_maskz_mov_ps(m, exp512(_mm512_fmsub_ps(x, scale_v, shift)))
+            };
+            let (lo, hi) = (e(m0, i), e(m1, i + 16.min(n - i)));
+            sum = _mm512_add_ps(sum, _mm512_add_ps(lo, hi));
+            let packed: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
+            _mm512_storeu_si512(dst.add(j * block_stride) as *mut __m512i, packed);
+        }
+        _mm512_reduce_add_ps(sum)
+    }
+}
+
 /// The maximum of `row` (`-inf` when empty).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]

@@ -250,6 +250,16 @@ pub(crate) unsafe fn configure_tiles() {
 /// The 32 x 32 block `A_g B_h` over `kb` depth tiles into `scratch` (row stride 32 floats).
 #[cfg(target_arch = "x86_64")]
 pub(crate) unsafe fn block(kb: usize, a: [*const u16; 2], b: [*const u16; 2], scratch: &mut [f32; 4 * T * T]) {
+    // SAFETY: the caller's contract; the scratch block holds 32 rows of 32.
+    unsafe { block_to(kb, a, b, scratch.as_mut_ptr(), 2 * T) }
+}
+
+/// [`block`] stored at `c` with a row stride of `ldc` floats (32 rows of 32 values).
+///
+/// # Safety
+/// As [`block`]; `c` covers 32 rows of `ldc >= 32` floats.
+#[cfg(target_arch = "x86_64")]
+pub(crate) unsafe fn block_to(kb: usize, a: [*const u16; 2], b: [*const u16; 2], c: *mut f32, ldc: usize) {
     const STRIDE: usize = 64;
     // SAFETY: each pointer covers `kb` packed tiles; the tiles are configured.
     unsafe {
@@ -278,17 +288,16 @@ pub(crate) unsafe fn block(kb: usize, a: [*const u16; 2], b: [*const u16; 2], sc
                 options(nostack, readonly),
             );
         }
-        let s = scratch.as_mut_ptr();
         asm!(
             "tilestored [{c00} + {s}*1], tmm0",
             "tilestored [{c01} + {s}*1], tmm1",
             "tilestored [{c10} + {s}*1], tmm2",
             "tilestored [{c11} + {s}*1], tmm3",
-            c00 = in(reg) s,
-            c01 = in(reg) s.add(T),
-            c10 = in(reg) s.add(T * 2 * T),
-            c11 = in(reg) s.add(T * 2 * T + T),
-            s = in(reg) 2 * T * 4,
+            c00 = in(reg) c,
+            c01 = in(reg) c.add(T),
+            c10 = in(reg) c.add(T * ldc),
+            c11 = in(reg) c.add(T * ldc + T),
+            s = in(reg) ldc * 4,
             options(nostack),
         );
     }
