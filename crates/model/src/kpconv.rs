@@ -20,6 +20,7 @@ use superreg_geometry::kernel_points::kernel_points;
 
 use crate::ops::aggregate::{
     ConvGeometry, ConvSites, DeviceConv, device_aggregate, influence_row, kp_aggregate, kp_aggregate_sites,
+    kp_conv_sites,
 };
 use crate::precision::{Precision, dense_matmul};
 
@@ -177,7 +178,13 @@ impl KpConv {
                     kernel: self.host_kernel(),
                     extent: self.extent as f32,
                 };
-                kp_aggregate_sites(features, Arc::new(sites))
+                let weights = self.weights.val().reshape([k * c_in, c_out]);
+                // With a host arithmetic for `precision` the product consumes the aggregation
+                // block by block; else the aggregation is kept whole for the backend's matmul.
+                return match crate::precision::host_arith(precision) {
+                    Some(arith) => kp_conv_sites(features, weights, Arc::new(sites), arith),
+                    None => dense_matmul(kp_aggregate_sites(features, Arc::new(sites)), weights, precision),
+                };
             }
             Neighbourhood::Host {
                 query,

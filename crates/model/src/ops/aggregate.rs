@@ -29,7 +29,7 @@ use crate::host::{read, write};
 mod avx512;
 mod inference;
 
-pub use inference::{ConvSites, kp_aggregate_sites};
+pub use inference::{ConvSites, kp_aggregate_sites, kp_conv_sites};
 
 /// KPConv's linear influences `max(0, 1 - |s_j - q - k| / extent)` of the kernel points on
 /// the neighbours `nb` of query point `q`, as `h [nb.len(), K]`; empty slots (an index past

@@ -89,6 +89,39 @@ impl<'a> Strided<'a> {
     }
 }
 
+/// The left operand: a matrix in memory, or rows made on demand, so a product can consume
+/// an operand too large to keep (KPConv's aggregated neighbourhoods, `[Q, 15 C]`): each task
+/// fills its block of rows into a buffer of its own and packs it from there.
+#[derive(Clone, Copy)]
+pub enum Left<'a> {
+    Strided(Strided<'a>),
+    /// `fill(r0, block)` writes rows `r0..r0 + block.len() / k` of `A [m, k]`, row-major.
+    Rows(&'a (dyn Fn(usize, &mut [f32]) + Sync)),
+}
+
+impl<'a> Left<'a> {
+    /// Packs this task's rows `r0..` with `pack(r0, m, a)`: from `a` itself, or from the
+    /// rows `fill` writes into `buf` (then as rows `0..` of a `[rows, k]` matrix).
+    fn pack_rows(
+        &self,
+        r0: usize,
+        m: usize,
+        k: usize,
+        rows: usize,
+        buf: &mut Vec<f32>,
+        pack: impl FnOnce(usize, usize, Strided),
+    ) {
+        match self {
+            Left::Strided(a) => pack(r0, m, *a),
+            Left::Rows(fill) => {
+                buf.resize(rows * k, 0.0);
+                fill(r0, &mut buf[..rows * k]);
+                pack(0, rows, Strided::row_major(&buf[..rows * k], k));
+            }
+        }
+    }
+}
+
 /// What is applied to each output value as it is stored: `+ bias[col]`, then ReLU.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct Epilogue<'a> {
@@ -102,7 +135,36 @@ pub struct Epilogue<'a> {
 /// When the CPU lacks the arithmetic ([`Arith::available`]) or an operand is smaller than its
 /// dimensions say: callers check availability and pass consistent shapes.
 pub fn matmul(arith: Arith, dims: (usize, usize, usize), a: Strided, b: Strided, c: &mut [f32], ep: Epilogue) {
-    matmul_on(arith, arith == Arith::Bf16 && amx::available(), dims, a, b, c, ep)
+    assert!(a.covers(dims.0, dims.2), "operands smaller than their dimensions");
+    matmul_on(
+        arith,
+        arith == Arith::Bf16 && amx::available(),
+        dims,
+        Left::Strided(a),
+        b,
+        c,
+        ep,
+    )
+}
+
+/// [`matmul`] with the rows of `a` made by `fill` (see [`Left::Rows`]), block by block.
+pub fn matmul_rows(
+    arith: Arith,
+    dims: (usize, usize, usize),
+    fill: &(dyn Fn(usize, &mut [f32]) + Sync),
+    b: Strided,
+    c: &mut [f32],
+    ep: Epilogue,
+) {
+    matmul_on(
+        arith,
+        arith == Arith::Bf16 && amx::available(),
+        dims,
+        Left::Rows(fill),
+        b,
+        c,
+        ep,
+    )
 }
 
 /// [`matmul`] with bf16 on AMX (`amx`, which the CPU must have) or on AVX-512 BF16.
@@ -110,14 +172,14 @@ fn matmul_on(
     arith: Arith,
     amx: bool,
     (m, n, k): (usize, usize, usize),
-    a: Strided,
+    a: Left,
     b: Strided,
     c: &mut [f32],
     ep: Epilogue,
 ) {
     assert!(arith.available(), "{arith:?} kernels are not available on this CPU");
     assert!(
-        a.covers(m, k) && b.covers(k, n) && c.len() >= m * n,
+        b.covers(k, n) && c.len() >= m * n,
         "operands smaller than their dimensions"
     );
     assert!(
@@ -307,19 +369,19 @@ fn pack_a<K: Kernel>(r0: usize, m: usize, k: usize, a: Strided, out: &mut [K]) {
 }
 
 #[cfg(target_arch = "x86_64")]
-fn driver<K: Kernel>(m: usize, n: usize, k: usize, a: Strided, b: Strided, c: &mut [f32], ep: Epilogue) {
+fn driver<K: Kernel>(m: usize, n: usize, k: usize, a: Left, b: Strided, c: &mut [f32], ep: Epilogue) {
     // An empty `k` packs one depth of zeros (the output is the epilogue of zero).
     let kd = k.div_ceil(K::DEPTH).max(1);
     let kc = (KC / K::DEPTH).max(1);
     let bp = pack_b::<K>(k, n, b);
     let panels = n.div_ceil(NR);
-    c[..m * n]
-        .par_chunks_mut(MB * MR * n)
-        .enumerate()
-        .for_each_init(Vec::new, |ap: &mut Vec<K>, (task, c_rows)| {
+    c[..m * n].par_chunks_mut(MB * MR * n).enumerate().for_each_init(
+        Default::default,
+        |(ap, buf): &mut (Vec<K>, Vec<f32>), (task, c_rows)| {
             let r0 = task * MB * MR;
             ap.resize(MB * kd * MR, K::default());
-            pack_a::<K>(r0, m, k, a, ap);
+            let rows = (m - r0).min(MB * MR);
+            a.pack_rows(r0, m, k, rows, buf, |r0, m, a| pack_a::<K>(r0, m, k, a, ap));
             let tiles = (m - r0).div_ceil(MR).min(MB);
             for k0 in (0..kd).step_by(kc) {
                 let (depth, first, last) = (kc.min(kd - k0), k0 == 0, k0 + kc >= kd);
@@ -346,7 +408,8 @@ fn driver<K: Kernel>(m: usize, n: usize, k: usize, a: Strided, b: Strided, c: &m
                     }
                 }
             }
-        });
+        },
+    );
 }
 
 /// Where a register tile goes: `rows x cols` values at `c` (row stride `ldc`), the first
@@ -489,7 +552,16 @@ mod tests {
                         relu,
                     };
                     let mut c = vec![f32::NAN; m * n];
-                    matmul_on(arith, amx, (m, n, k), a, b, &mut c, ep);
+                    matmul_on(arith, amx, (m, n, k), Left::Strided(a), b, &mut c, ep);
+                    // The same rows made on demand, block by block.
+                    let fill = |r0: usize, block: &mut [f32]| {
+                        for (i, row) in block.chunks_exact_mut(k.max(1)).enumerate() {
+                            row.iter_mut().enumerate().for_each(|(d, x)| *x = a.at(r0 + i, d));
+                        }
+                    };
+                    let mut c_rows = vec![f32::NAN; m * n];
+                    matmul_on(arith, amx, (m, n, k), Left::Rows(&fill), b, &mut c_rows, ep);
+                    assert_eq!(c, c_rows, "{arith:?} {m}x{n}x{k}: rows on demand differ");
                     let want = match arith {
                         Arith::F32 => reference((m, n, k), a, b, ep, |x| x),
                         Arith::Bf16 => reference((m, n, k), a, b, ep, bf16),

@@ -16,6 +16,7 @@ use rayon::prelude::*;
 
 use super::{influence_row, positive_rows};
 use crate::host::{read, write};
+use crate::ops::gemm::{Arith, Epilogue, Strided, matmul_rows};
 
 /// One convolution's geometry as points: queries, supports, the `[queries, limit]` neighbour
 /// indices (`supports` marks an empty slot) and the kernel.
@@ -39,6 +40,22 @@ pub trait SiteAggregateOps: Backend {
         let width = sites.kernel.len() * f.len() / sites.support.len().max(1);
         write::<Self>(out, &[sites.query.len(), width], &like)
     }
+
+    /// The whole convolution: `features [supports, C]`, `weights [kernel * C, C_out]` ->
+    /// `[queries, C_out]`, the aggregation made block by block as the product's left rows.
+    fn kp_conv_sites(
+        features: FloatTensor<Self>,
+        weights: FloatTensor<Self>,
+        sites: Arc<ConvSites>,
+        arith: Arith,
+    ) -> FloatTensor<Self> {
+        let like = features.clone();
+        let (f, w) = (read::<Self>(features), read::<Self>(weights));
+        let width = sites.kernel.len() * f.len() / sites.support.len().max(1);
+        let c_out = w.len() / width.max(1);
+        let out = convolve(&f, &w, c_out, &sites, Level::best(), arith);
+        write::<Self>(out, &[sites.query.len(), c_out], &like)
+    }
 }
 
 #[cfg(feature = "ndarray")]
@@ -50,6 +67,51 @@ pub fn kp_aggregate_sites(features: Tensor<2>, sites: Arc<ConvSites>) -> Tensor<
     Tensor::from_dispatch(<Dispatch as SiteAggregateOps>::kp_aggregate_sites(
         features.into_dispatch(),
         sites,
+    ))
+}
+
+/// The convolution [`SiteAggregateOps::kp_conv_sites`] on the host: `w [K * C, c_out]`.
+pub(crate) fn convolve(f: &[f32], w: &[f32], c_out: usize, s: &ConvSites, level: Level, arith: Arith) -> Vec<f32> {
+    let (k, l) = (s.kernel.len(), s.limit);
+    let c = f.len() / s.support.len().max(1);
+    let positive = positive_rows(f, c);
+    let mut out = vec![0.0f32; s.query.len() * c_out];
+    let vector = level == Level::Avx512 && super::avx512::fits(k);
+    let fill = |r0: usize, block: &mut [f32]| {
+        let mut scratch = vec![0.0f32; l * 16.max(k)];
+        let mut slots = Vec::with_capacity(l);
+        for (i, row) in block.chunks_exact_mut((k * c).max(1)).enumerate() {
+            let q = r0 + i;
+            let nb = &s.neighbors[q * l..(q + 1) * l];
+            if vector {
+                // SAFETY: `fits` and `available` hold; the slices have the sizes it reads.
+                unsafe { super::avx512::query(s, q, nb, f, c, &positive, row, &mut scratch, &mut slots) };
+            } else {
+                row.fill(0.0);
+                portable_query(s, q, nb, f, c, &positive, row, &mut scratch);
+            }
+        }
+    };
+    let b = Strided::row_major(w, c_out);
+    matmul_rows(
+        arith,
+        (s.query.len(), c_out, k * c),
+        &fill,
+        b,
+        &mut out,
+        Epilogue::default(),
+    );
+    out
+}
+
+/// The convolution on tensors (burn-ndarray, no gradient, `arith` available):
+/// `features [supports, C]`, `weights [kernel * C, C_out]` -> `[queries, C_out]`.
+pub fn kp_conv_sites(features: Tensor<2>, weights: Tensor<2>, sites: Arc<ConvSites>, arith: Arith) -> Tensor<2> {
+    Tensor::from_dispatch(<Dispatch as SiteAggregateOps>::kp_conv_sites(
+        features.into_dispatch(),
+        weights.into_dispatch(),
+        sites,
+        arith,
     ))
 }
 
@@ -195,6 +257,52 @@ mod tests {
                     got[empty].iter().all(|&v| v == 0.0),
                     "{level:?}: the query without neighbours"
                 );
+            }
+        }
+    }
+
+    /// The convolution with the aggregation made block by block inside the product against
+    /// the aggregation then the product, in each arithmetic the CPU has, on 45 queries (a
+    /// 32-row AMX block and a rest, a 48-row f32 task) and 33 channels.
+    #[test]
+    fn convolution_matches_aggregation_then_product() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let (s, q, l, c, c_out) = (50usize, 45usize, 8usize, 33usize, 37usize);
+        let point = |rng: &mut ChaCha8Rng| [0; 3].map(|_: i32| rng.random_range(-0.5f32..0.5));
+        let sites = ConvSites {
+            support: (0..s).map(|_| point(&mut rng)).collect(),
+            query: (0..q).map(|_| point(&mut rng)).collect(),
+            neighbors: (0..q * l)
+                .map(|i| {
+                    if i % 5 == 4 {
+                        s as u32
+                    } else {
+                        rng.random_range(0..s as u32)
+                    }
+                })
+                .collect(),
+            limit: l,
+            kernel: kernel_points(15, 0)
+                .iter()
+                .map(|p| [p[0] as f32 * 0.3, p[1] as f32 * 0.3, p[2] as f32 * 0.3])
+                .collect(),
+            extent: 0.25,
+        };
+        let f: Vec<f32> = (0..s * c).map(|_| rng.random_range(-0.5f32..1.0)).collect();
+        let w: Vec<f32> = (0..15 * c * c_out).map(|_| rng.random_range(-0.3f32..0.3)).collect();
+        let mut levels = vec![Level::Portable];
+        if super::super::avx512::available() {
+            levels.push(Level::Avx512);
+        }
+        for arith in [Arith::F32, Arith::Bf16].into_iter().filter(|a| a.available()) {
+            for &level in &levels {
+                let a = aggregate(&f, &sites, level);
+                let mut want = vec![0.0f32; q * c_out];
+                let (ab, bb) = (Strided::row_major(&a, 15 * c), Strided::row_major(&w, c_out));
+                crate::ops::gemm::matmul(arith, (q, c_out, 15 * c), ab, bb, &mut want, Epilogue::default());
+                let got = convolve(&f, &w, c_out, &sites, level, arith);
+                assert_eq!(got, want, "{arith:?} {level:?}");
+                assert!(got.iter().any(|&v| v != 0.0));
             }
         }
     }
