@@ -214,38 +214,61 @@ trait Kernel: Copy + Default + Send + Sync + 'static {
     const DEPTH: usize;
     /// Packs `values[0..DEPTH]` (zero past the end) into one element.
     fn pack(values: [f32; 2]) -> Self;
-    /// `acc[r] += a[kk, r] * b[kk, 0..32]` over `kc` packed depths (see [`tile`]).
+    /// Whether a row-major `A` is read in place (`DIRECT` tiles), not packed.
+    const DIRECT: bool;
+    /// `acc[r] += a[kk, r] * b[kk, 0..32]` over `kc` packed depths: `a` packed (`a[kk * MR +
+    /// r]`) or, with `DIRECT`, row-major in place (`a[r * lda + kk]`).
     ///
     /// # Safety
-    /// The CPU has the arithmetic; `a` holds `kc * MR` and `b` `kc * NR` elements.
+    /// The CPU has the arithmetic; `a` holds `kc * MR` elements (packed) or `R` rows of `kc`
+    /// at stride `lda` (direct), `b` `kc * NR` elements; `DIRECT` only where [`Kernel::DIRECT`].
     #[cfg(target_arch = "x86_64")]
-    unsafe fn tile<const R: usize>(kc: usize, a: *const Self, b: *const Self, acc: &mut [[__m512; 2]; R]);
+    unsafe fn tile<const R: usize, const DIRECT: bool>(
+        kc: usize,
+        a: *const Self,
+        lda: usize,
+        b: *const Self,
+        acc: &mut [[__m512; 2]; R],
+    );
 }
 
 impl Kernel for f32 {
     const DEPTH: usize = 1;
+    const DIRECT: bool = true;
     fn pack(values: [f32; 2]) -> Self {
         values[0]
     }
     #[cfg(target_arch = "x86_64")]
     #[inline]
-    unsafe fn tile<const R: usize>(kc: usize, a: *const f32, b: *const f32, acc: &mut [[__m512; 2]; R]) {
+    unsafe fn tile<const R: usize, const DIRECT: bool>(
+        kc: usize,
+        a: *const f32,
+        lda: usize,
+        b: *const f32,
+        acc: &mut [[__m512; 2]; R],
+    ) {
         // SAFETY: the caller's contract.
-        unsafe { tile_f32::<R>(kc, a, b, acc) }
+        unsafe { tile_f32::<R, DIRECT>(kc, a, lda, b, acc) }
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]
-unsafe fn tile_f32<const R: usize>(kc: usize, a: *const f32, b: *const f32, acc: &mut [[__m512; 2]; R]) {
+unsafe fn tile_f32<const R: usize, const DIRECT: bool>(
+    kc: usize,
+    a: *const f32,
+    lda: usize,
+    b: *const f32,
+    acc: &mut [[__m512; 2]; R],
+) {
     let mut t = *acc;
     // SAFETY: the caller's contract.
     unsafe {
         for kk in 0..kc {
             let (b0, b1) = (_mm512_loadu_ps(b.add(kk * NR)), _mm512_loadu_ps(b.add(kk * NR + 16)));
             for (r, t) in t.iter_mut().enumerate() {
-                let x = _mm512_set1_ps(*a.add(kk * MR + r));
+                let x = _mm512_set1_ps(*a.add(if DIRECT { r * lda + kk } else { kk * MR + r }));
                 t[0] = _mm512_fmadd_ps(x, b0, t[0]);
                 t[1] = _mm512_fmadd_ps(x, b1, t[1]);
             }
@@ -261,13 +284,20 @@ struct Bf16(u32);
 
 impl Kernel for Bf16 {
     const DEPTH: usize = 2;
+    const DIRECT: bool = false;
     fn pack(values: [f32; 2]) -> Self {
         Bf16(to_bf16(values[0]) as u32 | (to_bf16(values[1]) as u32) << 16)
     }
     #[cfg(target_arch = "x86_64")]
     #[inline]
-    unsafe fn tile<const R: usize>(kc: usize, a: *const Bf16, b: *const Bf16, acc: &mut [[__m512; 2]; R]) {
-        // SAFETY: the caller's contract.
+    unsafe fn tile<const R: usize, const DIRECT: bool>(
+        kc: usize,
+        a: *const Bf16,
+        _lda: usize,
+        b: *const Bf16,
+        acc: &mut [[__m512; 2]; R],
+    ) {
+        // SAFETY: the caller's contract (never `DIRECT`: `Bf16::DIRECT` is false).
         unsafe { tile_bf16::<R>(kc, a, b, acc) }
     }
 }
@@ -379,9 +409,27 @@ fn driver<K: Kernel>(m: usize, n: usize, k: usize, a: Left, b: Strided, c: &mut 
         Default::default,
         |(ap, buf): &mut (Vec<K>, Vec<f32>), (task, c_rows)| {
             let r0 = task * MB * MR;
-            ap.resize(MB * kd * MR, K::default());
             let rows = (m - r0).min(MB * MR);
-            a.pack_rows(r0, m, k, rows, buf, |r0, m, a| pack_a::<K>(r0, m, k, a, ap));
+            // A row-major `A` (or one made on demand) is read in place by f32 tiles: packing
+            // cost about a third of the multiply-adds of a 256 x 256 layer's task.
+            let mut direct: Option<(*const f32, usize)> = None;
+            if K::DIRECT && k > 0 {
+                match a {
+                    Left::Strided(s) if s.cols == 1 && s.rows > 0 => {
+                        direct = Some((s.data[r0 * s.rows..].as_ptr(), s.rows))
+                    }
+                    Left::Rows(fill) => {
+                        buf.resize(rows * k, 0.0);
+                        fill(r0, &mut buf[..rows * k]);
+                        direct = Some((buf.as_ptr(), k));
+                    }
+                    Left::Strided(_) => {}
+                }
+            }
+            if direct.is_none() {
+                ap.resize(MB * kd * MR, K::default());
+                a.pack_rows(r0, m, k, rows, buf, |r0, m, a| pack_a::<K>(r0, m, k, a, ap));
+            }
             let tiles = (m - r0).div_ceil(MR).min(MB);
             for k0 in (0..kd).step_by(kc) {
                 let (depth, first, last) = (kc.min(kd - k0), k0 == 0, k0 + kc >= kd);
@@ -392,7 +440,11 @@ fn driver<K: Kernel>(m: usize, n: usize, k: usize, a: Left, b: Strided, c: &mut 
                         // SAFETY: the panels hold `kd` depths of `MR` / `NR` elements; the
                         // tile's rows and columns lie in this task's rows of `c`.
                         unsafe {
-                            let a_slice = ap.as_ptr().add((t * kd + k0) * MR);
+                            // Direct: `K` is f32 (`K::DIRECT`), rows `t * MR..` from column k0.
+                            let (a_slice, lda) = match direct {
+                                Some((a0, lda)) => ((a0 as *const K).add(t * MR * lda + k0), lda),
+                                None => (ap.as_ptr().add((t * kd + k0) * MR), 0),
+                            };
                             let b_slice = bp.as_ptr().add((p * kd + k0) * NR);
                             let c_tile = c_rows.as_mut_ptr().add(t * MR * n + p * NR);
                             let tile = TileOut {
@@ -403,7 +455,7 @@ fn driver<K: Kernel>(m: usize, n: usize, k: usize, a: Left, b: Strided, c: &mut 
                                 first,
                                 last,
                             };
-                            run_tile::<K>(depth, a_slice, b_slice, tile, ep, p * NR);
+                            run_tile::<K>(depth, a_slice, lda, b_slice, tile, ep, p * NR);
                         }
                     }
                 }
@@ -425,22 +477,21 @@ struct TileOut {
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn run_tile<K: Kernel>(depth: usize, a: *const K, b: *const K, out: TileOut, ep: Epilogue, col0: usize) {
-    // SAFETY: the caller's contract (see `driver`).
+unsafe fn run_tile<K: Kernel>(
+    depth: usize,
+    a: *const K,
+    lda: usize,
+    b: *const K,
+    out: TileOut,
+    ep: Epilogue,
+    col0: usize,
+) {
+    // SAFETY: the caller's contract (see `driver`); `lda > 0` only for direct tiles.
     unsafe {
-        match out.rows {
-            12 => tile_rows::<K, 12>(depth, a, b, out, ep, col0),
-            11 => tile_rows::<K, 11>(depth, a, b, out, ep, col0),
-            10 => tile_rows::<K, 10>(depth, a, b, out, ep, col0),
-            9 => tile_rows::<K, 9>(depth, a, b, out, ep, col0),
-            8 => tile_rows::<K, 8>(depth, a, b, out, ep, col0),
-            7 => tile_rows::<K, 7>(depth, a, b, out, ep, col0),
-            6 => tile_rows::<K, 6>(depth, a, b, out, ep, col0),
-            5 => tile_rows::<K, 5>(depth, a, b, out, ep, col0),
-            4 => tile_rows::<K, 4>(depth, a, b, out, ep, col0),
-            3 => tile_rows::<K, 3>(depth, a, b, out, ep, col0),
-            2 => tile_rows::<K, 2>(depth, a, b, out, ep, col0),
-            _ => tile_rows::<K, 1>(depth, a, b, out, ep, col0),
+        if lda > 0 {
+            rows_of::<K, true>(depth, a, lda, b, out, ep, col0)
+        } else {
+            rows_of::<K, false>(depth, a, 0, b, out, ep, col0)
         }
     }
 }
@@ -448,9 +499,41 @@ unsafe fn run_tile<K: Kernel>(depth: usize, a: *const K, b: *const K, out: TileO
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]
-unsafe fn tile_rows<K: Kernel, const R: usize>(
+unsafe fn rows_of<K: Kernel, const DIRECT: bool>(
     depth: usize,
     a: *const K,
+    lda: usize,
+    b: *const K,
+    out: TileOut,
+    ep: Epilogue,
+    col0: usize,
+) {
+    // SAFETY: the caller's contract (see `driver`).
+    unsafe {
+        match out.rows {
+            12 => tile_rows::<K, 12, DIRECT>(depth, a, lda, b, out, ep, col0),
+            11 => tile_rows::<K, 11, DIRECT>(depth, a, lda, b, out, ep, col0),
+            10 => tile_rows::<K, 10, DIRECT>(depth, a, lda, b, out, ep, col0),
+            9 => tile_rows::<K, 9, DIRECT>(depth, a, lda, b, out, ep, col0),
+            8 => tile_rows::<K, 8, DIRECT>(depth, a, lda, b, out, ep, col0),
+            7 => tile_rows::<K, 7, DIRECT>(depth, a, lda, b, out, ep, col0),
+            6 => tile_rows::<K, 6, DIRECT>(depth, a, lda, b, out, ep, col0),
+            5 => tile_rows::<K, 5, DIRECT>(depth, a, lda, b, out, ep, col0),
+            4 => tile_rows::<K, 4, DIRECT>(depth, a, lda, b, out, ep, col0),
+            3 => tile_rows::<K, 3, DIRECT>(depth, a, lda, b, out, ep, col0),
+            2 => tile_rows::<K, 2, DIRECT>(depth, a, lda, b, out, ep, col0),
+            _ => tile_rows::<K, 1, DIRECT>(depth, a, lda, b, out, ep, col0),
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn tile_rows<K: Kernel, const R: usize, const DIRECT: bool>(
+    depth: usize,
+    a: *const K,
+    lda: usize,
     b: *const K,
     out: TileOut,
     ep: Epilogue,
@@ -461,7 +544,7 @@ unsafe fn tile_rows<K: Kernel, const R: usize>(
     // SAFETY: the caller's contract; every access to `c` and the bias is masked to the
     // tile's columns.
     unsafe {
-        K::tile::<R>(depth, a, b, &mut acc);
+        K::tile::<R, DIRECT>(depth, a, lda, b, &mut acc);
         let (bias0, bias1) = match ep.bias.filter(|_| out.last) {
             Some(bias) => (
                 _mm512_maskz_loadu_ps(m0, bias.as_ptr().add(col0)),
