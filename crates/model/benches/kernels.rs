@@ -1,5 +1,5 @@
 //! `cargo bench -p superreg-model --bench kernels`: the transformer's products at the 3DMatch
-//! model's sizes (1,445 superpoints a cloud, d = 256, 8 heads, d_ff = 1,024) on the inference
+//! model's sizes (1,445 superpoints a cloud, or `KERNELS_N`; d = 256, 8 heads, d_ff = 1,024) on the inference
 //! device, as milliseconds and GFLOP/s: a linear layer, the feed-forward's first layer and
 //! one multi-head attention. The arithmetic ceiling of the machine is the yardstick (see
 //! `BENCHMARKS.md`).
@@ -18,7 +18,12 @@ use superreg_model::precision::{Precision, linear};
 use superreg_model::{BACKEND, inference_device};
 
 fn main() {
-    let (n, d, heads, d_ff) = (1445, 256, 8, 1024);
+    // `KERNELS_N=512` for the ModelNet model's superpoints (its d_ff is the same).
+    let n = std::env::var("KERNELS_N")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(1445);
+    let (d, heads, d_ff) = (256, 8, 1024);
     let device = inference_device();
     println!("backend {BACKEND}, N = {n}, d = {d}, heads = {heads}, d_ff = {d_ff}");
     let report = |name: &str, flop: f64, ms: f64| {

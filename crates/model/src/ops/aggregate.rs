@@ -24,7 +24,7 @@ use burn::backend::{Autodiff, Backend, Dispatch, backend_extension, tensor::Floa
 use burn::tensor::{Int, Tensor};
 use rayon::prelude::*;
 
-use crate::host::{read, write};
+use crate::host::{read, values, write};
 
 mod avx512;
 mod inference;
@@ -85,8 +85,7 @@ impl AggregateOps for burn::backend::NdArray {}
 
 /// Forward on the host; also returns `1 / count_q` for the backward pass.
 fn host_forward<B: Backend>(features: FloatTensor<B>, g: &ConvGeometry) -> (FloatTensor<B>, Vec<f32>) {
-    let like = features.clone();
-    let f = read::<B>(features);
+    let f = values::<B>(&features);
     let c = f.len() / g.supports.max(1);
     let positive = positive_rows(&f, c);
     let (k, l) = (g.kernel, g.limit);
@@ -116,7 +115,7 @@ fn host_forward<B: Backend>(features: FloatTensor<B>, g: &ConvGeometry) -> (Floa
             *inv_q = 1.0 / count.max(1) as f32;
             row.iter_mut().for_each(|v| *v *= *inv_q);
         });
-    (write::<B>(out, &[g.queries, k * c], &like), inv)
+    (write::<B>(out, &[g.queries, k * c], &features), inv)
 }
 
 /// `dF[n(q, l), c] += sum_k h[q, l, k] dA[q, k, c] / count_q`, accumulated per support by

@@ -130,7 +130,7 @@ mod host {
             }
         }
     }
-    use crate::host::{read, write};
+    use crate::host::{read, values, write};
     use crate::ops::simd::{softmax_backward_row, softmax_row};
 
     /// A pointer the (pair, head) tasks share; each writes its own disjoint blocks.
@@ -229,7 +229,7 @@ mod host {
         if n * m == 0 {
             return (write::<B>(out, &[b, n, d], &like), keep_probs.then(Vec::new));
         }
-        let (qv, kv, vv) = (read::<B>(q), read::<B>(k), read::<B>(v));
+        let (qv, kv, vv) = (values::<B>(&q), values::<B>(&k), values::<B>(&v));
         let out_ptr = Shared(out.as_mut_ptr());
         #[cfg(target_arch = "x86_64")]
         if level == Level::Amx {

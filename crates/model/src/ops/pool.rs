@@ -18,7 +18,7 @@ use burn::backend::{Autodiff, Backend, Dispatch, backend_extension, tensor::Floa
 use burn::tensor::{Int, Tensor};
 use rayon::prelude::*;
 
-use crate::host::{read, write};
+use crate::host::{read, values, write};
 
 /// Pooling neighbourhoods of one strided block, on the host.
 #[derive(Debug, Clone)]
@@ -41,10 +41,9 @@ pub trait PoolOps: Backend {
     /// `features [supports, C]` -> `[queries, C]`.
     fn max_pool(features: FloatTensor<Self>, geometry: Arc<PoolGeometry>) -> FloatTensor<Self> {
         // Without autodiff no gradient is routed: skip the winners.
-        let like = features.clone();
-        let f = read::<Self>(features);
+        let f = values::<Self>(&features);
         let (out, _) = pool::<false>(&f, &geometry);
-        write::<Self>(out, &[geometry.queries, f.len() / geometry.supports.max(1)], &like)
+        write::<Self>(out, &[geometry.queries, f.len() / geometry.supports.max(1)], &features)
     }
 }
 
@@ -53,10 +52,12 @@ impl PoolOps for burn::backend::NdArray {}
 
 /// Forward on the host; also returns the winning support of each output value.
 fn host_forward<B: Backend>(features: FloatTensor<B>, g: &PoolGeometry) -> (FloatTensor<B>, Vec<u32>) {
-    let like = features.clone();
-    let f = read::<B>(features);
+    let f = values::<B>(&features);
     let (out, arg) = pool::<true>(&f, g);
-    (write::<B>(out, &[g.queries, f.len() / g.supports.max(1)], &like), arg)
+    (
+        write::<B>(out, &[g.queries, f.len() / g.supports.max(1)], &features),
+        arg,
+    )
 }
 
 /// The maxima, and with `TRACK` the winning support of each (else an empty vector). Slots

@@ -15,7 +15,7 @@ use burn::tensor::Tensor;
 use rayon::prelude::*;
 
 use super::{influence_row, positive_rows};
-use crate::host::{read, write};
+use crate::host::{values, write};
 use crate::ops::gemm::{Arith, Epilogue, Strided, matmul_rows};
 
 /// One convolution's geometry as points: queries, supports, the `[queries, limit]` neighbour
@@ -34,11 +34,10 @@ pub struct ConvSites {
 pub trait SiteAggregateOps: Backend {
     /// `features [supports, C]` -> `[queries, kernel * C]`.
     fn kp_aggregate_sites(features: FloatTensor<Self>, sites: Arc<ConvSites>) -> FloatTensor<Self> {
-        let like = features.clone();
-        let f = read::<Self>(features);
+        let f = values::<Self>(&features);
         let out = aggregate(&f, &sites, Level::best());
         let width = sites.kernel.len() * f.len() / sites.support.len().max(1);
-        write::<Self>(out, &[sites.query.len(), width], &like)
+        write::<Self>(out, &[sites.query.len(), width], &features)
     }
 
     /// The whole convolution: `features [supports, C]`, `weights [kernel * C, C_out]` ->
@@ -49,12 +48,11 @@ pub trait SiteAggregateOps: Backend {
         sites: Arc<ConvSites>,
         arith: Arith,
     ) -> FloatTensor<Self> {
-        let like = features.clone();
-        let (f, w) = (read::<Self>(features), read::<Self>(weights));
+        let (f, w) = (values::<Self>(&features), values::<Self>(&weights));
         let width = sites.kernel.len() * f.len() / sites.support.len().max(1);
         let c_out = w.len() / width.max(1);
         let out = convolve(&f, &w, c_out, &sites, Level::best(), arith);
-        write::<Self>(out, &[sites.query.len(), c_out], &like)
+        write::<Self>(out, &[sites.query.len(), c_out], &features)
     }
 }
 
