@@ -11,10 +11,11 @@
 //! otherwise. Elsewhere the products are the backend's matmul.
 
 use burn::nn::Linear;
+use burn::tensor::activation::relu;
 use burn::tensor::{DType, Device, FloatDType, Tensor};
 use serde::{Deserialize, Serialize};
 
-use crate::ops::dense::{batched_abt, dense};
+use crate::ops::dense::{batched_abt, dense, dense_fused};
 use crate::ops::gemm::Arith;
 
 /// Arithmetic precision of the matmuls.
@@ -112,6 +113,32 @@ pub fn matmul_abt(x: Tensor<3>, y: Tensor<3>, p: Precision) -> Tensor<3> {
         Some(arith) => batched_abt(x, y, arith),
         None => matmul(x, y.swap_dims(1, 2), p),
     }
+}
+
+/// `relu(layer(x))`, the ReLU in the product's epilogue where the host kernels run at
+/// inference.
+pub fn linear_relu<const D: usize>(layer: &Linear, x: Tensor<D>, p: Precision) -> Tensor<D> {
+    match (fused_on_host(layer, &x, p), &layer.bias) {
+        (Some(arith), Some(b)) => dense_fused(x, layer.weight.val(), b.val(), None, arith),
+        _ => relu(linear(layer, x, p)),
+    }
+}
+
+/// `add + layer(x)` (a residual), the sum in the product's epilogue where the host kernels
+/// run at inference.
+pub fn linear_add<const D: usize>(layer: &Linear, x: Tensor<D>, add: Tensor<D>, p: Precision) -> Tensor<D> {
+    match (fused_on_host(layer, &x, p), &layer.bias) {
+        (Some(arith), Some(b)) => dense_fused(x, layer.weight.val(), b.val(), Some(add), arith),
+        _ => add + linear(layer, x, p),
+    }
+}
+
+/// The host arithmetic of the fused epilogues: no gradient (they have no backward).
+fn fused_on_host<const D: usize>(layer: &Linear, x: &Tensor<D>, p: Precision) -> Option<Arith> {
+    let device = x.device();
+    (!device.is_autodiff() && layer.bias.is_some())
+        .then(|| on_host(&device, p))
+        .flatten()
 }
 
 /// `layer(x)` with its matmul computed in `p`; the bias is added in f32.

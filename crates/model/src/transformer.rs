@@ -5,13 +5,12 @@
 
 use burn::module::Module;
 use burn::nn::{LayerNorm, LayerNormConfig, Linear};
-use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::init::Seeder;
 use crate::ops::attention::attention;
 use crate::ops::layer_norm::{EPSILON, layer_norm};
-use crate::precision::{Precision, linear};
+use crate::precision::{Precision, linear, linear_add, linear_relu};
 
 /// `PositionEmbeddingCoordsSine(3, d)`: per axis `f = d / 3 / 2 * 2` features
 /// `[sin(x / t_0), cos(x / t_1), sin(x / t_2), ...]` with `t_k = 10000^(2 floor(k / 2) / f)`
@@ -80,10 +79,18 @@ impl Attention {
     }
 
     /// `q [B, N, D]` attends to `kv [B, M, D]`, of which batch `b` has `key_lengths[b]` valid rows.
-    pub fn forward(&self, q: Tensor<3>, kv: Tensor<3>, key_lengths: &[usize], p: Precision) -> Tensor<3> {
+    /// `residual + attention(q, kv)`.
+    pub fn forward(
+        &self,
+        q: Tensor<3>,
+        kv: Tensor<3>,
+        key_lengths: &[usize],
+        residual: Tensor<3>,
+        p: Precision,
+    ) -> Tensor<3> {
         let (k, v) = (linear(&self.key, kv.clone(), p), linear(&self.value, kv, p));
         let context = attention(linear(&self.query, q, p), k, v, self.heads, key_lengths, p);
-        linear(&self.output, context, p)
+        linear_add(&self.output, context, residual, p)
     }
 }
 
@@ -131,21 +138,17 @@ impl CrossLayer {
     fn forward(&self, s: Side, t: Side, p: Precision) -> (Side, Side) {
         let sa = |x: &Side| {
             let h = layer_norm(&self.norm1, x.feats.clone(), Some(x.pos.clone()));
-            x.feats.clone() + self.self_attn.forward(h.clone(), h, &x.lengths, p)
+            self.self_attn.forward(h.clone(), h, &x.lengths, x.feats.clone(), p)
         };
         let s1 = sa(&s);
         let t1 = sa(&t);
         let hs = layer_norm(&self.norm2, s1.clone(), Some(s.pos.clone()));
         let ht = layer_norm(&self.norm2, t1.clone(), Some(t.pos.clone()));
-        let s2 = s1 + self.cross_attn.forward(hs.clone(), ht.clone(), &t.lengths, p);
-        let t2 = t1 + self.cross_attn.forward(ht, hs, &s.lengths, p);
+        let s2 = self.cross_attn.forward(hs.clone(), ht.clone(), &t.lengths, s1, p);
+        let t2 = self.cross_attn.forward(ht, hs, &s.lengths, t1, p);
         let ff = |x: Tensor<3>| {
-            x.clone()
-                + linear(
-                    &self.ff2,
-                    relu(linear(&self.ff1, layer_norm(&self.norm3, x, None), p)),
-                    p,
-                )
+            let h = linear_relu(&self.ff1, layer_norm(&self.norm3, x.clone(), None), p);
+            linear_add(&self.ff2, h, x, p)
         };
         (Side { feats: ff(s2), ..s }, Side { feats: ff(t2), ..t })
     }

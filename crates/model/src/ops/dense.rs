@@ -38,6 +38,52 @@ pub trait DenseOps: Backend {
     }
 }
 
+/// The linear layers' epilogues at inference (burn-ndarray, no gradient): ReLU after the bias
+/// (the feed-forward's first layer) or the residual sum after it (the layers a residual
+/// follows), applied as the tiles are stored instead of as a pass of their own.
+#[backend_extension(NdArray: cfg(feature = "ndarray"))]
+pub trait FusedDenseOps: Backend {
+    /// `relu(x w + bias)`.
+    fn dense_relu(
+        x: FloatTensor<Self>,
+        w: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+        arith: Arith,
+    ) -> FloatTensor<Self> {
+        fused::<Self>(x, w, Some(bias), None, true, arith)
+    }
+
+    /// `x w + bias + add`.
+    fn dense_add(
+        x: FloatTensor<Self>,
+        w: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+        add: FloatTensor<Self>,
+        arith: Arith,
+    ) -> FloatTensor<Self> {
+        fused::<Self>(x, w, Some(bias), Some(add), false, arith)
+    }
+}
+
+#[cfg(feature = "ndarray")]
+impl FusedDenseOps for burn::backend::NdArray {}
+
+/// `relu(x w + bias)` (`add: None`) or `x w + bias + add` on the host kernels, no gradient
+/// (the caller checks as for [`dense`]).
+pub fn dense_fused<const D: usize>(
+    x: Tensor<D>,
+    w: Tensor<2>,
+    bias: Tensor<1>,
+    add: Option<Tensor<D>>,
+    arith: Arith,
+) -> Tensor<D> {
+    let (x, w, bias) = (x.into_dispatch(), w.into_dispatch(), bias.into_dispatch());
+    Tensor::from_dispatch(match add {
+        Some(add) => <Dispatch as FusedDenseOps>::dense_add(x, w, bias, add.into_dispatch(), arith),
+        None => <Dispatch as FusedDenseOps>::dense_relu(x, w, bias, arith),
+    })
+}
+
 fn abt_forward<B: Backend>(x: FloatTensor<B>, y: FloatTensor<B>, arith: Arith) -> FloatTensor<B> {
     let (xs, ys) = (x.shape(), y.shape());
     let (b, m, k, n) = (xs[0], xs[1], xs[2], ys[1]);
@@ -105,14 +151,32 @@ fn forward<B: Backend>(
     bias: Option<FloatTensor<B>>,
     arith: Arith,
 ) -> FloatTensor<B> {
+    fused::<B>(x, w, bias, None, false, arith)
+}
+
+/// [`forward`] with the epilogue's sum (`add`, of the output's shape) and ReLU.
+fn fused<B: Backend>(
+    x: FloatTensor<B>,
+    w: FloatTensor<B>,
+    bias: Option<FloatTensor<B>>,
+    add: Option<FloatTensor<B>>,
+    relu: bool,
+    arith: Arith,
+) -> FloatTensor<B> {
     let (xs, ws) = (x.shape(), w.shape());
     let (k, n) = (ws[0], ws[1]);
     let m = xs.num_elements() / k.max(1);
     let (xv, wv, bv) = (values::<B>(&x), values::<B>(&w), bias.as_ref().map(values::<B>));
+    let av = add.as_ref().map(values::<B>);
+    assert!(
+        av.as_ref().is_none_or(|a| a.len() == m * n),
+        "dense_add: the sum must have the output's shape"
+    );
     let mut out = vec![0.0f32; m * n];
     let ep = Epilogue {
         bias: bv.as_deref(),
-        relu: false,
+        add: av.as_deref(),
+        relu,
     };
     let (a, b) = (Strided::row_major(&xv, k), Strided::row_major(&wv, n));
     matmul(arith, (m, n, k), a, b, &mut out, ep);
@@ -308,6 +372,36 @@ mod tests {
             } else {
                 assert!(ours_in.2.grad(&go).is_none());
             }
+        }
+    }
+
+    /// The fused epilogues at inference against burn's layer, ReLU and sum, on 61 rows (a
+    /// 48-row task and a rest) in each arithmetic the CPU has (bf16 within its rounding).
+    #[test]
+    fn fused_epilogues_match_the_composition() {
+        use burn::tensor::activation::relu;
+
+        use crate::precision::{Precision, linear_add, linear_relu};
+        let device = crate::inference_device();
+        if !crate::backend::uses_host_kernels(&device) || !Arith::F32.available() {
+            eprintln!("no host kernels here: skipped");
+            return;
+        }
+        let layer = crate::init::Seeder::new(3).linear(40, 37, true, &device);
+        let x = Tensor::<3>::random([1, 61, 40], Distribution::Normal(0.0, 1.0), &device);
+        let add = Tensor::<3>::random([1, 61, 37], Distribution::Normal(0.0, 1.0), &device);
+        let want_relu = crate::host::floats(relu(layer.forward(x.clone())));
+        let want_add = crate::host::floats(add.clone() + layer.forward(x.clone()));
+        for (p, tolerance) in [(Precision::F32, 1e-5), (Precision::Bf16, 5e-2)] {
+            if crate::precision::host_arith(p).is_none() {
+                continue;
+            }
+            let got_relu = crate::host::floats(linear_relu(&layer, x.clone(), p));
+            let got_add = crate::host::floats(linear_add(&layer, x.clone(), add.clone(), p));
+            let err = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
+            assert!(err(&got_relu, &want_relu) < tolerance, "{p:?} relu");
+            assert!(err(&got_add, &want_add) < tolerance, "{p:?} sum");
+            assert!(got_relu.iter().any(|&v| v == 0.0) && got_relu.iter().all(|&v| v >= 0.0));
         }
     }
 

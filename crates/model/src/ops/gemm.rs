@@ -122,10 +122,12 @@ impl<'a> Left<'a> {
     }
 }
 
-/// What is applied to each output value as it is stored: `+ bias[col]`, then ReLU.
+/// What is applied to each output value as it is stored: `+ bias[col]`, `+ add[row, col]`
+/// (a row-major `[m, n]` matrix: a residual sum), then ReLU.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct Epilogue<'a> {
     pub bias: Option<&'a [f32]>,
+    pub add: Option<&'a [f32]>,
     pub relu: bool,
 }
 
@@ -185,6 +187,10 @@ fn matmul_on(
     assert!(
         ep.bias.is_none_or(|bias| bias.len() >= n),
         "bias shorter than the output width"
+    );
+    assert!(
+        ep.add.is_none_or(|add| add.len() >= m * n),
+        "sum smaller than the output"
     );
     if m == 0 || n == 0 {
         return;
@@ -447,8 +453,10 @@ fn driver<K: Kernel>(m: usize, n: usize, k: usize, a: Left, b: Strided, c: &mut 
                             };
                             let b_slice = bp.as_ptr().add((p * kd + k0) * NR);
                             let c_tile = c_rows.as_mut_ptr().add(t * MR * n + p * NR);
+                            let at = task * MB * MR * n + t * MR * n + p * NR;
                             let tile = TileOut {
                                 c: c_tile,
+                                add: ep.add.map_or(std::ptr::null(), |s| s.as_ptr().add(at)),
                                 ldc: n,
                                 rows,
                                 cols,
@@ -468,6 +476,8 @@ fn driver<K: Kernel>(m: usize, n: usize, k: usize, a: Left, b: Strided, c: &mut 
 /// slice of `k` (overwrite) and the last (apply the epilogue).
 struct TileOut {
     c: *mut f32,
+    /// The epilogue's sum at the tile (same strides as `c`), or null.
+    add: *const f32,
     ldc: usize,
     rows: usize,
     cols: usize,
@@ -559,6 +569,11 @@ unsafe fn tile_rows<K: Kernel, const R: usize, const DIRECT: bool>(
                 v0 = _mm512_add_ps(v0, _mm512_maskz_loadu_ps(m0, dst));
                 v1 = _mm512_add_ps(v1, _mm512_maskz_loadu_ps(m1, dst.add(16)));
             }
+            if out.last && !out.add.is_null() {
+                let src = out.add.add(r * out.ldc);
+                v0 = _mm512_add_ps(v0, _mm512_maskz_loadu_ps(m0, src));
+                v1 = _mm512_add_ps(v1, _mm512_maskz_loadu_ps(m1, src.add(16)));
+            }
             if out.last && ep.relu {
                 v0 = _mm512_max_ps(v0, _mm512_setzero_ps());
                 v1 = _mm512_max_ps(v1, _mm512_setzero_ps());
@@ -588,6 +603,7 @@ mod tests {
                     .map(|d| round(a.at(i, d)) as f64 * round(b.at(d, j)) as f64)
                     .sum();
                 s += ep.bias.map_or(0.0, |bias| bias[j] as f64);
+                s += ep.add.map_or(0.0, |add| add[i * n + j] as f64);
                 c[i * n + j] = if ep.relu { s.max(0.0) } else { s };
             }
         }
@@ -602,7 +618,7 @@ mod tests {
 
     /// Sizes with every kind of tail: rows past a tile and a task, columns past a vector and
     /// a panel, depths past a slice of `k` and odd (a bf16 pair half empty); transposed
-    /// operands; bias and ReLU.
+    /// operands; bias, a sum and ReLU.
     #[test]
     fn products_match_f64_on_tails_strides_and_epilogues() {
         let bf16 = |x: f32| f32::from_bits((to_bf16(x) as u32) << 16);
@@ -630,8 +646,10 @@ mod tests {
                     } else {
                         (Strided::row_major(&av, k + pad), Strided::row_major(&bv, n + pad))
                     };
+                    let sum = values(m * n, 4);
                     let ep = Epilogue {
                         bias: relu.then_some(&bias[..]),
+                        add: (pad > 0 || transposed).then_some(&sum[..]),
                         relu,
                     };
                     let mut c = vec![f32::NAN; m * n];

@@ -218,11 +218,13 @@ pub fn matmul(m: usize, n: usize, k: usize, a: Left, b: Strided, c: &mut [f32], 
                         scratch,
                     );
                     let cols = (n - cb * 2 * T).min(2 * T);
+                    let at = r0 * n + cb * 2 * T;
                     epilogue(
                         scratch,
                         rows,
                         cols,
                         c_rows.as_mut_ptr().add(cb * 2 * T),
+                        ep.add.map_or(std::ptr::null(), |s| s.as_ptr().add(at)),
                         n,
                         ep,
                         cb * 2 * T,
@@ -303,14 +305,17 @@ pub(crate) unsafe fn block_to(kb: usize, a: [*const u16; 2], b: [*const u16; 2],
     }
 }
 
-/// `c[r, col] = scratch[r, col] (+ bias) (ReLU)` for the block's valid rows and columns.
+/// `c[r, col] = scratch[r, col] (+ bias) (+ add[r, col]) (ReLU)` for the block's valid rows
+/// and columns; `add` (null: none) has `c`'s strides.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
 unsafe fn epilogue(
     scratch: &[f32; 4 * T * T],
     rows: usize,
     cols: usize,
     c: *mut f32,
+    add: *const f32,
     ldc: usize,
     ep: Epilogue,
     col0: usize,
@@ -329,6 +334,9 @@ unsafe fn epilogue(
             for h in 0..2 {
                 let at = r * 2 * T + h * T;
                 let mut v = _mm512_add_ps(_mm512_loadu_ps(scratch.as_ptr().add(at)), bias[h]);
+                if !add.is_null() {
+                    v = _mm512_add_ps(v, _mm512_maskz_loadu_ps(masks[h], add.add(r * ldc + h * T)));
+                }
                 if ep.relu {
                     v = _mm512_max_ps(v, _mm512_setzero_ps());
                 }
