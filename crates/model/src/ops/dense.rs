@@ -401,7 +401,7 @@ mod tests {
             let err = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
             assert!(err(&got_relu, &want_relu) < tolerance, "{p:?} relu");
             assert!(err(&got_add, &want_add) < tolerance, "{p:?} sum");
-            assert!(got_relu.iter().any(|&v| v == 0.0) && got_relu.iter().all(|&v| v >= 0.0));
+            assert!(got_relu.contains(&0.0) && got_relu.iter().all(|&v| v >= 0.0));
         }
     }
 
