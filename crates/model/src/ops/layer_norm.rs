@@ -13,6 +13,7 @@ use burn::tensor::Tensor;
 use rayon::prelude::*;
 
 use crate::host::{values, write};
+use crate::ops::simd::lane_sum;
 
 /// The epsilon of every LayerNorm of the model (burn's and PyTorch's default). burn keeps a
 /// built layer's epsilon private, so the layers are built with this one and the host op reads
@@ -57,9 +58,10 @@ fn forward<B: Backend>(
     let mut out = vec![0.0f32; xv.len()];
     out.par_chunks_mut(d).enumerate().for_each(|(r, o)| {
         let row = &xv[r * d..(r + 1) * d];
-        // Two passes over the row (in L1): the mean, then the centred squares, as burn does.
-        let mean = row.iter().sum::<f32>() / d as f32;
-        let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
+        // Two passes over the row (in L1): the mean, then the centred squares, as burn does;
+        // 16-lane sums (a plain fold was most of the op's time).
+        let mean = lane_sum(|i| row[i], d) / d as f32;
+        let var = lane_sum(|i| (row[i] - mean) * (row[i] - mean), d) / d as f32;
         let inv = 1.0 / (var + EPSILON as f32).sqrt();
         for (j, (o, &v)) in o.iter_mut().zip(row).enumerate() {
             *o = (v - mean) * inv * g[j] + b[j];

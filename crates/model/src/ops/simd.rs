@@ -50,8 +50,10 @@ fn lane_max(row: &[f32]) -> f32 {
     tail.iter().chain(&acc).copied().fold(f32::NEG_INFINITY, f32::max)
 }
 
+/// `sum(values(i) for i < n)` over 16 independent lanes (a plain fold is one chain of
+/// dependent additions, ~4 cycles each).
 #[inline(always)]
-fn lane_sum(values: impl Fn(usize) -> f32, n: usize) -> f32 {
+pub(crate) fn lane_sum(values: impl Fn(usize) -> f32, n: usize) -> f32 {
     let mut acc = [0.0f32; LANES];
     let full = n / LANES * LANES;
     for base in (0..full).step_by(LANES) {
