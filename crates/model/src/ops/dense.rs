@@ -15,7 +15,7 @@ use burn::backend::{Autodiff, Backend, Dispatch, TensorMetadata, backend_extensi
 use burn::tensor::Tensor;
 
 use crate::host::{values, write};
-use crate::ops::gemm::{Arith, Epilogue, Strided, matmul};
+use crate::ops::gemm::{Arith, Epilogue, Left, Strided, matmul, matmul_new};
 
 #[backend_extension(
     NdArray: cfg(feature = "ndarray"),
@@ -88,11 +88,11 @@ fn abt_forward<B: Backend>(x: FloatTensor<B>, y: FloatTensor<B>, arith: Arith) -
     let (xs, ys) = (x.shape(), y.shape());
     let (b, m, k, n) = (xs[0], xs[1], xs[2], ys[1]);
     let (xv, yv) = (values::<B>(&x), values::<B>(&y));
-    let mut out = vec![0.0f32; b * m * n];
-    for (bi, c) in out.chunks_mut((m * n).max(1)).enumerate().take(b) {
+    let mut out = Vec::with_capacity(b * m * n);
+    for bi in 0..b {
         let a = Strided::row_major(&xv[bi * m * k..], k);
         let yt = Strided::row_major(&yv[bi * n * k..], k).t();
-        matmul(arith, (m, n, k), a, yt, c, Epilogue::default());
+        out.extend(matmul_new(arith, (m, n, k), Left::Strided(a), yt, Epilogue::default()));
     }
     write::<B>(out, &[b, m, n], &x)
 }
@@ -172,14 +172,13 @@ fn fused<B: Backend>(
         av.as_ref().is_none_or(|a| a.len() == m * n),
         "dense_add: the sum must have the output's shape"
     );
-    let mut out = vec![0.0f32; m * n];
     let ep = Epilogue {
         bias: bv.as_deref(),
         add: av.as_deref(),
         relu,
     };
     let (a, b) = (Strided::row_major(&xv, k), Strided::row_major(&wv, n));
-    matmul(arith, (m, n, k), a, b, &mut out, ep);
+    let out = matmul_new(arith, (m, n, k), Left::Strided(a), b, ep);
     let mut dims = xs.to_vec();
     *dims.last_mut().expect("x has a feature axis") = n;
     write::<B>(out, &dims, &x)

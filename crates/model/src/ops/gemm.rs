@@ -13,6 +13,8 @@
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
 
+use std::mem::MaybeUninit;
+
 use rayon::prelude::*;
 
 pub(crate) mod amx;
@@ -138,35 +140,41 @@ pub struct Epilogue<'a> {
 /// dimensions say: callers check availability and pass consistent shapes.
 pub fn matmul(arith: Arith, dims: (usize, usize, usize), a: Strided, b: Strided, c: &mut [f32], ep: Epilogue) {
     assert!(a.covers(dims.0, dims.2), "operands smaller than their dimensions");
-    matmul_on(
-        arith,
-        arith == Arith::Bf16 && amx::available(),
-        dims,
-        Left::Strided(a),
-        b,
-        c,
-        ep,
-    )
+    matmul_into(arith, dims, Left::Strided(a), b, uninit(c), ep)
 }
 
-/// [`matmul`] with the rows of `a` made by `fill` (see [`Left::Rows`]), block by block.
-pub fn matmul_rows(
+/// `a b` (then the epilogue) as a new row-major `[m, n]` vector: the kernels write every
+/// value, so the output is never zeroed first (a pass over it, fresh pages for large ones).
+pub fn matmul_new(arith: Arith, dims: (usize, usize, usize), a: Left, b: Strided, ep: Epilogue) -> Vec<f32> {
+    if let Left::Strided(a) = a {
+        assert!(a.covers(dims.0, dims.2), "operands smaller than their dimensions");
+    }
+    let len = dims.0 * dims.1;
+    let mut c = Vec::with_capacity(len);
+    matmul_into(arith, dims, a, b, &mut c.spare_capacity_mut()[..len], ep);
+    // SAFETY: the kernels wrote all `m * n` values (every tile of every row block).
+    unsafe { c.set_len(len) };
+    c
+}
+
+/// `c` seen as storage the kernels only write before they read (sound: any f32 is a valid
+/// `MaybeUninit<f32>`).
+fn uninit(c: &mut [f32]) -> &mut [MaybeUninit<f32>] {
+    // SAFETY: same layout; nothing uninitialised is written into `c`.
+    unsafe { &mut *(c as *mut [f32] as *mut [MaybeUninit<f32>]) }
+}
+
+/// [`matmul`] into storage that may be uninitialised: on return its first `m * n` values are
+/// written. `Left::Strided` operands are checked by the callers above.
+fn matmul_into(
     arith: Arith,
     dims: (usize, usize, usize),
-    fill: &(dyn Fn(usize, &mut [f32]) + Sync),
+    a: Left,
     b: Strided,
-    c: &mut [f32],
+    c: &mut [MaybeUninit<f32>],
     ep: Epilogue,
 ) {
-    matmul_on(
-        arith,
-        arith == Arith::Bf16 && amx::available(),
-        dims,
-        Left::Rows(fill),
-        b,
-        c,
-        ep,
-    )
+    matmul_on(arith, arith == Arith::Bf16 && amx::available(), dims, a, b, c, ep)
 }
 
 /// [`matmul`] with bf16 on AMX (`amx`, which the CPU must have) or on AVX-512 BF16.
@@ -176,7 +184,7 @@ fn matmul_on(
     (m, n, k): (usize, usize, usize),
     a: Left,
     b: Strided,
-    c: &mut [f32],
+    c: &mut [MaybeUninit<f32>],
     ep: Epilogue,
 ) {
     assert!(arith.available(), "{arith:?} kernels are not available on this CPU");
@@ -405,7 +413,7 @@ fn pack_a<K: Kernel>(r0: usize, m: usize, k: usize, a: Strided, out: &mut [K]) {
 }
 
 #[cfg(target_arch = "x86_64")]
-fn driver<K: Kernel>(m: usize, n: usize, k: usize, a: Left, b: Strided, c: &mut [f32], ep: Epilogue) {
+fn driver<K: Kernel>(m: usize, n: usize, k: usize, a: Left, b: Strided, c: &mut [MaybeUninit<f32>], ep: Epilogue) {
     // An empty `k` packs one depth of zeros (the output is the epilogue of zero).
     let kd = k.div_ceil(K::DEPTH).max(1);
     let kc = (KC / K::DEPTH).max(1);
@@ -452,7 +460,7 @@ fn driver<K: Kernel>(m: usize, n: usize, k: usize, a: Left, b: Strided, c: &mut 
                                 None => (ap.as_ptr().add((t * kd + k0) * MR), 0),
                             };
                             let b_slice = bp.as_ptr().add((p * kd + k0) * NR);
-                            let c_tile = c_rows.as_mut_ptr().add(t * MR * n + p * NR);
+                            let c_tile = (c_rows.as_mut_ptr() as *mut f32).add(t * MR * n + p * NR);
                             let at = task * MB * MR * n + t * MR * n + p * NR;
                             let tile = TileOut {
                                 c: c_tile,
@@ -653,7 +661,7 @@ mod tests {
                         relu,
                     };
                     let mut c = vec![f32::NAN; m * n];
-                    matmul_on(arith, amx, (m, n, k), Left::Strided(a), b, &mut c, ep);
+                    matmul_on(arith, amx, (m, n, k), Left::Strided(a), b, uninit(&mut c), ep);
                     // The same rows made on demand, block by block.
                     let fill = |r0: usize, block: &mut [f32]| {
                         for (i, row) in block.chunks_exact_mut(k.max(1)).enumerate() {
@@ -661,7 +669,7 @@ mod tests {
                         }
                     };
                     let mut c_rows = vec![f32::NAN; m * n];
-                    matmul_on(arith, amx, (m, n, k), Left::Rows(&fill), b, &mut c_rows, ep);
+                    matmul_on(arith, amx, (m, n, k), Left::Rows(&fill), b, uninit(&mut c_rows), ep);
                     assert_eq!(c, c_rows, "{arith:?} {m}x{n}x{k}: rows on demand differ");
                     let want = match arith {
                         Arith::F32 => reference((m, n, k), a, b, ep, |x| x),

@@ -16,7 +16,7 @@ use rayon::prelude::*;
 
 use super::{influence_row, positive_rows};
 use crate::host::{values, write};
-use crate::ops::gemm::{Arith, Epilogue, Strided, matmul_rows};
+use crate::ops::gemm::{Arith, Epilogue, Left, Strided, matmul_new};
 
 /// One convolution's geometry as points: queries, supports, the `[queries, limit]` neighbour
 /// indices (`supports` marks an empty slot) and the kernel.
@@ -73,7 +73,6 @@ pub(crate) fn convolve(f: &[f32], w: &[f32], c_out: usize, s: &ConvSites, level:
     let (k, l) = (s.kernel.len(), s.limit);
     let c = f.len() / s.support.len().max(1);
     let positive = positive_rows(f, c);
-    let mut out = vec![0.0f32; s.query.len() * c_out];
     let vector = level == Level::Avx512 && super::avx512::fits(k);
     let fill = |r0: usize, block: &mut [f32]| {
         let mut scratch = vec![0.0f32; l * 16.max(k)];
@@ -91,15 +90,13 @@ pub(crate) fn convolve(f: &[f32], w: &[f32], c_out: usize, s: &ConvSites, level:
         }
     };
     let b = Strided::row_major(w, c_out);
-    matmul_rows(
+    matmul_new(
         arith,
         (s.query.len(), c_out, k * c),
-        &fill,
+        Left::Rows(&fill),
         b,
-        &mut out,
         Epilogue::default(),
-    );
-    out
+    )
 }
 
 /// The convolution on tensors (burn-ndarray, no gradient, `arith` available):

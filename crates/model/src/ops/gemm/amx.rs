@@ -195,7 +195,7 @@ unsafe fn interleave_rows(even: Option<&[f32]>, odd: Option<&[f32]>, dst: &mut [
 /// # Panics
 /// Without [`available`]; the caller (`gemm::matmul`) has checked the shapes.
 #[cfg(target_arch = "x86_64")]
-pub fn matmul(m: usize, n: usize, k: usize, a: Left, b: Strided, c: &mut [f32], ep: Epilogue) {
+pub fn matmul(m: usize, n: usize, k: usize, a: Left, b: Strided, c: &mut [std::mem::MaybeUninit<f32>], ep: Epilogue) {
     assert!(available(), "AMX is not available");
     let kb = k.div_ceil(TK).max(1);
     let bp = pack_b(k, n, b);
@@ -223,7 +223,7 @@ pub fn matmul(m: usize, n: usize, k: usize, a: Left, b: Strided, c: &mut [f32], 
                         scratch,
                         rows,
                         cols,
-                        c_rows.as_mut_ptr().add(cb * 2 * T),
+                        (c_rows.as_mut_ptr() as *mut f32).add(cb * 2 * T),
                         ep.add.map_or(std::ptr::null(), |s| s.as_ptr().add(at)),
                         n,
                         ep,
