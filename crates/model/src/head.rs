@@ -13,7 +13,7 @@ use crate::filter::{Filter, host_weights, keep_top, top_k_count};
 use crate::kabsch::weighted_kabsch;
 use crate::matching::{
     Correspondences, MatcherConfig, MatcherKind, SinkhornParams, correlation, correspondences,
-    global_softmax_correspondences, scores,
+    global_softmax_from_features,
 };
 use crate::precision::Precision;
 
@@ -142,8 +142,8 @@ impl RegistrationHead {
             && !fx.device().is_autodiff()
             && crate::backend::uses_host_kernels(&fx.device());
         let (c, all) = if from_scores {
-            let s = scores(fx, fy, &cfg.matcher, self.precision);
-            (None, global_softmax_correspondences(&s, lengths_x, lengths_y))
+            let all = global_softmax_from_features(fx, fy, &cfg.matcher, self.precision, lengths_x, lengths_y);
+            (None, all)
         } else {
             let c = correlation(
                 fx,

@@ -9,7 +9,7 @@ use burn::tensor::activation::softplus;
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 
 use crate::host::index_tensor;
-use crate::ops::argmax::{block_max, softmax_block_max};
+use crate::ops::argmax::{block_max, softmax_block_max, softmax_product_max};
 use crate::ops::softmax::softmax;
 use crate::precision::{Precision, matmul_abt};
 
@@ -100,6 +100,36 @@ pub fn global_softmax_correspondences(
         .map(|b| {
             let (m, n) = (lengths_x[b], lengths_y[b]);
             let (weights, best) = softmax_block_max(scores, b, m, n, m <= n);
+            anchored(weights, &best, m, n, &device)
+        })
+        .collect()
+}
+
+/// [`global_softmax_correspondences`] of [`scores`] from the features: on the host kernels
+/// (burn-ndarray, no gradient, `precision` on this CPU) the scores are reduced block by block
+/// as the product makes them and never stored (`ops::argmax::softmax_max_of_product`; an
+/// `[M, N]` array of 8 MB on a 3DMatch pair); elsewhere through [`scores`].
+pub fn global_softmax_from_features(
+    fx: Tensor<3>,
+    fy: Tensor<3>,
+    cfg: &MatcherConfig,
+    precision: Precision,
+    lengths_x: &[usize],
+    lengths_y: &[usize],
+) -> Vec<Correspondences> {
+    let device = fx.device();
+    let arith = crate::precision::host_arith(precision)
+        .filter(|_| !device.is_autodiff() && crate::backend::uses_host_kernels(&device));
+    let Some(arith) = arith else {
+        return global_softmax_correspondences(&scores(fx, fy, cfg, precision), lengths_x, lengths_y);
+    };
+    let d = fx.dims()[2];
+    let scale = cfg.scale.unwrap_or(1.0 / (d as f64).sqrt());
+    let fx = fx * scale;
+    (0..lengths_x.len())
+        .map(|b| {
+            let (m, n) = (lengths_x[b], lengths_y[b]);
+            let (weights, best) = softmax_product_max(&fx, &fy, (b, m, n), m <= n, arith);
             anchored(weights, &best, m, n, &device)
         })
         .collect()

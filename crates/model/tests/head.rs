@@ -9,7 +9,8 @@ use superreg_geometry::ransac::RansacConfig;
 use superreg_geometry::transform::Rigid;
 use superreg_model::filter::Filter;
 use superreg_model::matching::{
-    MatcherConfig, MatcherKind, SinkhornParams, correlation, correspondences, global_softmax_correspondences, scores,
+    MatcherConfig, MatcherKind, SinkhornParams, correlation, correspondences, global_softmax_correspondences,
+    global_softmax_from_features, scores,
 };
 use superreg_model::precision::Precision;
 use superreg_model::{HeadConfig, inference_device, training_device};
@@ -146,14 +147,47 @@ fn correspondences_from_scores_equal_those_of_the_formed_correlation() {
         &lx,
         &ly,
     );
-    let direct = global_softmax_correspondences(&scores(fx, fy, &cfg, Precision::F32), &lx, &ly);
-    for (a, b) in formed.iter().zip(&direct) {
+    let direct = global_softmax_correspondences(&scores(fx.clone(), fy.clone(), &cfg, Precision::F32), &lx, &ly);
+    let fused = global_softmax_from_features(fx, fy, &cfg, Precision::F32, &lx, &ly);
+    for ((a, b), c) in formed.iter().zip(&direct).zip(&fused) {
         assert_eq!(a.host_indices(), b.host_indices());
-        let (wa, wb) = (values(a.weights.clone()), values(b.weights.clone()));
+        assert_eq!(a.host_indices(), c.host_indices());
+        let (wa, wb, wc) = (
+            values(a.weights.clone()),
+            values(b.weights.clone()),
+            values(c.weights.clone()),
+        );
         assert!(
             wa.iter().zip(&wb).all(|(x, y)| (x - y).abs() < 1e-6),
             "{wa:?} vs {wb:?}"
         );
+        assert_eq!(wb, wc, "scores reduced as the product makes them");
+    }
+}
+
+/// The same from the features on clouds of several GEMM row blocks each (130 and 70 rows:
+/// 48-row f32 tasks, 32-row AMX ones), either anchor, each arithmetic the CPU has: the
+/// reduction of the product's blocks as they come equals the scan of the stored scores.
+#[test]
+fn scores_reduced_block_by_block_equal_the_stored_scan() {
+    let device = inference_device();
+    for (m, n) in [(130, 70), (70, 130)] {
+        let fx = Tensor::<3>::random([1, m, 48], Distribution::Normal(0.0, 1.0), &device);
+        let fy = Tensor::<3>::random([1, n, 48], Distribution::Normal(0.0, 1.0), &device);
+        let cfg = MatcherConfig::default();
+        for p in [Precision::F32, Precision::Bf16] {
+            if !p.supported_on(&device) {
+                continue;
+            }
+            let stored = global_softmax_correspondences(&scores(fx.clone(), fy.clone(), &cfg, p), &[m], &[n]);
+            let fused = global_softmax_from_features(fx.clone(), fy.clone(), &cfg, p, &[m], &[n]);
+            assert_eq!(stored[0].host_indices(), fused[0].host_indices(), "{m}x{n} {p:?}");
+            assert_eq!(
+                values(stored[0].weights.clone()),
+                values(fused[0].weights.clone()),
+                "{m}x{n} {p:?}"
+            );
+        }
     }
 }
 

@@ -53,6 +53,25 @@ pub trait SoftmaxMaxOps: Backend {
     fn softmax_block_max(s: FloatTensor<Self>, spec: Arc<BlockMax>) -> FloatTensor<Self> {
         softmax_forward::<Self>(s, &spec)
     }
+
+    /// The same maxima of the scores `x [B, M, D] y [B, N, D]^T` (`x` scaled), from the
+    /// features: the product is reduced block by block as the GEMM makes it.
+    fn softmax_product_max(
+        x: FloatTensor<Self>,
+        y: FloatTensor<Self>,
+        spec: Arc<BlockMax>,
+        arith: crate::ops::gemm::Arith,
+    ) -> FloatTensor<Self> {
+        let (xs, ys) = (x.shape(), y.shape());
+        let (m, n, d) = (xs[1], ys[1], xs[2]);
+        let (xv, yv) = (values::<Self>(&x), values::<Self>(&y));
+        let (p, rows, cols) = (spec.pair, spec.rows, spec.cols);
+        let (xp, yp) = (&xv[p * m * d..(p * m + rows) * d], &yv[p * n * d..(p * n + cols) * d]);
+        let (weights, positions) = product_max(xp, yp, (rows, cols, d), spec.per_row, arith);
+        *spec.positions.lock().expect("positions lock") = positions;
+        let len = weights.len();
+        write::<Self>(weights, &[len], &x)
+    }
 }
 
 #[cfg(feature = "ndarray")]
@@ -101,6 +120,64 @@ fn softmax_forward<B: Backend>(scores: FloatTensor<B>, s: &BlockMax) -> FloatTen
     *s.positions.lock().expect("positions lock") = best.iter().map(|b| b.1).collect();
     let len = best.len();
     write::<B>(best.into_iter().map(|b| b.0).collect(), &[len], &scores)
+}
+
+/// [`softmax_forward`] of the product `x [m, d] y [n, d]^T` (one pair's scores) without the
+/// scores ever stored: the product's blocks of rows are reduced as they come out of the GEMM
+/// (in cache) instead of written as an `[m, n]` array and read back. Per row the row
+/// statistics and the first maximum; per column each block's best `s_ij - max_i - ln Z_i`
+/// (lowest row on ties, as the row-ordered scan) merged across blocks. Returns the maxima of
+/// the softmax and their positions.
+fn product_max(
+    x: &[f32],
+    y: &[f32],
+    (m, n, d): (usize, usize, usize),
+    per_row: bool,
+    arith: crate::ops::gemm::Arith,
+) -> (Vec<f32>, Vec<u32>) {
+    use crate::ops::gemm::{Epilogue, Strided, matmul_consume};
+    let out_len = if per_row { m } else { n };
+    let found = Mutex::new(vec![(f32::NEG_INFINITY, 0u32); out_len]);
+    if m == 0 || n == 0 {
+        return (vec![0.0; 0], Vec::new());
+    }
+    let consume = |r0: usize, rows: &[f32]| {
+        let stats: Vec<(f32, f32)> = rows.chunks_exact(n).map(row_stats).collect();
+        if per_row {
+            let best: Vec<(f32, u32)> = rows
+                .chunks_exact(n)
+                .zip(&stats)
+                .map(|(row, &(mx, z))| (1.0 / z, row.iter().position(|&v| v == mx).unwrap_or(0) as u32))
+                .collect();
+            let mut f = found.lock().expect("maxima lock");
+            f[r0..r0 + best.len()].copy_from_slice(&best);
+        } else {
+            let mut best = vec![(f32::NEG_INFINITY, 0u32); n];
+            for (i, (row, &(mx, z))) in rows.chunks_exact(n).zip(&stats).enumerate() {
+                let shift = mx + z.ln();
+                for (b, &v) in best.iter_mut().zip(row) {
+                    if v - shift > b.0 {
+                        *b = (v - shift, (r0 + i) as u32);
+                    }
+                }
+            }
+            let mut f = found.lock().expect("maxima lock");
+            for (g, b) in f.iter_mut().zip(best) {
+                if b.0 > g.0 || (b.0 == g.0 && b.1 < g.1) {
+                    *g = b;
+                }
+            }
+        }
+    };
+    let (a, b) = (Strided::row_major(x, d), Strided::row_major(y, d).t());
+    matmul_consume(arith, (m, n, d), a, b, Epilogue::default(), &consume);
+    let found = found.into_inner().expect("maxima lock");
+    let positions = found.iter().map(|b| b.1).collect();
+    let weights = found
+        .into_iter()
+        .map(|(v, _)| if per_row { v } else { v.exp() })
+        .collect();
+    (weights, positions)
 }
 
 fn forward<B: Backend>(c: FloatTensor<B>, s: &BlockMax) -> FloatTensor<B> {
@@ -224,6 +301,27 @@ pub fn softmax_block_max(
 ) -> (Tensor<1>, Vec<u32>) {
     let op = <Dispatch as SoftmaxMaxOps>::softmax_block_max;
     with_positions(scores, BlockMax::new(pair, rows, cols, per_row), op)
+}
+
+/// [`softmax_block_max`] of the scores `x y^T` of pair `pair` (`x [B, M, D]` scaled, `y
+/// [B, N, D]`), from the features in `arith` (burn-ndarray, no gradient): the scores are
+/// never stored.
+pub fn softmax_product_max(
+    x: &Tensor<3>,
+    y: &Tensor<3>,
+    (pair, rows, cols): (usize, usize, usize),
+    per_row: bool,
+    arith: crate::ops::gemm::Arith,
+) -> (Tensor<1>, Vec<u32>) {
+    let spec = BlockMax::new(pair, rows, cols, per_row);
+    let out = <Dispatch as SoftmaxMaxOps>::softmax_product_max(
+        x.clone().into_dispatch(),
+        y.clone().into_dispatch(),
+        spec.clone(),
+        arith,
+    );
+    let positions = std::mem::take(&mut *spec.positions.lock().expect("positions lock"));
+    (Tensor::from_dispatch(out), positions)
 }
 
 #[cfg(test)]

@@ -124,6 +124,43 @@ impl<'a> Left<'a> {
     }
 }
 
+/// Where the product goes: `[m, n]` storage (written in full), or each task's finished block
+/// of rows handed to `consume(r0, rows)` from a buffer of the task's own (so an `[m, n]`
+/// output too large to keep, the matching's scores, never exists: its consumer reads each
+/// block while it is in cache).
+pub enum Out<'a> {
+    Slice(&'a mut [MaybeUninit<f32>]),
+    Rows(&'a (dyn Fn(usize, &[f32]) + Sync)),
+}
+
+/// Runs `task(state, t, rows_out)` for each block `t` of `block` rows in parallel, `state`
+/// per thread (from `init`); `rows_out` is the block's `[rows, n]` output, which `task` writes
+/// in full.
+fn for_each_block<S>(
+    out: Out,
+    (m, n, block): (usize, usize, usize),
+    init: impl Fn() -> S + Sync + Send,
+    task: impl Fn(&mut S, usize, &mut [MaybeUninit<f32>]) + Sync + Send,
+) {
+    match out {
+        Out::Slice(c) => c[..m * n]
+            .par_chunks_mut(block * n)
+            .enumerate()
+            .for_each_init(&init, |s, (t, rows)| task(s, t, rows)),
+        Out::Rows(consume) => (0..m.div_ceil(block)).into_par_iter().for_each_init(
+            || (init(), Vec::new()),
+            |(s, buf): &mut (S, Vec<MaybeUninit<f32>>), t| {
+                let len = (m - t * block).min(block) * n;
+                buf.resize(len, MaybeUninit::uninit());
+                task(s, t, &mut buf[..len]);
+                // SAFETY: `task` wrote every value of the block.
+                let rows = unsafe { &*(&buf[..len] as *const [MaybeUninit<f32>] as *const [f32]) };
+                consume(t * block, rows);
+            },
+        ),
+    }
+}
+
 /// What is applied to each output value as it is stored: `+ bias[col]`, `+ add[row, col]`
 /// (a row-major `[m, n]` matrix: a residual sum), then ReLU.
 #[derive(Debug, Clone, Copy, Default)]
@@ -140,7 +177,7 @@ pub struct Epilogue<'a> {
 /// dimensions say: callers check availability and pass consistent shapes.
 pub fn matmul(arith: Arith, dims: (usize, usize, usize), a: Strided, b: Strided, c: &mut [f32], ep: Epilogue) {
     assert!(a.covers(dims.0, dims.2), "operands smaller than their dimensions");
-    matmul_into(arith, dims, Left::Strided(a), b, uninit(c), ep)
+    matmul_into(arith, dims, Left::Strided(a), b, Out::Slice(uninit(c)), ep)
 }
 
 /// `a b` (then the epilogue) as a new row-major `[m, n]` vector: the kernels write every
@@ -151,10 +188,24 @@ pub fn matmul_new(arith: Arith, dims: (usize, usize, usize), a: Left, b: Strided
     }
     let len = dims.0 * dims.1;
     let mut c = Vec::with_capacity(len);
-    matmul_into(arith, dims, a, b, &mut c.spare_capacity_mut()[..len], ep);
+    matmul_into(arith, dims, a, b, Out::Slice(&mut c.spare_capacity_mut()[..len]), ep);
     // SAFETY: the kernels wrote all `m * n` values (every tile of every row block).
     unsafe { c.set_len(len) };
     c
+}
+
+/// `a b` (then the epilogue) by blocks of rows, each handed to `consume(r0, rows)` as a
+/// row-major `[rows, n]` slice (see [`Out::Rows`]); blocks arrive in any order, in parallel.
+pub fn matmul_consume(
+    arith: Arith,
+    dims: (usize, usize, usize),
+    a: Strided,
+    b: Strided,
+    ep: Epilogue,
+    consume: &(dyn Fn(usize, &[f32]) + Sync),
+) {
+    assert!(a.covers(dims.0, dims.2), "operands smaller than their dimensions");
+    matmul_into(arith, dims, Left::Strided(a), b, Out::Rows(consume), ep)
 }
 
 /// `c` seen as storage the kernels only write before they read (sound: any f32 is a valid
@@ -166,30 +217,15 @@ fn uninit(c: &mut [f32]) -> &mut [MaybeUninit<f32>] {
 
 /// [`matmul`] into storage that may be uninitialised: on return its first `m * n` values are
 /// written. `Left::Strided` operands are checked by the callers above.
-fn matmul_into(
-    arith: Arith,
-    dims: (usize, usize, usize),
-    a: Left,
-    b: Strided,
-    c: &mut [MaybeUninit<f32>],
-    ep: Epilogue,
-) {
+fn matmul_into(arith: Arith, dims: (usize, usize, usize), a: Left, b: Strided, c: Out, ep: Epilogue) {
     matmul_on(arith, arith == Arith::Bf16 && amx::available(), dims, a, b, c, ep)
 }
 
 /// [`matmul`] with bf16 on AMX (`amx`, which the CPU must have) or on AVX-512 BF16.
-fn matmul_on(
-    arith: Arith,
-    amx: bool,
-    (m, n, k): (usize, usize, usize),
-    a: Left,
-    b: Strided,
-    c: &mut [MaybeUninit<f32>],
-    ep: Epilogue,
-) {
+fn matmul_on(arith: Arith, amx: bool, (m, n, k): (usize, usize, usize), a: Left, b: Strided, c: Out, ep: Epilogue) {
     assert!(arith.available(), "{arith:?} kernels are not available on this CPU");
     assert!(
-        b.covers(k, n) && c.len() >= m * n,
+        b.covers(k, n) && !matches!(&c, Out::Slice(c) if c.len() < m * n),
         "operands smaller than their dimensions"
     );
     assert!(
@@ -413,15 +449,17 @@ fn pack_a<K: Kernel>(r0: usize, m: usize, k: usize, a: Strided, out: &mut [K]) {
 }
 
 #[cfg(target_arch = "x86_64")]
-fn driver<K: Kernel>(m: usize, n: usize, k: usize, a: Left, b: Strided, c: &mut [MaybeUninit<f32>], ep: Epilogue) {
+fn driver<K: Kernel>(m: usize, n: usize, k: usize, a: Left, b: Strided, c: Out, ep: Epilogue) {
     // An empty `k` packs one depth of zeros (the output is the epilogue of zero).
     let kd = k.div_ceil(K::DEPTH).max(1);
     let kc = (KC / K::DEPTH).max(1);
     let bp = pack_b::<K>(k, n, b);
     let panels = n.div_ceil(NR);
-    c[..m * n].par_chunks_mut(MB * MR * n).enumerate().for_each_init(
-        Default::default,
-        |(ap, buf): &mut (Vec<K>, Vec<f32>), (task, c_rows)| {
+    for_each_block(
+        c,
+        (m, n, MB * MR),
+        <(Vec<K>, Vec<f32>)>::default,
+        |(ap, buf): &mut (Vec<K>, Vec<f32>), task, c_rows| {
             let r0 = task * MB * MR;
             let rows = (m - r0).min(MB * MR);
             // A row-major `A` (or one made on demand) is read in place by f32 tiles: packing
@@ -661,7 +699,15 @@ mod tests {
                         relu,
                     };
                     let mut c = vec![f32::NAN; m * n];
-                    matmul_on(arith, amx, (m, n, k), Left::Strided(a), b, uninit(&mut c), ep);
+                    matmul_on(
+                        arith,
+                        amx,
+                        (m, n, k),
+                        Left::Strided(a),
+                        b,
+                        Out::Slice(uninit(&mut c)),
+                        ep,
+                    );
                     // The same rows made on demand, block by block.
                     let fill = |r0: usize, block: &mut [f32]| {
                         for (i, row) in block.chunks_exact_mut(k.max(1)).enumerate() {
@@ -669,7 +715,15 @@ mod tests {
                         }
                     };
                     let mut c_rows = vec![f32::NAN; m * n];
-                    matmul_on(arith, amx, (m, n, k), Left::Rows(&fill), b, uninit(&mut c_rows), ep);
+                    matmul_on(
+                        arith,
+                        amx,
+                        (m, n, k),
+                        Left::Rows(&fill),
+                        b,
+                        Out::Slice(uninit(&mut c_rows)),
+                        ep,
+                    );
                     assert_eq!(c, c_rows, "{arith:?} {m}x{n}x{k}: rows on demand differ");
                     let want = match arith {
                         Arith::F32 => reference((m, n, k), a, b, ep, |x| x),

@@ -18,7 +18,7 @@ use std::arch::x86_64::*;
 
 use rayon::prelude::*;
 
-use super::{Epilogue, Left, Strided, to_bf16};
+use super::{Epilogue, Left, Out, Strided, for_each_block, to_bf16};
 use crate::ops::simd::{lane_mask, tile_masks};
 
 /// Depth of one tile product (bf16 elements), rows of an `A` tile, columns of a `B` tile.
@@ -195,13 +195,15 @@ unsafe fn interleave_rows(even: Option<&[f32]>, odd: Option<&[f32]>, dst: &mut [
 /// # Panics
 /// Without [`available`]; the caller (`gemm::matmul`) has checked the shapes.
 #[cfg(target_arch = "x86_64")]
-pub fn matmul(m: usize, n: usize, k: usize, a: Left, b: Strided, c: &mut [std::mem::MaybeUninit<f32>], ep: Epilogue) {
+pub fn matmul(m: usize, n: usize, k: usize, a: Left, b: Strided, c: Out, ep: Epilogue) {
     assert!(available(), "AMX is not available");
     let kb = k.div_ceil(TK).max(1);
     let bp = pack_b(k, n, b);
-    c[..m * n].par_chunks_mut(2 * T * n).enumerate().for_each_init(
+    for_each_block(
+        c,
+        (m, n, 2 * T),
         || (vec![0u16; 2 * kb * TILE], [0.0f32; 4 * T * T], Vec::new()),
-        |(ap, scratch, buf), (task, c_rows)| {
+        |(ap, scratch, buf), task, c_rows| {
             let r0 = task * 2 * T;
             let rows = (m - r0).min(2 * T);
             a.pack_rows(r0, m, k, rows, buf, |r0, m, a| pack_a(r0, m, k, a, ap));
