@@ -5,7 +5,10 @@
 //!
 //! Positions carry no gradient. On burn-ndarray the influences `[Q, L, K]` are computed on
 //! the host (rayon) from the pyramid's own arrays: there the 4-d broadcast of the same
-//! computation took ~2.5 s for a 19k-point level, the host loop tens of milliseconds. On the
+//! computation took ~2.5 s for a 19k-point level, the host loop tens of milliseconds. At
+//! inference (no autodiff) the whole convolution is one host op instead
+//! (`ops::aggregate::kp_conv_sites`): influences per query inside the aggregation, the
+//! aggregated rows consumed by the kernel product block by block. On the
 //! Cube backends the same broadcast runs on the device from positions uploaded once per batch
 //! ([`Neighbourhood::Device`]), so nothing is read back.
 

@@ -509,7 +509,10 @@ fn driver<K: Kernel>(m: usize, n: usize, k: usize, a: Left, b: Strided, c: Out, 
                                 first,
                                 last,
                             };
-                            run_tile::<K>(depth, a_slice, lda, b_slice, tile, ep, p * NR);
+                            match lda {
+                                0 => run_tile::<K, false>(depth, a_slice, 0, b_slice, tile, ep, p * NR),
+                                _ => run_tile::<K, true>(depth, a_slice, lda, b_slice, tile, ep, p * NR),
+                            }
                         }
                     }
                 }
@@ -533,29 +536,7 @@ struct TileOut {
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn run_tile<K: Kernel>(
-    depth: usize,
-    a: *const K,
-    lda: usize,
-    b: *const K,
-    out: TileOut,
-    ep: Epilogue,
-    col0: usize,
-) {
-    // SAFETY: the caller's contract (see `driver`); `lda > 0` only for direct tiles.
-    unsafe {
-        if lda > 0 {
-            rows_of::<K, true>(depth, a, lda, b, out, ep, col0)
-        } else {
-            rows_of::<K, false>(depth, a, 0, b, out, ep, col0)
-        }
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-#[inline]
-unsafe fn rows_of<K: Kernel, const DIRECT: bool>(
+unsafe fn run_tile<K: Kernel, const DIRECT: bool>(
     depth: usize,
     a: *const K,
     lda: usize,

@@ -7,7 +7,7 @@
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
 
-use super::inference::ConvSites;
+use super::inference::Conv;
 
 /// Whether the CPU runs this kernel.
 pub fn available() -> bool {
@@ -29,26 +29,17 @@ pub fn fits(kernel: usize) -> bool {
 
 const KP: usize = 15;
 
-/// Query `q` of `s` with neighbours `nb`: writes `row [K * C]`. `scratch` holds at least
-/// `16 * nb.len()` values, `slots` any capacity.
+/// Query `q` of the convolution: writes its row `[K * C]`. `scratch` holds at least
+/// `16 * limit` values, `slots` any capacity.
 ///
 /// # Safety
-/// The CPU has AVX-512F ([`available`]), `s.kernel.len() == 15` ([`fits`]), `f` holds
+/// The CPU has AVX-512F ([`available`]), the kernel has 15 points ([`fits`]), `conv.f` holds
 /// `supports * c` values and `row` `15 * c`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-#[allow(clippy::too_many_arguments)]
-pub unsafe fn query(
-    s: &ConvSites,
-    q: usize,
-    nb: &[u32],
-    f: &[f32],
-    c: usize,
-    positive: &[bool],
-    row: &mut [f32],
-    scratch: &mut [f32],
-    slots: &mut Vec<usize>,
-) {
+pub unsafe fn query(conv: &Conv, q: usize, row: &mut [f32], scratch: &mut [f32], slots: &mut Vec<usize>) {
+    let (s, f, c) = (conv.sites, conv.f, conv.c);
+    let nb = &s.neighbors[q * s.limit..(q + 1) * s.limit];
     debug_assert!(s.kernel.len() == KP && row.len() == KP * c && scratch.len() >= 16 * nb.len());
     // The kernel's coordinates in lanes; lane 15 sits beyond any reach.
     let far = [1e6f32; 3];
@@ -70,7 +61,7 @@ pub unsafe fn query(
     for &j in nb {
         let j = j as usize;
         let Some(sp) = s.support.get(j) else { continue };
-        count += positive[j] as usize;
+        count += conv.positive[j] as usize;
         // As the portable path: (s - q) - k, squares summed in order, 1 - d / extent.
         let dx = _mm512_sub_ps(_mm512_set1_ps(sp[0] - p[0]), kx);
         let dy = _mm512_sub_ps(_mm512_set1_ps(sp[1] - p[1]), ky);
@@ -110,17 +101,6 @@ pub unsafe fn query(
 
 /// Never called off x86-64 ([`available`] is false there).
 #[cfg(not(target_arch = "x86_64"))]
-#[allow(clippy::too_many_arguments)]
-pub unsafe fn query(
-    _: &ConvSites,
-    _: usize,
-    _: &[u32],
-    _: &[f32],
-    _: usize,
-    _: &[bool],
-    _: &mut [f32],
-    _: &mut [f32],
-    _: &mut Vec<usize>,
-) {
+pub unsafe fn query(_: &Conv, _: usize, _: &mut [f32], _: &mut [f32], _: &mut Vec<usize>) {
     unreachable!("the AVX-512 aggregation runs on x86-64 only")
 }

@@ -68,33 +68,56 @@ pub fn kp_aggregate_sites(features: Tensor<2>, sites: Arc<ConvSites>) -> Tensor<
     ))
 }
 
-/// The convolution [`SiteAggregateOps::kp_conv_sites`] on the host: `w [K * C, c_out]`.
-pub(crate) fn convolve(f: &[f32], w: &[f32], c_out: usize, s: &ConvSites, level: Level, arith: Arith) -> Vec<f32> {
-    let (k, l) = (s.kernel.len(), s.limit);
-    let c = f.len() / s.support.len().max(1);
-    let positive = positive_rows(f, c);
-    let vector = level == Level::Avx512 && super::avx512::fits(k);
-    let fill = |r0: usize, block: &mut [f32]| {
+/// One convolution's inputs as the per-query kernels read them.
+pub(crate) struct Conv<'a> {
+    pub sites: &'a ConvSites,
+    /// `[supports, c]`.
+    pub f: &'a [f32],
+    pub c: usize,
+    /// Whether each support's features sum above zero (the neighbours that count).
+    pub positive: Vec<bool>,
+    /// The AVX-512 kernel, else the portable one.
+    pub vector: bool,
+}
+
+impl<'a> Conv<'a> {
+    fn new(f: &'a [f32], sites: &'a ConvSites, level: Level) -> Self {
+        let c = f.len() / sites.support.len().max(1);
+        Conv {
+            sites,
+            f,
+            c,
+            positive: positive_rows(f, c),
+            vector: level == Level::Avx512 && super::avx512::fits(sites.kernel.len()),
+        }
+    }
+
+    /// Rows `r0..` of the aggregation into `block` (whole `[K * C]` rows, overwritten).
+    fn fill(&self, r0: usize, block: &mut [f32]) {
+        let (k, l) = (self.sites.kernel.len(), self.sites.limit);
         let mut scratch = vec![0.0f32; l * 16.max(k)];
         let mut slots = Vec::with_capacity(l);
-        for (i, row) in block.chunks_exact_mut((k * c).max(1)).enumerate() {
-            let q = r0 + i;
-            let nb = &s.neighbors[q * l..(q + 1) * l];
-            if vector {
-                // SAFETY: `fits` and `available` hold; the slices have the sizes it reads.
-                unsafe { super::avx512::query(s, q, nb, f, c, &positive, row, &mut scratch, &mut slots) };
+        for (i, row) in block.chunks_exact_mut((k * self.c).max(1)).enumerate() {
+            if self.vector {
+                // SAFETY: `fits` and `available` hold; `row` is one whole output row.
+                unsafe { super::avx512::query(self, r0 + i, row, &mut scratch, &mut slots) };
             } else {
-                row.fill(0.0);
-                portable_query(s, q, nb, f, c, &positive, row, &mut scratch);
+                portable_query(self, r0 + i, row, &mut scratch);
             }
         }
-    };
-    let b = Strided::row_major(w, c_out);
+    }
+}
+
+/// The convolution [`SiteAggregateOps::kp_conv_sites`] on the host: `w [K * C, c_out]`.
+pub(crate) fn convolve(f: &[f32], w: &[f32], c_out: usize, s: &ConvSites, level: Level, arith: Arith) -> Vec<f32> {
+    let conv = Conv::new(f, s, level);
+    let fill = |r0: usize, block: &mut [f32]| conv.fill(r0, block);
+    let dims = (s.query.len(), c_out, s.kernel.len() * conv.c);
     matmul_new(
         arith,
-        (s.query.len(), c_out, k * c),
+        dims,
         Left::Rows(&fill),
-        b,
+        Strided::row_major(w, c_out),
         Epilogue::default(),
     )
 }
@@ -132,46 +155,23 @@ const QUERIES_PER_TASK: usize = 32;
 
 /// `[queries, K * C]` from features `f [supports, C]`.
 pub(crate) fn aggregate(f: &[f32], s: &ConvSites, level: Level) -> Vec<f32> {
-    let (k, l) = (s.kernel.len(), s.limit);
-    let c = f.len() / s.support.len().max(1);
-    let positive = positive_rows(f, c);
-    let mut out = vec![0.0f32; s.query.len() * k * c];
-    if c == 0 || k == 0 {
-        return out;
+    let conv = Conv::new(f, s, level);
+    let width = s.kernel.len() * conv.c;
+    let mut out = vec![0.0f32; s.query.len() * width];
+    if width > 0 {
+        out.par_chunks_mut(QUERIES_PER_TASK * width)
+            .enumerate()
+            .for_each(|(t, rows)| conv.fill(t * QUERIES_PER_TASK, rows));
     }
-    let vector = level == Level::Avx512 && super::avx512::fits(k);
-    out.par_chunks_mut(QUERIES_PER_TASK * k * c)
-        .enumerate()
-        .for_each(|(t, rows)| {
-            let mut scratch = vec![0.0f32; l * 16.max(k)];
-            let mut slots = Vec::with_capacity(l);
-            for (i, row) in rows.chunks_exact_mut(k * c).enumerate() {
-                let q = t * QUERIES_PER_TASK + i;
-                let nb = &s.neighbors[q * l..(q + 1) * l];
-                if vector {
-                    // SAFETY: `fits` and `available` hold; the slices have the sizes it reads.
-                    unsafe { super::avx512::query(s, q, nb, f, c, &positive, row, &mut scratch, &mut slots) };
-                } else {
-                    portable_query(s, q, nb, f, c, &positive, row, &mut scratch);
-                }
-            }
-        });
     out
 }
 
 /// One query: influences into `h [limit, K]`, then the weighted sums, then the division by
-/// the count of positive neighbours.
-#[allow(clippy::too_many_arguments)]
-fn portable_query(
-    s: &ConvSites,
-    q: usize,
-    nb: &[u32],
-    f: &[f32],
-    c: usize,
-    positive: &[bool],
-    row: &mut [f32],
-    h: &mut [f32],
-) {
+/// the count of positive neighbours; `row` is overwritten.
+fn portable_query(conv: &Conv, q: usize, row: &mut [f32], h: &mut [f32]) {
+    let (s, f, c) = (conv.sites, conv.f, conv.c);
+    let nb = &s.neighbors[q * s.limit..(q + 1) * s.limit];
+    row.fill(0.0);
     let k = s.kernel.len();
     influence_row(&s.query[q], &s.support, nb, &s.kernel, s.extent, &mut h[..nb.len() * k]);
     let mut count = 0usize;
@@ -180,7 +180,7 @@ fn portable_query(
         if j >= s.support.len() {
             continue;
         }
-        count += positive[j] as usize;
+        count += conv.positive[j] as usize;
         let fj = &f[j * c..(j + 1) * c];
         for (ki, &w) in h[li * k..(li + 1) * k].iter().enumerate() {
             if w != 0.0 {
