@@ -509,9 +509,15 @@ fn driver<K: Kernel>(m: usize, n: usize, k: usize, a: Left, b: Strided, c: Out, 
                                 first,
                                 last,
                             };
+                            let inp = TileIn {
+                                depth,
+                                a: a_slice,
+                                lda,
+                                b: b_slice,
+                            };
                             match lda {
-                                0 => run_tile::<K, false>(depth, a_slice, 0, b_slice, tile, ep, p * NR),
-                                _ => run_tile::<K, true>(depth, a_slice, lda, b_slice, tile, ep, p * NR),
+                                0 => run_tile::<K, false>(inp, tile, ep, p * NR),
+                                _ => run_tile::<K, true>(inp, tile, ep, p * NR),
                             }
                         }
                     }
@@ -534,32 +540,34 @@ struct TileOut {
     last: bool,
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn run_tile<K: Kernel, const DIRECT: bool>(
+/// What a register tile reads: `depth` packed depths of `a` (packed, or `DIRECT` rows at
+/// stride `lda`) and of `b`'s panel.
+#[derive(Clone, Copy)]
+struct TileIn<K> {
     depth: usize,
     a: *const K,
     lda: usize,
     b: *const K,
-    out: TileOut,
-    ep: Epilogue,
-    col0: usize,
-) {
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn run_tile<K: Kernel, const DIRECT: bool>(inp: TileIn<K>, out: TileOut, ep: Epilogue, col0: usize) {
     // SAFETY: the caller's contract (see `driver`).
     unsafe {
         match out.rows {
-            12 => tile_rows::<K, 12, DIRECT>(depth, a, lda, b, out, ep, col0),
-            11 => tile_rows::<K, 11, DIRECT>(depth, a, lda, b, out, ep, col0),
-            10 => tile_rows::<K, 10, DIRECT>(depth, a, lda, b, out, ep, col0),
-            9 => tile_rows::<K, 9, DIRECT>(depth, a, lda, b, out, ep, col0),
-            8 => tile_rows::<K, 8, DIRECT>(depth, a, lda, b, out, ep, col0),
-            7 => tile_rows::<K, 7, DIRECT>(depth, a, lda, b, out, ep, col0),
-            6 => tile_rows::<K, 6, DIRECT>(depth, a, lda, b, out, ep, col0),
-            5 => tile_rows::<K, 5, DIRECT>(depth, a, lda, b, out, ep, col0),
-            4 => tile_rows::<K, 4, DIRECT>(depth, a, lda, b, out, ep, col0),
-            3 => tile_rows::<K, 3, DIRECT>(depth, a, lda, b, out, ep, col0),
-            2 => tile_rows::<K, 2, DIRECT>(depth, a, lda, b, out, ep, col0),
-            _ => tile_rows::<K, 1, DIRECT>(depth, a, lda, b, out, ep, col0),
+            12 => tile_rows::<K, 12, DIRECT>(inp, out, ep, col0),
+            11 => tile_rows::<K, 11, DIRECT>(inp, out, ep, col0),
+            10 => tile_rows::<K, 10, DIRECT>(inp, out, ep, col0),
+            9 => tile_rows::<K, 9, DIRECT>(inp, out, ep, col0),
+            8 => tile_rows::<K, 8, DIRECT>(inp, out, ep, col0),
+            7 => tile_rows::<K, 7, DIRECT>(inp, out, ep, col0),
+            6 => tile_rows::<K, 6, DIRECT>(inp, out, ep, col0),
+            5 => tile_rows::<K, 5, DIRECT>(inp, out, ep, col0),
+            4 => tile_rows::<K, 4, DIRECT>(inp, out, ep, col0),
+            3 => tile_rows::<K, 3, DIRECT>(inp, out, ep, col0),
+            2 => tile_rows::<K, 2, DIRECT>(inp, out, ep, col0),
+            _ => tile_rows::<K, 1, DIRECT>(inp, out, ep, col0),
         }
     }
 }
@@ -568,10 +576,7 @@ unsafe fn run_tile<K: Kernel, const DIRECT: bool>(
 #[target_feature(enable = "avx512f")]
 #[inline]
 unsafe fn tile_rows<K: Kernel, const R: usize, const DIRECT: bool>(
-    depth: usize,
-    a: *const K,
-    lda: usize,
-    b: *const K,
+    TileIn { depth, a, lda, b }: TileIn<K>,
     out: TileOut,
     ep: Epilogue,
     col0: usize,
