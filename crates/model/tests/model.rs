@@ -105,6 +105,31 @@ fn the_transformation_loss_is_the_papers_l1_norm() {
     );
 }
 
+/// The fused inference paths (no autodiff: one-op instance norms, KPConv with its influences
+/// inside and its product fed block by block, the max pool without winners, LayerNorm in one
+/// pass, the GEMM epilogues) against the training device's ops with a backward on the same
+/// seeded model and batch: the same features and the same superpoints.
+#[cfg(feature = "ndarray")]
+#[test]
+fn inference_paths_match_the_training_paths() {
+    use superreg_model::host::floats;
+    let (cfg, pcfg) = configs();
+    let (pyr, _) = two_pairs(&pcfg);
+    let pairs = [&pyr[0], &pyr[2]];
+    let run = |device: &burn::tensor::Device| {
+        let out = cfg.init(device).forward(&to_batch(&pairs, 1, device));
+        [floats(out.src.feats), floats(out.tgt.feats)]
+    };
+    let (inference, training) = (run(&superreg_model::inference_device()), run(&training_device()));
+    for (what, (a, b)) in ["source", "target"].iter().zip(inference.iter().zip(&training)) {
+        assert_eq!(a.len(), b.len());
+        assert!(a.iter().any(|&v| v != 0.0), "{what} features are all zero");
+        let d = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        // LayerNorm outputs (unit scale): f32 sums in another order only.
+        assert!(d < 1e-4, "{what} features differ by {d}");
+    }
+}
+
 /// The lavapipe (wgpu) side of the comparisons; `inference_device()` may be CUDA when that
 /// feature is built too.
 #[cfg(all(feature = "ndarray", feature = "wgpu"))]
