@@ -13,6 +13,7 @@
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
 
+use std::cell::Cell;
 use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
@@ -258,6 +259,13 @@ pub fn to_bf16(x: f32) -> u16 {
     (bits.wrapping_add(round) >> 16) as u16
 }
 
+thread_local! {
+    /// Packed `B` panels, kept by each thread for its next product: a fresh vector for each
+    /// product (zeroed, then written) made packing a fifth of a 512-row linear layer's time.
+    static F32_PANELS: Cell<Vec<f32>> = const { Cell::new(Vec::new()) };
+    static BF16_PANELS: Cell<Vec<Bf16>> = const { Cell::new(Vec::new()) };
+}
+
 /// The packed element type and the micro-kernel of one arithmetic.
 trait Kernel: Copy + Default + Send + Sync + 'static {
     /// Depth of `k` one packed element covers (1 for f32, a pair for bf16).
@@ -266,6 +274,10 @@ trait Kernel: Copy + Default + Send + Sync + 'static {
     fn pack(values: [f32; 2]) -> Self;
     /// Whether a row-major `A` is read in place (`DIRECT` tiles), not packed.
     const DIRECT: bool;
+    /// This thread's storage for packed `B` panels, taken by a product (empty while another
+    /// product on this thread holds it) and given back ([`Kernel::put_scratch`]) after it.
+    fn take_scratch() -> Vec<Self>;
+    fn put_scratch(v: Vec<Self>);
     /// `acc[r] += a[kk, r] * b[kk, 0..32]` over `kc` packed depths: `a` packed (`a[kk * MR +
     /// r]`) or, with `DIRECT`, row-major in place (`a[r * lda + kk]`).
     ///
@@ -285,6 +297,12 @@ trait Kernel: Copy + Default + Send + Sync + 'static {
 impl Kernel for f32 {
     const DEPTH: usize = 1;
     const DIRECT: bool = true;
+    fn take_scratch() -> Vec<f32> {
+        F32_PANELS.take()
+    }
+    fn put_scratch(v: Vec<f32>) {
+        F32_PANELS.set(v)
+    }
     fn pack(values: [f32; 2]) -> Self {
         values[0]
     }
@@ -335,6 +353,12 @@ struct Bf16(u32);
 impl Kernel for Bf16 {
     const DEPTH: usize = 2;
     const DIRECT: bool = false;
+    fn take_scratch() -> Vec<Bf16> {
+        BF16_PANELS.take()
+    }
+    fn put_scratch(v: Vec<Bf16>) {
+        BF16_PANELS.set(v)
+    }
     fn pack(values: [f32; 2]) -> Self {
         Bf16(to_bf16(values[0]) as u32 | (to_bf16(values[1]) as u32) << 16)
     }
@@ -374,47 +398,57 @@ unsafe fn tile_bf16<const R: usize>(kc: usize, a: *const Bf16, b: *const Bf16, a
     *acc = t;
 }
 
-/// Packs `b [k, n]` into `ceil(n / 32)` panels of `[max(1, ceil(k / DEPTH)), 32]` elements.
-fn pack_b<K: Kernel>(k: usize, n: usize, b: Strided) -> Vec<K> {
+/// Packs `b [k, n]` into `ceil(n / 32)` panels of `[max(1, ceil(k / DEPTH)), 32]` elements
+/// (zero past `k` and `n`; every element is written) at the start of `packed`, which grows
+/// when short.
+fn pack_b<K: Kernel>(k: usize, n: usize, b: Strided, packed: &mut Vec<K>) {
     let kd = k.div_ceil(K::DEPTH).max(1);
-    let mut packed = vec![K::default(); n.div_ceil(NR) * kd * NR];
-    if b.rows == 1 && K::DEPTH == 1 {
+    let len = n.div_ceil(NR) * kd * NR;
+    if packed.len() < len {
+        packed.resize(len, K::default());
+    }
+    let packed = &mut packed[..len];
+    if b.rows == 1 && K::DEPTH == 1 && k > 0 {
         // `b` transposed in memory (each column contiguous, as `y^T` of a row-major `y`): read
         // each column once and scatter it down its panel.
         packed.par_chunks_mut(kd * NR).enumerate().for_each(|(p, panel)| {
-            for l in 0..NR.min(n - p * NR) {
-                let col = &b.data[(p * NR + l) * b.cols..(p * NR + l) * b.cols + k];
-                for (d, &x) in col.iter().enumerate() {
-                    panel[d * NR + l] = K::pack([x, 0.0]);
+            let w = NR.min(n - p * NR);
+            for l in 0..NR {
+                if l < w {
+                    let col = &b.data[(p * NR + l) * b.cols..(p * NR + l) * b.cols + k];
+                    for (d, &x) in col.iter().enumerate() {
+                        panel[d * NR + l] = K::pack([x, 0.0]);
+                    }
+                } else {
+                    (0..kd).for_each(|d| panel[d * NR + l] = K::default());
                 }
             }
         });
-        return packed;
+        return;
     }
-    if b.cols == 1 && K::DEPTH == 1 {
+    if b.cols == 1 && K::DEPTH == 1 && k > 0 {
         // `b` row-major (a weight matrix): each panel row is a run of up to 32 contiguous values.
         packed.par_chunks_mut(kd * NR).enumerate().for_each(|(p, panel)| {
             let w = NR.min(n - p * NR);
-            for (d, row) in panel.chunks_mut(NR).take(k).enumerate() {
-                for (e, &x) in row.iter_mut().zip(&b.data[d * b.rows + p * NR..][..w]) {
+            for (d, row) in panel.chunks_mut(NR).enumerate() {
+                let (run, pad) = row.split_at_mut(w);
+                for (e, &x) in run.iter_mut().zip(&b.data[d * b.rows + p * NR..][..w]) {
                     *e = K::pack([x, 0.0]);
                 }
+                pad.fill(K::default()); // lanes no tile stores, kept finite
             }
         });
-        return packed;
+        return;
     }
     packed.par_chunks_mut(kd * NR).enumerate().for_each(|(p, panel)| {
         for (kk, row) in panel.chunks_mut(NR).enumerate() {
             for (l, e) in row.iter_mut().enumerate() {
                 let col = p * NR + l;
-                if col < n {
-                    let at = |d: usize| if d < k { b.at(d, col) } else { 0.0 };
-                    *e = K::pack([at(kk * K::DEPTH), at(kk * K::DEPTH + 1)]);
-                }
+                let at = |d: usize| if d < k && col < n { b.at(d, col) } else { 0.0 };
+                *e = K::pack([at(kk * K::DEPTH), at(kk * K::DEPTH + 1)]);
             }
         }
     });
-    packed
 }
 
 /// Packs rows `r0..r0 + MB * MR` of `a [m, k]` into `MB` panels of `[max(1, ceil(k / DEPTH)), MR]`.
@@ -453,7 +487,8 @@ fn driver<K: Kernel>(m: usize, n: usize, k: usize, a: Left, b: Strided, c: Out, 
     // An empty `k` packs one depth of zeros (the output is the epilogue of zero).
     let kd = k.div_ceil(K::DEPTH).max(1);
     let kc = (KC / K::DEPTH).max(1);
-    let bp = pack_b::<K>(k, n, b);
+    let mut bp = K::take_scratch();
+    pack_b::<K>(k, n, b, &mut bp);
     let panels = n.div_ceil(NR);
     for_each_block(
         c,
@@ -525,6 +560,7 @@ fn driver<K: Kernel>(m: usize, n: usize, k: usize, a: Left, b: Strided, c: Out, 
             }
         },
     );
+    K::put_scratch(bp);
 }
 
 /// Where a register tile goes: `rows x cols` values at `c` (row stride `ldc`), the first
@@ -650,7 +686,8 @@ mod tests {
 
     /// Sizes with every kind of tail: rows past a tile and a task, columns past a vector and
     /// a panel, depths past a slice of `k` and odd (a bf16 pair half empty); transposed
-    /// operands; bias, a sum and ReLU.
+    /// operands; bias, a sum and ReLU. One thread runs them in this order, so the products
+    /// after `50 x 70 x 600` pack into the storage it left (no stale depth may leak in).
     #[test]
     fn products_match_f64_on_tails_strides_and_epilogues() {
         let bf16 = |x: f32| f32::from_bits((to_bf16(x) as u32) << 16);

@@ -77,9 +77,24 @@ fn request_tile_state() -> bool {
 /// Packs `b [k, n]` into column groups of 16, each `max(1, ceil(k / 32))` VNNI tiles (groups
 /// rounded up to an even count, so every 32-column block has two).
 pub(crate) fn pack_b(k: usize, n: usize, b: Strided) -> Vec<u16> {
+    let mut packed = Vec::new();
+    pack_b_into(k, n, b, &mut packed);
+    packed
+}
+
+/// [`pack_b`] into the start of `packed` (grown when short, its region zeroed first), which
+/// products reuse: a fresh vector for each one was a pass of zeroing and new pages.
+fn pack_b_into(k: usize, n: usize, b: Strided, packed: &mut Vec<u16>) {
     let kb = k.div_ceil(TK).max(1);
     let groups = n.div_ceil(2 * T) * 2;
-    let mut packed = vec![0u16; groups * kb * TILE];
+    let len = groups * kb * TILE;
+    if packed.len() < len {
+        packed.clear();
+        packed.resize(len, 0);
+    } else {
+        packed[..len].fill(0);
+    }
+    let packed = &mut packed[..len];
     #[cfg(target_arch = "x86_64")]
     if b.cols == 1 {
         // Contiguous rows: two rows of 16 values converted and interleaved per tile row.
@@ -96,7 +111,7 @@ pub(crate) fn pack_b(k: usize, n: usize, b: Strided) -> Vec<u16> {
                 unsafe { interleave_rows(line(d), line(d + 1), row) };
             }
         });
-        return packed;
+        return;
     }
     packed.par_chunks_mut(kb * TILE).enumerate().for_each(|(g, group)| {
         for (blk, tile) in group.chunks_mut(TILE).enumerate() {
@@ -113,7 +128,6 @@ pub(crate) fn pack_b(k: usize, n: usize, b: Strided) -> Vec<u16> {
             }
         }
     });
-    packed
 }
 
 /// Packs rows `r0..r0 + 32` of `a [m, k]` into two row groups of `max(1, ceil(k / 32))` tiles.
@@ -198,7 +212,8 @@ unsafe fn interleave_rows(even: Option<&[f32]>, odd: Option<&[f32]>, dst: &mut [
 pub fn matmul(m: usize, n: usize, k: usize, a: Left, b: Strided, c: Out, ep: Epilogue) {
     assert!(available(), "AMX is not available");
     let kb = k.div_ceil(TK).max(1);
-    let bp = pack_b(k, n, b);
+    let mut bp = PANELS.take();
+    pack_b_into(k, n, b, &mut bp);
     for_each_block(
         c,
         (m, n, 2 * T),
@@ -236,6 +251,12 @@ pub fn matmul(m: usize, n: usize, k: usize, a: Left, b: Strided, c: Out, ep: Epi
             }
         },
     );
+    PANELS.set(bp);
+}
+
+thread_local! {
+    /// This thread's packed `B` storage for its next product (see [`pack_b_into`]).
+    static PANELS: std::cell::Cell<Vec<u16>> = const { std::cell::Cell::new(Vec::new()) };
 }
 
 /// Eight tiles of 16 rows x 64 bytes (palette 1).
