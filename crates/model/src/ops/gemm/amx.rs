@@ -77,24 +77,19 @@ fn request_tile_state() -> bool {
 /// Packs `b [k, n]` into column groups of 16, each `max(1, ceil(k / 32))` VNNI tiles (groups
 /// rounded up to an even count, so every 32-column block has two).
 pub(crate) fn pack_b(k: usize, n: usize, b: Strided) -> Vec<u16> {
-    let mut packed = Vec::new();
-    pack_b_into(k, n, b, &mut packed);
+    let mut packed = vec![0u16; packed_b_len(k, n)];
+    fill_b(k, n, b, &mut packed);
     packed
 }
 
-/// [`pack_b`] into the start of `packed` (grown when short, its region zeroed first), which
-/// products reuse: a fresh vector for each one was a pass of zeroing and new pages.
-fn pack_b_into(k: usize, n: usize, b: Strided, packed: &mut Vec<u16>) {
+/// Values [`pack_b`]'s panels take.
+fn packed_b_len(k: usize, n: usize) -> usize {
+    n.div_ceil(2 * T) * 2 * k.div_ceil(TK).max(1) * TILE
+}
+
+/// Writes [`pack_b`]'s panels into `packed` (zeroed, [`packed_b_len`] values).
+fn fill_b(k: usize, n: usize, b: Strided, packed: &mut [u16]) {
     let kb = k.div_ceil(TK).max(1);
-    let groups = n.div_ceil(2 * T) * 2;
-    let len = groups * kb * TILE;
-    if packed.len() < len {
-        packed.clear();
-        packed.resize(len, 0);
-    } else {
-        packed[..len].fill(0);
-    }
-    let packed = &mut packed[..len];
     #[cfg(target_arch = "x86_64")]
     if b.cols == 1 {
         // Contiguous rows: two rows of 16 values converted and interleaved per tile row.
@@ -212,8 +207,15 @@ unsafe fn interleave_rows(even: Option<&[f32]>, odd: Option<&[f32]>, dst: &mut [
 pub fn matmul(m: usize, n: usize, k: usize, a: Left, b: Strided, c: Out, ep: Epilogue) {
     assert!(available(), "AMX is not available");
     let kb = k.div_ceil(TK).max(1);
-    let mut bp = PANELS.take();
-    pack_b_into(k, n, b, &mut bp);
+    // The panels go into storage this thread keeps: a fresh vector for each product was a
+    // pass of zeroing and new pages.
+    let (mut bp, len) = (PANELS.take(), packed_b_len(k, n));
+    if bp.len() < len {
+        bp = vec![0; len];
+    } else {
+        bp[..len].fill(0);
+    }
+    fill_b(k, n, b, &mut bp[..len]);
     for_each_block(
         c,
         (m, n, 2 * T),
@@ -255,7 +257,7 @@ pub fn matmul(m: usize, n: usize, k: usize, a: Left, b: Strided, c: Out, ep: Epi
 }
 
 thread_local! {
-    /// This thread's packed `B` storage for its next product (see [`pack_b_into`]).
+    /// This thread's packed `B` storage for its next product.
     static PANELS: std::cell::Cell<Vec<u16>> = const { std::cell::Cell::new(Vec::new()) };
 }
 
