@@ -5,6 +5,8 @@
 //! `BENCHMARKS.md`).
 
 use std::hint::black_box;
+
+use rayon::prelude::*;
 #[path = "../../../tests/common/timing.rs"]
 mod timing;
 
@@ -66,6 +68,40 @@ fn main() {
             });
             report(&format!("gemm {m}x{k}x{nn} ({arith:?})"), 2.0 * (m * k * nn) as f64, ms);
         }
+        // The candidate crate (its AVX2 / FMA kernels on stable Rust; no `rayon` feature in
+        // this build), for the same product: one call per thread on its share of the rows.
+        let ms = median_ms(20, || {
+            let share = m.div_ceil(rayon::current_num_threads());
+            c.par_chunks_mut(share * nn).enumerate().for_each(|(t, c)| {
+                let rows = c.len() / nn;
+                // SAFETY: row-major `[rows, k]` (from row `t * share`), `[k, nn]` and `[rows, nn]`.
+                unsafe {
+                    ::gemm::gemm(
+                        rows,
+                        nn,
+                        k,
+                        c.as_mut_ptr(),
+                        1,
+                        nn as isize,
+                        false,
+                        a[t * share * k..].as_ptr(),
+                        1,
+                        k as isize,
+                        b.as_ptr(),
+                        1,
+                        nn as isize,
+                        0.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        ::gemm::Parallelism::None,
+                    )
+                }
+            });
+            black_box(&c);
+        });
+        report(&format!("gemm crate {m}x{k}x{nn}"), 2.0 * (m * k * nn) as f64, ms);
     }
     let (q, k, v) = (x.clone(), x.clone() * 0.5, x.clone() * 2.0);
     for p in precisions.iter().filter(|p| p.supported_on(&device)) {

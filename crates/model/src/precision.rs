@@ -5,7 +5,7 @@
 //! statistics, the matching, the Kabsch solve and the losses stay f32.
 //!
 //! On burn-ndarray the dense products go to the host GEMM kernels (`ops::dense`) where the
-//! CPU has them: f32 on AVX-512, bf16 (inputs rounded, f32 accumulation) on AMX where the CPU
+//! CPU has them: f32 on AVX-512 or AVX2 + FMA, bf16 (inputs rounded, f32 accumulation) on AMX where the CPU
 //! has it and on AVX-512 BF16 otherwise (no faster than f32 there: it only rounds). The
 //! attention's products run in bf16 on AMX (inference, heads of 32k columns) and in f32
 //! otherwise. Elsewhere the products are the backend's matmul.

@@ -2,7 +2,7 @@
 //! `x y^T` (the matching's correlation) on the host GEMM kernels (`gemm`), each one operation
 //! with a hand-written backward (`dx = dy W^T`, `dW = x^T dy`, `db = sum(dy)`; `dx = dc y`,
 //! `dy = dc^T x`), strided products of the same kernels in f32.
-//! Only on burn-ndarray and where the CPU has AVX-512 ([`Arith::available`]); elsewhere the
+//! Only on burn-ndarray and where the CPU has AVX-512 or AVX2 + FMA ([`Arith::available`]); elsewhere the
 //! layers keep the backend's own matmul (see `precision`).
 
 // burn-ndarray is deprecated upstream, but it is our fastest CPU backend (see backend.rs).

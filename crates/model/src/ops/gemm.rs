@@ -1,11 +1,13 @@
-//! Host matrix products on AVX-512, in f32 and in bf16 (AVX-512 BF16's `vdpbf16ps`: bf16
-//! inputs, f32 accumulation), with the bias and ReLU applied as the tile is stored.
+//! Host matrix products in f32 (AVX-512, or AVX2 + FMA on CPUs without it) and in bf16
+//! (AVX-512 BF16's `vdpbf16ps` or AMX: bf16 inputs, f32 accumulation), with the bias and ReLU
+//! applied as the tile is stored.
 //!
 //! Why our own: burn-ndarray's matmul (`matrixmultiply`) reached ~125 GFLOP/s on the
 //! transformer's linear layers here, about half of the machine's f32 ceiling, and the `gemm`
-//! crate's AVX-512 kernels need its nightly feature; neither has bf16. The scheme is the usual
-//! one: `B` is packed once into 32-column panels (zero-padded), each task packs its block of
-//! 48 rows of `A` into 12-row panels, and a 12 x 32 register tile (24 accumulators) runs over
+//! crate's AVX-512 kernels need its nightly feature; neither has bf16 or the epilogues. The
+//! scheme is the usual one: `B` is packed once into 32-column panels (zero-padded), each task
+//! packs its block of 48 rows of `A` into 12-row panels (or reads them in place), and a
+//! 12 x 32 register tile (24 accumulators; on AVX2 four 6 x 16 sub-tiles, `avx2`) runs over
 //! 256-deep slices of `k`, so a panel slice (32 KiB) stays in L1 across the task's four tiles.
 //! Rows of `A` and `B` may have any strides (a transposed operand is a stride swap), which the
 //! backward passes use.
@@ -19,6 +21,7 @@ use std::mem::MaybeUninit;
 use rayon::prelude::*;
 
 pub(crate) mod amx;
+pub(crate) mod avx2;
 
 /// Rows of a register tile.
 const MR: usize = 12;
@@ -38,20 +41,50 @@ pub enum Arith {
 }
 
 impl Arith {
-    /// Whether this CPU runs the kernels of `self`.
+    /// Whether this CPU runs the kernels of `self`: f32 on AVX-512 or AVX2 + FMA, bf16 on
+    /// AVX-512 BF16.
     pub fn available(self) -> bool {
+        Isa::best(self).is_some()
+    }
+}
+
+/// The instructions a product runs on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Isa {
+    /// f32 only.
+    Avx2,
+    /// f32, and bf16 with AVX-512 BF16.
+    Avx512,
+    /// bf16 only.
+    Amx,
+}
+
+impl Isa {
+    /// Whether this CPU runs `arith` on `self`.
+    fn runs(self, arith: Arith) -> bool {
         #[cfg(target_arch = "x86_64")]
         {
-            let f = std::is_x86_feature_detected!("avx512f");
-            match self {
-                Arith::F32 => f,
-                Arith::Bf16 => f && std::is_x86_feature_detected!("avx512bf16"),
+            let avx512 = std::is_x86_feature_detected!("avx512f");
+            match (self, arith) {
+                (Isa::Avx2, Arith::F32) => avx2::available(),
+                (Isa::Avx512, Arith::F32) => avx512,
+                (Isa::Avx512, Arith::Bf16) => avx512 && std::is_x86_feature_detected!("avx512bf16"),
+                (Isa::Amx, Arith::Bf16) => amx::available(),
+                (Isa::Avx2, Arith::Bf16) | (Isa::Amx, Arith::F32) => false,
             }
         }
         #[cfg(not(target_arch = "x86_64"))]
         {
+            let _ = (self, arith);
             false
         }
+    }
+
+    /// The fastest instructions this CPU has for `arith`.
+    fn best(arith: Arith) -> Option<Isa> {
+        [Isa::Amx, Isa::Avx512, Isa::Avx2]
+            .into_iter()
+            .find(|isa| isa.runs(arith))
     }
 }
 
@@ -219,12 +252,16 @@ fn uninit(c: &mut [f32]) -> &mut [MaybeUninit<f32>] {
 /// [`matmul`] into storage that may be uninitialised: on return its first `m * n` values are
 /// written. `Left::Strided` operands are checked by the callers above.
 fn matmul_into(arith: Arith, dims: (usize, usize, usize), a: Left, b: Strided, c: Out, ep: Epilogue) {
-    matmul_on(arith, arith == Arith::Bf16 && amx::available(), dims, a, b, c, ep)
+    let isa = Isa::best(arith).unwrap_or_else(|| panic!("{arith:?} kernels are not available on this CPU"));
+    matmul_on(arith, isa, dims, a, b, c, ep)
 }
 
-/// [`matmul`] with bf16 on AMX (`amx`, which the CPU must have) or on AVX-512 BF16.
-fn matmul_on(arith: Arith, amx: bool, (m, n, k): (usize, usize, usize), a: Left, b: Strided, c: Out, ep: Epilogue) {
-    assert!(arith.available(), "{arith:?} kernels are not available on this CPU");
+/// [`matmul`] in `arith` on `isa`, which the CPU must have for it.
+fn matmul_on(arith: Arith, isa: Isa, (m, n, k): (usize, usize, usize), a: Left, b: Strided, c: Out, ep: Epilogue) {
+    assert!(
+        isa.runs(arith),
+        "{arith:?} kernels on {isa:?} are not available on this CPU"
+    );
     assert!(
         b.covers(k, n) && !matches!(&c, Out::Slice(c) if c.len() < m * n),
         "operands smaller than their dimensions"
@@ -241,10 +278,10 @@ fn matmul_on(arith: Arith, amx: bool, (m, n, k): (usize, usize, usize), a: Left,
         return;
     }
     #[cfg(target_arch = "x86_64")]
-    match arith {
-        Arith::F32 => driver::<f32>(m, n, k, a, b, c, ep),
-        Arith::Bf16 if amx => amx::matmul(m, n, k, a, b, c, ep),
-        Arith::Bf16 => driver::<Bf16>(m, n, k, a, b, c, ep),
+    match (arith, isa) {
+        (Arith::Bf16, Isa::Amx) => amx::matmul(m, n, k, a, b, c, ep),
+        (Arith::Bf16, _) => driver::<Bf16>(isa, m, n, k, a, b, c, ep),
+        (Arith::F32, _) => driver::<f32>(isa, m, n, k, a, b, c, ep),
     }
 }
 
@@ -482,11 +519,18 @@ fn pack_a<K: Kernel>(r0: usize, m: usize, k: usize, a: Strided, out: &mut [K]) {
     }
 }
 
+/// The blocked product on the register tiles of `isa` (AVX2 only for f32).
 #[cfg(target_arch = "x86_64")]
-fn driver<K: Kernel>(m: usize, n: usize, k: usize, a: Left, b: Strided, c: Out, ep: Epilogue) {
+#[allow(clippy::too_many_arguments)]
+fn driver<K: Kernel>(isa: Isa, m: usize, n: usize, k: usize, a: Left, b: Strided, c: Out, ep: Epilogue) {
+    let avx2 = isa == Isa::Avx2;
+    assert!(
+        !avx2 || std::any::TypeId::of::<K>() == std::any::TypeId::of::<f32>(),
+        "AVX2 tiles are f32 only"
+    );
     // An empty `k` packs one depth of zeros (the output is the epilogue of zero).
     let kd = k.div_ceil(K::DEPTH).max(1);
-    let kc = (KC / K::DEPTH).max(1);
+    let kc = (if avx2 { avx2::KC } else { KC } / K::DEPTH).max(1);
     let mut bp = K::take_scratch();
     pack_b::<K>(k, n, b, &mut bp);
     let panels = n.div_ceil(NR);
@@ -550,9 +594,12 @@ fn driver<K: Kernel>(m: usize, n: usize, k: usize, a: Left, b: Strided, c: Out, 
                                 lda,
                                 b: b_slice,
                             };
-                            match lda {
-                                0 => run_tile::<K, false>(inp, tile, ep, p * NR),
-                                _ => run_tile::<K, true>(inp, tile, ep, p * NR),
+                            match (avx2, lda) {
+                                // `K` is f32 (asserted above).
+                                (true, 0) => avx2::run_tile::<false>(inp.cast(), tile, ep, p * NR),
+                                (true, _) => avx2::run_tile::<true>(inp.cast(), tile, ep, p * NR),
+                                (false, 0) => run_tile::<K, false>(inp, tile, ep, p * NR),
+                                (false, _) => run_tile::<K, true>(inp, tile, ep, p * NR),
                             }
                         }
                     }
@@ -584,6 +631,18 @@ struct TileIn<K> {
     a: *const K,
     lda: usize,
     b: *const K,
+}
+
+impl<K> TileIn<K> {
+    /// The same operands as f32 (for the AVX2 tiles, where `K` is f32).
+    fn cast(self) -> TileIn<f32> {
+        TileIn {
+            depth: self.depth,
+            a: self.a as *const f32,
+            lda: self.lda,
+            b: self.b as *const f32,
+        }
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -691,9 +750,14 @@ mod tests {
     #[test]
     fn products_match_f64_on_tails_strides_and_epilogues() {
         let bf16 = |x: f32| f32::from_bits((to_bf16(x) as u32) << 16);
-        for (arith, amx) in [(Arith::F32, false), (Arith::Bf16, false), (Arith::Bf16, true)] {
-            if !arith.available() || amx && !amx::available() {
-                eprintln!("{arith:?} kernels (AMX {amx}) unavailable on this CPU: skipped");
+        for (arith, isa) in [
+            (Arith::F32, Isa::Avx512),
+            (Arith::F32, Isa::Avx2),
+            (Arith::Bf16, Isa::Avx512),
+            (Arith::Bf16, Isa::Amx),
+        ] {
+            if !isa.runs(arith) {
+                eprintln!("{arith:?} kernels on {isa:?} unavailable on this CPU: skipped");
                 continue;
             }
             for (m, n, k) in [
@@ -724,7 +788,7 @@ mod tests {
                     let mut c = vec![f32::NAN; m * n];
                     matmul_on(
                         arith,
-                        amx,
+                        isa,
                         (m, n, k),
                         Left::Strided(a),
                         b,
@@ -740,14 +804,14 @@ mod tests {
                     let mut c_rows = vec![f32::NAN; m * n];
                     matmul_on(
                         arith,
-                        amx,
+                        isa,
                         (m, n, k),
                         Left::Rows(&fill),
                         b,
                         Out::Slice(uninit(&mut c_rows)),
                         ep,
                     );
-                    assert_eq!(c, c_rows, "{arith:?} {m}x{n}x{k}: rows on demand differ");
+                    assert_eq!(c, c_rows, "{arith:?} {isa:?} {m}x{n}x{k}: rows on demand differ");
                     let want = match arith {
                         Arith::F32 => reference((m, n, k), a, b, ep, |x| x),
                         Arith::Bf16 => reference((m, n, k), a, b, ep, bf16),
@@ -760,7 +824,7 @@ mod tests {
                         .fold(0.0, f64::max);
                     assert!(
                         err < 1e-5 * scale,
-                        "{arith:?} {m}x{n}x{k} transposed {transposed} pad {pad}: off by {err}"
+                        "{arith:?} {isa:?} {m}x{n}x{k} transposed {transposed} pad {pad}: off by {err}"
                     );
                 }
             }
