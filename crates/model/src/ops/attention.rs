@@ -1,9 +1,11 @@
 //! Multi-head scaled dot-product attention over projected `[B, len, D]` tensors as one fused
 //! operation with a hand-written backward. On burn-ndarray it runs on the host: one task per
-//! (pair, head) multiplies the head's strided column block in place (`gemm`, no head split or
-//! transpose copies), applies the vectorised softmax to the valid keys only and writes its
-//! block of the output. Composed from reshapes, swaps, batched matmuls and a softmax, the same
-//! step cost ~3x more there. Other backends compose it from their own operations.
+//! (pair, head, block of 64 query rows) computes the block's scores, the softmax over the
+//! valid keys only and its rows of the output while the scores are in cache, reading the
+//! queries in place (no head split or transpose copies) and each head's keys and values packed
+//! once: on AVX-512 or AVX2 register tiles, AMX for bf16, `gemm` on other CPUs. Composed from reshapes, swaps,
+//! batched matmuls and a softmax, the same step cost ~3x more there. Other backends compose it
+//! from their own operations.
 
 // burn-ndarray is deprecated upstream, but it is our fastest CPU backend (see backend.rs).
 #![allow(deprecated)]
@@ -19,7 +21,9 @@ use burn::tensor::{FloatDType, Shape, Tensor};
 use crate::ops::softmax::FusedSoftmaxOps;
 
 mod amx;
+mod avx2;
 pub(crate) mod avx512;
+mod packed;
 use crate::precision::Precision;
 
 /// Head count and the valid keys of each pair.
@@ -104,7 +108,7 @@ mod host {
     use gemm::{Parallelism, gemm};
     use rayon::prelude::*;
 
-    use super::{AttentionShape, amx, avx512};
+    use super::{AttentionShape, amx, avx2, avx512, packed};
     use crate::precision::Precision;
 
     /// The kernels a forward pass runs on.
@@ -114,19 +118,33 @@ mod host {
         Portable,
         /// f32 AVX-512 row blocks.
         Avx512,
+        /// f32 AVX2 + FMA row blocks (CPUs without AVX-512).
+        Avx2,
         /// bf16 products on AMX (inference in bf16 with heads a multiple of 32 wide).
         Amx,
     }
 
     impl Level {
-        /// The fastest this CPU has for the shape: AMX for bf16 at inference, else AVX-512.
+        /// The fastest this CPU has for the shape: AMX for bf16 at inference, else AVX-512,
+        /// else AVX2.
         pub fn best(s: &AttentionShape, dh: usize, keep_probs: bool) -> Level {
             if !keep_probs && s.precision == Precision::Bf16 && amx::available(dh) {
                 Level::Amx
             } else if avx512::available() {
                 Level::Avx512
+            } else if avx2::available() {
+                Level::Avx2
             } else {
                 Level::Portable
+            }
+        }
+
+        /// The key panels' width of the f32 row blocks (`None`: the portable path).
+        fn panel(self) -> Option<usize> {
+            match self {
+                Level::Avx512 => Some(avx512::TILE),
+                Level::Avx2 => Some(avx2::TILE),
+                Level::Portable | Level::Amx => None,
             }
         }
     }
@@ -197,8 +215,8 @@ mod host {
     const ROWS: usize = 64;
 
     /// The attention output, and with `keep_probs` the probabilities `[B, H, N, M]` (zero on
-    /// padded keys) that the backward pass needs. The blocks run on AVX-512 where the CPU has
-    /// it, otherwise on `gemm` and the vectorised softmax rows.
+    /// padded keys) that the backward pass needs. The blocks run on AVX-512 or AVX2 where the
+    /// CPU has it, otherwise on `gemm` and the vectorised softmax rows.
     pub fn forward<B: Backend>(
         q: FloatTensor<B>,
         k: FloatTensor<B>,
@@ -222,7 +240,7 @@ mod host {
     ) -> (FloatTensor<B>, Option<Vec<f32>>) {
         let (b, n, m, d) = dims::<B>(&q, &k);
         let (h, dh) = (s.heads, d / s.heads);
-        let use_avx512 = level == Level::Avx512;
+        let panel = level.panel();
         let scale = 1.0 / (dh as f32).sqrt();
         let like = q.clone();
         let mut out = vec![0.0f32; b * n * d];
@@ -259,19 +277,20 @@ mod host {
                 });
             return (write::<B>(out, &[b, n, d], &like), None);
         }
-        // The AVX-512 blocks read each (pair, head)'s keys and values packed.
-        let (kt_len, vp_len) = (avx512::packed_keys_len(m, dh), m * dh);
-        let heads_packed = if use_avx512 { b * h } else { 0 };
+        // The f32 row blocks read each (pair, head)'s keys and values packed.
+        let width = panel.unwrap_or(1);
+        let (kt_len, vp_len) = (packed::packed_keys_len(m, dh, width), m * dh);
+        let heads_packed = if panel.is_some() { b * h } else { 0 };
         let (mut kt, mut vp) = (vec![0.0f32; heads_packed * kt_len], vec![0.0f32; heads_packed * vp_len]);
-        if use_avx512 {
+        if panel.is_some() {
             kt.par_chunks_mut(kt_len)
                 .zip(vp.par_chunks_mut(vp_len))
                 .enumerate()
                 .for_each(|(bh, (kt, vp))| {
                     let (bi, hi) = (bh / h, bh % h);
                     let (len, o) = (s.key_lengths[bi].min(m), bi * m * d + hi * dh);
-                    avx512::pack_keys(&kv[o..], d, dh, len, kt);
-                    avx512::pack_values(&vv[o..], d, dh, len, vp);
+                    packed::pack_keys(&kv[o..], d, dh, len, width, kt);
+                    packed::pack_values(&vv[o..], d, dh, len, vp);
                 });
         }
         // Rows `r0..r0 + p.len() / m` of head `hi` of pair `bi`, their scores in `p`.
@@ -280,28 +299,31 @@ mod host {
             let len = s.key_lengths[bi].min(m);
             let (qo, ko) = ((bi * n + r0) * d + hi * dh, bi * m * d + hi * dh);
             #[cfg(target_arch = "x86_64")]
-            if use_avx512 {
-                let head = avx512::Head {
+            if panel.is_some() {
+                let head = packed::Head {
                     kt: kt[(bi * h + hi) * kt_len..].as_ptr(),
                     v: vp[(bi * h + hi) * vp_len..].as_ptr(),
                     dh,
                     len,
                 };
-                // SAFETY: the CPU has AVX-512F (the caller's choice); the blocks are in
-                // bounds as below, and this task alone writes its rows of `out`.
+                let block = packed::Rows {
+                    q: qv[qo..].as_ptr(),
+                    q_stride: d,
+                    rows,
+                    scale,
+                    p,
+                    p_stride: m,
+                    keep: keep_probs,
+                    out: out_ptr.at(qo),
+                    out_stride: d,
+                };
+                // SAFETY: the CPU has the level's instructions (the caller's choice); the
+                // blocks are in bounds as below, and this task alone writes its rows of `out`.
                 unsafe {
-                    avx512::block(
-                        qv[qo..].as_ptr(),
-                        d,
-                        rows,
-                        scale,
-                        head,
-                        p,
-                        m,
-                        keep_probs,
-                        out_ptr.at(qo),
-                        d,
-                    );
+                    match level {
+                        Level::Avx512 => avx512::block(block, head),
+                        _ => avx2::block(block, head),
+                    }
                 }
                 return;
             }
@@ -539,9 +561,10 @@ mod tests {
     }
 
     /// Every kernel level this CPU has against an f64 attention, on sizes with tails: 70 query
-    /// rows (8-row tiles and a 6-row rest; 32-row AMX blocks and a 6-row rest), 45 keys of
-    /// which 37 and 45 are valid (32-column tiles with masked tails), heads of 40 columns (a
-    /// 32 + 8 output tile), 16 and 32 (the width AMX takes).
+    /// rows (a 64-row block and a 6-row one: 12-row tiles and a 4-row rest on AVX-512, 6-row
+    /// tiles and a 4-row rest on AVX2; 32-row AMX blocks), 45 keys of which 37 and 45 are valid (32- or
+    /// 16-column tiles with clipped tails), heads of 40 columns (a 32 + 8 output tile; 16 + 16
+    /// + 8 on AVX2), 16 and 32 (the width AMX takes).
     #[cfg(feature = "ndarray")]
     #[test]
     fn host_kernels_match_an_f64_attention() {
@@ -599,6 +622,7 @@ mod tests {
             let cases = [
                 (Level::Portable, Precision::F32, false, 2e-6),
                 (Level::Avx512, Precision::F32, super::avx512::available(), 2e-6),
+                (Level::Avx2, Precision::F32, super::avx2::available(), 2e-6),
                 (Level::Amx, Precision::Bf16, super::amx::available(dh), 2e-2),
             ];
             for (level, precision, _, tolerance) in cases.into_iter().filter(|c| c.0 == Level::Portable || c.2) {

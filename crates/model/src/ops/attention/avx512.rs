@@ -4,15 +4,17 @@
 //! Why not `gemm`: on stable Rust the `gemm` crate runs its AVX2 kernels (its AVX-512 ones need
 //! its nightly feature), and a head's products are thin (`dh = 32` deep for the scores, 32 wide
 //! for the output), where packing and dispatch are a large share. Here a head's keys and values
-//! are packed once per (pair, head) ([`pack_keys`], [`pack_values`]) so that every tile reads
-//! contiguous memory, a score tile is broadcast-multiply-adds of two key vectors, the
+//! are packed once per (pair, head) (`packed`, keys in 32-column panels) so that every tile
+//! reads contiguous memory, a score tile is broadcast-multiply-adds of two key vectors, the
 //! exponentials are AVX-512's `scalef` of a polynomial, and at inference the softmax
 //! normalisation is applied to the `dh`-wide output rather than to the `len`-wide probabilities.
 
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
 
-/// Query rows of a micro-tile (8 rows x 2 vectors: 16 accumulators of the 32 registers).
+use super::packed::{Head, Rows};
+
+/// Query rows of a micro-tile (12 rows x 2 vectors: 24 accumulators of the 32 registers).
 const MR: usize = 12;
 
 /// Whether the CPU runs these kernels.
@@ -30,63 +32,25 @@ pub fn available() -> bool {
 /// Columns of a score tile (two vectors).
 pub const TILE: usize = 32;
 
-/// One head's packed inputs: keys in 32-column panels `[ceil(len / 32), dh, 32]` (zero past
-/// `len`, so a tile's loads need no mask and walk one contiguous 4 KiB panel) and values
-/// `[len, dh]` (one contiguous stream for the output tiles).
-#[derive(Clone, Copy)]
-pub struct Head {
-    pub kt: *const f32,
-    pub v: *const f32,
-    pub dh: usize,
-    pub len: usize,
-}
-
-/// Values one head's packed keys take: [`pack_keys`]'s panels for up to `m` keys.
-pub fn packed_keys_len(m: usize, dh: usize) -> usize {
-    m.div_ceil(TILE) * TILE * dh
-}
-
-/// Packs one head's keys (`k[j * stride + c]`, `j < len`, `c < dh`) into panels (see [`Head`]).
-pub fn pack_keys(k: &[f32], stride: usize, dh: usize, len: usize, kt: &mut [f32]) {
-    kt[..packed_keys_len(len, dh)].fill(0.0);
-    for j in 0..len {
-        let (panel, lane) = (j / TILE * dh * TILE, j % TILE);
-        for (c, &x) in k[j * stride..j * stride + dh].iter().enumerate() {
-            kt[panel + c * TILE + lane] = x;
-        }
-    }
-}
-
-/// Packs one head's values (`v[j * stride + c]`) contiguously, `[len, dh]`.
-pub fn pack_values(v: &[f32], stride: usize, dh: usize, len: usize, vp: &mut [f32]) {
-    for j in 0..len {
-        vp[j * dh..(j + 1) * dh].copy_from_slice(&v[j * stride..j * stride + dh]);
-    }
-}
-
-/// A block of `rows` query rows (`q`, row stride `q_stride`, the head's `dh` columns) attends
-/// to `head`; the output rows go to `out` (row stride `out_stride`). `p` holds the block's
-/// scores (row stride `p_stride >= len`); with `keep` it ends holding the probabilities
-/// (normalised), otherwise it is scratch.
+/// A block of query rows attends to `head` (keys in [`TILE`]-column panels; see [`Rows`]).
 ///
 /// # Safety
 /// The CPU has AVX-512F ([`available`]); every pointer covers the rows and columns named, and
 /// `p` covers `rows * p_stride` values.
-#[allow(clippy::too_many_arguments)]
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-pub unsafe fn block(
-    q: *const f32,
-    q_stride: usize,
-    rows: usize,
-    scale: f32,
-    head: Head,
-    p: &mut [f32],
-    p_stride: usize,
-    keep: bool,
-    out: *mut f32,
-    out_stride: usize,
-) {
+pub unsafe fn block(block: Rows, head: Head) {
+    let Rows {
+        q,
+        q_stride,
+        rows,
+        scale,
+        p,
+        p_stride,
+        keep,
+        out,
+        out_stride,
+    } = block;
     let len = head.len;
     let p = p.as_mut_ptr();
     let mut inv = [0.0f32; MR];
