@@ -34,6 +34,7 @@ pub use inference::{ConvSites, kp_aggregate_sites, kp_conv_sites};
 /// KPConv's linear influences `max(0, 1 - |s_j - q - k| / extent)` of the kernel points on
 /// the neighbours `nb` of query point `q`, as `h [nb.len(), K]`; empty slots (an index past
 /// `support`) get zero.
+#[inline]
 pub fn influence_row(q: &[f32; 3], support: &[[f32; 3]], nb: &[u32], kernel: &[[f32; 3]], extent: f32, h: &mut [f32]) {
     let k = kernel.len();
     for (li, &j) in nb.iter().enumerate() {

@@ -76,8 +76,8 @@ pub(crate) struct Conv<'a> {
     pub c: usize,
     /// Whether each support's features sum above zero (the neighbours that count).
     pub positive: Vec<bool>,
-    /// The AVX-512 kernel, else the portable one.
-    pub vector: bool,
+    /// The kernel each query runs.
+    pub level: Level,
 }
 
 impl<'a> Conv<'a> {
@@ -88,7 +88,10 @@ impl<'a> Conv<'a> {
             f,
             c,
             positive: positive_rows(f, c),
-            vector: level == Level::Avx512 && super::avx512::fits(sites.kernel.len()),
+            level: match level {
+                Level::Avx512 if !super::avx512::fits(sites.kernel.len()) => Level::Portable,
+                level => level,
+            },
         }
     }
 
@@ -98,11 +101,13 @@ impl<'a> Conv<'a> {
         let mut scratch = vec![0.0f32; l * 16.max(k)];
         let mut slots = Vec::with_capacity(l);
         for (i, row) in block.chunks_exact_mut((k * self.c).max(1)).enumerate() {
-            if self.vector {
+            match self.level {
                 // SAFETY: `fits` and `available` hold; `row` is one whole output row.
-                unsafe { super::avx512::query(self, r0 + i, row, &mut scratch, &mut slots) };
-            } else {
-                portable_query(self, r0 + i, row, &mut scratch);
+                Level::Avx512 => unsafe { super::avx512::query(self, r0 + i, row, &mut scratch, &mut slots) },
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: the CPU has AVX2 and FMA (`Level::best`, or the test's check).
+                Level::Avx2 => unsafe { query_avx2(self, r0 + i, row, &mut scratch) },
+                _ => portable_query(self, r0 + i, row, &mut scratch),
             }
         }
     }
@@ -137,6 +142,8 @@ pub fn kp_conv_sites(features: Tensor<2>, weights: Tensor<2>, sites: Arc<ConvSit
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) enum Level {
     Portable,
+    /// The portable query compiled for AVX2 + FMA (256-bit vectors for its channel loops).
+    Avx2,
     Avx512,
 }
 
@@ -144,6 +151,8 @@ impl Level {
     fn best() -> Level {
         if super::avx512::available() {
             Level::Avx512
+        } else if crate::ops::gemm::avx2::available() {
+            Level::Avx2
         } else {
             Level::Portable
         }
@@ -169,6 +178,19 @@ pub(crate) fn aggregate(f: &[f32], s: &ConvSites, level: Level) -> Vec<f32> {
 /// One query: influences into `h [limit, K]`, then the weighted sums, then the division by
 /// the count of positive neighbours; `row` is overwritten.
 fn portable_query(conv: &Conv, q: usize, row: &mut [f32], h: &mut [f32]) {
+    query_body(conv, q, row, h)
+}
+
+/// [`portable_query`] compiled for AVX2 + FMA: the same operations in the same order, 8
+/// channels a vector instead of 4.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn query_avx2(conv: &Conv, q: usize, row: &mut [f32], h: &mut [f32]) {
+    query_body(conv, q, row, h)
+}
+
+#[inline(always)]
+fn query_body(conv: &Conv, q: usize, row: &mut [f32], h: &mut [f32]) {
     let (s, f, c) = (conv.sites, conv.f, conv.c);
     let nb = &s.neighbors[q * s.limit..(q + 1) * s.limit];
     row.fill(0.0);
@@ -231,6 +253,9 @@ mod tests {
             extent: 0.25,
         };
         let mut levels = vec![Level::Portable];
+        if crate::ops::gemm::avx2::available() {
+            levels.push(Level::Avx2);
+        }
         if super::super::avx512::available() {
             levels.push(Level::Avx512);
         }
@@ -286,6 +311,9 @@ mod tests {
         let f: Vec<f32> = (0..s * c).map(|_| rng.random_range(-0.5f32..1.0)).collect();
         let w: Vec<f32> = (0..15 * c * c_out).map(|_| rng.random_range(-0.3f32..0.3)).collect();
         let mut levels = vec![Level::Portable];
+        if crate::ops::gemm::avx2::available() {
+            levels.push(Level::Avx2);
+        }
         if super::super::avx512::available() {
             levels.push(Level::Avx512);
         }
