@@ -14,6 +14,7 @@ pub mod metrics;
 pub mod neighbors;
 pub mod overlap;
 pub mod ransac;
+pub mod scale;
 pub mod transform;
 pub mod voxel;
 
