@@ -1,4 +1,5 @@
-//! Datasets of superreg: the embedded demo shapes, ModelNet40, 3DMatch and KITTI (pair lists,
+//! Datasets of superreg: the embedded demo shapes, ModelNet40, 3DMatch, KITTI and the user's own
+//! scans (pair lists,
 //! ground truth, protocols), composable augmentations and the KPConv preprocessing pyramid.
 //! Reads files through `superreg-geometry`.
 
@@ -8,6 +9,7 @@ pub mod kitti;
 pub mod modelnet;
 pub mod pyramid;
 pub mod sample;
+pub mod scans;
 pub mod shapes;
 pub mod threedmatch;
 

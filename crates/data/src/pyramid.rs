@@ -14,6 +14,9 @@ use superreg_geometry::voxel::voxel_subsample;
 #[derive(Debug, Clone, PartialEq)]
 pub struct PyramidConfig {
     pub first_subsampling_dl: f32,
+    /// The automatic grid (`superreg_geometry::scale`): each pair is first put in its own frame
+    /// with this many voxels a cloud, in which the grid is `first_subsampling_dl` (1).
+    pub auto_points: Option<usize>,
     pub voxelize_input: bool,
     pub num_levels: usize,
     /// Neighbour radius in multiples of the level's grid size.
@@ -204,6 +207,7 @@ mod tests {
     fn cfg() -> PyramidConfig {
         PyramidConfig {
             first_subsampling_dl: 0.1,
+            auto_points: None,
             voxelize_input: true,
             num_levels: 3,
             conv_radius: 2.5,
