@@ -29,6 +29,7 @@ fn config() -> (BackboneConfig, PyramidConfig) {
     };
     let p = PyramidConfig {
         first_subsampling_dl: 0.1,
+        auto_points: None,
         voxelize_input: false,
         num_levels: b.num_levels(),
         conv_radius: 2.5,

@@ -19,6 +19,7 @@ use superreg_geometry::io::atomic::write_atomic;
 use superreg_model::RegistrationModel;
 
 use crate::config::Config;
+use crate::loader::DataScale;
 
 const MAGIC: &[u8] = b"SUPERREG-CKPT\n";
 /// 2: KPConv blocks are a module enum (`Block::{Simple, Unary, Resnet}`), so the record names
@@ -49,7 +50,11 @@ pub struct Header {
     pub position: Position,
     /// Dataset kind and the density the model was trained at (`register` compares inputs).
     pub dataset: String,
+    /// The level-0 grid in model units (1 for the automatic grid).
     pub training_voxel: f64,
+    /// The scale of the training pairs (`register` maps a user's clouds to it).
+    #[serde(default)]
+    pub data_scale: Option<DataScale>,
     pub backend: String,
     pub package_version: String,
     /// The git commit the writing binary was built from (`unknown` outside a checkout).
@@ -78,13 +83,15 @@ pub fn save(
     model: &RegistrationModel,
     optimizer: Option<&ModuleOptimizer>,
     position: Position,
+    data_scale: Option<DataScale>,
 ) -> Result<()> {
     let header = Header {
         format_version: FORMAT_VERSION,
         config: cfg.to_toml(),
         position,
         dataset: cfg.dataset.as_ref().map_or("none", |d| d.name()).to_string(),
-        training_voxel: cfg.preprocessing.first_subsampling_dl,
+        training_voxel: cfg.preprocessing.grid(),
+        data_scale,
         backend: superreg_model::BACKEND.to_string(),
         package_version: env!("CARGO_PKG_VERSION").to_string(),
         commit: env!("SUPERREG_COMMIT").to_string(),
@@ -224,7 +231,7 @@ mod tests {
             best_success: None,
             best_epoch: None,
         };
-        save(&path, &cfg, &model, None, position).unwrap();
+        save(&path, &cfg, &model, None, position, None).unwrap();
         let back = load(&path, &device).unwrap();
         let flat = |m: &RegistrationModel| -> Vec<f32> {
             let mut v = Vec::new();

@@ -275,14 +275,67 @@ mod defaults {
     }
 }
 
+/// The grid of level 0: a size in the data's units, or taken from each pair's own clouds.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum FirstGrid {
+    Fixed(f64),
+    /// `"auto"`: each pair is centred cloud by cloud and measured in grid cells, the grid being
+    /// what `superreg_geometry::scale` derives from the clouds (`auto_points` voxels a cloud).
+    /// Every length of the config is then in grid cells.
+    Auto,
+}
+
+impl Serialize for FirstGrid {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        match self {
+            FirstGrid::Fixed(v) => s.serialize_f64(*v),
+            FirstGrid::Auto => s.serialize_str("auto"),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for FirstGrid {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        struct V;
+        impl serde::de::Visitor<'_> for V {
+            type Value = FirstGrid;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a grid size (a positive number) or \"auto\"")
+            }
+            fn visit_f64<E: serde::de::Error>(self, v: f64) -> std::result::Result<FirstGrid, E> {
+                Ok(FirstGrid::Fixed(v))
+            }
+            fn visit_i64<E: serde::de::Error>(self, v: i64) -> std::result::Result<FirstGrid, E> {
+                Ok(FirstGrid::Fixed(v as f64))
+            }
+            fn visit_u64<E: serde::de::Error>(self, v: u64) -> std::result::Result<FirstGrid, E> {
+                Ok(FirstGrid::Fixed(v as f64))
+            }
+            fn visit_str<E: serde::de::Error>(self, v: &str) -> std::result::Result<FirstGrid, E> {
+                match v {
+                    "auto" => Ok(FirstGrid::Auto),
+                    _ => Err(E::invalid_value(serde::de::Unexpected::Str(v), &self)),
+                }
+            }
+        }
+        d.deserialize_any(V)
+    }
+}
+
+/// Voxels per cloud of the automatic grid, when the config leaves it out.
+pub const DEFAULT_AUTO_POINTS: usize = 2048;
+
 /// The KPConv preprocessing pyramid (method-notes §1).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PreprocessingConfig {
-    /// Grid size of level 0 (metres or model units); level `l` uses `dl * 2^l`.
-    pub first_subsampling_dl: f64,
+    /// Grid size of level 0 (metres or model units), or `"auto"`; level `l` uses `dl * 2^l`.
+    pub first_subsampling_dl: FirstGrid,
+    /// With `first_subsampling_dl = "auto"`: the grid at which each cloud keeps about this
+    /// many voxels (default 2048).
+    pub auto_points: Option<usize>,
     /// Voxelize the input at `first_subsampling_dl` (false when the data is already at that
-    /// density or, as for ModelNet, level 0 is the raw sampled points).
+    /// density or, as for ModelNet, level 0 is the raw sampled points; true with `"auto"`).
     pub voxelize_input: bool,
     /// Levels of the pyramid; the last one holds the superpoints.
     pub num_levels: usize,
@@ -292,6 +345,27 @@ pub struct PreprocessingConfig {
     pub kp_extent: f64,
     /// Cap on neighbours per point, one per level.
     pub neighborhood_limits: Vec<usize>,
+}
+
+impl PreprocessingConfig {
+    /// The level-0 grid in model units (1 with `"auto"`: lengths are then in grid cells).
+    pub fn grid(&self) -> f64 {
+        match self.first_subsampling_dl {
+            FirstGrid::Fixed(v) => v,
+            FirstGrid::Auto => 1.0,
+        }
+    }
+
+    /// The automatic grid's voxels per cloud, `None` for a fixed grid.
+    pub fn auto_points(&self) -> Option<usize> {
+        (self.first_subsampling_dl == FirstGrid::Auto).then(|| self.auto_points.unwrap_or(DEFAULT_AUTO_POINTS))
+    }
+
+    /// The grid size of level `level` in model units: the one place the `dl * 2^l` rule lives
+    /// in the config.
+    pub fn grid_at(&self, level: usize) -> f64 {
+        self.grid() * 2f64.powi(level as i32)
+    }
 }
 
 fn flatten(prefix: &str, v: &toml::Value, out: &mut std::collections::BTreeMap<String, String>) {
@@ -386,9 +460,14 @@ impl Config {
 
     /// What the dataset takes from the rest of the config.
     pub fn split_context(&self) -> SplitContext {
+        let p = &self.preprocessing;
         SplitContext {
             seed: self.seed,
-            first_subsampling_dl: self.preprocessing.first_subsampling_dl,
+            first_subsampling_dl: match p.first_subsampling_dl {
+                FirstGrid::Fixed(v) => Some(v),
+                FirstGrid::Auto => None,
+            },
+            auto_points: p.auto_points(),
         }
     }
 
@@ -416,7 +495,7 @@ impl Config {
 
     /// InfoNCE radii: the config's, or 2 and 4 superpoint grid cells.
     pub fn loss_radii(&self) -> (f64, f64) {
-        let cell = self.preprocessing.first_subsampling_dl * 2f64.powi(self.preprocessing.num_levels as i32 - 1);
+        let cell = self.preprocessing.grid_at(self.preprocessing.num_levels - 1);
         let rp = self.loss.positive_radius.unwrap_or(2.0 * cell);
         (rp, self.loss.negative_radius.unwrap_or(2.0 * rp))
     }
@@ -450,7 +529,19 @@ impl Config {
 
     pub fn validate(&self) -> Result<()> {
         let p = &self.preprocessing;
-        positive(p.first_subsampling_dl, "preprocessing.first_subsampling_dl")?;
+        positive(p.grid(), "preprocessing.first_subsampling_dl")?;
+        match (p.first_subsampling_dl, p.auto_points) {
+            (FirstGrid::Auto, _) if !p.voxelize_input => {
+                bail!(
+                    "preprocessing.voxelize_input: must be true with first_subsampling_dl = \"auto\" (each pair is voxelized in its own frame)"
+                )
+            }
+            (FirstGrid::Auto, Some(n)) if n < 16 => bail!("preprocessing.auto_points: must be at least 16, got {n}"),
+            (FirstGrid::Fixed(_), Some(_)) => {
+                bail!("preprocessing.auto_points: only with first_subsampling_dl = \"auto\"")
+            }
+            _ => {}
+        }
         positive(p.conv_radius, "preprocessing.conv_radius")?;
         positive(p.kp_extent, "preprocessing.kp_extent")?;
         if p.num_levels == 0 {
@@ -586,7 +677,8 @@ impl Config {
     pub fn pyramid(&self) -> PyramidConfig {
         let p = &self.preprocessing;
         PyramidConfig {
-            first_subsampling_dl: p.first_subsampling_dl as f32,
+            first_subsampling_dl: p.grid() as f32,
+            auto_points: p.auto_points(),
             voxelize_input: p.voxelize_input,
             num_levels: p.num_levels,
             conv_radius: p.conv_radius as f32,
@@ -616,7 +708,7 @@ impl Config {
             backbone: BackboneConfig {
                 architecture: m.architecture.clone(),
                 first_feats_dim: m.first_feats_dim,
-                first_subsampling_dl: p.first_subsampling_dl,
+                first_subsampling_dl: p.grid(),
                 conv_radius: p.conv_radius,
                 kp_extent: p.kp_extent,
                 num_kernel_points: m.num_kernel_points,
@@ -653,7 +745,7 @@ mod tests {
     #[test]
     fn shipped_configs_parse() {
         let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
-        for name in ["3dmatch", "kitti", "modelnet", "demo"] {
+        for name in ["3dmatch", "kitti", "modelnet", "modellonet", "demo", "scans"] {
             Config::load(&root.join(format!("{name}.toml"))).unwrap();
         }
         assert_eq!(Config::parse(OK).unwrap().preprocessing.num_levels, 3);

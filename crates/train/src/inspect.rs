@@ -6,6 +6,7 @@ use std::path::Path;
 use serde::Serialize;
 use superreg_geometry::io::{self, Format};
 use superreg_geometry::neighbors::median_spacing;
+use superreg_geometry::scale::auto_voxel;
 use superreg_geometry::voxel::voxel_subsample;
 
 /// Spacing is measured on at most this many evenly strided points.
@@ -24,9 +25,11 @@ pub struct Inspection {
     pub centroid: Option<[f64; 3]>,
     /// Median distance to the nearest other point.
     pub spacing: Option<f64>,
-    /// Voxel size to resample at for the chosen config (`None` when no config was given or
-    /// the cloud is not denser than it).
+    /// Voxel size to resample at for the chosen config (`None` when no config was given, the
+    /// cloud is not denser than it, or its grid is automatic).
     pub suggested_voxel: Option<f64>,
+    /// With a config whose grid is `"auto"`: the grid this cloud alone would get (input units).
+    pub auto_grid: Option<f64>,
     pub hint: Option<String>,
 }
 
@@ -64,16 +67,40 @@ pub fn density_hint(spacing: f64, kept: f64, dl: f64) -> (Option<f64>, String) {
     }
 }
 
-pub fn inspect(path: &Path, format: Option<Format>, config_dl: Option<f64>) -> anyhow::Result<Inspection> {
+/// The density a config asks for: a fixed grid (model units = the file's units), or the
+/// automatic grid with its voxels a cloud.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Density {
+    Grid(f64),
+    Auto(usize),
+}
+
+impl Density {
+    pub fn of(cfg: &crate::config::Config) -> Density {
+        match cfg.preprocessing.auto_points() {
+            Some(n) => Density::Auto(n),
+            None => Density::Grid(cfg.preprocessing.grid()),
+        }
+    }
+}
+
+pub fn inspect(path: &Path, format: Option<Format>, density: Option<Density>) -> anyhow::Result<Inspection> {
     let format = io::resolve_format(path, format)?;
     let cloud = io::read_cloud(path, Some(format))?;
     let finite = cloud.finite_only();
     let spacing = median_spacing(&finite.points, SPACING_SAMPLES);
-    let (suggested_voxel, hint) = match (spacing, config_dl) {
-        (Some(s), Some(dl)) => {
+    let mut auto_grid = None;
+    let (suggested_voxel, hint) = match (spacing, density) {
+        (Some(s), Some(Density::Grid(dl))) => {
             let kept = voxel_subsample(&finite.points, dl as f32).len() as f64 / finite.len() as f64;
             let (v, h) = density_hint(s, kept, dl);
             (v, Some(h))
+        }
+        (Some(_), Some(Density::Auto(n))) => {
+            auto_grid = auto_voxel(&finite.points, n);
+            let h = auto_grid
+                .map(|g| format!("the config's automatic grid: {g:.5} (about {n} voxels); no resampling needed"));
+            (None, h)
         }
         _ => (None, None),
     };
@@ -88,6 +115,7 @@ pub fn inspect(path: &Path, format: Option<Format>, config_dl: Option<f64>) -> a
         centroid: cloud.centroid(),
         spacing,
         suggested_voxel,
+        auto_grid,
         hint,
     })
 }

@@ -11,7 +11,9 @@ use anyhow::{Result, anyhow};
 use superreg_data::pyramid::{Pyramid, PyramidConfig, build_pyramid};
 use superreg_data::{PairDataset, PairSample};
 use superreg_geometry::cloud::is_finite;
+use superreg_geometry::neighbors::median_spacing;
 use superreg_geometry::overlap::overlap_masks;
+use superreg_geometry::scale::PairFrame;
 use superreg_geometry::transform::Rigid;
 use superreg_geometry::voxel::voxel_subsample;
 
@@ -44,12 +46,20 @@ fn finite(points: Vec<[f32; 3]>, labels: Option<Vec<bool>>) -> (Vec<[f32; 3]>, O
     )
 }
 
-/// Level-0 points and labels of one sample: voxelized when the config asks (labels are then
-/// recomputed geometrically on the voxel centres), otherwise as given or computed at
+/// Level-0 points and labels of one sample: with the automatic grid first put in the pair's
+/// own frame (`PairFrame::auto`, the pose with it); voxelized when the config asks (labels are
+/// then recomputed geometrically on the voxel centres), otherwise as given or computed at
 /// `overlap_radius`.
-fn level0(mut s: PairSample, cfg: &PyramidConfig, overlap_radius: f32) -> (PairSample, Vec<f32>, Vec<f32>) {
-    let (src, so) = finite(std::mem::take(&mut s.src), s.src_overlap.take());
-    let (tgt, to) = finite(std::mem::take(&mut s.tgt), s.tgt_overlap.take());
+fn level0(mut s: PairSample, cfg: &PyramidConfig, overlap_radius: f32) -> Result<Level0> {
+    let (mut src, so) = finite(std::mem::take(&mut s.src), s.src_overlap.take());
+    let (mut tgt, to) = finite(std::mem::take(&mut s.tgt), s.tgt_overlap.take());
+    let mut unit = None;
+    if let Some(n) = cfg.auto_points {
+        let frame = PairFrame::auto(&src, &tgt, n).map_err(|e| anyhow!(e))?;
+        (src, tgt) = (frame.src(&src), frame.tgt(&tgt));
+        s.pose = frame.to_model(&s.pose);
+        unit = Some(frame.unit);
+    }
     let (src, tgt, masks) = if cfg.voxelize_input {
         (
             voxel_subsample(&src, cfg.first_subsampling_dl),
@@ -67,7 +77,62 @@ fn level0(mut s: PairSample, cfg: &PyramidConfig, overlap_radius: f32) -> (PairS
     s.tgt = tgt;
     s.src_overlap = Some(so);
     s.tgt_overlap = Some(to);
-    (s, sl, tl)
+    Ok(Level0 {
+        sample: s,
+        src_labels: sl,
+        tgt_labels: tl,
+        unit,
+    })
+}
+
+/// A sample at level 0: in model units, with its per-point overlap labels.
+struct Level0 {
+    sample: PairSample,
+    src_labels: Vec<f32>,
+    tgt_labels: Vec<f32>,
+    /// Input units per model unit (the automatic grid).
+    unit: Option<f64>,
+}
+
+/// The scale a model is trained at, measured on training pairs as the loader hands them over:
+/// what `register` compares a user's clouds with. Kept in the checkpoint.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct DataScale {
+    /// Median level-0 points of a cloud.
+    pub points: usize,
+    /// Median of the clouds' median nearest-neighbour spacing at level 0, in model units.
+    pub spacing: f64,
+    /// With the automatic grid: the median input units per grid cell.
+    pub unit: Option<f64>,
+}
+
+/// Training pairs [`data_scale`] measures.
+pub const SCALE_SAMPLES: usize = 16;
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
+/// [`DataScale`] of `dataset` from its first [`SCALE_SAMPLES`] pairs (seeded by `seed`).
+pub fn data_scale(dataset: &dyn PairDataset, cfg: &PyramidConfig, overlap_radius: f32, seed: u64) -> Result<DataScale> {
+    let (mut points, mut spacing, mut units) = (Vec::new(), Vec::new(), Vec::new());
+    for index in 0..dataset.len().min(SCALE_SAMPLES) {
+        let sample = dataset
+            .get(index, superreg_data::mix_seed(&[seed, 0x5CA1, index as u64]))
+            .map_err(|e| anyhow!("pair {index}: {e}"))?;
+        let l = level0(sample, cfg, overlap_radius).map_err(|e| anyhow!("pair {index}: {e}"))?;
+        for c in [&l.sample.src, &l.sample.tgt] {
+            points.push(c.len() as f64);
+            spacing.extend(median_spacing(c, 20_000));
+        }
+        units.extend(l.unit);
+    }
+    Ok(DataScale {
+        points: median(points) as usize,
+        spacing: median(spacing),
+        unit: (!units.is_empty()).then(|| median(units)),
+    })
 }
 
 /// Loads and prepares the pairs `items` (`(index, seed)`) of `dataset`.
@@ -91,7 +156,12 @@ pub fn prepare(
     let mut tgt_pyramids = Vec::new();
     for &(index, seed) in items {
         let sample = dataset.get(index, seed).map_err(|e| anyhow!("pair {index}: {e}"))?;
-        let (sample, sl, tl) = level0(sample, cfg, overlap_radius);
+        let Level0 {
+            sample,
+            src_labels: sl,
+            tgt_labels: tl,
+            ..
+        } = level0(sample, cfg, overlap_radius).map_err(|e| anyhow!("pair {index}: {e}"))?;
         let build = |c: &[[f32; 3]], which: &str| {
             build_pyramid(c, &level_cfg).map_err(|e| anyhow!("pair {index}, {which}: {e}"))
         };

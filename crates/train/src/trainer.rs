@@ -23,7 +23,7 @@ use crate::benchmark::evaluate;
 use crate::checkpoint::{self, Position};
 use crate::config::Config;
 use crate::datasets::Splits;
-use crate::loader::{Prepared, prefetch, prepare};
+use crate::loader::{DataScale, Prepared, data_scale, prefetch, prepare};
 use crate::pipeline::batch;
 use crate::progress::Progress;
 use crate::score::{Summary, score, summarise};
@@ -122,6 +122,8 @@ pub struct Trainer {
     pub model: RegistrationModel,
     pub optim: ModuleOptimizer,
     pub position: Position,
+    /// The scale of the training pairs, kept in every checkpoint.
+    pub data_scale: Option<DataScale>,
     device: Device,
 }
 
@@ -139,6 +141,7 @@ impl Trainer {
                 best_success: None,
                 best_epoch: None,
             },
+            data_scale: None,
             cfg,
             device,
         }
@@ -162,6 +165,7 @@ impl Trainer {
             model: ck.model,
             optim,
             position: ck.header.position,
+            data_scale: ck.header.data_scale,
             cfg,
             device,
         })
@@ -261,7 +265,14 @@ impl Trainer {
     }
 
     pub fn save(&self, path: &Path) -> Result<()> {
-        checkpoint::save(path, &self.cfg, &self.model, Some(&self.optim), self.position)
+        checkpoint::save(
+            path,
+            &self.cfg,
+            &self.model,
+            Some(&self.optim),
+            self.position,
+            self.data_scale,
+        )
     }
 
     /// The model without autodiff, for evaluation.
@@ -379,6 +390,17 @@ pub fn train(cfg: &Config, run_dir: &Path, resume: Option<&Path>) -> Result<Trai
             Trainer::new(cfg.clone())
         }
     };
+    if trainer.data_scale.is_none() {
+        let s = data_scale(train_set.as_ref(), &cfg.pyramid(), overlap_radius, cfg.seed)?;
+        tracing::info!(
+            "training pairs: {} level-0 points a cloud, spacing {:.3} model units{}",
+            s.points,
+            s.spacing,
+            s.unit
+                .map_or(String::new(), |u| format!(", {u:.4} input units a grid cell"))
+        );
+        trainer.data_scale = Some(s);
+    }
     let t = &cfg.training;
     let bs = t.batch_size;
     let per_epoch = train_set.len().div_ceil(bs);

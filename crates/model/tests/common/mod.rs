@@ -25,6 +25,7 @@ pub fn configs() -> (ModelConfig, PyramidConfig) {
     };
     let pyramid = PyramidConfig {
         first_subsampling_dl: 0.08,
+        auto_points: None,
         voxelize_input: false,
         num_levels: backbone.num_levels(),
         conv_radius: 2.75,

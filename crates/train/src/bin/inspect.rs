@@ -6,7 +6,7 @@ use anyhow::Result;
 use clap::Parser;
 use superreg_geometry::io::Format;
 use superreg_train::config::Config;
-use superreg_train::inspect::{inspect, render};
+use superreg_train::inspect::{Density, inspect, render};
 
 #[derive(Parser)]
 #[command(about = "Report a point cloud file's format, size, extent and density")]
@@ -17,7 +17,8 @@ struct Args {
     /// Override the format implied by the extension.
     #[arg(long)]
     format: Option<Format>,
-    /// A config whose density (`preprocessing.first_subsampling_dl`) the hint aims at.
+    /// A config whose density (`preprocessing.first_subsampling_dl`, or its automatic grid)
+    /// the hint aims at.
     #[arg(long)]
     config: Option<PathBuf>,
     /// Print a JSON array, one object per file.
@@ -29,13 +30,13 @@ fn main() -> Result<()> {
     superreg_train::keep_freed_memory();
     superreg_train::logging::init();
     let args = Args::parse();
-    let dl = match &args.config {
-        Some(p) => Some(Config::load(p)?.preprocessing.first_subsampling_dl),
+    let density = match &args.config {
+        Some(p) => Some(Density::of(&Config::load(p)?)),
         None => None,
     };
     let mut reports = Vec::new();
     for f in &args.files {
-        let r = inspect(f, args.format, dl)?;
+        let r = inspect(f, args.format, density)?;
         if !args.json {
             print!("{}", render(&r));
         }

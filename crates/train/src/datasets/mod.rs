@@ -18,6 +18,7 @@ use crate::score::PairRecord;
 pub mod demo;
 pub mod kitti;
 pub mod modelnet;
+pub mod scans;
 pub mod threedmatch;
 
 /// What a dataset takes from the rest of the config.
@@ -25,8 +26,11 @@ pub mod threedmatch;
 pub struct SplitContext {
     /// The config seed (shape streams, evaluation pair seeds).
     pub seed: u64,
-    /// `preprocessing.first_subsampling_dl` (the density raw fragments are voxelized to).
-    pub first_subsampling_dl: f64,
+    /// `preprocessing.first_subsampling_dl` (the density raw fragments are voxelized to);
+    /// `None` when it is `"auto"` (the loader voxelizes each pair in its own frame).
+    pub first_subsampling_dl: Option<f64>,
+    /// `preprocessing.auto_points` when the first grid is `"auto"`.
+    pub auto_points: Option<usize>,
 }
 
 pub struct Splits {
@@ -76,6 +80,8 @@ pub enum DatasetSection {
     ThreeDMatch(threedmatch::ThreeDMatchSection),
     #[serde(rename = "kitti")]
     Kitti(kitti::KittiSection),
+    #[serde(rename = "scans")]
+    Scans(scans::ScansSection),
 }
 
 impl DatasetSection {
@@ -86,6 +92,7 @@ impl DatasetSection {
             DatasetSection::ModelNet(d) => d,
             DatasetSection::ThreeDMatch(d) => d,
             DatasetSection::Kitti(d) => d,
+            DatasetSection::Scans(d) => d,
         }
     }
 

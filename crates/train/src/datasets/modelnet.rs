@@ -95,9 +95,23 @@ pub fn report(input: &ReportInput) -> Result<(Value, String)> {
             .map(|raw| chamfer_distance(&s.src, &s.tgt, raw, &est, &gt));
         pairs.push(m);
     }
-    let s = modelnet_summary(&pairs);
+    Ok(summary_report(&pairs, "ModelNet protocol"))
+}
+
+/// RPMNet's errors over all pairs, without the Chamfer distance (pairs with no clean shape).
+pub fn errors_report(input: &ReportInput) -> (Value, String) {
+    let pairs: Vec<_> = input
+        .records
+        .iter()
+        .map(|r| modelnet_pair(&Rigid::from_rows4(&r.est), &Rigid::from_rows4(&r.gt)))
+        .collect();
+    summary_report(&pairs, "errors")
+}
+
+fn summary_report(pairs: &[superreg_geometry::metrics::modelnet::ModelNetPair], title: &str) -> (Value, String) {
+    let s = modelnet_summary(pairs);
     let line = format!(
-        "ModelNet protocol: RRE {:.3} deg, RTE {:.4}, CD {} (means over all pairs)\n",
+        "{title}: RRE {:.3} deg, RTE {:.4}, CD {} (means over all pairs)\n",
         s.err_r_deg_mean,
         s.err_t_mean,
         opt(s.chamfer_dist)
@@ -108,5 +122,5 @@ pub fn report(input: &ReportInput) -> Result<(Value, String)> {
         "euler_r_rmse": s.r_rmse, "euler_r_mae": s.r_mae, "t_rmse": s.t_rmse, "t_mae": s.t_mae,
         "chamfer_distance": s.chamfer_dist,
     });
-    Ok((j, line))
+    (j, line)
 }

@@ -115,7 +115,7 @@ impl Benchmark for ThreeDMatchSection {
             FragmentFormat::Pth => (self.root.clone(), None),
             FragmentFormat::Ply => (
                 self.fragments_dir.clone().expect("validated"),
-                Some(ctx.first_subsampling_dl as f32),
+                ctx.first_subsampling_dl.map(|v| v as f32),
             ),
         };
         Ok(Splits {
