@@ -417,7 +417,8 @@ fn eval_and_register_agree(cfg: &superreg_train::config::Config, run_dir: &Path,
         "--colored-ply",
         s(&colored),
         // eval registers the clouds as given: so does register here, to compare.
-        "--no-normalize",
+        "--scale",
+        "none",
     ];
     let r: Value = serde_json::from_str(&ok(&run("register", &args))).unwrap();
     let png = png::Decoder::new(std::io::Cursor::new(std::fs::read(&picture).unwrap()))

@@ -1,88 +1,103 @@
-//! `register`: one pair of the user's clouds through a checkpoint. Inputs are resampled to the
-//! checkpoint's density when asked (or when its config voxelizes its inputs), checked against
-//! it, capped in superpoints so a huge cloud cannot exhaust memory, and optionally refined by
-//! ICP.
+//! `register`: one pair of the user's clouds through a checkpoint. The pair is first put in the
+//! frame the checkpoint's model was trained in ([`ScaleRule`]: grid cells for the automatic
+//! grid, the training spacing for object-scale models, the clouds as given for metric ones),
+//! resampled to the checkpoint's density, capped in superpoints so a huge cloud cannot exhaust
+//! memory, registered, optionally refined by ICP, and the transform mapped back to the input
+//! units.
 
 use std::time::Instant;
 
 use anyhow::{Result, bail};
 use burn::tensor::Device;
 use serde::Serialize;
-use superreg_geometry::icp::{IcpConfig, icp_point_to_point};
+use superreg_geometry::icp::{IcpConfig, estimate_normals, icp_point_to_plane};
 use superreg_geometry::neighbors::median_spacing;
+use superreg_geometry::scale::PairFrame;
+use superreg_geometry::transform::Rigid;
 use superreg_geometry::voxel::voxel_subsample;
 use superreg_model::RegistrationModel;
 use superreg_model::model::StageTimes;
 
 use crate::config::Config;
 use crate::inspect::density_hint;
+use crate::loader::DataScale;
 use crate::pipeline::{batch, pyramids};
 
+/// How a pair is mapped into the model's units.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ScaleRule {
+    /// The clouds as given (metric checkpoints: 3DMatch, KITTI, or `--scale none`).
+    AsGiven,
+    /// The checkpoint's automatic grid: each cloud centred, one unit from both clouds' own
+    /// grids ([`PairFrame::auto`]).
+    Auto { points: usize },
+    /// Object-scale checkpoints (demo, ModelNet: fixed-size samples in the unit sphere): each
+    /// cloud thinned to the training point count if larger, and both scaled so that their
+    /// median spacing is the training clouds' ([`DataScale`]). The spacing moves with neither
+    /// a crop nor a translation, and a cloud at the training scale stays within its spread.
+    Spacing { spacing: f64, points: usize },
+    /// The former object rule, kept to compare with: one centre and scale for both clouds,
+    /// their joint centroid and the largest distance from it (as the ModelNet release
+    /// normalises a whole shape; a crop or a translation between the clouds changes it).
+    Extent,
+}
+
+impl ScaleRule {
+    /// The rule a checkpoint trained with `cfg` at `scale` calls for.
+    pub fn for_checkpoint(cfg: &Config, scale: Option<&DataScale>) -> ScaleRule {
+        if let Some(points) = cfg.preprocessing.auto_points() {
+            return ScaleRule::Auto { points };
+        }
+        if !object_scale(cfg) {
+            return ScaleRule::AsGiven;
+        }
+        match scale {
+            Some(s) if s.spacing > 0.0 => ScaleRule::Spacing {
+                spacing: s.spacing,
+                points: s.points,
+            },
+            // A checkpoint from before the scale was recorded.
+            _ => ScaleRule::Extent,
+        }
+    }
+
+    pub fn name(&self) -> &'static str {
+        match self {
+            ScaleRule::AsGiven => "none",
+            ScaleRule::Auto { .. } => "auto",
+            ScaleRule::Spacing { .. } => "spacing",
+            ScaleRule::Extent => "extent",
+        }
+    }
+}
+
 /// Options of one registration.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct RegisterOptions {
-    /// Resample both clouds on this grid first (`None`: the config's input voxelization).
+    /// Resample both clouds on this grid first, in input units (with the automatic grid: the
+    /// size of one grid cell, instead of the clouds' own).
     pub voxel: Option<f64>,
     /// Refine the estimate by point-to-point ICP on the resampled clouds.
     pub refine_icp: bool,
     /// Refuse clouds with more superpoints than this.
     pub max_superpoints: usize,
-    /// Register in the unit sphere of both clouds ([`Normalization`]) and map the transform
-    /// back to the input units (the default for object-scale checkpoints: [`object_scale`]).
-    pub normalize: bool,
+    pub scale: ScaleRule,
 }
 
 /// Whether a checkpoint's dataset is object-scale (its clouds live in the unit sphere: the
-/// demo shapes, ModelNet / ModelLoNet), so a user's part in millimetres needs normalising.
+/// demo shapes, ModelNet / ModelLoNet), so a user's part in millimetres needs rescaling.
 pub fn object_scale(cfg: &Config) -> bool {
     cfg.dataset.as_ref().is_some_and(|d| d.benchmark().object_scale())
 }
 
-/// One centre and scale for both clouds, as the ModelNet release normalises its shapes into
-/// the unit sphere: the centroid of the two clouds' points together, and the largest distance
-/// from it. `x -> (x - centre) / scale`.
+/// How the pair was put in model units: `x -> (x - centre) / unit`, per cloud.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct Normalization {
-    pub centre: [f64; 3],
-    pub scale: f64,
-}
-
-impl Normalization {
-    pub fn of(src: &[[f32; 3]], tgt: &[[f32; 3]]) -> Normalization {
-        let all = || src.iter().chain(tgt);
-        let n = (src.len() + tgt.len()).max(1) as f64;
-        let centre: [f64; 3] = std::array::from_fn(|k| all().map(|p| p[k] as f64).sum::<f64>() / n);
-        let scale = all()
-            .map(|p| (0..3).map(|k| (p[k] as f64 - centre[k]).powi(2)).sum::<f64>().sqrt())
-            .fold(0.0, f64::max);
-        Normalization {
-            centre,
-            scale: if scale > 0.0 { scale } else { 1.0 },
-        }
-    }
-
-    fn apply(&self, points: &[[f32; 3]]) -> Vec<[f32; 3]> {
-        let c = self.centre;
-        points
-            .iter()
-            .map(|p| std::array::from_fn(|k| ((p[k] as f64 - c[k]) / self.scale) as f32))
-            .collect()
-    }
-
-    fn restore(&self, p: [f32; 3]) -> [f32; 3] {
-        std::array::from_fn(|k| (p[k] as f64 * self.scale + self.centre[k]) as f32)
-    }
-
-    /// A transform between normalised clouds, `(R, t')`, in the input units:
-    /// `x -> R x + scale t' + c - R c`.
-    fn restore_transform(&self, m: &[[f64; 4]; 4]) -> [[f64; 4]; 4] {
-        let mut out = *m;
-        for (i, row) in out.iter_mut().enumerate().take(3) {
-            let rc: f64 = (0..3).map(|k| m[i][k] * self.centre[k]).sum();
-            row[3] = self.scale * m[i][3] + self.centre[i] - rc;
-        }
-        out
-    }
+pub struct FrameReport {
+    pub rule: &'static str,
+    pub src_centre: [f64; 3],
+    pub tgt_centre: [f64; 3],
+    /// Input units per model unit (with the automatic grid: the size of a grid cell).
+    pub unit: f64,
 }
 
 #[derive(Debug, Clone, Default, Serialize)]
@@ -107,8 +122,8 @@ pub struct Registration {
     /// Mean predicted overlap probability of the source and target superpoints.
     pub predicted_overlap: [f64; 2],
     pub icp_fitness: Option<f64>,
-    /// The centre and scale the clouds were registered at, when normalised.
-    pub normalization: Option<Normalization>,
+    /// The frame the clouds were registered in.
+    pub frame: FrameReport,
     pub warnings: Vec<String>,
     pub times: RegisterTimes,
     /// The kept correspondences' source superpoints (source frame) and weights.
@@ -116,26 +131,112 @@ pub struct Registration {
     pub kept_points: Vec<([f32; 3], f32)>,
 }
 
-/// Warnings when a cloud's density is off the checkpoint's (with the voxel size that fits).
-fn density_warnings(name: &str, points: &[[f32; 3]], dl: f64) -> Vec<String> {
+/// Warnings when a cloud's density (model units) is off the checkpoint's grid `dl`, naming the
+/// voxel size that fits in input units (`unit` input units a model unit).
+fn density_warnings(name: &str, points: &[[f32; 3]], dl: f64, unit: f64) -> Vec<String> {
     let Some(spacing) = median_spacing(points, 50_000) else {
         return Vec::new();
     };
     let kept = voxel_subsample(points, dl as f32).len() as f64 / points.len().max(1) as f64;
     let (suggest, hint) = density_hint(spacing, kept, dl);
     match suggest {
-        Some(v) => vec![format!("{name}: {hint} (--voxel {v})")],
+        Some(v) => vec![format!("{name}: {hint} (--voxel {})", v * unit)],
         None if spacing > 2.0 * dl => vec![format!("{name}: {hint}")],
         None => Vec::new(),
     }
+}
+
+/// Every `len / points`-th point (the first `points` of a regular stride), or all of them.
+fn thin(cloud: &[[f32; 3]], points: usize) -> Vec<[f32; 3]> {
+    if cloud.len() <= points || points == 0 {
+        return cloud.to_vec();
+    }
+    (0..points).map(|i| cloud[i * cloud.len() / points]).collect()
+}
+
+/// The joint centroid of two clouds and the largest distance from it.
+fn extent_frame(src: &[[f32; 3]], tgt: &[[f32; 3]]) -> PairFrame {
+    let all = || src.iter().chain(tgt);
+    let n = (src.len() + tgt.len()).max(1) as f64;
+    let centre: [f64; 3] = std::array::from_fn(|k| all().map(|p| p[k] as f64).sum::<f64>() / n);
+    let scale = all()
+        .map(|p| (0..3).map(|k| (p[k] as f64 - centre[k]).powi(2)).sum::<f64>().sqrt())
+        .fold(0.0, f64::max);
+    PairFrame {
+        src_centre: centre,
+        tgt_centre: centre,
+        unit: if scale > 0.0 { scale } else { 1.0 },
+    }
+}
+
+/// The frame of a pair under `rule` (`voxel` in input units overrides the automatic grid), and
+/// the clouds to register in it (thinned for [`ScaleRule::Spacing`]).
+fn frame(
+    rule: ScaleRule,
+    src: &[[f32; 3]],
+    tgt: &[[f32; 3]],
+    voxel: Option<f64>,
+) -> Result<(PairFrame, Vec<[f32; 3]>, Vec<[f32; 3]>)> {
+    let origin = PairFrame {
+        src_centre: [0.0; 3],
+        tgt_centre: [0.0; 3],
+        unit: 1.0,
+    };
+    Ok(match rule {
+        ScaleRule::AsGiven => (origin, src.to_vec(), tgt.to_vec()),
+        ScaleRule::Auto { points } => {
+            let f = match voxel {
+                Some(v) => PairFrame::with_unit(src, tgt, v),
+                None => PairFrame::auto(src, tgt, points).map_err(anyhow::Error::msg)?,
+            };
+            (f, src.to_vec(), tgt.to_vec())
+        }
+        ScaleRule::Spacing { spacing, points } => {
+            let (s, t) = (thin(src, points), thin(tgt, points));
+            let sp = |c: &[[f32; 3]], which: &str| {
+                median_spacing(c, 50_000)
+                    .filter(|v| *v > 0.0)
+                    .ok_or_else(|| anyhow::anyhow!("the {which} cloud has no two distinct points"))
+            };
+            let unit = (sp(&s, "source")? * sp(&t, "target")?).sqrt() / spacing;
+            (PairFrame::with_unit(&s, &t, unit), s, t)
+        }
+        ScaleRule::Extent => (extent_frame(src, tgt), src.to_vec(), tgt.to_vec()),
+    })
+}
+
+/// ICP from the network's estimate, in model units: point-to-plane on the registered clouds
+/// `s`, `t` (grid `cell`) within two cells, then on the clouds at a third of the grid within
+/// half a cell, where the samples are fine enough for the precision ICP is asked for.
+fn refine(
+    src: &[[f32; 3]],
+    tgt: &[[f32; 3]],
+    s: &[[f32; 3]],
+    t: &[[f32; 3]],
+    init: Rigid,
+    cell: f64,
+) -> superreg_geometry::icp::IcpResult {
+    let stage = |a: &[[f32; 3]], b: &[[f32; 3]], init: Rigid, reach: f64| {
+        let normals = estimate_normals(b, 16);
+        let cfg = IcpConfig {
+            max_correspondence_distance: reach,
+            max_iterations: 60,
+            ..IcpConfig::default()
+        };
+        icp_point_to_plane(a, b, &normals, init, &cfg)
+    };
+    let coarse = stage(s, t, init, 2.0 * cell);
+    let fine = (cell / 3.0) as f32;
+    let (fs, ft) = (voxel_subsample(src, fine), voxel_subsample(tgt, fine));
+    stage(&fs, &ft, coarse.pose, 0.5 * cell)
 }
 
 fn sigmoid_mean(logits: Vec<f32>) -> f64 {
     logits.iter().map(|&z| 1.0 / (1.0 + (-z as f64).exp())).sum::<f64>() / logits.len().max(1) as f64
 }
 
-/// Registers `src` onto `tgt` with `model` (trained with `cfg`); with `opts.normalize`, in
-/// the clouds' common unit sphere, the transform (and the kept points) back in input units.
+/// Registers `src` onto `tgt` with `model` (trained with `cfg`) in the frame `opts.scale`
+/// gives; the transform (and the kept points) come back in input units.
 pub fn register(
     cfg: &Config,
     model: &RegistrationModel,
@@ -144,13 +245,6 @@ pub fn register(
     tgt: &[[f32; 3]],
     opts: &RegisterOptions,
 ) -> Result<Registration> {
-    let norm = opts.normalize.then(|| Normalization::of(src, tgt));
-    let normalised = norm.map(|n| (n.apply(src), n.apply(tgt)));
-    let (src, tgt) = match &normalised {
-        Some((s, t)) => (s.as_slice(), t.as_slice()),
-        None => (src, tgt),
-    };
-    let unit = norm.map_or(1.0, |n| n.scale);
     if src.len() < 3 || tgt.len() < 3 {
         bail!(
             "each cloud needs at least 3 finite points (source {}, target {})",
@@ -159,19 +253,29 @@ pub fn register(
         );
     }
     let clock = Instant::now();
-    let dl = cfg.preprocessing.first_subsampling_dl;
-    let voxel = opts
-        .voxel
-        .map(|v| v / unit)
-        .or(cfg.preprocessing.voxelize_input.then_some(dl));
-    let (s, t) = match voxel {
-        Some(v) => (voxel_subsample(src, v as f32), voxel_subsample(tgt, v as f32)),
-        None => (src.to_vec(), tgt.to_vec()),
+    let (frame, src, tgt) = frame(opts.scale, src, tgt, opts.voxel)?;
+    let (src, tgt) = (frame.src(&src), frame.tgt(&tgt));
+    let dl = cfg.preprocessing.grid();
+    let voxel = match opts.scale {
+        ScaleRule::Auto { .. } => Some(dl),
+        _ => opts
+            .voxel
+            .map(|v| v / frame.unit)
+            .or(cfg.preprocessing.voxelize_input.then_some(dl)),
     };
-    let mut warnings = density_warnings("source", &s, dl);
-    warnings.extend(density_warnings("target", &t, dl));
+    let (s, t) = match voxel {
+        Some(v) => (voxel_subsample(&src, v as f32), voxel_subsample(&tgt, v as f32)),
+        None => (src.clone(), tgt.clone()),
+    };
+    let mut warnings = Vec::new();
+    // The automatic grid and the spacing rule set the density themselves.
+    if matches!(opts.scale, ScaleRule::AsGiven | ScaleRule::Extent) {
+        warnings.extend(density_warnings("source", &s, dl, frame.unit));
+        warnings.extend(density_warnings("target", &t, dl, frame.unit));
+    }
     let mut pcfg = cfg.pyramid();
     pcfg.voxelize_input = false;
+    pcfg.auto_points = None;
     let pyr = pyramids(&[(&s, &t)], &pcfg)?;
     let counts = [
         pyr[0].levels.last().map_or(0, |l| l.points.len()),
@@ -189,7 +293,7 @@ pub fn register(
     if counts.iter().any(|&c| c < 8) {
         warnings.push(format!(
             "only {counts:?} superpoints: the cloud is small for this checkpoint's grid ({:.3}); expect a poor estimate",
-            dl * 2f64.powi(cfg.preprocessing.num_levels as i32 - 1)
+            cfg.preprocessing.grid_at(cfg.preprocessing.num_levels - 1) * frame.unit
         ));
     }
     let preprocess = clock.elapsed().as_secs_f64();
@@ -204,7 +308,7 @@ pub fn register(
         .0
         .iter()
         .zip(&w)
-        .map(|(&i, &wt)| (sp[i as usize], wt))
+        .map(|(&i, &wt)| (frame.src_to_input(sp[i as usize]), wt))
         .collect();
     let logits = |sp: &superreg_model::output::Superpoints| {
         let n = sp.lengths[0];
@@ -212,24 +316,26 @@ pub fn register(
     };
     let clock = Instant::now();
     let (pose, fitness) = if opts.refine_icp {
-        let icp = IcpConfig {
-            max_correspondence_distance: 2.0 * voxel.unwrap_or(dl),
-            ..IcpConfig::default()
-        };
-        let r = icp_point_to_point(&s, &t, net, &icp);
+        let r = refine(&src, &tgt, &s, &t, net, voxel.unwrap_or(dl));
         (r.pose, Some(r.fitness))
     } else {
         (net, None)
     };
-    let mut r = Registration {
-        transform: pose.to_rows4(),
-        network_transform: net.to_rows4(),
+    let back = |p: &Rigid| frame.to_input(p).to_rows4();
+    Ok(Registration {
+        transform: back(&pose),
+        network_transform: back(&net),
         superpoints: counts,
         correspondences: kept.len(),
         mean_weight: w.iter().map(|&v| v as f64).sum::<f64>() / w.len().max(1) as f64,
         predicted_overlap: [sigmoid_mean(logits(&out.src)), sigmoid_mean(logits(&out.tgt))],
         icp_fitness: fitness,
-        normalization: norm,
+        frame: FrameReport {
+            rule: opts.scale.name(),
+            src_centre: frame.src_centre,
+            tgt_centre: frame.tgt_centre,
+            unit: frame.unit,
+        },
         warnings,
         times: RegisterTimes {
             preprocess,
@@ -244,15 +350,7 @@ pub fn register(
             },
         },
         kept_points,
-    };
-    if let Some(n) = norm {
-        r.transform = n.restore_transform(&r.transform);
-        r.network_transform = n.restore_transform(&r.network_transform);
-        for (p, _) in &mut r.kept_points {
-            *p = n.restore(*p);
-        }
-    }
-    Ok(r)
+    })
 }
 
 #[cfg(test)]
@@ -261,10 +359,28 @@ mod tests {
     use superreg_data::PairDataset;
     use superreg_data::demo::{DemoDataset, Split};
 
-    /// A pair scaled by 1000 and shifted registers, normalised, to the same rotation as the
-    /// pair itself, with the translation in its own units: `t' = 1000 t + d - R d`.
+    /// `t' = s t + d - R d`: the translation of a pair scaled by `s` and shifted by `d`.
+    fn assert_same_up_to(a: &Registration, b: &Registration, s: f64, d: [f64; 3], tol: f64) {
+        let (ra, rb) = (a.transform, b.transform);
+        for i in 0..3 {
+            for k in 0..3 {
+                assert!(
+                    (ra[i][k] - rb[i][k]).abs() < 1e-4,
+                    "R[{i}][{k}]: {} vs {}",
+                    ra[i][k],
+                    rb[i][k]
+                );
+            }
+            let rd: f64 = (0..3).map(|k| ra[i][k] * d[k]).sum();
+            let want = s * ra[i][3] + d[i] - rd;
+            assert!((rb[i][3] - want).abs() < tol * s, "t[{i}]: {} vs {want}", rb[i][3]);
+        }
+    }
+
+    /// A pair scaled by 1000 and shifted registers, under the object rules, to the same
+    /// rotation as the pair itself, with the translation in its own units.
     #[test]
-    fn normalised_registration_is_invariant_to_units_and_position() {
+    fn object_registration_is_invariant_to_units_and_position() {
         let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/demo.toml");
         let cfg = Config::load(std::path::Path::new(path)).unwrap();
         assert!(object_scale(&cfg));
@@ -277,32 +393,23 @@ mod tests {
                 .map(|p| std::array::from_fn(|k| (p[k] as f64 * 1000.0 + d[k]) as f32))
                 .collect()
         };
-        let opts = RegisterOptions {
-            max_superpoints: 10_000,
-            normalize: true,
-            ..Default::default()
-        };
-        let a = register(&cfg, &model, &device, &pair.src, &pair.tgt, &opts).unwrap();
-        let b = register(&cfg, &model, &device, &far(&pair.src), &far(&pair.tgt), &opts).unwrap();
-        let (ra, rb) = (a.transform, b.transform);
-        for i in 0..3 {
-            for k in 0..3 {
-                assert!(
-                    (ra[i][k] - rb[i][k]).abs() < 1e-4,
-                    "R[{i}][{k}]: {} vs {}",
-                    ra[i][k],
-                    rb[i][k]
-                );
-            }
-            let rd: f64 = (0..3).map(|k| ra[i][k] * d[k]).sum();
-            let want = 1000.0 * ra[i][3] + d[i] - rd;
-            assert!(
-                (rb[i][3] - want).abs() < 0.2,
-                "t[{i}]: {} vs {want} (in thousandths of a unit)",
-                rb[i][3]
-            );
+        for scale in [
+            ScaleRule::Extent,
+            ScaleRule::Spacing {
+                spacing: 0.04,
+                points: 717,
+            },
+        ] {
+            let opts = RegisterOptions {
+                voxel: None,
+                refine_icp: false,
+                max_superpoints: 10_000,
+                scale,
+            };
+            let a = register(&cfg, &model, &device, &pair.src, &pair.tgt, &opts).unwrap();
+            let b = register(&cfg, &model, &device, &far(&pair.src), &far(&pair.tgt), &opts).unwrap();
+            assert_same_up_to(&a, &b, 1000.0, d, 2e-4);
+            assert!((b.frame.unit / a.frame.unit - 1000.0).abs() < 1e-2);
         }
-        let n = b.normalization.expect("normalised");
-        assert!((n.scale / a.normalization.unwrap().scale - 1000.0).abs() < 1e-2);
     }
 }

@@ -15,7 +15,7 @@ use superreg_model::precision::Precision;
 use superreg_model::{BACKEND, inference_device};
 use superreg_train::checkpoint;
 use superreg_train::pictures::{SOURCE_RGB, TARGET_RGB, colored_ply, pair_picture};
-use superreg_train::register::{RegisterOptions, object_scale, register};
+use superreg_train::register::{RegisterOptions, ScaleRule, register};
 
 #[derive(Parser)]
 #[command(about = "Register two point clouds with a trained checkpoint")]
@@ -50,11 +50,12 @@ struct Args {
     /// correspondences' source superpoints coloured by weight (dark purple low, yellow the strongest).
     #[arg(long)]
     picture: Option<PathBuf>,
-    /// Register the clouds as given, also with an object-scale checkpoint (demo, ModelNet),
-    /// which by default registers them in their common unit sphere (one centre and scale for
-    /// both) and maps the transform back to the input units.
-    #[arg(long)]
-    no_normalize: bool,
+    /// How the pair is mapped to the checkpoint's scale: `checkpoint` (its own rule: grid cells
+    /// from the clouds for an automatic-grid checkpoint, the training spacing for an
+    /// object-scale one, as given for a metric one), `none` (as given), `extent` (the joint
+    /// centroid and largest distance), `spacing` (the training spacing).
+    #[arg(long, default_value = "checkpoint")]
+    scale: ScaleChoice,
     /// Arithmetic of the matmuls: f32 (default), bf16 (with f32 accumulation; on the CPU where
     /// it has AVX-512 BF16, fast with AMX) or f16 (GPU backends).
     #[arg(long)]
@@ -64,6 +65,14 @@ struct Args {
 #[derive(Clone, Copy, PartialEq, clap::ValueEnum)]
 enum Refine {
     Icp,
+}
+
+#[derive(Clone, Copy, PartialEq, clap::ValueEnum)]
+enum ScaleChoice {
+    Checkpoint,
+    None,
+    Extent,
+    Spacing,
 }
 
 fn main() -> Result<()> {
@@ -84,17 +93,36 @@ fn main() -> Result<()> {
     }
     let src = read_cloud(&args.src, args.format)?.finite_only();
     let tgt = read_cloud(&args.tgt, args.format)?.finite_only();
-    let normalize = object_scale(&ck.config) && !args.no_normalize;
-    if normalize {
+    let own = ScaleRule::for_checkpoint(&ck.config, ck.header.data_scale.as_ref());
+    let scale = match (args.scale, own) {
+        (ScaleChoice::Checkpoint, rule) => rule,
+        (_, ScaleRule::Auto { .. }) => bail!(
+            "--scale: this checkpoint measures clouds in grid cells taken from the clouds (first_subsampling_dl = \"auto\"); only `checkpoint` applies (--voxel sets the cell size)"
+        ),
+        (ScaleChoice::None, _) => ScaleRule::AsGiven,
+        (ScaleChoice::Extent, _) => ScaleRule::Extent,
+        (ScaleChoice::Spacing, _) => match ck.header.data_scale {
+            Some(d) => ScaleRule::Spacing {
+                spacing: d.spacing,
+                points: d.points,
+            },
+            None => bail!(
+                "--scale spacing: {} records no training spacing (written before it was recorded)",
+                args.checkpoint.display()
+            ),
+        },
+    };
+    if scale != ScaleRule::AsGiven {
         tracing::info!(
-            "object-scale checkpoint: both clouds are registered in their common unit sphere (--no-normalize to turn it off)"
+            "the pair is mapped to the checkpoint's scale by the `{}` rule",
+            scale.name()
         );
     }
     let opts = RegisterOptions {
         voxel: args.voxel,
         refine_icp: args.refine == Some(Refine::Icp),
         max_superpoints: args.max_superpoints,
-        normalize,
+        scale,
     };
     let r = register(&ck.config, &ck.model, &device, &src.points, &tgt.points, &opts)?;
     for w in &r.warnings {
