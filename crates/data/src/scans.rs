@@ -18,13 +18,14 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, Quaternion, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use superreg_geometry::Rigid;
 use superreg_geometry::io::{self, Format};
 use superreg_geometry::mesh::sample_surface;
 use superreg_geometry::scale::auto_voxel;
+use superreg_geometry::transform::reduce_to_cube;
 use superreg_geometry::voxel::voxel_subsample;
 
 use crate::augment::normal;
@@ -169,11 +170,35 @@ pub fn read_folder(root: &Path, target: usize, seed: u64) -> Result<Folder, Stri
 /// How views are rotated.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Rotation {
-    /// Uniform over all rotations (objects, unknown orientation).
+    /// Any orientation (objects, unknown orientation); the views apart by at most the cube's
+    /// cell, as `register` tries the source in the cube's 24 rotations.
     Any,
     /// Uniform yaw about `up`, plus a tilt of `tilt_deg` (standard deviation) about a random
     /// horizontal axis (upright scans: rooms, streets).
     Yaw { up: [f64; 3], tilt_deg: f64 },
+}
+
+/// The up axis of a folder of scans, if every scan is clearly upright about the same coordinate
+/// axis: its extent along that axis (between the 2nd and 98th percentiles, so a few stray points
+/// do not count) is under half its extent along each of the other two. Lidar sweeps, street and
+/// building scans are so; a depth frame, an object or a room corner is not, and gets any rotation.
+pub fn upright_axis(scans: &[Scan]) -> Option<usize> {
+    let axis_of = |scan: &Scan| -> Option<usize> {
+        let extent: Vec<f64> = (0..3)
+            .map(|k| {
+                let mut v: Vec<f64> = scan.points.iter().map(|p| p[k] as f64).collect();
+                v.sort_by(f64::total_cmp);
+                quantile(&v, 0.98) - quantile(&v, 0.02)
+            })
+            .collect();
+        let up = (0..3).min_by(|&a, &b| extent[a].total_cmp(&extent[b]))?;
+        (0..3)
+            .filter(|&k| k != up)
+            .all(|k| extent[up] < 0.5 * extent[k])
+            .then_some(up)
+    };
+    let first = axis_of(scans.first()?)?;
+    scans[1..].iter().all(|s| axis_of(s) == Some(first)).then_some(first)
 }
 
 /// How two views are made from a scan.
@@ -218,18 +243,32 @@ fn horizontal_direction(up: [f64; 3], rng: &mut ChaCha8Rng) -> [f64; 3] {
 }
 
 impl Rotation {
-    fn draw(&self, rng: &mut ChaCha8Rng) -> Rigid {
+    fn uniform(rng: &mut ChaCha8Rng) -> Matrix3<f64> {
+        // A normalised 4-d Gaussian is a uniform unit quaternion.
+        let q: [f64; 4] = std::array::from_fn(|_| normal(rng));
+        let q = UnitQuaternion::new_normalize(Quaternion::new(q[0], q[1], q[2], q[3]));
+        *q.to_rotation_matrix().matrix()
+    }
+
+    /// The rotations of the two views. `Any`: the pair turned as a whole by a uniform rotation,
+    /// the views apart by a uniform rotation reduced to the cube's cell (at most 62.8 degrees),
+    /// which is what is left once `register` has tried the source in the cube's 24 rotations.
+    /// `Yaw`: each view by its own yaw and tilt.
+    fn draw_pair(&self, rng: &mut ChaCha8Rng) -> (Matrix3<f64>, Matrix3<f64>) {
         match *self {
             Rotation::Any => {
-                // A normalised 4-d Gaussian is a uniform unit quaternion.
-                let q: [f64; 4] = std::array::from_fn(|_| normal(rng));
-                let q = UnitQuaternion::new_normalize(Quaternion::new(q[0], q[1], q[2], q[3]));
-                Rigid::new(*q.to_rotation_matrix().matrix(), Vector3::zeros())
+                let whole = Self::uniform(rng);
+                let apart = reduce_to_cube(&Self::uniform(rng));
+                (whole, apart * whole)
             }
             Rotation::Yaw { up, tilt_deg } => {
-                let yaw = Rigid::from_axis_angle(up, rng.random::<f64>() * std::f64::consts::TAU);
-                let tilt = Rigid::from_axis_angle(horizontal_direction(up, rng), normal(rng) * tilt_deg.to_radians());
-                tilt.compose(&yaw)
+                let mut one = || {
+                    let yaw = Rigid::from_axis_angle(up, rng.random::<f64>() * std::f64::consts::TAU);
+                    let tilt =
+                        Rigid::from_axis_angle(horizontal_direction(up, rng), normal(rng) * tilt_deg.to_radians());
+                    tilt.compose(&yaw).rotation
+                };
+                (one(), one())
             }
         }
     }
@@ -277,11 +316,12 @@ pub fn make_views(scan: &Scan, cfg: &ViewConfig, seed: u64) -> PairSample {
         }
     }
     let sigma = cfg.noise * scan.grid;
-    let view = |pts: Vec<[f32; 3]>, rng: &mut ChaCha8Rng| -> (Vec<[f32; 3]>, Rigid) {
+    let (ra, rb) = cfg.rotation.draw_pair(&mut rng);
+    let view = |pts: Vec<[f32; 3]>, rotation: Matrix3<f64>, rng: &mut ChaCha8Rng| -> (Vec<[f32; 3]>, Rigid) {
         let keep = rng.random_range(cfg.density[0]..=cfg.density[1]);
         let kept: Vec<[f32; 3]> = pts.into_iter().filter(|_| rng.random::<f64>() < keep).collect();
-        let motion = Rigid::from_translation(std::array::from_fn(|_| normal(rng) * 10.0 * scan.grid))
-            .compose(&cfg.rotation.draw(rng));
+        let shift = Vector3::from_fn(|_, _| normal(rng) * 10.0 * scan.grid);
+        let motion = Rigid::new(rotation, shift);
         let moved = kept
             .iter()
             .map(|p| {
@@ -291,8 +331,8 @@ pub fn make_views(scan: &Scan, cfg: &ViewConfig, seed: u64) -> PairSample {
             .collect();
         (moved, motion)
     };
-    let (va, ma) = view(a, &mut rng);
-    let (vb, mb) = view(b, &mut rng);
+    let (va, ma) = view(a, ra, &mut rng);
+    let (vb, mb) = view(b, rb, &mut rng);
     let ((src, ms), (tgt, mt)) = if rng.random::<bool>() {
         ((va, ma), (vb, mb))
     } else {
@@ -432,7 +472,8 @@ mod tests {
         assert_ne!(make_views(&s, &cfg, 5).src, make_views(&s, &cfg, 6).src);
     }
 
-    /// Upright scans turn about their up axis (plus the tilt), objects anyhow.
+    /// Upright scans turn about their up axis (plus the tilt); any-rotation views lie within
+    /// the cube's cell of each other.
     #[test]
     fn upright_views_turn_mostly_about_the_up_axis() {
         let s = scan(corner(5_000));
@@ -444,14 +485,32 @@ mod tests {
             let tilt = u.dot(&Vector3::from(up)).clamp(-1.0, 1.0).acos().to_degrees();
             assert!(tilt < 15.0, "seed {seed}: the up axis tilts by {tilt} deg");
         }
-        let tilts: Vec<f64> = (0..20)
+        // Any: the views apart by at most the cube's cell, and often by much of it.
+        let angles: Vec<f64> = (0..40)
             .map(|seed| {
-                let p = make_views(&s, &views(Rotation::Any, 0.0), seed);
-                let u = p.pose.rotation * Vector3::from(up);
-                u.dot(&Vector3::from(up)).clamp(-1.0, 1.0).acos().to_degrees()
+                make_views(&s, &views(Rotation::Any, 0.0), seed)
+                    .pose
+                    .rotation_angle()
+                    .to_degrees()
             })
             .collect();
-        assert!(tilts.iter().any(|&t| t > 45.0), "{tilts:?}");
+        assert!(angles.iter().all(|&a| a <= 62.8 + 1e-6), "{angles:?}");
+        assert!(angles.iter().any(|&a| a > 40.0), "{angles:?}");
+    }
+
+    /// A flat street-like scan is upright about its short axis; a room corner is not; a folder
+    /// needs every scan to agree.
+    #[test]
+    fn upright_folders_are_those_flat_about_one_axis() {
+        let flat: Vec<[f32; 3]> = corner(3000)
+            .iter()
+            .map(|p| [p[0] * 10.0, p[2] * 8.0, p[1] * 0.5])
+            .collect();
+        let (street, room) = (scan(flat), scan(corner(3000)));
+        assert_eq!(upright_axis(std::slice::from_ref(&street)), Some(2));
+        assert_eq!(upright_axis(std::slice::from_ref(&room)), None);
+        assert_eq!(upright_axis(&[street, room]), None);
+        assert_eq!(upright_axis(&[]), None);
     }
 
     #[test]

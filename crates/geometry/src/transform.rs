@@ -127,9 +127,66 @@ impl Rigid {
     }
 }
 
+/// The 24 rotations of the cube: the signed permutation matrices of determinant 1, identity
+/// first. Any rotation is within 62.8 degrees of one of them, so a model that registers pairs
+/// turned by up to that much registers pairs turned anyhow once the source is tried in all 24.
+pub fn cube_rotations() -> Vec<Rigid> {
+    const PERMUTATIONS: [[usize; 3]; 6] = [[0, 1, 2], [0, 2, 1], [1, 0, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0]];
+    let mut out = Vec::with_capacity(24);
+    for p in PERMUTATIONS {
+        for signs in 0..8u32 {
+            let sign = |k: usize| if signs >> k & 1 == 1 { -1.0 } else { 1.0 };
+            let m = Matrix3::from_fn(|r, c| if p[r] == c { sign(r) } else { 0.0 });
+            if m.determinant() > 0.0 {
+                out.push(Rigid::new(m, Vector3::zeros()));
+            }
+        }
+    }
+    out
+}
+
+/// `r` with its nearest cube rotation taken out, `r G^-1`: the rotation a model trained on
+/// the cube's cell must still recover once the source has been turned by `G`.
+pub fn reduce_to_cube(r: &Matrix3<f64>) -> Matrix3<f64> {
+    cube_rotations()
+        .into_iter()
+        .map(|g| r * g.rotation.transpose())
+        .max_by(|a, b| a.trace().total_cmp(&b.trace()))
+        .expect("24 rotations")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// 24 distinct proper rotations closed under composition, identity first; the reduced
+    /// rotation of any rotation is within the cube's covering radius (62.8 degrees).
+    #[test]
+    fn cube_rotations_form_the_group_and_cover_so3() {
+        let g = cube_rotations();
+        assert_eq!(g.len(), 24);
+        assert_eq!(g[0].rotation, Matrix3::identity());
+        let find = |m: &Matrix3<f64>| g.iter().position(|h| (h.rotation - m).norm() < 1e-12);
+        for a in &g {
+            assert!((a.rotation.determinant() - 1.0).abs() < 1e-12);
+            for b in &g {
+                assert!(find(&(a.rotation * b.rotation)).is_some());
+            }
+        }
+        for i in 0..24 {
+            for j in i + 1..24 {
+                assert!((g[i].rotation - g[j].rotation).norm() > 1.0);
+            }
+        }
+        let mut worst: f64 = 0.0;
+        for k in 0..2000 {
+            let t = k as f64;
+            let r = Rigid::from_euler_xyz(t * 0.731, t * 1.377, t * 2.113);
+            let reduced = Rigid::new(reduce_to_cube(&r.rotation), Vector3::zeros());
+            worst = worst.max(reduced.rotation_angle().to_degrees());
+        }
+        assert!(worst <= 62.8 + 1e-6 && worst > 50.0, "{worst}");
+    }
 
     #[test]
     fn inverse_and_compose() {

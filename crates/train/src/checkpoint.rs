@@ -26,6 +26,17 @@ const MAGIC: &[u8] = b"SUPERREG-CKPT\n";
 /// each block's kind. Version 1 (a `u8` kind code) is refused: its records do not fit.
 pub const FORMAT_VERSION: u32 = 2;
 
+/// What the training pairs were like: what `register` needs to present a user's pair the same
+/// way.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TrainedOn {
+    pub scale: DataScale,
+    /// The views' relative rotations were reduced to the cube's cell (`rotation = "any"`):
+    /// `register` tries the source in the cube's 24 rotations.
+    #[serde(default)]
+    pub cube_search: bool,
+}
+
 /// Where training stands, so `--resume` continues exactly there.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Position {
@@ -52,9 +63,9 @@ pub struct Header {
     pub dataset: String,
     /// The level-0 grid in model units (1 for the automatic grid).
     pub training_voxel: f64,
-    /// The scale of the training pairs (`register` maps a user's clouds to it).
+    /// What the training pairs were like (`register` presents a user's pair the same way).
     #[serde(default)]
-    pub data_scale: Option<DataScale>,
+    pub trained_on: Option<TrainedOn>,
     pub backend: String,
     pub package_version: String,
     /// The git commit the writing binary was built from (`unknown` outside a checkout).
@@ -83,7 +94,7 @@ pub fn save(
     model: &RegistrationModel,
     optimizer: Option<&ModuleOptimizer>,
     position: Position,
-    data_scale: Option<DataScale>,
+    trained_on: Option<TrainedOn>,
 ) -> Result<()> {
     let header = Header {
         format_version: FORMAT_VERSION,
@@ -91,7 +102,7 @@ pub fn save(
         position,
         dataset: cfg.dataset.as_ref().map_or("none", |d| d.name()).to_string(),
         training_voxel: cfg.preprocessing.grid(),
-        data_scale,
+        trained_on,
         backend: superreg_model::BACKEND.to_string(),
         package_version: env!("CARGO_PKG_VERSION").to_string(),
         commit: env!("SUPERREG_COMMIT").to_string(),

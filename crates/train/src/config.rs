@@ -40,6 +40,16 @@ pub struct Config {
     pub training: TrainingSection,
     #[serde(default)]
     pub evaluation: EvaluationSection,
+    #[serde(default)]
+    pub register: RegisterSection,
+}
+
+/// What `register` does with a checkpoint of this config unless told otherwise.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RegisterSection {
+    /// Refine the network's estimate: `none` or `icp` (point-to-plane, two stages).
+    pub refine: crate::register::Refine,
 }
 
 /// Loss weights and the InfoNCE radii (method-notes §2). Radii left out are 2 and 4 superpoint
@@ -513,6 +523,7 @@ impl Config {
                 "training.workers",
                 "training.queue",
                 "training.validate_every",
+                "register.refine",
             ] {
                 out.remove(k);
             }

@@ -13,7 +13,7 @@ use serde::Serialize;
 use superreg_geometry::icp::{IcpConfig, estimate_normals, icp_point_to_plane};
 use superreg_geometry::neighbors::median_spacing;
 use superreg_geometry::scale::PairFrame;
-use superreg_geometry::transform::Rigid;
+use superreg_geometry::transform::{Rigid, cube_rotations};
 use superreg_geometry::voxel::voxel_subsample;
 use superreg_model::RegistrationModel;
 use superreg_model::model::StageTimes;
@@ -71,17 +71,28 @@ impl ScaleRule {
     }
 }
 
+/// How `register` refines the network's estimate.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Refine {
+    #[default]
+    None,
+    Icp,
+}
+
 /// Options of one registration.
 #[derive(Debug, Clone)]
 pub struct RegisterOptions {
     /// Resample both clouds on this grid first, in input units (with the automatic grid: the
     /// size of one grid cell, instead of the clouds' own).
     pub voxel: Option<f64>,
-    /// Refine the estimate by point-to-point ICP on the resampled clouds.
+    /// Refine the estimate by ICP (see [`refine`]).
     pub refine_icp: bool,
     /// Refuse clouds with more superpoints than this.
     pub max_superpoints: usize,
     pub scale: ScaleRule,
+    /// Try the source in the cube's 24 rotations (checkpoints trained with `rotation = "any"`).
+    pub cube_search: bool,
 }
 
 /// Whether a checkpoint's dataset is object-scale (its clouds live in the unit sphere: the
@@ -118,6 +129,11 @@ pub struct Registration {
     pub network_transform: [[f64; 4]; 4],
     pub superpoints: [usize; 2],
     pub correspondences: usize,
+    /// Correspondences (of all, one a superpoint) the network's estimate maps within
+    /// `matcher.ransac_threshold` of their partner.
+    pub inliers: usize,
+    /// Orientations of the source tried (24 for a checkpoint trained on the cube's cell).
+    pub hypotheses: usize,
     pub mean_weight: f64,
     /// Mean predicted overlap probability of the source and target superpoints.
     pub predicted_overlap: [f64; 2],
@@ -169,14 +185,11 @@ fn extent_frame(src: &[[f32; 3]], tgt: &[[f32; 3]]) -> PairFrame {
     }
 }
 
+type Cloud = Vec<[f32; 3]>;
+
 /// The frame of a pair under `rule` (`voxel` in input units overrides the automatic grid), and
 /// the clouds to register in it (thinned for [`ScaleRule::Spacing`]).
-fn frame(
-    rule: ScaleRule,
-    src: &[[f32; 3]],
-    tgt: &[[f32; 3]],
-    voxel: Option<f64>,
-) -> Result<(PairFrame, Vec<[f32; 3]>, Vec<[f32; 3]>)> {
+fn frame(rule: ScaleRule, src: &[[f32; 3]], tgt: &[[f32; 3]], voxel: Option<f64>) -> Result<(PairFrame, Cloud, Cloud)> {
     let origin = PairFrame {
         src_centre: [0.0; 3],
         tgt_centre: [0.0; 3],
@@ -231,6 +244,19 @@ fn refine(
     stage(&fs, &ft, coarse.pose, 0.5 * cell)
 }
 
+/// How many correspondences `(i, j)` between superpoints `sp`, `tp` the pose maps within
+/// `threshold` of each other.
+fn inliers(sp: &[[f32; 3]], tp: &[[f32; 3]], i: &[u32], j: &[u32], pose: &Rigid, threshold: f64) -> usize {
+    i.iter()
+        .zip(j)
+        .filter(|&(&a, &b)| {
+            let p = pose.apply_f32(&sp[a as usize]);
+            let q = tp[b as usize];
+            (0..3).map(|k| (p[k] - q[k]) as f64 * (p[k] - q[k]) as f64).sum::<f64>() < threshold * threshold
+        })
+        .count()
+}
+
 fn sigmoid_mean(logits: Vec<f32>) -> f64 {
     logits.iter().map(|&z| 1.0 / (1.0 + (-z as f64).exp())).sum::<f64>() / logits.len().max(1) as f64
 }
@@ -276,10 +302,29 @@ pub fn register(
     let mut pcfg = cfg.pyramid();
     pcfg.voxelize_input = false;
     pcfg.auto_points = None;
-    let pyr = pyramids(&[(&s, &t)], &pcfg)?;
+    // The hypotheses: the source as given, or turned by each of the cube's rotations (a model
+    // trained on the cube's cell of relative rotations), voxelized after turning as the loader
+    // voxelizes a turned view.
+    let turns = if opts.cube_search {
+        cube_rotations()
+    } else {
+        vec![Rigid::identity()]
+    };
+    let turned: Vec<Vec<[f32; 3]>> = turns
+        .iter()
+        .map(|g| {
+            let p: Vec<[f32; 3]> = src.iter().map(|p| g.apply_f32(p)).collect();
+            match voxel {
+                Some(v) => voxel_subsample(&p, v as f32),
+                None => p,
+            }
+        })
+        .collect();
+    let pairs: Vec<crate::pipeline::CloudPair> = turned.iter().map(|c| (c.as_slice(), t.as_slice())).collect();
+    let pyr = pyramids(&pairs, &pcfg)?;
     let counts = [
         pyr[0].levels.last().map_or(0, |l| l.points.len()),
-        pyr[1].levels.last().map_or(0, |l| l.points.len()),
+        pyr[turns.len()].levels.last().map_or(0, |l| l.points.len()),
     ];
     if counts.iter().any(|&c| c > opts.max_superpoints) {
         bail!(
@@ -299,20 +344,34 @@ pub fn register(
     let preprocess = clock.elapsed().as_secs_f64();
     let mut st = StageTimes::default();
     let out = model.forward_timed(&batch(&pyr, device), Some(&mut st));
-    let net = out.head.host_poses()[0];
-    let kept = &out.head.pairs[0].kept;
+    // The hypothesis whose estimate the most correspondences agree with.
+    let threshold = cfg.matcher.ransac_threshold;
+    let poses = out.head.host_poses();
+    let agreeing: Vec<usize> = (0..turns.len())
+        .map(|k| {
+            let (sp, tp) = (out.src.host_points(k), out.tgt.host_points(k));
+            let (i, j) = out.head.pairs[k].all.host_indices();
+            inliers(&sp, &tp, &i, &j, &poses[k], threshold)
+        })
+        .collect();
+    let best = (0..turns.len())
+        .max_by_key(|&k| (agreeing[k], std::cmp::Reverse(k)))
+        .unwrap_or(0);
+    let net = poses[best].compose(&turns[best]);
+    let kept = &out.head.pairs[best].kept;
     let w = crate::benchmark::host_weights(&kept.weights);
-    let sp = out.src.host_points(0);
+    let sp = out.src.host_points(best);
+    let back_turn = turns[best].inverse();
     let kept_points = kept
         .host_indices()
         .0
         .iter()
         .zip(&w)
-        .map(|(&i, &wt)| (frame.src_to_input(sp[i as usize]), wt))
+        .map(|(&i, &wt)| (frame.src_to_input(back_turn.apply_f32(&sp[i as usize])), wt))
         .collect();
     let logits = |sp: &superreg_model::output::Superpoints| {
-        let n = sp.lengths[0];
-        superreg_model::host::floats(sp.overlap_logits.clone().slice([0..1, 0..n]))
+        let n = sp.lengths[best];
+        superreg_model::host::floats(sp.overlap_logits.clone().slice([best..best + 1, 0..n]))
     };
     let clock = Instant::now();
     let (pose, fitness) = if opts.refine_icp {
@@ -327,6 +386,8 @@ pub fn register(
         network_transform: back(&net),
         superpoints: counts,
         correspondences: kept.len(),
+        inliers: agreeing[best],
+        hypotheses: turns.len(),
         mean_weight: w.iter().map(|&v| v as f64).sum::<f64>() / w.len().max(1) as f64,
         predicted_overlap: [sigmoid_mean(logits(&out.src)), sigmoid_mean(logits(&out.tgt))],
         icp_fitness: fitness,
@@ -405,6 +466,7 @@ mod tests {
                 refine_icp: false,
                 max_superpoints: 10_000,
                 scale,
+                cube_search: false,
             };
             let a = register(&cfg, &model, &device, &pair.src, &pair.tgt, &opts).unwrap();
             let b = register(&cfg, &model, &device, &far(&pair.src), &far(&pair.tgt), &opts).unwrap();

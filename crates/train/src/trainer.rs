@@ -20,10 +20,10 @@ use superreg_model::loss::{Targets, losses};
 use superreg_model::{RegistrationModel, inference_device, training_device};
 
 use crate::benchmark::evaluate;
-use crate::checkpoint::{self, Position};
+use crate::checkpoint::{self, Position, TrainedOn};
 use crate::config::Config;
 use crate::datasets::Splits;
-use crate::loader::{DataScale, Prepared, data_scale, prefetch, prepare};
+use crate::loader::{Prepared, data_scale, prefetch, prepare};
 use crate::pipeline::batch;
 use crate::progress::Progress;
 use crate::score::{Summary, score, summarise};
@@ -122,8 +122,8 @@ pub struct Trainer {
     pub model: RegistrationModel,
     pub optim: ModuleOptimizer,
     pub position: Position,
-    /// The scale of the training pairs, kept in every checkpoint.
-    pub data_scale: Option<DataScale>,
+    /// What the training pairs are like, kept in every checkpoint.
+    pub trained_on: Option<TrainedOn>,
     device: Device,
 }
 
@@ -141,7 +141,7 @@ impl Trainer {
                 best_success: None,
                 best_epoch: None,
             },
-            data_scale: None,
+            trained_on: None,
             cfg,
             device,
         }
@@ -165,7 +165,7 @@ impl Trainer {
             model: ck.model,
             optim,
             position: ck.header.position,
-            data_scale: ck.header.data_scale,
+            trained_on: ck.header.trained_on,
             cfg,
             device,
         })
@@ -271,7 +271,7 @@ impl Trainer {
             &self.model,
             Some(&self.optim),
             self.position,
-            self.data_scale,
+            self.trained_on,
         )
     }
 
@@ -370,6 +370,7 @@ pub fn train(cfg: &Config, run_dir: &Path, resume: Option<&Path>) -> Result<Trai
         train: train_set,
         val,
         overlap_radius,
+        cube_search,
         ..
     } = cfg.splits()?;
     let mut trainer = match resume {
@@ -390,7 +391,7 @@ pub fn train(cfg: &Config, run_dir: &Path, resume: Option<&Path>) -> Result<Trai
             Trainer::new(cfg.clone())
         }
     };
-    if trainer.data_scale.is_none() {
+    if trainer.trained_on.is_none() {
         let s = data_scale(train_set.as_ref(), &cfg.pyramid(), overlap_radius, cfg.seed)?;
         tracing::info!(
             "training pairs: {} level-0 points a cloud, spacing {:.3} model units{}",
@@ -399,7 +400,7 @@ pub fn train(cfg: &Config, run_dir: &Path, resume: Option<&Path>) -> Result<Trai
             s.unit
                 .map_or(String::new(), |u| format!(", {u:.4} input units a grid cell"))
         );
-        trainer.data_scale = Some(s);
+        trainer.trained_on = Some(TrainedOn { scale: s, cube_search });
     }
     let t = &cfg.training;
     let bs = t.batch_size;

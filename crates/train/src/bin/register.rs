@@ -15,7 +15,7 @@ use superreg_model::precision::Precision;
 use superreg_model::{BACKEND, inference_device};
 use superreg_train::checkpoint;
 use superreg_train::pictures::{SOURCE_RGB, TARGET_RGB, colored_ply, pair_picture};
-use superreg_train::register::{RegisterOptions, ScaleRule, register};
+use superreg_train::register::{Refine, RegisterOptions, ScaleRule, register};
 
 #[derive(Parser)]
 #[command(about = "Register two point clouds with a trained checkpoint")]
@@ -31,7 +31,8 @@ struct Args {
     /// config's first_subsampling_dl).
     #[arg(long)]
     voxel: Option<f64>,
-    /// Refine the estimate: `icp` (point-to-point on the resampled clouds).
+    /// Refine the estimate: `icp` (point-to-plane, at two grid cells, then at a third of the
+    /// grid within half a cell) or `none`; left out, the checkpoint config's `register.refine`.
     #[arg(long)]
     refine: Option<Refine>,
     /// Refuse clouds with more superpoints than this (memory grows with their square).
@@ -63,11 +64,6 @@ struct Args {
 }
 
 #[derive(Clone, Copy, PartialEq, clap::ValueEnum)]
-enum Refine {
-    Icp,
-}
-
-#[derive(Clone, Copy, PartialEq, clap::ValueEnum)]
 enum ScaleChoice {
     Checkpoint,
     None,
@@ -93,7 +89,8 @@ fn main() -> Result<()> {
     }
     let src = read_cloud(&args.src, args.format)?.finite_only();
     let tgt = read_cloud(&args.tgt, args.format)?.finite_only();
-    let own = ScaleRule::for_checkpoint(&ck.config, ck.header.data_scale.as_ref());
+    let trained_on = ck.header.trained_on;
+    let own = ScaleRule::for_checkpoint(&ck.config, trained_on.as_ref().map(|t| &t.scale));
     let scale = match (args.scale, own) {
         (ScaleChoice::Checkpoint, rule) => rule,
         (_, ScaleRule::Auto { .. }) => bail!(
@@ -101,7 +98,7 @@ fn main() -> Result<()> {
         ),
         (ScaleChoice::None, _) => ScaleRule::AsGiven,
         (ScaleChoice::Extent, _) => ScaleRule::Extent,
-        (ScaleChoice::Spacing, _) => match ck.header.data_scale {
+        (ScaleChoice::Spacing, _) => match trained_on.map(|t| t.scale) {
             Some(d) => ScaleRule::Spacing {
                 spacing: d.spacing,
                 points: d.points,
@@ -120,9 +117,10 @@ fn main() -> Result<()> {
     }
     let opts = RegisterOptions {
         voxel: args.voxel,
-        refine_icp: args.refine == Some(Refine::Icp),
+        refine_icp: args.refine.unwrap_or(ck.config.register.refine) == Refine::Icp,
         max_superpoints: args.max_superpoints,
         scale,
+        cube_search: trained_on.is_some_and(|t| t.cube_search),
     };
     let r = register(&ck.config, &ck.model, &device, &src.points, &tgt.points, &opts)?;
     for w in &r.warnings {

@@ -45,6 +45,7 @@ impl Benchmark for DemoSection {
             val: make(Split::Val, self.val_shapes),
             test: make(Split::Test, self.test_shapes),
             overlap_radius: 0.04,
+            cube_search: false,
         })
     }
 

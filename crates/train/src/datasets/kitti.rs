@@ -56,6 +56,7 @@ impl Benchmark for KittiSection {
             val: split(&kitti::VAL_DRIVES, Vec::new())?,
             test: split(&kitti::TEST_DRIVES, Vec::new())?,
             overlap_radius: self.overlap_radius as f32,
+            cube_search: false,
         })
     }
 

@@ -39,6 +39,9 @@ pub struct Splits {
     pub test: Box<dyn PairDataset>,
     /// Radius of the geometric overlap labels, where a dataset has no labels of its own.
     pub overlap_radius: f32,
+    /// The pairs' relative rotations are reduced to the cube's cell (`register` searches the
+    /// cube's 24 rotations of the source for the rest).
+    pub cube_search: bool,
 }
 
 /// The records of one split to report with a dataset's protocol.

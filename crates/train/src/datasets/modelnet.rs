@@ -66,6 +66,7 @@ impl Benchmark for ModelNetSection {
                 self.test_p_keep.unwrap_or(self.p_keep),
             )),
             overlap_radius: 0.04,
+            cube_search: false,
         })
     }
 

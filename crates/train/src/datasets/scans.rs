@@ -10,7 +10,7 @@ use std::sync::Arc;
 use anyhow::{Result, anyhow, bail};
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
-use superreg_data::scans::{Rotation, ScansDataset, ViewConfig, held_out, read_folder};
+use superreg_data::scans::{Rotation, Scan, ScansDataset, ViewConfig, held_out, read_folder, upright_axis};
 
 use super::{Benchmark, ReportInput, SplitContext, Splits, boxed, fraction};
 
@@ -18,8 +18,11 @@ use super::{Benchmark, ReportInput, SplitContext, Splits, boxed, fraction};
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum RotationKind {
-    /// Any rotation (objects, or when the up axis is unknown).
+    /// `yaw` about the axis a folder of flat scans shares (every scan under half as tall as it
+    /// is wide: lidar sweeps, streets), `any` otherwise.
     #[default]
+    Auto,
+    /// Any rotation (objects, or when the up axis is unknown).
     Any,
     /// Mostly yaw about `up_axis` (upright scans: rooms, streets), tilted by `tilt_deg`.
     Yaw,
@@ -28,10 +31,10 @@ pub enum RotationKind {
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Axis {
-    X,
-    Y,
+    X = 0,
+    Y = 1,
     #[default]
-    Z,
+    Z = 2,
 }
 
 /// `kind = "scans"`.
@@ -93,22 +96,39 @@ fn val_scans() -> usize {
     1
 }
 
+fn unit_axis(k: usize) -> [f64; 3] {
+    std::array::from_fn(|i| (i == k) as u8 as f64)
+}
+
 impl ScansSection {
-    fn views(&self) -> ViewConfig {
-        let up = match self.up_axis {
-            Axis::X => [1.0, 0.0, 0.0],
-            Axis::Y => [0.0, 1.0, 0.0],
-            Axis::Z => [0.0, 0.0, 1.0],
+    /// The views of the folder's `scans` (`rotation = "auto"` decides from them, and says so).
+    fn views(&self, scans: &[Scan]) -> ViewConfig {
+        let yaw = |k: usize| Rotation::Yaw {
+            up: unit_axis(k),
+            tilt_deg: self.tilt_deg,
+        };
+        let rotation = match self.rotation {
+            RotationKind::Any => Rotation::Any,
+            RotationKind::Yaw => yaw(self.up_axis as usize),
+            RotationKind::Auto => match upright_axis(scans) {
+                Some(k) => {
+                    tracing::info!(
+                        "rotation = \"auto\": every scan is flat about the {} axis, so views turn about it (set dataset.rotation = \"any\" to change)",
+                        ["x", "y", "z"][k]
+                    );
+                    yaw(k)
+                }
+                None => {
+                    tracing::info!(
+                        "rotation = \"auto\": the scans share no flat axis, so views turn anyhow (set dataset.rotation = \"yaw\" and dataset.up_axis for upright scans)"
+                    );
+                    Rotation::Any
+                }
+            },
         };
         ViewConfig {
             overlap: self.overlap,
-            rotation: match self.rotation {
-                RotationKind::Any => Rotation::Any,
-                RotationKind::Yaw => Rotation::Yaw {
-                    up,
-                    tilt_deg: self.tilt_deg,
-                },
-            },
+            rotation,
             noise: self.noise,
             density: self.density,
         }
@@ -178,13 +198,14 @@ impl Benchmark for ScansSection {
                 val.iter().map(name).collect::<Vec<_>>().join(", ")
             }
         );
+        let views = self.views(&folder.scans);
         let scans = Arc::new(folder.scans);
         let split = |members: &[usize], pairs, stream| {
             boxed(ScansDataset {
                 scans: scans.clone(),
                 members: members.to_vec(),
                 pairs,
-                views: self.views(),
+                views,
                 stream,
             })
         };
@@ -194,6 +215,7 @@ impl Benchmark for ScansSection {
             test: split(&val, self.test_pairs, 3),
             // 1.5 cells, as 3DMatch's 3.75 cm on its 2.5 cm grid.
             overlap_radius: 1.5,
+            cube_search: views.rotation == Rotation::Any,
         })
     }
 

@@ -130,6 +130,7 @@ impl Benchmark for ThreeDMatchSection {
                 voxel,
             }),
             overlap_radius: radius,
+            cube_search: false,
         })
     }
 

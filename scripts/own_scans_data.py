@@ -1,0 +1,243 @@
+#!/usr/bin/env python3
+"""Real multi-view test data with ground truth for the "your own scans" benchmark
+(BENCHMARKS.md), made from the samples in ../shared/data. For each kind it writes a folder of
+scans with no poses (what `train configs/scans.toml --set dataset.root=...` trains on) and a
+`pairs.json` of real pairs between distinct scans with their ground truth, which the model never
+sees:
+
+  rgbd/scans      the five depth frames of one room, back-projected (PrimeSense intrinsics),
+                  in their own camera frames. Pairs: every two frames (ground truth from the
+                  camera poses, inv(T_j) T_i), the same with the source moved by a random
+                  rigid motion, and low-overlap crops of them (the source keeps the left
+                  columns of its frame, the target the right ones, as two narrower cameras
+                  turned apart would), moved too.
+  kitti/scans     the two KITTI sweeps. Pairs: the sweeps (ground truth: point-to-plane ICP
+                  from the identity, the usual KITTI refinement) with random yaw motions, and
+                  low-overlap sector crops (each sweep keeps an azimuth range, the ranges
+                  sharing 15-40 %), moved.
+  objects/scans   views of the eight ModelNet meshes, in each mesh's own units: points sampled
+                  on the surface, the part visible from a virtual camera kept (Open3D's hidden
+                  point removal), three cameras a mesh. Pairs: every two views of a mesh, the
+                  source moved by a random rotation and translation.
+
+Moved or cropped sources are written under <kind>/pairs/, never into the scans folder.
+
+    ~/.venv-o3d/bin/python scripts/own_scans_data.py OUT_DIR [--data ../shared/data]
+
+Needs Open3D and numpy (set-up in scripts/fpfh_ransac.py).
+"""
+
+import argparse
+import glob
+import json
+import math
+import os
+
+import numpy as np
+import open3d as o3d
+
+FX = FY = 525.0
+CX, CY = 319.5, 239.5
+
+
+def random_rotation(rng, mode):
+    if mode == "any":
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        w, x, y, z = q
+        return np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+            ]
+        )
+    axis = np.array(mode, dtype=float)  # an up axis: a yaw, plus a small tilt
+    yaw = rotation_about(axis, rng.uniform(0, 2 * math.pi))
+    side = np.cross(axis, rng.normal(size=3))
+    return rotation_about(side, math.radians(rng.normal(0, 5))) @ yaw
+
+
+def rotation_about(axis, angle):
+    a = np.asarray(axis, dtype=float)
+    a = a / np.linalg.norm(a)
+    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + math.sin(angle) * k + (1 - math.cos(angle)) * (k @ k)
+
+
+def rigid(r, t):
+    m = np.eye(4)
+    m[:3, :3] = r
+    m[:3, 3] = t
+    return m
+
+
+def apply(m, p):
+    return p @ m[:3, :3].T + m[:3, 3]
+
+
+def write_ply(path, points):
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    pts = np.ascontiguousarray(points, dtype=np.float32)
+    with open(path, "wb") as f:
+        f.write(
+            b"ply\nformat binary_little_endian 1.0\nelement vertex %d\n"
+            b"property float x\nproperty float y\nproperty float z\nend_header\n" % len(pts)
+        )
+        f.write(pts.tobytes())
+
+
+def overlap_ratio(src, tgt, gt, radius):
+    """Shared points over the smaller cloud, on grids of `radius`, under the ground truth."""
+    a = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(apply(gt, src))).voxel_down_sample(radius)
+    b = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tgt)).voxel_down_sample(radius)
+    ta, tb = o3d.geometry.KDTreeFlann(b), o3d.geometry.KDTreeFlann(a)
+    na = sum(ta.search_radius_vector_3d(p, radius * 1.5)[0] > 0 for p in np.asarray(a.points))
+    nb = sum(tb.search_radius_vector_3d(p, radius * 1.5)[0] > 0 for p in np.asarray(b.points))
+    return float(max(na / len(a.points), nb / len(b.points)))
+
+
+class Pairs:
+    def __init__(self, root, kind, radius):
+        self.root, self.kind, self.radius, self.list = root, kind, radius, []
+
+    def add(self, name, src_path, src, tgt_path, tgt, gt, family):
+        self.list.append(
+            {
+                "name": name,
+                "src": os.path.relpath(src_path, self.root),
+                "tgt": os.path.relpath(tgt_path, self.root),
+                "gt": gt.tolist(),
+                "overlap": overlap_ratio(src, tgt, gt, self.radius),
+                "family": family,
+            }
+        )
+
+    def moved(self, name, src, tgt_path, tgt, gt, rng, rotation, shift, family):
+        """The source moved by a random motion, written under pairs/."""
+        m = rigid(random_rotation(rng, rotation), rng.normal(size=3) * shift)
+        path = os.path.join(self.root, "pairs", name + "_src.ply")
+        moved = apply(m, src)
+        write_ply(path, moved)
+        self.add(name, path, moved, tgt_path, tgt, gt @ np.linalg.inv(m), family)
+
+    def save(self):
+        with open(os.path.join(self.root, "pairs.json"), "w") as f:
+            json.dump({"kind": self.kind, "pairs": self.list}, f, indent=1)
+        print(f"{self.root}: {len(self.list)} pairs")
+
+
+def rgbd(data, out, rng):
+    root = os.path.join(out, "rgbd")
+    lines = open(os.path.join(data, "rgbd", "trajectory.log")).read().split("\n")
+    poses = [np.array([[float(v) for v in lines[5 * i + 1 + r].split()] for r in range(4)]) for i in range(5)]
+    frames, cols = [], []
+    for i in range(5):
+        d = np.asarray(o3d.io.read_image(os.path.join(data, "rgbd", "depth", f"{i:05d}.png"))).astype(np.float64)
+        v, u = np.nonzero(d > 0)
+        z = d[v, u] / 1000.0
+        p = np.stack([(u - CX) * z / FX, (v - CY) * z / FY, z], 1)
+        write_ply(os.path.join(root, "scans", f"frame_{i}.ply"), p)
+        frames.append(p)
+        cols.append(u)
+    pairs = Pairs(root, "rgbd", 0.05)
+    up = [0.0, -1.0, 0.0]  # camera y points down
+    for i in range(5):
+        for j in range(i + 1, 5):
+            gt = np.linalg.inv(poses[j]) @ poses[i]
+            si, sj = os.path.join(root, "scans", f"frame_{i}.ply"), os.path.join(root, "scans", f"frame_{j}.ply")
+            pairs.add(f"{i}-{j}", si, frames[i], sj, frames[j], gt, "consecutive")
+            pairs.moved(f"{i}-{j}_moved", frames[i], sj, frames[j], gt, rng, up, 1.0, "moved")
+            # Low overlap: the source keeps columns u < a, the target u > b (b < a).
+            share = rng.uniform(0.15, 0.4)
+            a = 640 / (2 - share)  # columns b..a shared: (a - b) / a = share
+            b = 640 - a
+            src = frames[i][cols[i] < a]
+            tgt = frames[j][cols[j] > b]
+            tp = os.path.join(root, "pairs", f"{i}-{j}_low_tgt.ply")
+            write_ply(tp, tgt)
+            pairs.moved(f"{i}-{j}_low", src, tp, tgt, gt, rng, up, 1.0, "low")
+    pairs.save()
+
+
+def kitti(data, out, rng):
+    root = os.path.join(out, "kitti")
+    scans = []
+    for k in ["000000", "000001"]:
+        p = np.fromfile(os.path.join(data, "kitti", "sequences_unknown", k + ".bin"), dtype=np.float32).reshape(-1, 4)[:, :3]
+        p = p.astype(np.float64)
+        dst = os.path.join(root, "scans", k + ".bin")
+        os.makedirs(os.path.dirname(dst), exist_ok=True)
+        np.concatenate([p, np.zeros((len(p), 1))], 1).astype(np.float32).tofile(dst)
+        scans.append(p)
+    reg = o3d.pipelines.registration
+    clouds = []
+    for p in scans:
+        c = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p)).voxel_down_sample(0.1)
+        c.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.5, max_nn=30))
+        clouds.append(c)
+    gt = np.eye(4)
+    for dist in [1.0, 0.3, 0.1]:
+        gt = reg.registration_icp(clouds[0], clouds[1], dist, gt, reg.TransformationEstimationPointToPlane(),
+                                  reg.ICPConvergenceCriteria(max_iteration=100)).transformation
+    pairs = Pairs(root, "kitti", 0.5)
+    s0, s1 = os.path.join(root, "scans", "000000.bin"), os.path.join(root, "scans", "000001.bin")
+    up = [0.0, 0.0, 1.0]
+    pairs.add("0-1", s0, scans[0], s1, scans[1], gt, "consecutive")
+    for k in range(5):
+        pairs.moved(f"0-1_moved{k}", scans[0], s1, scans[1], gt, rng, up, 5.0, "moved")
+    az = [np.degrees(np.arctan2(p[:, 1], p[:, 0])) % 360 for p in scans]
+    for k in range(6):
+        share = rng.uniform(0.15, 0.4)
+        width = 360 / (2 - share)  # two sectors of this width sharing `share` of one
+        a0 = rng.uniform(0, 360)
+        b0 = (a0 + width * (1 - share)) % 360
+        src = scans[0][((az[0] - a0) % 360) < width]
+        tgt = scans[1][((az[1] - b0) % 360) < width]
+        tp = os.path.join(root, "pairs", f"0-1_low{k}_tgt.ply")
+        write_ply(tp, tgt)
+        pairs.moved(f"0-1_low{k}", src, tp, tgt, gt, rng, up, 5.0, "low")
+    pairs.save()
+
+
+def objects(data, out, rng):
+    root = os.path.join(out, "objects")
+    pairs = Pairs(root, "objects", 0.0)
+    for f in sorted(glob.glob(os.path.join(data, "modelnet", "**", "*.off"), recursive=True)):
+        name = os.path.splitext(os.path.basename(f))[0]
+        mesh = o3d.io.read_triangle_mesh(f)
+        o3d.utility.random.seed(int(rng.integers(1 << 30)))
+        pcd = mesh.sample_points_uniformly(60000)
+        pts = np.asarray(pcd.points)
+        centre = pts.mean(0)
+        size = np.linalg.norm(pts.max(0) - pts.min(0))
+        views = []
+        for k in range(3):
+            d = rng.normal(size=3)
+            cam = centre + 2.0 * size * d / np.linalg.norm(d)
+            _, idx = pcd.hidden_point_removal(cam, 100.0 * size)
+            v = pts[np.asarray(idx)]
+            path = os.path.join(root, "scans", f"{name}_view{k}.ply")
+            write_ply(path, v)
+            views.append((path, v))
+        pairs.radius = 0.02 * size
+        for a in range(3):
+            for b in range(a + 1, 3):
+                pairs.moved(f"{name}_{a}-{b}", views[a][1], views[b][0], views[b][1], np.eye(4), rng, "any", 0.5 * size, "views")
+    pairs.save()
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("out")
+    ap.add_argument("--data", default=os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data"))
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    rng = np.random.default_rng(args.seed)
+    rgbd(args.data, args.out, rng)
+    kitti(args.data, args.out, rng)
+    objects(args.data, args.out, rng)
+
+
+if __name__ == "__main__":
+    main()
