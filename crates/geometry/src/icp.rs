@@ -67,21 +67,38 @@ pub fn icp_point_to_point(src: &[[f32; 3]], tgt: &[[f32; 3]], init: Rigid, cfg: 
             n as f64 / src.len() as f64
         };
         let rmse = if n > 0 { (sq / n as f64).sqrt() } else { 0.0 };
-        (a, b, fitness, rmse)
+        ((a, b), fitness, rmse)
     };
+    iterate(init, cfg, evaluate, |(a, b): &(Vec<[f64; 3]>, Vec<[f64; 3]>)| {
+        if a.len() < 3 {
+            return None;
+        }
+        weighted_kabsch(a, b, &vec![1.0; a.len()]).ok()
+    })
+}
+
+/// The loop both variants share: `evaluate` gives a pose's correspondences, fitness and inlier
+/// RMSE, `step` the increment from those correspondences (`None` stops). Stops after
+/// `max_iterations`, or converged when fitness and RMSE both change by less than the config's.
+fn iterate<C>(
+    init: Rigid,
+    cfg: &IcpConfig,
+    evaluate: impl Fn(&Rigid) -> (C, f64, f64),
+    step: impl Fn(&C) -> Option<Rigid>,
+) -> IcpResult {
     let mut pose = init;
-    let (mut a, mut b, mut fitness, mut rmse) = evaluate(&pose);
+    let (mut found, mut fitness, mut rmse) = evaluate(&pose);
     let mut iterations = 0;
     let mut converged = false;
-    while iterations < cfg.max_iterations && a.len() >= 3 {
-        let Ok(step) = weighted_kabsch(&a, &b, &vec![1.0; a.len()]) else {
+    while iterations < cfg.max_iterations {
+        let Some(increment) = step(&found) else {
             break;
         };
-        pose = step.compose(&pose);
+        pose = increment.compose(&pose);
         iterations += 1;
-        let (na, nb, nf, nr) = evaluate(&pose);
+        let (nc, nf, nr) = evaluate(&pose);
         let done = (nf - fitness).abs() < cfg.relative_fitness && (nr - rmse).abs() < cfg.relative_rmse;
-        (a, b, fitness, rmse) = (na, nb, nf, nr);
+        (found, fitness, rmse) = (nc, nf, nr);
         if done {
             converged = true;
             break;
@@ -134,6 +151,9 @@ pub fn estimate_normals(points: &[[f32; 3]], k: usize) -> Vec<[f32; 3]> {
         .collect()
 }
 
+/// A moved source point, its target point and the target's normal there.
+type PlanePair = (Vector3<f64>, Vector3<f64>, Vector3<f64>);
+
 /// Point-to-plane ICP of `src` onto `tgt` with the target's unit normals, from `init`: each
 /// iteration minimises `sum ((R p + t - q) . n_q)^2` over the pairs closer than the
 /// correspondence distance, linearised in the rotation (Low 2004), the rotation then projected
@@ -172,14 +192,13 @@ pub fn icp_point_to_plane(
         let rmse = if matched > 0 { (sq / matched as f64).sqrt() } else { 0.0 };
         (pairs, fitness, rmse)
     };
-    let mut pose = init;
-    let (mut pairs, mut fitness, mut rmse) = evaluate(&pose);
-    let mut iterations = 0;
-    let mut converged = false;
-    while iterations < cfg.max_iterations && pairs.len() >= 6 {
+    iterate(init, cfg, evaluate, |pairs: &Vec<PlanePair>| {
+        if pairs.len() < 6 {
+            return None;
+        }
         let mut a = Matrix6::<f64>::zeros();
         let mut b = Vector6::<f64>::zeros();
-        for (p, q, n) in &pairs {
+        for (p, q, n) in pairs {
             let row = Vector6::new(
                 p.y * n.z - p.z * n.y,
                 p.z * n.x - p.x * n.z,
@@ -191,27 +210,10 @@ pub fn icp_point_to_plane(
             a += row * row.transpose();
             b += row * (q - p).dot(n);
         }
-        let Some(x) = a.cholesky().map(|c| c.solve(&b)) else {
-            break;
-        };
+        let x = a.cholesky()?.solve(&b);
         let r = Rotation3::from_scaled_axis(Vector3::new(x[0], x[1], x[2]));
-        pose = Rigid::new(*r.matrix(), Vector3::new(x[3], x[4], x[5])).compose(&pose);
-        iterations += 1;
-        let (np, nf, nr) = evaluate(&pose);
-        let done = (nf - fitness).abs() < cfg.relative_fitness && (nr - rmse).abs() < cfg.relative_rmse;
-        (pairs, fitness, rmse) = (np, nf, nr);
-        if done {
-            converged = true;
-            break;
-        }
-    }
-    IcpResult {
-        pose,
-        fitness,
-        inlier_rmse: rmse,
-        iterations,
-        converged,
-    }
+        Some(Rigid::new(*r.matrix(), Vector3::new(x[3], x[4], x[5])))
+    })
 }
 
 #[cfg(test)]
