@@ -131,8 +131,9 @@ fn total_pairs(report: &Value) -> u64 {
         .sum()
 }
 
+/// The protocol's report, printed with `--json` and written to `--out DIR` (the same).
 fn eval_json(bench: &Path, est: &Path, out: &Path) -> Value {
-    ok(&run(
+    let printed = ok(&run(
         "eval",
         &[
             "--protocol",
@@ -142,10 +143,14 @@ fn eval_json(bench: &Path, est: &Path, out: &Path) -> Value {
             "--estimates",
             s(est),
             "--json",
+            "--out",
             s(out),
         ],
     ));
-    serde_json::from_str(&std::fs::read_to_string(out).unwrap()).unwrap()
+    let written: Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let printed: Value = serde_json::from_str(&printed).unwrap();
+    assert_eq!(printed, written);
+    printed
 }
 
 #[test]
@@ -154,7 +159,7 @@ fn eval_of_ground_truth_is_perfect() {
     let bench = root.join("3dmatch/benchmarks/3DMatch");
     let dir = common::temp_dir("eval-gt");
     write_estimates(&bench, &dir, |_, g| Some(g.pose));
-    let j = eval_json(&bench, &dir, &dir.join("r.json"));
+    let j = eval_json(&bench, &dir, &dir.join("r"));
     assert_eq!(j["scenes"].as_array().unwrap().len(), 8);
     assert_eq!(total_pairs(&j), 1279);
     assert_eq!(j["mean"]["rr"], 1.0);
@@ -177,7 +182,7 @@ fn eval_of_perturbed_estimates_matches_a_hand_count() {
         2 => None,
         _ => Some(g.pose),
     });
-    let j = eval_json(&bench, &dir, &dir.join("r.json"));
+    let j = eval_json(&bench, &dir, &dir.join("r"));
     let mut recalls = Vec::new();
     for (scene, row) in common::SCENES.iter().zip(j["scenes"].as_array().unwrap()) {
         let gt = superreg_geometry::io::threedmatch::read_log(&bench.join(scene).join("gt.log")).unwrap();
@@ -213,7 +218,7 @@ fn lomatch_counts_the_all_zero_information_pair_as_a_failure() {
     let bench = root.join("3dmatch/benchmarks/3DLoMatch");
     let dir = common::temp_dir("eval-lomatch");
     write_estimates(&bench, &dir, |_, g| Some(g.pose));
-    let j = eval_json(&bench, &dir, &dir.join("r.json"));
+    let j = eval_json(&bench, &dir, &dir.join("r"));
     for row in j["scenes"].as_array().unwrap() {
         let want = if row["name"] == "sun3d-home_md-home_md_scan9_2012_sep_30" {
             221.0 / 222.0
@@ -250,6 +255,26 @@ fn eval_errors_name_the_file_and_line() {
         err.contains("est.log") && err.contains("line 4") && err.contains("oops"),
         "{err}"
     );
+    // A missing or empty estimates folder is an error naming it, not a table of 0 %.
+    for (missing, says) in [
+        (dir.join("nope"), "no such folder"),
+        (dir.join(common::SCENES[0]), "none of the benchmark's 8 scenes"),
+    ] {
+        let out = run(
+            "eval",
+            &[
+                "--protocol",
+                "3dlomatch",
+                "--benchmark",
+                s(&bench),
+                "--estimates",
+                s(&missing),
+            ],
+        );
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(s(&missing)) && err.contains(says), "{err}");
+    }
 }
 
 #[test]
@@ -465,4 +490,188 @@ fn eval_and_register_agree(cfg: &superreg_train::config::Config, run_dir: &Path,
         &[s(&src), s(&tgt), "--checkpoint", s(&run_dir.join("nope.ckpt"))],
     );
     assert!(String::from_utf8_lossy(&bad.stderr).contains("nope.ckpt"));
+}
+
+/// The tiny demo run of these tests, `steps` pairs for two epochs of batch 2.
+fn tiny_sets(train_pairs: usize) -> Vec<String> {
+    [
+        format!("dataset.train_shapes={train_pairs}"),
+        "dataset.val_shapes=2".into(),
+        "dataset.test_shapes=3".into(),
+        "training.epochs=2".into(),
+        "training.batch_size=2".into(),
+        "model.architecture=[\"simple\", \"resnetb_strided\"]".into(),
+        "model.first_feats_dim=8".into(),
+        "model.d_model=16".into(),
+        "model.heads=2".into(),
+        "model.d_ff=16".into(),
+        "model.transformer_layers=1".into(),
+    ]
+    .into_iter()
+    .collect()
+}
+
+fn with_sets<'a>(mut args: Vec<&'a str>, sets: &'a [String]) -> Vec<&'a str> {
+    for set in sets {
+        args.extend(["--set", set.as_str()]);
+    }
+    args
+}
+
+fn metrics(dir: &Path) -> Vec<Value> {
+    std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+/// A run is never lost: an existing run folder is refused unless --overwrite; a refused
+/// --resume writes nothing and names every differing key that changes training; Ctrl-C writes
+/// the step reached, says how to resume, exits 130; the resumed run ends with the
+/// uninterrupted run's metrics; resuming a finished run says so.
+#[test]
+fn train_never_loses_a_run_and_resumes_after_ctrl_c() {
+    let dir = common::temp_dir("train-safety");
+    let cfg = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/demo.toml");
+    let sets = tiny_sets(200);
+    let (full, int) = (dir.join("full"), dir.join("int"));
+    ok(&run("train", &with_sets(vec![cfg, "--out", s(&full)], &sets)));
+    // Interrupted a few steps in.
+    let child = Command::new(env!("CARGO_BIN_EXE_train"))
+        .args(with_sets(vec![cfg, "--out", s(&int)], &sets))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let start = std::time::Instant::now();
+    while std::fs::read_to_string(int.join("metrics.jsonl")).map_or(0, |t| t.lines().count()) < 3 {
+        assert!(start.elapsed().as_secs() < 120, "the run never started");
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    let killed = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(130), "{err}");
+    assert!(err.contains(&format!("train --resume {}", int.display())), "{err}");
+    let done = metrics(&int).len();
+    assert!((3..200).contains(&done), "interrupted after {done} steps");
+    assert!(int.join("last.ckpt").is_file());
+    // The same command again: refused, nothing touched.
+    let config_before = std::fs::read(int.join("config.toml")).unwrap();
+    let again = run("train", &with_sets(vec![cfg, "--out", s(&int)], &sets));
+    assert!(!again.status.success());
+    let err = String::from_utf8_lossy(&again.stderr);
+    assert!(
+        err.contains("already holds a run") && err.contains("--overwrite"),
+        "{err}"
+    );
+    assert_eq!(metrics(&int).len(), done);
+    // A resume with other training settings: refused, every key named, nothing written.
+    let other = [
+        "model.d_model=32".to_string(),
+        "training.batch_size=4".to_string(),
+        "dataset.test_shapes=5".to_string(),
+    ];
+    let refused = run("train", &with_sets(vec!["--resume", s(&int)], &other));
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success());
+    assert!(
+        err.contains("2 settings")
+            && err.contains("model.d_model = 32 here, 16 there")
+            && err.contains("training.batch_size"),
+        "{err}"
+    );
+    assert!(
+        !err.contains("test_shapes"),
+        "the test split does not change training: {err}"
+    );
+    assert_eq!(std::fs::read(int.join("config.toml")).unwrap(), config_before);
+    // A folder that is not a run: refused, not created.
+    let missing = dir.join("missing");
+    assert!(!run("train", &["--resume", s(&missing)]).status.success());
+    assert!(!missing.exists());
+    // The resume, from the run's own config with settings that do not change training.
+    let keep = ["training.workers=1".to_string(), "dataset.test_shapes=4".to_string()];
+    ok(&run("train", &with_sets(vec!["--resume", s(&int)], &keep)));
+    assert_eq!(
+        metrics(&int),
+        metrics(&full),
+        "the resumed run retraces the uninterrupted one"
+    );
+    let summary: Value = serde_json::from_str(&std::fs::read_to_string(int.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["trained"]["pairs"], 4);
+    assert!(summary["seconds"].as_f64().unwrap() > summary["session_seconds"].as_f64().unwrap());
+    // Resuming the finished run says so.
+    let finished = run("train", &["--resume", s(&int)]);
+    assert!(String::from_utf8_lossy(&finished.stderr).contains("the run has finished"));
+    // --overwrite starts over.
+    let small = tiny_sets(6);
+    ok(&run(
+        "train",
+        &with_sets(vec![cfg, "--out", s(&int), "--overwrite"], &small),
+    ));
+    assert_eq!(metrics(&int).len(), 6 + 1, "6 steps and one validation line");
+}
+
+/// Every binary: `--version`, help on every argument, bad numbers and values refused by the
+/// flag's name, a user error as one line with each cause once and no backtrace.
+#[test]
+fn every_binary_has_one_command_line_shape() {
+    for bin in ["train", "eval", "register", "inspect", "bench"] {
+        let v = ok(&run(bin, &["--version"]));
+        assert!(v.starts_with(&format!("{bin} 0.")), "{v}");
+        let help = ok(&run(bin, &["-h"]));
+        for line in help.lines().filter(|l| l.starts_with("  ")) {
+            let spec = line.trim_start();
+            let described = spec.split("  ").filter(|p| !p.trim().is_empty()).count() >= 2;
+            assert!(described, "{bin}: no help for `{spec}`");
+        }
+    }
+    let demo = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/demo.toml");
+    let a = "a.ply";
+    for (args, flag) in [
+        (vec![a, a, "--checkpoint", "x.ckpt", "--voxel", "nan"], "--voxel"),
+        (vec![a, a, "--checkpoint", "x.ckpt", "--voxel", "0"], "--voxel"),
+        (
+            vec![a, a, "--checkpoint", "x.ckpt", "--icp-threshold", "-1"],
+            "--icp-threshold",
+        ),
+        (vec![a, a, "--checkpoint", "x.ckpt", "--matcher", "bogus"], "--matcher"),
+        (vec![a, a, "--checkpoint", "x.ckpt", "--picture", "x.jpg"], "--picture"),
+        (vec![a, a, "--checkpoint", "x.ckpt", "--out", "x.las"], "--out"),
+    ] {
+        let out = run("register", &args);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains(flag), "{args:?}: {err}");
+        assert!(!err.contains("demo.toml"), "{err}");
+    }
+    let out = run("eval", &[demo, "--checkpoint", "x.ckpt", "--filter", "bogus"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--filter") && !err.contains("invalid config"), "{err}");
+    let out = run("train", &[demo, "--set", "training.epochs=abc"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("--set") && err.contains("training.epochs: expected a whole number") && !err.contains("demo.toml"),
+        "{err}"
+    );
+    // A missing file: one line, its cause once, no backtrace even when asked for one.
+    let out = Command::new(env!("CARGO_BIN_EXE_register"))
+        .args([
+            "/nonexistent/a.ply",
+            "/nonexistent/b.ply",
+            "--checkpoint",
+            "/nonexistent/c.ckpt",
+        ])
+        .env("RUST_BACKTRACE", "1")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(err.starts_with("error: /nonexistent/c.ckpt"), "{err}");
+    assert_eq!(err.matches("No such file").count(), 1, "{err}");
 }

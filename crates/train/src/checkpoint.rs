@@ -51,6 +51,9 @@ pub struct Position {
     /// Best validation success so far and the epoch it was reached.
     pub best_success: Option<f64>,
     pub best_epoch: Option<usize>,
+    /// Wall time of the run so far, over all its sessions (a resume adds to it).
+    #[serde(default)]
+    pub seconds: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -80,6 +83,42 @@ pub struct Checkpoint {
     pub model: RegistrationModel,
     /// Present in training checkpoints.
     pub optimizer: Option<burn::optim::OptimizerRecord>,
+}
+
+impl Checkpoint {
+    /// Takes the inference settings of `given` (the dataset, the matcher and filter ablation,
+    /// the evaluation, `register`'s settings, the matmul precision, the worker count) and keeps
+    /// the checkpoint's model and preprocessing, which its weights were trained for (a warning
+    /// says so when `given` has others). The head is rebuilt from the resolved config.
+    pub fn apply_settings(&mut self, given: &Config) -> Result<()> {
+        use superreg_model::matching::MatcherKind;
+        let cfg = &mut self.config;
+        let model_differs = crate::config::ModelSection {
+            precision: cfg.model.precision,
+            ..given.model.clone()
+        } != cfg.model;
+        if model_differs || given.preprocessing != cfg.preprocessing {
+            tracing::warn!(
+                "the config's [model] / [preprocessing] differ from the checkpoint's; using the checkpoint's"
+            );
+        }
+        let sinkhorn = |k: MatcherKind| k == MatcherKind::Sinkhorn;
+        if sinkhorn(given.matcher.kind) != sinkhorn(cfg.matcher.kind) {
+            bail!(
+                "matcher.kind = {:?}: the checkpoint was trained with another matcher family (Sinkhorn has learned parameters); use its own",
+                given.matcher.kind
+            );
+        }
+        cfg.model.precision = given.model.precision;
+        cfg.dataset = given.dataset.clone();
+        cfg.evaluation = given.evaluation.clone();
+        cfg.matcher = given.matcher.clone();
+        cfg.register = given.register.clone();
+        cfg.training.workers = given.training.workers;
+        self.model = self.model.clone().with_precision(cfg.model.precision);
+        self.model.head.config = cfg.model().head;
+        Ok(())
+    }
 }
 
 fn block(out: &mut Vec<u8>, bytes: &[u8]) {
@@ -241,6 +280,7 @@ mod tests {
             nonfinite_run: 0,
             best_success: None,
             best_epoch: None,
+            seconds: 0.0,
         };
         save(&path, &cfg, &model, None, position, None).unwrap();
         let back = load(&path, &device).unwrap();

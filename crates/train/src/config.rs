@@ -425,6 +425,38 @@ fn apply_override(root: &mut toml::Value, assignment: &str) -> Result<()> {
     Ok(())
 }
 
+/// A serde error of a config value as a user reads it: the key first, the expected kind in
+/// words (`training.epochs: expected a whole number >= 0, got string "abc"`).
+fn plain_error(raw: &str) -> String {
+    let raw = raw.trim_end();
+    let (what, key) = match raw.rsplit_once("\nin `") {
+        Some((w, k)) => (w.trim(), Some(k.trim_end_matches('`'))),
+        None => (raw, None),
+    };
+    let mut what = what.to_string();
+    for (rust, words) in [
+        ("expected usize", "expected a whole number >= 0"),
+        ("expected u64", "expected a whole number >= 0"),
+        ("expected u32", "expected a whole number >= 0"),
+        ("expected f64", "expected a number"),
+        ("expected f32", "expected a number"),
+        ("expected a boolean", "expected true or false"),
+    ] {
+        what = what.replace(rust, words);
+    }
+    if let Some(rest) = what
+        .strip_prefix("invalid type: ")
+        .or(what.strip_prefix("invalid value: "))
+        && let Some((got, expected)) = rest.split_once(", expected ")
+    {
+        what = format!("expected {expected}, got {got}");
+    }
+    match key {
+        Some(k) => format!("{k}: {what}"),
+        None => what,
+    }
+}
+
 fn positive(v: f64, key: &str) -> Result<()> {
     if !(v.is_finite() && v > 0.0) {
         bail!("{key}: must be a positive number, got {v}");
@@ -448,7 +480,7 @@ impl Config {
         }
         let cfg: Config = value
             .try_into()
-            .map_err(|e: toml::de::Error| anyhow::anyhow!("{}", e.to_string().trim_end()))?;
+            .map_err(|e: toml::de::Error| anyhow::anyhow!("{}", plain_error(&e.to_string())))?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -457,10 +489,16 @@ impl Config {
         Self::load_with(path, &[])
     }
 
+    /// Loads a config file and applies `overrides`; an error is blamed on the file when the
+    /// file alone is wrong, and on the command line's `--set` values when they are.
     pub fn load_with(path: &Path, overrides: &[String]) -> Result<Config> {
         let text =
             std::fs::read_to_string(path).with_context(|| format!("{}: cannot read the config", path.display()))?;
-        Self::parse_with(&text, overrides).with_context(|| format!("{}: invalid config", path.display()))
+        let base = Self::parse(&text).with_context(|| format!("{}: invalid config", path.display()))?;
+        if overrides.is_empty() {
+            return Ok(base);
+        }
+        Self::parse_with(&text, overrides).context("invalid --set value")
     }
 
     /// The config as TOML (what a run folder and a checkpoint keep).
@@ -510,32 +548,38 @@ impl Config {
         (rp, self.loss.negative_radius.unwrap_or(2.0 * rp))
     }
 
-    /// The first key whose value differs between `self` and `other` among those that shape a
-    /// training run (everything but the run length, checkpoint cadence and worker counts).
-    pub fn trajectory_mismatch(&self, other: &Config) -> Option<String> {
+    /// Every key whose value differs between `self` and `other` among those that shape a
+    /// training run, as `key = here, there` (not the run length, the checkpoint and validation
+    /// cadence, the worker counts, the test split or `register`'s settings: a resumed run may
+    /// change those).
+    pub fn trajectory_mismatches(&self, other: &Config) -> Vec<String> {
         let flat = |c: &Config| {
             let mut out = std::collections::BTreeMap::new();
             flatten("", &toml::Value::try_from(c).expect("a config serialises"), &mut out);
-            for k in [
-                "training.epochs",
-                "training.max_steps",
-                "training.checkpoint_every",
-                "training.workers",
-                "training.queue",
-                "training.validate_every",
-                "register.refine",
-            ] {
-                out.remove(k);
-            }
+            out.retain(|k, _| {
+                ![
+                    "training.epochs",
+                    "training.max_steps",
+                    "training.checkpoint_every",
+                    "training.workers",
+                    "training.queue",
+                    "training.validate_every",
+                ]
+                .contains(&k.as_str())
+                    && !k.starts_with("register.")
+                    && !k.starts_with("dataset.test_")
+            });
             out
         };
         let (a, b) = (flat(self), flat(other));
         let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
-        keys.into_iter().find(|k| a.get(*k) != b.get(*k)).map(|k| {
-            let show =
-                |m: &std::collections::BTreeMap<String, String>| m.get(k).cloned().unwrap_or_else(|| "(absent)".into());
-            format!("{k} = {} here, {} there", show(&a), show(&b))
-        })
+        let show = |m: &std::collections::BTreeMap<String, String>, k: &String| {
+            m.get(k).cloned().unwrap_or_else(|| "(absent)".into())
+        };
+        keys.into_iter()
+            .filter(|k| a.get(*k) != b.get(*k))
+            .map(|k| format!("{k} = {} here, {} there", show(&a, k), show(&b, k)))
+            .collect()
     }
 
     pub fn validate(&self) -> Result<()> {
@@ -861,6 +905,26 @@ mod tests {
     }
 
     #[test]
+    fn value_errors_name_the_key_and_the_kind_in_words() {
+        let e = format!(
+            "{:#}",
+            Config::parse_with(OK, &["training.epochs=abc".into()]).unwrap_err()
+        );
+        assert!(
+            e.contains("training.epochs: expected a whole number >= 0, got string \"abc\""),
+            "{e}"
+        );
+        let e = format!(
+            "{:#}",
+            Config::parse_with(OK, &["training.epochs=-3".into()]).unwrap_err()
+        );
+        assert!(
+            e.contains("training.epochs: expected a whole number >= 0, got integer `-3`"),
+            "{e}"
+        );
+    }
+
+    #[test]
     fn overrides_apply_and_mismatches_name_the_key() {
         let sets = [
             "training.batch_size=3".to_string(),
@@ -879,12 +943,12 @@ mod tests {
         let base = Config::parse(OK).unwrap();
         assert_eq!(Config::parse(&base.to_toml()).unwrap(), base);
         let longer = Config::parse_with(OK, &["training.epochs=7".into()]).unwrap();
-        assert_eq!(base.trajectory_mismatch(&longer), None);
-        let m = base.trajectory_mismatch(&c).unwrap();
-        assert!(
-            m.starts_with("matcher.kind") || m.starts_with("model.d_model") || m.starts_with("training.batch_size"),
-            "{m}"
-        );
+        assert_eq!(base.trajectory_mismatches(&longer), Vec::<String>::new());
+        let m = base.trajectory_mismatches(&c);
+        assert_eq!(m.len(), 3, "{m:?}");
+        for (line, key) in m.iter().zip(["matcher.kind", "model.d_model", "training.batch_size"]) {
+            assert!(line.starts_with(key), "{m:?}");
+        }
         assert_eq!(base.loss_radii(), (2.0 * 0.1, 4.0 * 0.1));
     }
 }

@@ -34,12 +34,14 @@ pub struct Inspection {
 }
 
 /// The advice for a cloud of median spacing `spacing` of which a voxel grid at the config's
-/// size `dl` keeps the fraction `kept` of the points.
+/// size `dl` keeps the fraction `kept` of the points, both in model units; the figures said
+/// and the voxel size suggested are in input units, `unit` of them a model unit.
 ///
 /// Spacing alone misleads: barycentres of neighbouring voxels can be much closer than `dl`
 /// (3DMatch fragments voxelized at 2.5 cm have a median spacing of 1.2 cm), so density is
 /// judged by what the config's own voxel grid would remove.
-pub fn density_hint(spacing: f64, kept: f64, dl: f64) -> (Option<f64>, String) {
+pub fn density_hint(spacing: f64, kept: f64, dl: f64, unit: f64) -> (Option<f64>, String) {
+    let (spacing, dl) = (spacing * unit, dl * unit);
     if kept < 0.7 {
         (
             Some(dl),
@@ -67,18 +69,21 @@ pub fn density_hint(spacing: f64, kept: f64, dl: f64) -> (Option<f64>, String) {
     }
 }
 
-/// The density a config asks for: a fixed grid (model units = the file's units), or the
-/// automatic grid with its voxels a cloud.
+/// The density a config asks for: a fixed grid (model units = the file's units), the
+/// automatic grid with its voxels a cloud, or an object-scale config, whose clouds `register`
+/// rescales to the training spacing (its grid is in units of the unit sphere, not the file's).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Density {
     Grid(f64),
     Auto(usize),
+    Object,
 }
 
 impl Density {
     pub fn of(cfg: &crate::config::Config) -> Density {
         match cfg.preprocessing.auto_points() {
             Some(n) => Density::Auto(n),
+            None if crate::register::object_scale(cfg) => Density::Object,
             None => Density::Grid(cfg.preprocessing.grid()),
         }
     }
@@ -93,7 +98,7 @@ pub fn inspect(path: &Path, format: Option<Format>, density: Option<Density>) ->
     let (suggested_voxel, hint) = match (spacing, density) {
         (Some(s), Some(Density::Grid(dl))) => {
             let kept = voxel_subsample(&finite.points, dl as f32).len() as f64 / finite.len() as f64;
-            let (v, h) = density_hint(s, kept, dl);
+            let (v, h) = density_hint(s, kept, dl, 1.0);
             (v, Some(h))
         }
         (Some(_), Some(Density::Auto(n))) => {
@@ -102,6 +107,13 @@ pub fn inspect(path: &Path, format: Option<Format>, density: Option<Density>) ->
                 .map(|g| format!("the config's automatic grid: {g:.5} (about {n} voxels); no resampling needed"));
             (None, h)
         }
+        (Some(_), Some(Density::Object)) => (
+            None,
+            Some(
+                "an object-scale config: `register` rescales each cloud to the checkpoint's training spacing; no resampling needed"
+                    .to_string(),
+            ),
+        ),
         _ => (None, None),
     };
     Ok(Inspection {
@@ -118,6 +130,153 @@ pub fn inspect(path: &Path, format: Option<Format>, density: Option<Density>) ->
         auto_grid,
         hint,
     })
+}
+
+/// The files `inspect` looks at for its arguments: a file as given, a folder by every cloud
+/// file and checkpoint under it (recursively, sorted; other files are left out).
+pub fn expand(paths: &[std::path::PathBuf]) -> Result<Vec<std::path::PathBuf>, String> {
+    let mut out = Vec::new();
+    for p in paths {
+        if p.is_dir() {
+            let mut under = Vec::new();
+            superreg_data::scans::files_under(p, &mut under)?;
+            let before = out.len();
+            out.extend(
+                under
+                    .into_iter()
+                    .filter(|f| Format::from_path(f).is_some() || is_checkpoint(f)),
+            );
+            if out.len() == before {
+                return Err(format!(
+                    "{}: a folder with no point cloud file or checkpoint in it",
+                    p.display()
+                ));
+            }
+        } else {
+            out.push(p.clone());
+        }
+    }
+    Ok(out)
+}
+
+/// A `.ckpt` file (or any file that starts with the checkpoint magic).
+pub fn is_checkpoint(path: &Path) -> bool {
+    path.extension().is_some_and(|e| e.eq_ignore_ascii_case("ckpt"))
+}
+
+/// What a checkpoint holds: where its run stood, what it was trained on, its best validation,
+/// its config.
+#[derive(Debug, Clone, Serialize)]
+pub struct CheckpointInspection {
+    pub path: String,
+    pub format: &'static str,
+    pub header: crate::checkpoint::Header,
+    /// The last validation line of the run's `metrics.jsonl` beside it, if there is one.
+    pub last_validation: Option<serde_json::Value>,
+    pub has_optimizer: bool,
+}
+
+pub fn inspect_checkpoint(path: &Path) -> anyhow::Result<CheckpointInspection> {
+    let (header, _, rest) = crate::checkpoint::read_header(path)?;
+    // The model block, then the optimizer block (empty in an inference checkpoint).
+    let len_at = |at: usize| {
+        rest.get(at..at + 8)
+            .map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")) as usize)
+    };
+    let has_optimizer = len_at(0)
+        .and_then(|m| len_at(8usize.saturating_add(m)))
+        .is_some_and(|o| o > 0);
+    let metrics = path.with_file_name("metrics.jsonl");
+    let last_validation = std::fs::read_to_string(&metrics).ok().and_then(|t| {
+        t.lines()
+            .rev()
+            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+            .find(|v| v.get("val").is_some())
+    });
+    Ok(CheckpointInspection {
+        path: path.display().to_string(),
+        format: "checkpoint",
+        header,
+        last_validation,
+        has_optimizer,
+    })
+}
+
+pub fn render_checkpoint(c: &CheckpointInspection) -> String {
+    let h = &c.header;
+    let p = &h.position;
+    let mut s = format!(
+        "{}
+",
+        c.path
+    );
+    s += &format!(
+        "  checkpoint  format {}, superreg {} ({}), backend {}
+",
+        h.format_version, h.package_version, h.commit, h.backend
+    );
+    s += &format!(
+        "  dataset     {}
+",
+        h.dataset
+    );
+    s += &format!(
+        "  position    step {}, epoch {} (+{} batches), {:.0} s of training{}
+",
+        p.step,
+        p.epoch,
+        p.batch_in_epoch,
+        p.seconds,
+        if c.has_optimizer {
+            ", resumable"
+        } else {
+            ", inference only"
+        }
+    );
+    match (p.best_success, p.best_epoch) {
+        (Some(b), Some(e)) => {
+            s += &format!(
+                "  best        validation success {:.1} % at epoch {e}
+",
+                100.0 * b
+            )
+        }
+        _ => {
+            s += "  best        not validated yet
+"
+        }
+    }
+    if let Some(v) = c.last_validation.as_ref().and_then(|l| l.get("val")) {
+        let f = |k: &str| v.get(k).and_then(|x| x.as_f64()).unwrap_or(f64::NAN);
+        s += &format!(
+            "  last val    success {:.1} %, RRE {:.2} deg, RTE {:.4} (metrics.jsonl)
+",
+            100.0 * f("success_rate"),
+            f("rre_mean"),
+            f("rte_mean")
+        );
+    }
+    if let Some(t) = &h.trained_on {
+        s += &format!(
+            "  trained on  {} level-0 points a cloud, spacing {:.4} model units{}{}
+",
+            t.scale.points,
+            t.scale.spacing,
+            t.scale
+                .unit
+                .map_or(String::new(), |u| format!(", {u:.4} input units a cell")),
+            if t.cube_search {
+                ", the cube's rotations searched"
+            } else {
+                ""
+            }
+        );
+    }
+    s += "  config\n";
+    for line in h.config.lines().filter(|l| !l.trim().is_empty()) {
+        s += &format!("    {line}\n");
+    }
+    s
 }
 
 /// The human-readable block printed per file.
@@ -157,8 +316,12 @@ pub fn render(r: &Inspection) -> String {
 mod tests {
     #[test]
     fn hints_by_density() {
-        assert_eq!(super::density_hint(0.005, 0.3, 0.025).0, Some(0.025));
-        assert_eq!(super::density_hint(0.012, 0.95, 0.025).0, None);
-        assert!(super::density_hint(0.2, 1.0, 0.025).1.contains("sparser"));
+        assert_eq!(super::density_hint(0.005, 0.3, 0.025, 1.0).0, Some(0.025));
+        assert_eq!(super::density_hint(0.012, 0.95, 0.025, 1.0).0, None);
+        assert!(super::density_hint(0.2, 1.0, 0.025, 1.0).1.contains("sparser"));
+        // In input units: a model at 0.025 of a unit, the file in millimetres of a 400 mm part.
+        let (v, h) = super::density_hint(0.005, 0.3, 0.025, 400.0);
+        assert_eq!(v, Some(10.0));
+        assert!(h.contains("a 10.0000 voxel grid"), "{h}");
     }
 }

@@ -26,15 +26,19 @@ pub fn keep_freed_memory() {
 
 pub mod benchmark;
 pub mod checkpoint;
+pub mod cli;
+pub mod confidence;
 pub mod config;
 pub mod datasets;
 pub mod inspect;
+pub mod interrupt;
 pub mod loader;
 pub mod logging;
 pub mod pictures;
 pub mod pipeline;
 pub mod progress;
 pub mod register;
+pub mod run;
 pub mod score;
 pub mod threedmatch_protocol;
 pub mod trainer;

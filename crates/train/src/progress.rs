@@ -23,6 +23,8 @@ pub struct Progress {
 struct State {
     start: Instant,
     last_line: Instant,
+    /// Where this session started (a resumed run's step): the rate counts what it did.
+    first: u64,
     position: u64,
     message: String,
 }
@@ -30,11 +32,17 @@ struct State {
 impl Progress {
     /// A bar on a terminal, log lines every [`LOG_INTERVAL`] elsewhere.
     pub fn new(len: u64, label: &str) -> Progress {
-        let log_every = (!std::io::stderr().is_terminal()).then_some(LOG_INTERVAL);
-        Progress::with(len, label, log_every)
+        Progress::starting_at(len, label, 0)
     }
 
-    fn with(len: u64, label: &str, log_every: Option<Duration>) -> Progress {
+    /// As [`Progress::new`], for work of which `first` units were done before (a resumed run):
+    /// the rate and the ETA count only what this session does.
+    pub fn starting_at(len: u64, label: &str, first: u64) -> Progress {
+        let log_every = (!std::io::stderr().is_terminal()).then_some(LOG_INTERVAL);
+        Progress::with(len, label, log_every, first)
+    }
+
+    fn with(len: u64, label: &str, log_every: Option<Duration>, first: u64) -> Progress {
         let bar = if log_every.is_some() {
             ProgressBar::hidden()
         } else {
@@ -47,6 +55,8 @@ impl Progress {
                 .progress_chars("=> "),
         );
         bar.set_prefix(label.to_string());
+        bar.set_position(first);
+        bar.reset_eta();
         let now = Instant::now();
         Progress {
             bar,
@@ -55,7 +65,8 @@ impl Progress {
             state: Mutex::new(State {
                 start: now,
                 last_line: now,
-                position: 0,
+                first,
+                position: first,
                 message: String::new(),
             }),
         }
@@ -106,7 +117,7 @@ impl Progress {
     fn line(&self, s: &State, now: Instant) -> String {
         let len = self.bar.length().unwrap_or(0);
         let elapsed = now.duration_since(s.start).as_secs_f64();
-        let rate = s.position as f64 / elapsed.max(1e-9);
+        let rate = s.position.saturating_sub(s.first) as f64 / elapsed.max(1e-9);
         let eta = if rate > 0.0 {
             len.saturating_sub(s.position) as f64 / rate
         } else {
@@ -143,7 +154,7 @@ mod tests {
 
     #[test]
     fn log_lines_come_at_the_interval_with_rate_eta_and_message() {
-        let p = Progress::with(200, "train", Some(Duration::from_secs(10)));
+        let p = Progress::with(200, "train", Some(Duration::from_secs(10)), 0);
         let mut s = p.state.lock().unwrap();
         let t0 = s.start;
         s.position = 50;
@@ -161,7 +172,16 @@ mod tests {
         );
         assert!(p.due(&mut s, t0 + Duration::from_secs(36)).is_some());
         // A terminal gets the bar and no lines.
-        let bar = Progress::with(10, "val", None);
+        // A resumed run: 100 steps done before, 20 in the 10 s of this session.
+        let resumed = Progress::with(200, "train", Some(Duration::from_secs(10)), 100);
+        let mut r = resumed.state.lock().unwrap();
+        let t0 = r.start;
+        r.position = 120;
+        assert_eq!(
+            resumed.due(&mut r, t0 + Duration::from_secs(10)).unwrap(),
+            "train: 120/200 (60 %), 2.00/s, elapsed 0:00:10, eta 0:00:40"
+        );
+        let bar = Progress::with(10, "val", None, 0);
         let mut s = bar.state.lock().unwrap();
         let t0 = s.start;
         assert_eq!(bar.due(&mut s, t0 + Duration::from_secs(3600)), None);

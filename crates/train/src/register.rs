@@ -18,6 +18,7 @@ use superreg_geometry::voxel::voxel_subsample;
 use superreg_model::RegistrationModel;
 use superreg_model::model::StageTimes;
 
+use crate::confidence::{Evidence, LIKELY_WRONG, agreeing, confidence, surface_fit};
 use crate::config::Config;
 use crate::inspect::density_hint;
 use crate::loader::DataScale;
@@ -88,11 +89,22 @@ pub struct RegisterOptions {
     pub voxel: Option<f64>,
     /// Refine the estimate by ICP (see [`refine`]).
     pub refine_icp: bool,
+    /// ICP's first-stage correspondence distance in input units (the second stage takes a
+    /// quarter of it); `None`: two grid cells.
+    pub icp_threshold: Option<f64>,
+    /// ICP's iterations at most, a stage.
+    pub icp_iterations: usize,
+    /// A guess of the transform (source into target, input units): the source is moved by it
+    /// first, and the result includes it.
+    pub init: Option<Rigid>,
     /// Refuse clouds with more superpoints than this.
     pub max_superpoints: usize,
     pub scale: ScaleRule,
     /// Try the source in the cube's 24 rotations (checkpoints trained with `rotation = "any"`).
     pub cube_search: bool,
+    /// The median spacing of the training clouds in model units, when the checkpoint records
+    /// it (density warnings compare with it).
+    pub training_spacing: Option<f64>,
 }
 
 /// Whether a checkpoint's dataset is object-scale (its clouds live in the unit sphere: the
@@ -137,6 +149,13 @@ pub struct Registration {
     pub mean_weight: f64,
     /// Mean predicted overlap probability of the source and target superpoints.
     pub predicted_overlap: [f64; 2],
+    /// How far the result can be trusted, 0 to 1 ([`crate::confidence`]).
+    pub confidence: f64,
+    /// The confidence is below [`LIKELY_WRONG`].
+    pub likely_wrong: bool,
+    /// The figures behind the confidence, for the final transform.
+    pub evidence: Evidence,
+    /// ICP's fitness: the share of the source within ICP's own last correspondence distance.
     pub icp_fitness: Option<f64>,
     /// The frame the clouds were registered in.
     pub frame: FrameReport,
@@ -147,16 +166,32 @@ pub struct Registration {
     pub kept_points: Vec<([f32; 3], f32)>,
 }
 
-/// Warnings when a cloud's density (model units) is off the checkpoint's grid `dl`, naming the
-/// voxel size that fits in input units (`unit` input units a model unit).
-fn density_warnings(name: &str, points: &[[f32; 3]], dl: f64, unit: f64) -> Vec<String> {
+/// Warnings when a cloud's density (model units) is off the checkpoint's, with every figure
+/// and the `--voxel` that fits in input units (`unit` of them a model unit). A checkpoint
+/// trained on clouds as they come (`voxelize_input = false`: the demo's and ModelNet's fixed
+/// point counts) is judged by its training spacing, one that voxelizes by its grid `dl`.
+fn density_warnings(name: &str, points: &[[f32; 3]], dl: f64, training_spacing: Option<f64>, unit: f64) -> Vec<String> {
     let Some(spacing) = median_spacing(points, 50_000) else {
         return Vec::new();
     };
+    if let Some(ts) = training_spacing.filter(|v| *v > 0.0) {
+        let (sp, ts) = (spacing * unit, ts * unit);
+        return if spacing * unit < 0.5 * ts {
+            vec![format!(
+                "{name}: denser than the checkpoint's training clouds (spacing {sp:.4} vs {ts:.4}); resample it (--voxel {ts:.4})"
+            )]
+        } else if sp > 2.0 * ts {
+            vec![format!(
+                "{name}: much sparser than the checkpoint's training clouds (spacing {sp:.4} vs {ts:.4}); expect a poor estimate"
+            )]
+        } else {
+            Vec::new()
+        };
+    }
     let kept = voxel_subsample(points, dl as f32).len() as f64 / points.len().max(1) as f64;
-    let (suggest, hint) = density_hint(spacing, kept, dl);
+    let (suggest, hint) = density_hint(spacing, kept, dl, unit);
     match suggest {
-        Some(v) => vec![format!("{name}: {hint} (--voxel {})", v * unit)],
+        Some(v) => vec![format!("{name}: {hint} (--voxel {v:.4})")],
         None if spacing > 2.0 * dl => vec![format!("{name}: {hint}")],
         None => Vec::new(),
     }
@@ -218,6 +253,15 @@ fn frame(rule: ScaleRule, src: &[[f32; 3]], tgt: &[[f32; 3]], voxel: Option<f64>
     })
 }
 
+/// ICP's settings in model units: the grid `cell`, the first stage's reach (`None`: two cells)
+/// and the iterations a stage.
+#[derive(Debug, Clone, Copy)]
+struct IcpPlan {
+    cell: f64,
+    reach: Option<f64>,
+    iterations: usize,
+}
+
 /// ICP from the network's estimate, in model units: point-to-plane on the registered clouds
 /// `s`, `t` (grid `cell`) within two cells, then on the clouds at a third of the grid within
 /// half a cell, where the samples are fine enough for the precision ICP is asked for.
@@ -227,34 +271,27 @@ fn refine(
     s: &[[f32; 3]],
     t: &[[f32; 3]],
     init: Rigid,
-    cell: f64,
+    plan: IcpPlan,
 ) -> superreg_geometry::icp::IcpResult {
+    let IcpPlan {
+        cell,
+        reach,
+        iterations,
+    } = plan;
     let stage = |a: &[[f32; 3]], b: &[[f32; 3]], init: Rigid, reach: f64| {
         let normals = estimate_normals(b, 16);
         let cfg = IcpConfig {
             max_correspondence_distance: reach,
-            max_iterations: 60,
+            max_iterations: iterations,
             ..IcpConfig::default()
         };
         icp_point_to_plane(a, b, &normals, init, &cfg)
     };
-    let coarse = stage(s, t, init, 2.0 * cell);
+    let reach = reach.unwrap_or(2.0 * cell);
+    let coarse = stage(s, t, init, reach);
     let fine = (cell / 3.0) as f32;
     let (fs, ft) = (voxel_subsample(src, fine), voxel_subsample(tgt, fine));
-    stage(&fs, &ft, coarse.pose, 0.5 * cell)
-}
-
-/// How many correspondences `(i, j)` between superpoints `sp`, `tp` the pose maps within
-/// `threshold` of each other.
-fn inliers(sp: &[[f32; 3]], tp: &[[f32; 3]], i: &[u32], j: &[u32], pose: &Rigid, threshold: f64) -> usize {
-    i.iter()
-        .zip(j)
-        .filter(|&(&a, &b)| {
-            let p = pose.apply_f32(&sp[a as usize]);
-            let q = tp[b as usize];
-            (0..3).map(|k| (p[k] - q[k]) as f64 * (p[k] - q[k]) as f64).sum::<f64>() < threshold * threshold
-        })
-        .count()
+    stage(&fs, &ft, coarse.pose, 0.25 * reach)
 }
 
 fn sigmoid_mean(logits: Vec<f32>) -> f64 {
@@ -279,6 +316,15 @@ pub fn register(
         );
     }
     let clock = Instant::now();
+    let init = opts.init.unwrap_or_else(Rigid::identity);
+    let moved: Vec<[f32; 3]>;
+    let src = match opts.init {
+        Some(g) => {
+            moved = src.iter().map(|p| g.apply_f32(p)).collect();
+            &moved[..]
+        }
+        None => src,
+    };
     let (frame, src, tgt) = frame(opts.scale, src, tgt, opts.voxel)?;
     let (src, tgt) = (frame.src(&src), frame.tgt(&tgt));
     let dl = cfg.preprocessing.grid();
@@ -296,8 +342,9 @@ pub fn register(
     let mut warnings = Vec::new();
     // The automatic grid and the spacing rule set the density themselves.
     if matches!(opts.scale, ScaleRule::AsGiven | ScaleRule::Extent) {
-        warnings.extend(density_warnings("source", &s, dl, frame.unit));
-        warnings.extend(density_warnings("target", &t, dl, frame.unit));
+        let ts = opts.training_spacing.filter(|_| !cfg.preprocessing.voxelize_input);
+        warnings.extend(density_warnings("source", &s, dl, ts, frame.unit));
+        warnings.extend(density_warnings("target", &t, dl, ts, frame.unit));
     }
     let mut pcfg = cfg.pyramid();
     pcfg.voxelize_input = false;
@@ -347,15 +394,15 @@ pub fn register(
     // The hypothesis whose estimate the most correspondences agree with.
     let threshold = cfg.matcher.ransac_threshold;
     let poses = out.head.host_poses();
-    let agreeing: Vec<usize> = (0..turns.len())
+    let support: Vec<usize> = (0..turns.len())
         .map(|k| {
             let (sp, tp) = (out.src.host_points(k), out.tgt.host_points(k));
             let (i, j) = out.head.pairs[k].all.host_indices();
-            inliers(&sp, &tp, &i, &j, &poses[k], threshold)
+            agreeing(&sp, &tp, &i, &j, &poses[k], threshold)
         })
         .collect();
     let best = (0..turns.len())
-        .max_by_key(|&k| (agreeing[k], std::cmp::Reverse(k)))
+        .max_by_key(|&k| (support[k], std::cmp::Reverse(k)))
         .unwrap_or(0);
     let net = poses[best].compose(&turns[best]);
     let kept = &out.head.pairs[best].kept;
@@ -367,29 +414,70 @@ pub fn register(
         .0
         .iter()
         .zip(&w)
-        .map(|(&i, &wt)| (frame.src_to_input(back_turn.apply_f32(&sp[i as usize])), wt))
+        .map(|(&i, &wt)| {
+            let p = frame.src_to_input(back_turn.apply_f32(&sp[i as usize]));
+            (init.inverse().apply_f32(&p), wt)
+        })
         .collect();
     let logits = |sp: &superreg_model::output::Superpoints| {
         let n = sp.lengths[best];
         superreg_model::host::floats(sp.overlap_logits.clone().slice([best..best + 1, 0..n]))
     };
     let clock = Instant::now();
+    let cell = voxel.unwrap_or(dl);
     let (pose, fitness) = if opts.refine_icp {
-        let r = refine(&src, &tgt, &s, &t, net, voxel.unwrap_or(dl));
+        let reach = opts.icp_threshold.map(|v| v / frame.unit);
+        let plan = IcpPlan {
+            cell,
+            reach,
+            iterations: opts.icp_iterations,
+        };
+        let r = refine(&src, &tgt, &s, &t, net, plan);
         (r.pose, Some(r.fitness))
     } else {
         (net, None)
     };
-    let back = |p: &Rigid| frame.to_input(p).to_rows4();
+    let refine_seconds = clock.elapsed().as_secs_f64();
+    // The evidence for the final pose, with the superpoints of the chosen hypothesis.
+    let on_turned = pose.compose(&back_turn);
+    let superpoint_cell = cfg.preprocessing.grid_at(cfg.preprocessing.num_levels - 1) * cell / dl;
+    let tp = out.tgt.host_points(best);
+    let (ki, kj) = kept.host_indices();
+    let (ai, aj) = out.head.pairs[best].all.host_indices();
+    let (ratio, rms) = surface_fit(&s, &t, &pose, cell);
+    let evidence = Evidence {
+        kept_agreement: agreeing(&sp, &tp, &ki, &kj, &on_turned, superpoint_cell) as f64 / ki.len().max(1) as f64,
+        all_agreement: agreeing(&sp, &tp, &ai, &aj, &on_turned, superpoint_cell) as f64 / ai.len().max(1) as f64,
+        ransac_inliers: agreeing(&sp, &tp, &ki, &kj, &on_turned, threshold),
+        inlier_ratio: ratio,
+        residual: rms * frame.unit,
+    };
+    if cfg.matcher.filter == superreg_model::filter::FilterKind::Ransac && evidence.ransac_inliers < 3 {
+        warnings.push(format!(
+            "RANSAC found no consensus among the {} kept correspondences (fewer than 3 within matcher.ransac_threshold); the pose is weighted Kabsch's",
+            ki.len()
+        ));
+    }
+    let confidence = confidence(&evidence);
+    if confidence < LIKELY_WRONG {
+        warnings.push(format!(
+            "confidence {confidence:.2}: the result is likely wrong (only {:.0} % of the strongest matches agree with it)",
+            100.0 * evidence.kept_agreement
+        ));
+    }
+    let back = |p: &Rigid| frame.to_input(p).compose(&init).to_rows4();
     Ok(Registration {
         transform: back(&pose),
         network_transform: back(&net),
         superpoints: counts,
         correspondences: kept.len(),
-        inliers: agreeing[best],
+        inliers: support[best],
         hypotheses: turns.len(),
         mean_weight: w.iter().map(|&v| v as f64).sum::<f64>() / w.len().max(1) as f64,
         predicted_overlap: [sigmoid_mean(logits(&out.src)), sigmoid_mean(logits(&out.tgt))],
+        confidence,
+        likely_wrong: confidence < LIKELY_WRONG,
+        evidence,
         icp_fitness: fitness,
         frame: FrameReport {
             rule: opts.scale.name(),
@@ -404,11 +492,7 @@ pub fn register(
             transformer: st.transformer,
             matching: st.matching,
             solve: st.solve,
-            refine: if opts.refine_icp {
-                clock.elapsed().as_secs_f64()
-            } else {
-                0.0
-            },
+            refine: if opts.refine_icp { refine_seconds } else { 0.0 },
         },
         kept_points,
     })
@@ -464,9 +548,13 @@ mod tests {
             let opts = RegisterOptions {
                 voxel: None,
                 refine_icp: false,
+                icp_threshold: None,
+                icp_iterations: 60,
+                init: None,
                 max_superpoints: 10_000,
                 scale,
                 cube_search: false,
+                training_spacing: None,
             };
             let a = register(&cfg, &model, &device, &pair.src, &pair.tgt, &opts).unwrap();
             let b = register(&cfg, &model, &device, &far(&pair.src), &far(&pair.tgt), &opts).unwrap();

@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use anyhow::Result;
+use anyhow::{Result, bail};
 use serde::Serialize;
 use superreg_geometry::io::threedmatch::{LogEntry, read_benchmark, read_log};
 use superreg_geometry::metrics::threedmatch::{RecallSummary, registration_recall};
@@ -57,7 +57,18 @@ impl From<&RecallSummary> for Report {
 
 /// Evaluates the estimates folder against the benchmark folder.
 pub fn evaluate_3dmatch(benchmark: &Path, estimates: &Path) -> Result<RecallSummary> {
+    if !estimates.is_dir() {
+        bail!("--estimates {}: no such folder", estimates.display());
+    }
     let scenes = read_benchmark(benchmark)?;
+    if !scenes.iter().any(|s| estimates.join(&s.name).join("est.log").is_file()) {
+        bail!(
+            "--estimates {}: none of the benchmark's {} scenes has an est.log there (expected <scene>/est.log, e.g. {})",
+            estimates.display(),
+            scenes.len(),
+            scenes.first().map_or("?".into(), |s| format!("{}/est.log", s.name))
+        );
+    }
     let mut est: Vec<Vec<LogEntry>> = Vec::with_capacity(scenes.len());
     for s in &scenes {
         let path = estimates.join(&s.name).join("est.log");

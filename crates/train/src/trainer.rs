@@ -4,7 +4,7 @@
 //! from which `--resume` continues exactly.
 
 use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use anyhow::{Context, Result, bail};
 use burn::module::{Module, ModuleVisitor, Param};
@@ -23,30 +23,12 @@ use crate::benchmark::evaluate;
 use crate::checkpoint::{self, Position, TrainedOn};
 use crate::config::Config;
 use crate::datasets::Splits;
+use crate::interrupt::{self, Interrupted};
 use crate::loader::{Prepared, data_scale, prefetch, prepare};
 use crate::pipeline::batch;
 use crate::progress::Progress;
+use crate::run::RunPaths;
 use crate::score::{Summary, score, summarise};
-
-/// Files of a run folder.
-pub struct RunPaths {
-    pub dir: PathBuf,
-}
-
-impl RunPaths {
-    pub fn last(&self) -> PathBuf {
-        self.dir.join("last.ckpt")
-    }
-    pub fn best(&self) -> PathBuf {
-        self.dir.join("best.ckpt")
-    }
-    pub fn metrics(&self) -> PathBuf {
-        self.dir.join("metrics.jsonl")
-    }
-    pub fn config(&self) -> PathBuf {
-        self.dir.join("config.toml")
-    }
-}
 
 /// The shuffled order of the train split in `epoch`.
 pub fn epoch_order(cfg: &Config, n: usize, epoch: usize) -> Vec<usize> {
@@ -125,6 +107,9 @@ pub struct Trainer {
     /// What the training pairs are like, kept in every checkpoint.
     pub trained_on: Option<TrainedOn>,
     device: Device,
+    /// When this session of the run began, and the run's seconds before it.
+    started: std::time::Instant,
+    seconds_before: f64,
 }
 
 impl Trainer {
@@ -140,10 +125,13 @@ impl Trainer {
                 nonfinite_run: 0,
                 best_success: None,
                 best_epoch: None,
+                seconds: 0.0,
             },
             trained_on: None,
             cfg,
             device,
+            started: std::time::Instant::now(),
+            seconds_before: 0.0,
         }
     }
 
@@ -151,8 +139,13 @@ impl Trainer {
     pub fn resume(cfg: Config, path: &Path) -> Result<Trainer> {
         let device = training_device();
         let ck = checkpoint::load(path, &device)?;
-        if let Some(m) = cfg.trajectory_mismatch(&ck.config) {
-            bail!("{}: the checkpoint comes from another config: {m}", path.display());
+        let diffs = cfg.trajectory_mismatches(&ck.config);
+        if !diffs.is_empty() {
+            bail!(
+                "{}: the checkpoint comes from another config:\n  {}",
+                path.display(),
+                diffs.join("\n  ")
+            );
         }
         let optim = match ck.optimizer {
             Some(r) => cfg.optimizer.adamw().init().load_record(r),
@@ -168,6 +161,8 @@ impl Trainer {
             trained_on: ck.header.trained_on,
             cfg,
             device,
+            started: std::time::Instant::now(),
+            seconds_before: ck.header.position.seconds,
         })
     }
 
@@ -264,7 +259,13 @@ impl Trainer {
         Ok(rec)
     }
 
-    pub fn save(&self, path: &Path) -> Result<()> {
+    /// Wall time of the whole run: the sessions before this one and this one so far.
+    pub fn seconds(&self) -> f64 {
+        self.seconds_before + self.started.elapsed().as_secs_f64()
+    }
+
+    pub fn save(&mut self, path: &Path) -> Result<()> {
+        self.position.seconds = self.seconds();
         checkpoint::save(
             path,
             &self.cfg,
@@ -357,15 +358,32 @@ fn validate_epoch(
     Ok(())
 }
 
-/// Trains `cfg` in `run_dir` (from the start, or from the checkpoint `resume`).
-/// Returns the trainer at the end.
+/// Steps of a run of `cfg` over a train split of `train_len` pairs.
+pub fn total_steps(cfg: &Config, train_len: usize) -> usize {
+    let t = &cfg.training;
+    let per_epoch = train_len.div_ceil(t.batch_size);
+    t.max_steps.unwrap_or(usize::MAX).min(per_epoch * t.epochs)
+}
+
+/// Saves `last.ckpt` and stops with [`Interrupted`] when a stop was asked for (Ctrl-C).
+fn stop_if_asked(trainer: &mut Trainer, paths: &RunPaths, total_steps: usize) -> Result<()> {
+    if !interrupt::requested() {
+        return Ok(());
+    }
+    trainer.save(&paths.last())?;
+    Err(Interrupted {
+        run_dir: paths.dir.clone(),
+        step: trainer.position.step,
+        total_steps,
+    }
+    .into())
+}
+
+/// Trains `cfg` in `run_dir` (from the start, or from the checkpoint `resume`); the checks
+/// (config, dataset, checkpoint) come before anything is written. Returns the trainer at the
+/// end, or an [`Interrupted`] error after saving `last.ckpt` when Ctrl-C asked for a stop.
 pub fn train(cfg: &Config, run_dir: &Path, resume: Option<&Path>) -> Result<Trainer> {
-    std::fs::create_dir_all(run_dir).with_context(|| format!("{}: cannot create the run folder", run_dir.display()))?;
-    let paths = RunPaths {
-        dir: run_dir.to_path_buf(),
-    };
-    superreg_geometry::io::atomic::write_atomic(&paths.config(), cfg.to_toml().as_bytes())
-        .with_context(|| format!("{}: cannot write", paths.config().display()))?;
+    let paths = RunPaths::new(run_dir);
     let Splits {
         train: train_set,
         val,
@@ -374,23 +392,41 @@ pub fn train(cfg: &Config, run_dir: &Path, resume: Option<&Path>) -> Result<Trai
         ..
     } = cfg.splits()?;
     let mut trainer = match resume {
-        Some(p) => {
-            let t = Trainer::resume(cfg.clone(), p)?;
+        Some(p) => Trainer::resume(cfg.clone(), p)?,
+        None => Trainer::new(cfg.clone()),
+    };
+    std::fs::create_dir_all(run_dir).with_context(|| format!("{}: cannot create the run folder", run_dir.display()))?;
+    superreg_geometry::io::atomic::write_atomic(&paths.config(), cfg.to_toml().as_bytes())
+        .with_context(|| format!("{}: cannot write", paths.config().display()))?;
+    let t = &cfg.training;
+    let bs = t.batch_size;
+    let per_epoch = train_set.len().div_ceil(bs);
+    let total_steps = total_steps(cfg, train_set.len());
+    match resume {
+        Some(p) if trainer.position.step >= total_steps || trainer.position.epoch >= t.epochs => {
             tracing::info!(
-                "resuming {} at step {} (epoch {}, batch {})",
+                "{}: the run has finished (step {} of {}); nothing left to train (raise training.epochs to train on)",
                 p.display(),
-                t.position.step,
-                t.position.epoch + 1,
-                t.position.batch_in_epoch
+                trainer.position.step,
+                total_steps
             );
-            truncate_metrics(&paths.metrics(), t.position.step)?;
-            t
+            return Ok(trainer);
+        }
+        Some(p) => {
+            tracing::info!(
+                "resuming {} at step {} of {} (epoch {}, batch {})",
+                p.display(),
+                trainer.position.step,
+                total_steps,
+                trainer.position.epoch + 1,
+                trainer.position.batch_in_epoch
+            );
+            truncate_metrics(&paths.metrics(), trainer.position.step)?;
         }
         None => {
             let _ = std::fs::remove_file(paths.metrics());
-            Trainer::new(cfg.clone())
         }
-    };
+    }
     if trainer.trained_on.is_none() {
         let s = data_scale(train_set.as_ref(), &cfg.pyramid(), overlap_radius, cfg.seed)?;
         tracing::info!(
@@ -402,10 +438,6 @@ pub fn train(cfg: &Config, run_dir: &Path, resume: Option<&Path>) -> Result<Trai
         );
         trainer.trained_on = Some(TrainedOn { scale: s, cube_search });
     }
-    let t = &cfg.training;
-    let bs = t.batch_size;
-    let per_epoch = train_set.len().div_ceil(bs);
-    let total_steps = t.max_steps.unwrap_or(usize::MAX).min(per_epoch * t.epochs);
     tracing::info!(
         "training on {} ({} train pairs, {} val) for {} steps, batch {}",
         cfg.dataset.as_ref().map_or("?", |d| d.name()),
@@ -414,8 +446,7 @@ pub fn train(cfg: &Config, run_dir: &Path, resume: Option<&Path>) -> Result<Trai
         total_steps,
         bs
     );
-    let progress = Progress::new(total_steps as u64, "train");
-    progress.set_position(trainer.position.step as u64);
+    let progress = Progress::starting_at(total_steps as u64, "train", trainer.position.step as u64);
     let pcfg = cfg.pyramid();
     let mut window: std::collections::VecDeque<(usize, usize)> = Default::default();
     while trainer.position.epoch < t.epochs && trainer.position.step < total_steps {
@@ -465,10 +496,19 @@ pub fn train(cfg: &Config, run_dir: &Path, resume: Option<&Path>) -> Result<Trai
                 rec.overlap,
                 rec.grad_norm
             );
+            // The last step of an epoch stops after its validation, below.
+            if trainer.position.batch_in_epoch < per_epoch {
+                stop_if_asked(&mut trainer, &paths, total_steps)?;
+            }
             Ok(step < total_steps)
         })?;
         if trainer.position.batch_in_epoch < per_epoch {
             break; // stopped by max_steps inside the epoch
+        }
+        if interrupt::requested() {
+            // Saved before the epoch's validation: a resume validates it.
+            progress.finish_and_clear();
+            stop_if_asked(&mut trainer, &paths, total_steps)?;
         }
         trainer.position.epoch += 1;
         trainer.position.batch_in_epoch = 0;
@@ -476,6 +516,7 @@ pub fn train(cfg: &Config, run_dir: &Path, resume: Option<&Path>) -> Result<Trai
             validate_epoch(&mut trainer, val.as_ref(), overlap_radius, &paths)?;
         }
         trainer.save(&paths.last())?;
+        stop_if_asked(&mut trainer, &paths, total_steps)?;
     }
     progress.finish_and_clear();
     if trainer.position.best_success.is_none() {

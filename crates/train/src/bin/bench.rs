@@ -1,35 +1,46 @@
-//! `bench --config CONFIG SRC TGT [--precision P] [--repeat N] [--json]`: median time of each
+//! `bench CONFIG SRC TGT [--precision P] [--repeat N] [--json]` (or `--config CONFIG SRC
+//! TGT`, as in the other binaries): median time of each
 //! stage of one registration (preprocessing, backbone, transformer, head) and the peak memory. The model
 //! has the config's architecture with seeded random weights: speed does not depend on them.
 
 use std::path::PathBuf;
+use std::process::ExitCode;
 use std::time::Instant;
 
-use anyhow::Result;
+use anyhow::{Result, bail};
 use clap::Parser;
 use serde_json::json;
 use superreg_geometry::io::{Format, read_cloud};
 use superreg_model::model::StageTimes;
 use superreg_model::precision::Precision;
 use superreg_model::{BACKEND, inference_device};
+use superreg_train::cli::{check_precision, count, flag_sets};
 use superreg_train::config::Config;
 use superreg_train::pipeline::{batch, pyramids};
 
 #[derive(Parser)]
-#[command(about = "Time the stages of one registration with a config's model")]
+#[command(
+    name = "bench",
+    about = "Time the stages of one registration with a config's model",
+    version = superreg_train::cli::VERSION
+)]
 struct Args {
-    #[arg(long)]
-    config: PathBuf,
-    src: PathBuf,
-    tgt: PathBuf,
+    /// [CONFIG] SRC TGT: the config whose model is timed (or --config), and the pair.
+    #[arg(value_name = "PATH", num_args = 2..=3, required = true)]
+    paths: Vec<PathBuf>,
+    /// The config, as a flag (the same as the positional CONFIG).
+    #[arg(long, value_name = "CONFIG")]
+    config: Option<PathBuf>,
+    /// Format of both files when their extensions do not tell (ply, pcd, xyz, bin, npy, pth, off).
     #[arg(long)]
     format: Option<Format>,
     /// Arithmetic of the matmuls: f32 (default), bf16 or f16 (see `eval --help`).
     #[arg(long)]
     precision: Option<Precision>,
     /// Timed runs after one warm-up run.
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, value_name = "N", default_value = "5", value_parser = count)]
     repeat: usize,
+    /// Print one JSON object instead of text.
     #[arg(long)]
     json: bool,
 }
@@ -47,25 +58,29 @@ fn peak_rss_mb() -> Option<f64> {
     Some(kb / 1024.0)
 }
 
-fn main() -> Result<()> {
-    superreg_train::keep_freed_memory();
-    superreg_train::logging::init();
+fn main() -> ExitCode {
+    superreg_train::cli::main(run)
+}
+
+fn run() -> Result<()> {
     let args = Args::parse();
-    let sets: Vec<String> = args
-        .precision
-        .iter()
-        .map(|p| format!("model.precision=\"{}\"", p.name()))
-        .collect();
-    let cfg = Config::load_with(&args.config, &sets)?;
-    let src = read_cloud(&args.src, args.format)?.finite_only().points;
-    let tgt = read_cloud(&args.tgt, args.format)?.finite_only().points;
+    let (config, src_path, tgt_path) = match (&args.config, args.paths.as_slice()) {
+        (Some(c), [s, t]) => (c, s, t),
+        (None, [c, s, t]) => (c, s, t),
+        (Some(_), [_, _, _]) => bail!("the config twice: give it positionally or with --config, not both"),
+        _ => bail!("which config? `bench CONFIG SRC TGT` (or `--config CONFIG SRC TGT`)"),
+    };
     let device = inference_device();
+    check_precision(args.precision, &device)?;
+    let cfg = Config::load_with(config, &flag_sets(None, None, args.precision))?;
+    let src = read_cloud(src_path, args.format)?.finite_only().points;
+    let tgt = read_cloud(tgt_path, args.format)?.finite_only().points;
     let model = cfg.model().init(&device);
     let pcfg = cfg.pyramid();
     let (mut pre, mut bb, mut tr, mut hd, mut total) = (vec![], vec![], vec![], vec![], vec![]);
     let mut hm = vec![];
     let mut superpoints = [0usize; 2];
-    for run in 0..=args.repeat.max(1) {
+    for run in 0..=args.repeat {
         let start = Instant::now();
         let pyr = pyramids(&[(&src, &tgt)], &pcfg)?;
         let b = batch(&pyr, &device);
@@ -109,7 +124,7 @@ fn main() -> Result<()> {
         println!("backbone     {:8.1} ms", bb * 1e3);
         println!("transformer  {:8.1} ms", tr * 1e3);
         println!("head         {:8.1} ms", hd * 1e3);
-        println!("total        {:8.1} ms (median of {})", total * 1e3, args.repeat.max(1));
+        println!("total        {:8.1} ms (median of {})", total * 1e3, args.repeat);
         if let Some(p) = peak {
             println!("peak RSS     {p:8.0} MiB");
         }

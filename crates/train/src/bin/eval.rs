@@ -3,28 +3,33 @@
 //! `report.json`, `pairs.csv`, `pairs.json` (and 3DMatch's `est/<scene>/est.log`) and prints
 //! the report's path last; `--export-pairs` also writes the pairs themselves, for a baseline.
 //!
-//! `eval --protocol 3dmatch --benchmark DIR --estimates DIR [--json FILE]`: registration
+//! `eval --protocol 3dmatch --benchmark DIR --estimates DIR [--out DIR]`: registration
 //! recall, RRE and RTE of estimates in the benchmark's own `est.log` format (no model).
+//! `--json` prints the report as JSON instead of the table, in both modes.
 
 use std::path::PathBuf;
+use std::process::ExitCode;
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, ValueEnum};
 use superreg_geometry::io::atomic::write_atomic;
 use superreg_model::inference_device;
-use superreg_model::matching::MatcherKind;
 use superreg_model::precision::Precision;
 use superreg_train::benchmark::{assemble, export_pairs, run_pairs, write_outputs};
 use superreg_train::checkpoint;
+use superreg_train::cli::{FILTERS, MATCHERS, check_precision, flag_sets};
 use superreg_train::config::Config;
 use superreg_train::progress::Progress;
 use superreg_train::threedmatch_protocol::{Report, evaluate_3dmatch, render};
 
 #[derive(Clone, Copy, ValueEnum)]
 enum Protocol {
-    /// 3DMatch / 3DLoMatch: recall from gt.info (p <= 0.04), pairs with j - i > 1.
-    #[value(name = "3dmatch", alias = "3dlomatch")]
+    /// 3DMatch: recall from gt.info (p <= 0.04), pairs with j - i > 1.
+    #[value(name = "3dmatch")]
     ThreeDMatch,
+    /// 3DLoMatch: the same protocol on the low-overlap benchmark's gt.log / gt.info.
+    #[value(name = "3dlomatch")]
+    ThreeDLoMatch,
 }
 
 #[derive(Clone, Copy, PartialEq, ValueEnum)]
@@ -34,25 +39,39 @@ enum Split {
 }
 
 #[derive(Parser)]
-#[command(about = "Evaluate a checkpoint on a benchmark, or estimates with a benchmark's protocol")]
+#[command(
+    name = "eval",
+    about = "Evaluate a checkpoint on a benchmark, or estimates with a benchmark's protocol",
+    version = superreg_train::cli::VERSION
+)]
 struct Args {
     /// Config naming the dataset and the evaluation settings (the model comes from the
     /// checkpoint); left out, the checkpoint's own config.
-    config: Option<PathBuf>,
-    #[arg(long)]
+    #[arg(value_name = "CONFIG")]
+    config_arg: Option<PathBuf>,
+    /// The config, as a flag (the same as the positional CONFIG).
+    #[arg(long = "config", value_name = "CONFIG", conflicts_with = "config_arg")]
+    config_flag: Option<PathBuf>,
+    /// The checkpoint to evaluate (a run folder's best.ckpt or last.ckpt).
+    #[arg(long, value_name = "CKPT")]
     checkpoint: Option<PathBuf>,
+    /// The split to score.
     #[arg(long, value_enum, default_value = "test")]
     split: Split,
-    /// Output folder (default: `eval-<dataset>-<split>` beside the checkpoint).
-    #[arg(long)]
+    /// Output folder (default: `eval-<dataset>-<split>` beside the checkpoint; in protocol
+    /// mode, none: only the table).
+    #[arg(long, value_name = "DIR")]
     out: Option<PathBuf>,
-    /// Matcher ablation: global_softmax, dual_softmax or sinkhorn.
+    /// Print the report as JSON instead of the table.
     #[arg(long)]
+    json: bool,
+    /// Matcher ablation (the config's `matcher.kind`).
+    #[arg(long, value_parser = MATCHERS)]
     matcher: Option<String>,
-    /// Outlier filter ablation: top_k, none or ransac.
-    #[arg(long)]
+    /// Outlier filter ablation (the config's `matcher.filter`).
+    #[arg(long, value_parser = FILTERS)]
     filter: Option<String>,
-    /// Also write the split's pairs as given to the model (`<index>_src.ply`, `<index>_tgt.ply`,
+    /// Also write the split's pairs as given to the model (`0000_src.ply`, `0000_tgt.ply`, ... by index,
     /// `pairs.json` with the ground truth) into this folder, to score another method on them.
     #[arg(long)]
     export_pairs: Option<PathBuf>,
@@ -60,21 +79,18 @@ struct Args {
     /// it has AVX-512 BF16, fast with AMX) or f16 (GPU backends). Same as `--set model.precision=P`.
     #[arg(long)]
     precision: Option<Precision>,
-    /// Config overrides, `section.key=value`.
-    #[arg(long = "set")]
+    /// Config overrides, `section.key=value` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
     sets: Vec<String>,
     /// Model-free mode: the protocol of the benchmark.
     #[arg(long, value_enum)]
     protocol: Option<Protocol>,
     /// Model-free mode: one folder per scene with gt.log and gt.info.
-    #[arg(long)]
+    #[arg(long, value_name = "DIR")]
     benchmark: Option<PathBuf>,
     /// Model-free mode: `<scene>/est.log` for each scene of the benchmark.
-    #[arg(long)]
+    #[arg(long, value_name = "DIR")]
     estimates: Option<PathBuf>,
-    /// Model-free mode: also write the results as JSON.
-    #[arg(long)]
-    json: Option<PathBuf>,
 }
 
 fn protocol_only(args: &Args) -> Result<()> {
@@ -83,17 +99,26 @@ fn protocol_only(args: &Args) -> Result<()> {
     };
     let summary = evaluate_3dmatch(benchmark, estimates)?;
     let report = Report::from(&summary);
-    print!("{}", render(&report));
-    if let Some(path) = &args.json {
-        write_atomic(path, serde_json::to_string_pretty(&report)?.as_bytes())?;
+    let json = serde_json::to_string_pretty(&report)?;
+    if args.json {
+        println!("{json}");
+    } else {
+        print!("{}", render(&report));
+    }
+    if let Some(dir) = &args.out {
+        std::fs::create_dir_all(dir).with_context(|| format!("--out {}: cannot create", dir.display()))?;
+        let path = dir.join("report.json");
+        write_atomic(&path, json.as_bytes())?;
         tracing::info!("wrote {}", path.display());
     }
     Ok(())
 }
 
-fn main() -> Result<()> {
-    superreg_train::keep_freed_memory();
-    superreg_train::logging::init();
+fn main() -> ExitCode {
+    superreg_train::cli::main(run)
+}
+
+fn run() -> Result<()> {
     let args = Args::parse();
     if args.protocol.is_some() {
         return protocol_only(&args);
@@ -102,45 +127,18 @@ fn main() -> Result<()> {
         bail!("eval needs --checkpoint CKPT (or --protocol 3dmatch --benchmark DIR --estimates DIR)");
     };
     let device = inference_device();
+    check_precision(args.precision, &device)?;
     let mut ck = checkpoint::load(ckpt_path, &device)?;
-    let mut sets = args.sets.clone();
-    sets.extend(args.matcher.iter().map(|m| format!("matcher.kind=\"{m}\"")));
-    sets.extend(args.filter.iter().map(|f| format!("matcher.filter=\"{f}\"")));
-    sets.extend(
-        args.precision
-            .iter()
-            .map(|p| format!("model.precision=\"{}\"", p.name())),
-    );
-    let given = match &args.config {
+    let mut sets = flag_sets(args.matcher.as_deref(), args.filter.as_deref(), args.precision);
+    sets.extend(args.sets.iter().cloned());
+    let given = match args.config_arg.as_ref().or(args.config_flag.as_ref()) {
         Some(p) => Config::load_with(p, &sets)?,
-        None => Config::parse_with(&ck.config.to_toml(), &sets)?,
+        None => Config::parse_with(&ck.config.to_toml(), &sets).context("invalid --set value")?,
     };
     // The model and its preprocessing are the checkpoint's; the dataset, the matcher ablation
     // and the evaluation settings are the given config's.
-    let mut cfg = ck.config.clone();
-    // The matmul precision is an inference choice: the given config's (`--precision bf16`).
-    let precision = given.model.precision;
-    let model_differs = superreg_train::config::ModelSection {
-        precision: cfg.model.precision,
-        ..given.model.clone()
-    } != cfg.model;
-    if model_differs || given.preprocessing != cfg.preprocessing {
-        tracing::warn!("the config's [model] / [preprocessing] differ from the checkpoint's; using the checkpoint's");
-    }
-    cfg.model.precision = precision;
-    ck.model = ck.model.with_precision(precision);
-    cfg.dataset = given.dataset.clone();
-    cfg.evaluation = given.evaluation.clone();
-    cfg.matcher = given.matcher.clone();
-    cfg.training.workers = given.training.workers;
-    let head = cfg.model().head;
-    let sinkhorn = |k: MatcherKind| k == MatcherKind::Sinkhorn;
-    if sinkhorn(head.matcher.kind) != sinkhorn(ck.model.head.config.matcher.kind) {
-        bail!(
-            "matcher.kind: the checkpoint was trained with another matcher family (Sinkhorn has learned parameters); evaluate it with its own"
-        );
-    }
-    ck.model.head.config = head;
+    ck.apply_settings(&given)?;
+    let cfg = ck.config.clone();
     let s = cfg.splits()?;
     let (dataset, label) = match args.split {
         Split::Test => (s.test.as_ref(), "test"),
@@ -165,7 +163,14 @@ fn main() -> Result<()> {
     progress.finish_and_clear();
     let report = assemble(&cfg, dataset, &records, &out, matches!(args.split, Split::Test))?;
     let files = write_outputs(&out, &report, &records, &format!("{name} {label}"))?;
-    print!("{}", report.table);
-    println!("{}", files[0].display());
+    if args.json {
+        println!(
+            "{}",
+            std::fs::read_to_string(&files[0]).with_context(|| format!("{}: cannot read", files[0].display()))?
+        );
+    } else {
+        print!("{}", report.table);
+        println!("{}", files[0].display());
+    }
     Ok(())
 }

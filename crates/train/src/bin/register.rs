@@ -1,55 +1,77 @@
 //! `register SRC TGT --checkpoint CKPT`: the transform taking SRC onto TGT, from any supported
-//! point cloud formats. Prints the 4x4 matrix, the kept correspondences, their mean weight,
-//! the predicted overlap and the timings (`--json` for one JSON object); `--out` writes the
-//! aligned source as PLY, `--colored-ply` both clouds coloured, `--picture` a PNG rendering;
-//! `--precision bf16` runs the matmuls in bf16.
+//! point cloud formats. Prints the 4x4 matrix, a confidence (and plainly when the result is
+//! likely wrong), the figures behind it and the timings (`--json` for one JSON object); `--out`
+//! writes the aligned source, `--colored-ply` both clouds coloured, `--picture` a PNG
+//! rendering. `--set`, `--matcher`, `--filter`, `--precision` change the inference settings of
+//! the checkpoint's config, not its model.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
 
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use clap::Parser;
 use superreg_geometry::io::atomic::write_atomic;
 use superreg_geometry::io::{Format, ply, read_cloud};
 use superreg_geometry::transform::Rigid;
+use superreg_model::inference_device;
 use superreg_model::precision::Precision;
-use superreg_model::{BACKEND, inference_device};
 use superreg_train::checkpoint;
+use superreg_train::cli::{FILTERS, MATCHERS, check_precision, count, flag_sets, positive};
+use superreg_train::config::Config;
 use superreg_train::pictures::{SOURCE_RGB, TARGET_RGB, colored_ply, pair_picture};
 use superreg_train::register::{Refine, RegisterOptions, ScaleRule, register};
 
 #[derive(Parser)]
-#[command(about = "Register two point clouds with a trained checkpoint")]
+#[command(
+    name = "register",
+    about = "Register two point clouds with a trained checkpoint", version = superreg_train::cli::VERSION)]
 struct Args {
+    /// The cloud to move (PLY, PCD, XYZ / CSV / TXT, KITTI .bin, NPY, .pth, OFF).
+    #[arg(value_name = "SRC")]
     src: PathBuf,
+    /// The cloud to move it onto (the same formats).
+    #[arg(value_name = "TGT")]
     tgt: PathBuf,
-    #[arg(long)]
+    /// A checkpoint written by `train` (a run folder's best.ckpt or last.ckpt).
+    #[arg(long, value_name = "CKPT")]
     checkpoint: PathBuf,
     /// Format of both files when their extensions do not tell (ply, pcd, xyz, bin, npy, pth, off).
     #[arg(long)]
     format: Option<Format>,
-    /// Resample both clouds on this voxel grid first (the checkpoint's training density is its
-    /// config's first_subsampling_dl).
-    #[arg(long)]
+    /// Resample both clouds on this voxel grid first, in input units (with an automatic-grid
+    /// checkpoint: the size of one grid cell instead of the one taken from the clouds).
+    #[arg(long, value_name = "SIZE", value_parser = positive, allow_hyphen_values = true)]
     voxel: Option<f64>,
-    /// Refine the estimate: `icp` (point-to-plane, at two grid cells, then at a third of the
-    /// grid within half a cell) or `none`; left out, the checkpoint config's `register.refine`.
+    /// Refine the estimate: `icp` (point-to-plane, within --icp-threshold, then within a quarter
+    /// of it on finer samples) or `none`; left out, the checkpoint config's `register.refine`.
     #[arg(long)]
     refine: Option<Refine>,
+    /// ICP's first-stage correspondence distance, in input units (default: two grid cells).
+    #[arg(long, value_name = "DISTANCE", value_parser = positive, allow_hyphen_values = true)]
+    icp_threshold: Option<f64>,
+    /// ICP's iterations at most, for each of its two stages.
+    #[arg(long, value_name = "N", default_value = "60", value_parser = count)]
+    icp_iterations: usize,
+    /// A first guess of the transform, source into target: a text file of a 4x4 matrix (16
+    /// numbers, row by row). The source is moved by it first; the result includes it.
+    #[arg(long, value_name = "FILE")]
+    init: Option<PathBuf>,
     /// Refuse clouds with more superpoints than this (memory grows with their square).
-    #[arg(long, default_value_t = 5000)]
+    #[arg(long, value_name = "N", default_value = "5000", value_parser = count)]
     max_superpoints: usize,
     /// Print one JSON object instead of text.
     #[arg(long)]
     json: bool,
-    /// Write the source, moved onto the target, as a PLY file.
-    #[arg(long)]
+    /// Write the source, moved onto the target, in the format the extension names (.ply,
+    /// .pcd, .xyz / .txt / .csv), with the input's attributes.
+    #[arg(long, value_name = "FILE")]
     out: Option<PathBuf>,
     /// Write both clouds, aligned and coloured (source blue, target yellow), as one PLY file.
-    #[arg(long)]
+    #[arg(long, value_name = "FILE.ply")]
     colored_ply: Option<PathBuf>,
     /// Render a PNG: left, the clouds as given; right, after registration, with the kept
-    /// correspondences' source superpoints coloured by weight (dark purple low, yellow the strongest).
-    #[arg(long)]
+    /// correspondences' source superpoints coloured by weight.
+    #[arg(long, value_name = "FILE.png")]
     picture: Option<PathBuf>,
     /// How the pair is mapped to the checkpoint's scale: `checkpoint` (its own rule: grid cells
     /// from the clouds for an automatic-grid checkpoint, the training spacing for an
@@ -57,10 +79,22 @@ struct Args {
     /// centroid and largest distance), `spacing` (the training spacing).
     #[arg(long, default_value = "checkpoint")]
     scale: ScaleChoice,
+    /// Correspondence matcher (the config's `matcher.kind`); Sinkhorn only for a checkpoint
+    /// trained with it.
+    #[arg(long, value_parser = MATCHERS)]
+    matcher: Option<String>,
+    /// Outlier filter before the pose (the config's `matcher.filter`).
+    #[arg(long, value_parser = FILTERS)]
+    filter: Option<String>,
     /// Arithmetic of the matmuls: f32 (default), bf16 (with f32 accumulation; on the CPU where
     /// it has AVX-512 BF16, fast with AMX) or f16 (GPU backends).
     #[arg(long)]
     precision: Option<Precision>,
+    /// Override an inference setting of the checkpoint's config, e.g.
+    /// `--set matcher.top_k_fraction=0.3` (repeatable; the model and preprocessing stay the
+    /// checkpoint's).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    sets: Vec<String>,
 }
 
 #[derive(Clone, Copy, PartialEq, clap::ValueEnum)]
@@ -71,21 +105,73 @@ enum ScaleChoice {
     Spacing,
 }
 
-fn main() -> Result<()> {
-    superreg_train::keep_freed_memory();
-    superreg_train::logging::init();
+/// A 4x4 rigid transform from a text file: 16 numbers, row by row, the last row 0 0 0 1.
+fn read_init(path: &Path) -> Result<Rigid> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("--init {}: cannot read", path.display()))?;
+    let v: Vec<f64> = text
+        .split(|c: char| c.is_whitespace() || c == ',')
+        .filter(|t| !t.is_empty())
+        .map(|t| {
+            t.parse::<f64>()
+                .map_err(|_| anyhow::anyhow!("--init {}: `{t}` is not a number", path.display()))
+        })
+        .collect::<Result<_>>()?;
+    if v.len() != 16 || v.iter().any(|x| !x.is_finite()) {
+        bail!(
+            "--init {}: expected a 4x4 matrix (16 finite numbers, row by row), found {} numbers",
+            path.display(),
+            v.len()
+        );
+    }
+    let rows: [[f64; 4]; 4] = std::array::from_fn(|i| std::array::from_fn(|k| v[4 * i + k]));
+    let r = nalgebra::Matrix3::from_fn(|i, k| rows[i][k]);
+    let off = (r.transpose() * r - nalgebra::Matrix3::identity()).abs().max();
+    if off > 1e-3 || (r.determinant() - 1.0).abs() > 1e-3 || rows[3] != [0.0, 0.0, 0.0, 1.0] {
+        bail!(
+            "--init {}: not a rigid transform (the 3x3 block must be a rotation, the last row 0 0 0 1)",
+            path.display()
+        );
+    }
+    Ok(Rigid::from_rows4(&rows))
+}
+
+/// Refuses an output whose name promises what is not written, before any work is done.
+fn check_extension(path: &Path, flag: &str, allowed: &[&str]) -> Result<()> {
+    let ext = path.extension().map(|e| e.to_string_lossy().to_lowercase());
+    if !ext.as_deref().is_some_and(|e| allowed.contains(&e)) {
+        bail!(
+            "{flag} {}: writes {}; name the file with that extension",
+            path.display(),
+            allowed.iter().map(|e| format!(".{e}")).collect::<Vec<_>>().join(" / ")
+        );
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    superreg_train::cli::main(run)
+}
+
+fn run() -> Result<()> {
     let args = Args::parse();
+    if let Some(p) = &args.picture {
+        check_extension(p, "--picture", &["png"])?;
+    }
+    if let Some(p) = &args.colored_ply {
+        check_extension(p, "--colored-ply", &["ply"])?;
+    }
+    if let Some(p) = &args.out {
+        check_extension(p, "--out", &["ply"])?;
+    }
+    let init = args.init.as_deref().map(read_init).transpose()?;
     let device = inference_device();
+    check_precision(args.precision, &device)?;
     let mut ck = checkpoint::load(&args.checkpoint, &device)?;
-    if let Some(p) = args.precision {
-        if !p.supported_on(&device) {
-            bail!(
-                "--precision {}: this build's `{BACKEND}` backend has no such arithmetic on this machine; use f32 (on the CPU, bf16 needs AVX-512 BF16; f16 runs on GPU backends)",
-                p.name()
-            );
-        }
-        ck.model = ck.model.with_precision(p);
-        ck.config.model.precision = p;
+    let mut sets = flag_sets(args.matcher.as_deref(), args.filter.as_deref(), args.precision);
+    sets.extend(args.sets.iter().cloned());
+    if !sets.is_empty() {
+        let given = Config::parse_with(&ck.config.to_toml(), &sets).context("invalid --set value")?;
+        ck.apply_settings(&given)?;
     }
     let src = read_cloud(&args.src, args.format)?.finite_only();
     let tgt = read_cloud(&args.tgt, args.format)?.finite_only();
@@ -118,9 +204,13 @@ fn main() -> Result<()> {
     let opts = RegisterOptions {
         voxel: args.voxel,
         refine_icp: args.refine.unwrap_or(ck.config.register.refine) == Refine::Icp,
+        icp_threshold: args.icp_threshold,
+        icp_iterations: args.icp_iterations,
+        init,
         max_superpoints: args.max_superpoints,
         scale,
         cube_search: trained_on.is_some_and(|t| t.cube_search),
+        training_spacing: trained_on.map(|t| t.scale.spacing),
     };
     let r = register(&ck.config, &ck.model, &device, &src.points, &tgt.points, &opts)?;
     for w in &r.warnings {
@@ -149,17 +239,27 @@ fn main() -> Result<()> {
     for row in &r.transform {
         println!("  {:>12.6} {:>12.6} {:>12.6} {:>12.6}", row[0], row[1], row[2], row[3]);
     }
+    let e = &r.evidence;
     println!(
-        "superpoints {} / {}, correspondences kept {}, mean weight {:.4}, predicted overlap {:.1} % / {:.1} %",
+        "confidence {:.2}{}: {:.0} % of the {} strongest matches agree with it, {:.0} % of the source lies on the target within a grid cell (RMS {:.4})",
+        r.confidence,
+        if r.likely_wrong { " -- LIKELY WRONG" } else { "" },
+        100.0 * e.kept_agreement,
+        r.correspondences,
+        100.0 * e.inlier_ratio,
+        e.residual
+    );
+    println!(
+        "superpoints {} / {}, correspondences kept {} ({} within the RANSAC threshold), predicted overlap {:.1} % / {:.1} %",
         r.superpoints[0],
         r.superpoints[1],
         r.correspondences,
-        r.mean_weight,
+        e.ransac_inliers,
         100.0 * r.predicted_overlap[0],
         100.0 * r.predicted_overlap[1]
     );
     if let Some(f) = r.icp_fitness {
-        println!("ICP fitness {f:.3}");
+        println!("ICP fitness {f:.3} (the share of the source within ICP's last correspondence distance)");
     }
     let t = &r.times;
     println!(
