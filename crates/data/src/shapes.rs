@@ -224,6 +224,7 @@ impl Shape {
             points,
             normals: Some(normals),
             intensity: None,
+            colors: None,
         })
     }
 }

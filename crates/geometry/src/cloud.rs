@@ -2,12 +2,15 @@
 
 use crate::transform::Rigid;
 
-/// Positions (f32, metres or model units) with optional per-point normals and intensity.
+/// Positions (f32, metres or model units) with optional per-point normals, intensity and
+/// colours. Every attribute present has one entry per point.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct PointCloud {
     pub points: Vec<[f32; 3]>,
     pub normals: Option<Vec<[f32; 3]>>,
     pub intensity: Option<Vec<f32>>,
+    /// 8-bit RGB, as scanners and PLY / PCD files carry it; kept so outputs keep the input's look.
+    pub colors: Option<Vec<[u8; 3]>>,
 }
 
 /// Axis-aligned bounds of the finite points of a cloud.
@@ -90,6 +93,7 @@ impl PointCloud {
             points: indices.iter().map(|&i| self.points[i]).collect(),
             normals: self.normals.as_ref().map(|n| indices.iter().map(|&i| n[i]).collect()),
             intensity: self.intensity.as_ref().map(|v| indices.iter().map(|&i| v[i]).collect()),
+            colors: self.colors.as_ref().map(|c| indices.iter().map(|&i| c[i]).collect()),
         }
     }
 
@@ -112,6 +116,7 @@ impl PointCloud {
                 .as_ref()
                 .map(|n| n.iter().map(|v| pose.rotate_f32(v)).collect()),
             intensity: self.intensity.clone(),
+            colors: self.colors.clone(),
         }
     }
 }
@@ -129,5 +134,22 @@ mod tests {
         assert_eq!(c.centroid().unwrap(), [1.0, 2.0, 3.0]);
         assert_eq!(c.finite_only().len(), 2);
         assert!(PointCloud::default().bounds().is_none());
+    }
+
+    #[test]
+    fn attributes_follow_select_finite_and_transform() {
+        let c = PointCloud {
+            points: vec![[0.0, 0.0, 0.0], [f32::NAN, 0.0, 0.0], [1.0, 2.0, 3.0]],
+            normals: Some(vec![[1.0, 0.0, 0.0]; 3]),
+            intensity: Some(vec![0.5, 1.0, 2.0]),
+            colors: Some(vec![[1, 2, 3], [4, 5, 6], [7, 8, 9]]),
+        };
+        let f = c.finite_only();
+        assert_eq!(f.colors, Some(vec![[1, 2, 3], [7, 8, 9]]));
+        assert_eq!(f.intensity, Some(vec![0.5, 2.0]));
+        assert_eq!(c.select(&[2]).colors, Some(vec![[7, 8, 9]]));
+        let moved = f.transformed(&Rigid::identity());
+        assert_eq!(moved.colors, f.colors);
+        assert_eq!(moved.normals.map(|n| n.len()), Some(2));
     }
 }

@@ -64,6 +64,7 @@ pub fn sample_surface(mesh: &Mesh, n: usize, seed: u64) -> Result<PointCloud, Er
         points,
         normals: Some(out_normals),
         intensity: None,
+        colors: None,
     })
 }
 

@@ -121,7 +121,8 @@ pub fn mean_per_group(values: &[[f32; 3]], groups: &VoxelGroups) -> Vec<[f32; 3]
         .collect()
 }
 
-/// Voxel subsampling of a whole cloud: normals are averaged and renormalised, intensity averaged.
+/// Voxel subsampling of a whole cloud: normals are averaged and renormalised, intensity and
+/// colours averaged (colours rounded to the nearest 8-bit value).
 pub fn voxel_subsample_cloud(cloud: &PointCloud, dl: f32) -> PointCloud {
     let groups = voxel_groups(&cloud.points, dl);
     let normals = cloud.normals.as_ref().map(|n| {
@@ -142,10 +143,18 @@ pub fn voxel_subsample_cloud(cloud: &PointCloud, dl: f32) -> PointCloud {
             })
             .collect()
     });
+    let colors = cloud.colors.as_ref().map(|c| {
+        let wide: Vec<[f32; 3]> = c.iter().map(|v| v.map(f32::from)).collect();
+        mean_per_group(&wide, &groups)
+            .into_iter()
+            .map(|m| m.map(|x| x.round().clamp(0.0, 255.0) as u8))
+            .collect()
+    });
     PointCloud {
         points: mean_per_group(&cloud.points, &groups),
         normals,
         intensity,
+        colors,
     }
 }
 
@@ -211,8 +220,10 @@ mod tests {
             points: vec![[0.1, 0.0, 0.0], [0.2, 0.0, 0.0]],
             normals: Some(vec![[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]),
             intensity: Some(vec![1.0, 3.0]),
+            colors: Some(vec![[10, 0, 255], [21, 0, 255]]),
         };
         let v = voxel_subsample_cloud(&c, 1.0);
+        assert_eq!(v.colors, Some(vec![[16, 0, 255]]));
         assert_eq!(v.len(), 1);
         let n = v.normals.unwrap()[0];
         assert!((n[0] - std::f32::consts::FRAC_1_SQRT_2).abs() < 1e-6);

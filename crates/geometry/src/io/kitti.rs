@@ -23,6 +23,7 @@ pub fn parse(bytes: &[u8]) -> Result<PointCloud, ParseError> {
         points,
         normals: None,
         intensity: Some(intensity),
+        colors: None,
     })
 }
 
@@ -46,6 +47,7 @@ mod tests {
             points: vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]],
             normals: None,
             intensity: Some(vec![0.1, 0.2]),
+            colors: None,
         };
         let b = super::to_bytes(&c);
         assert_eq!(super::parse(&b).unwrap(), c);

@@ -164,6 +164,7 @@ pub fn parse(bytes: &[u8]) -> Result<PointCloud, ParseError> {
         points: Vec::with_capacity(capacity(n, cur.remaining(), record.max(1))),
         normals: normals.map(|_| Vec::new()),
         intensity: intensity.map(|_| Vec::new()),
+        colors: None,
     };
     let mut push = |vals: &[f64]| {
         cloud.points.push(xyz.map(|i| vals[first[i]] as f32));

@@ -182,6 +182,7 @@ impl Out {
                 points: Vec::with_capacity(cap),
                 normals: lay.normals.map(|_| Vec::with_capacity(cap)),
                 intensity: lay.intensity.map(|_| Vec::with_capacity(cap)),
+                colors: None,
             },
         }
     }
@@ -361,6 +362,7 @@ mod tests {
             points: vec![[1.0, 2.0, 3.0], [-4.5, 0.25, 1e-3]],
             normals: Some(vec![[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]),
             intensity: Some(vec![0.5, 7.0]),
+            colors: None,
         }
     }
 

@@ -67,6 +67,7 @@ pub fn parse(bytes: &[u8]) -> Result<PointCloud, ParseError> {
         points: Vec::with_capacity(text.len() / 16),
         normals: cols.normals.map(|_| Vec::new()),
         intensity: cols.intensity.map(|_| Vec::new()),
+        colors: None,
     };
     for (ln, line) in rows {
         let toks = split(line, delim);
