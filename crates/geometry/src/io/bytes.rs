@@ -121,7 +121,16 @@ impl Scalar {
 
 /// Parses one text token as a number, naming the line and column on failure.
 pub(crate) fn number(tok: &str, line: usize, what: &str) -> Result<f64, ParseError> {
-    tok.parse::<f64>()
+    number_as(tok, line, what)
+}
+
+/// [`number`] straight to f32: rounding once (not through f64) reads a written f32 back exactly.
+pub(crate) fn number_f32(tok: &str, line: usize, what: &str) -> Result<f32, ParseError> {
+    number_as(tok, line, what)
+}
+
+fn number_as<T: std::str::FromStr>(tok: &str, line: usize, what: &str) -> Result<T, ParseError> {
+    tok.parse::<T>()
         .map_err(|_| ParseError::line(line, format!("{what}: `{tok}` is not a number")))
 }
 

@@ -4,6 +4,7 @@
 
 pub mod atomic;
 mod bytes;
+mod color;
 mod columns;
 pub mod kitti;
 pub mod lzf;
@@ -141,7 +142,7 @@ pub fn resolve_format(path: &Path, format: Option<Format>) -> Result<Format, Err
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     #[test]
@@ -154,5 +155,16 @@ mod tests {
         assert!("las".parse::<Format>().unwrap_err().contains("unknown format `las`"));
         let e = read_cloud(Path::new("/nonexistent/file.abc"), None).unwrap_err();
         assert!(e.to_string().contains("/nonexistent/file.abc"), "{e}");
+    }
+
+    /// A cloud with every attribute, in values that are hard to write exactly (tiny, huge,
+    /// repeating fractions), shared by the writers' round-trip tests.
+    pub(crate) fn full_cloud() -> PointCloud {
+        PointCloud {
+            points: vec![[1.0, -2.5, 3.0e-7], [0.1, f32::MAX, 1.0 / 3.0], [-1.0e6, 7.25, 0.2]],
+            normals: Some(vec![[0.0, 0.0, 1.0], [0.6, 0.8, 0.0], [-1.0, 0.0, 0.0]]),
+            intensity: Some(vec![0.5, 1.0e-3, 4095.0]),
+            colors: Some(vec![[255, 0, 17], [1, 128, 254], [0, 0, 0]]),
+        }
     }
 }

@@ -1,6 +1,8 @@
-//! PCD (Point Cloud Library): ascii, binary and binary_compressed (LZF) data.
+//! PCD (Point Cloud Library): ascii, binary and binary_compressed (LZF) data. The colour is
+//! PCL's one packed `rgb` / `rgba` field, read from its bits whatever its declared type;.
 
 use super::bytes::{Cursor, Scalar, capacity, count, number};
+use super::color;
 use super::columns::Columns;
 use super::lzf;
 use crate::cloud::PointCloud;
@@ -11,6 +13,31 @@ struct Field {
     name: String,
     ty: Scalar,
     count: usize,
+    /// PCL's packed colour: its values are the field's raw bits, not the number they spell.
+    packed: bool,
+}
+
+impl Field {
+    /// One binary value of this field (little-endian, as PCL writes), from exactly `ty.size()` bytes.
+    fn decode(&self, b: &[u8]) -> f64 {
+        if self.packed {
+            u32::from_le_bytes(b.try_into().expect("a packed colour is 4 bytes")) as f64
+        } else {
+            self.ty.decode(b, false)
+        }
+    }
+
+    /// One ascii value. PCL writes a packed colour as its unsigned integer; a token that is not
+    /// one is taken as the float whose bits hold the colour.
+    fn parse(&self, tok: &str, line: usize) -> Result<f64, ParseError> {
+        if !self.packed {
+            return number(tok, line, &self.name);
+        }
+        match tok.parse::<u32>() {
+            Ok(bits) => Ok(bits as f64),
+            Err(_) => Ok((number(tok, line, &self.name)? as f32).to_bits() as f64),
+        }
+    }
 }
 
 #[derive(Debug, PartialEq, Eq, Clone, Copy)]
@@ -41,13 +68,45 @@ fn field_type(ty: &str, size: usize, line: usize) -> Result<Scalar, ParseError> 
     })
 }
 
-/// Parses a PCD file (positions, plus normals and intensity when present).
-pub fn parse(bytes: &[u8]) -> Result<PointCloud, ParseError> {
-    let mut cur = Cursor::new(bytes);
-    let (mut names, mut sizes, mut types, mut counts) = (None, None, None, None);
-    let (mut width, mut height, mut points) = (None, None, None);
+/// What the header says: the fields, the point count and how the data is stored.
+struct Header {
+    fields: Vec<Field>,
+    points: usize,
+    data: Data,
+    /// Lines in the header (the ascii body's first line is `lines + 1`).
+    lines: usize,
+}
+
+/// The header's statements, as written, before they are checked against each other.
+#[derive(Default)]
+struct Statements {
+    names: Option<Vec<String>>,
+    sizes: Option<Vec<usize>>,
+    types: Option<Vec<String>>,
+    counts: Option<Vec<usize>>,
+    width: Option<usize>,
+    height: Option<usize>,
+    points: Option<usize>,
+}
+
+fn data_kind(rest: &[String], ln: usize) -> Result<Data, ParseError> {
+    match rest.first().map(|s| s.as_str()) {
+        Some("ascii") => Ok(Data::Ascii),
+        Some("binary") => Ok(Data::Binary),
+        Some("binary_compressed") => Ok(Data::Compressed),
+        other => Err(ParseError::line(
+            ln,
+            format!("unknown PCD DATA kind `{}`", other.unwrap_or("")),
+        )),
+    }
+}
+
+/// Reads header lines up to and including `DATA`; returns the statements, the data kind and
+/// the number of header lines.
+fn read_statements(cur: &mut Cursor) -> Result<(Statements, Data, usize), ParseError> {
+    let mut st = Statements::default();
     let mut line_no = 0;
-    let data = loop {
+    loop {
         let raw = cur
             .line()
             .map_err(|_| ParseError::line(line_no + 1, "the PCD header has no DATA line"))?;
@@ -66,47 +125,28 @@ pub fn parse(bytes: &[u8]) -> Result<PointCloud, ParseError> {
                 .ok_or_else(|| ParseError::line(ln, format!("{what} needs a value")))
                 .and_then(|t| count(t, ln, what))
         };
+        let all = |what: &str| rest.iter().map(|t| count(t, ln, what)).collect::<Result<Vec<_>, _>>();
         match key.as_str() {
             "VERSION" | "VIEWPOINT" => {}
-            "FIELDS" => names = Some(rest.clone()),
-            "SIZE" => {
-                sizes = Some(
-                    rest.iter()
-                        .map(|t| count(t, ln, "SIZE"))
-                        .collect::<Result<Vec<_>, _>>()?,
-                )
-            }
-            "TYPE" => types = Some(rest.clone()),
-            "COUNT" => {
-                counts = Some(
-                    rest.iter()
-                        .map(|t| count(t, ln, "COUNT"))
-                        .collect::<Result<Vec<_>, _>>()?,
-                )
-            }
-            "WIDTH" => width = Some(one("WIDTH")?),
-            "HEIGHT" => height = Some(one("HEIGHT")?),
-            "POINTS" => points = Some(one("POINTS")?),
-            "DATA" => {
-                break match rest.first().map(|s| s.as_str()) {
-                    Some("ascii") => Data::Ascii,
-                    Some("binary") => Data::Binary,
-                    Some("binary_compressed") => Data::Compressed,
-                    other => {
-                        return Err(ParseError::line(
-                            ln,
-                            format!("unknown PCD DATA kind `{}`", other.unwrap_or("")),
-                        ));
-                    }
-                };
-            }
+            "FIELDS" => st.names = Some(rest.clone()),
+            "SIZE" => st.sizes = Some(all("SIZE")?),
+            "TYPE" => st.types = Some(rest.clone()),
+            "COUNT" => st.counts = Some(all("COUNT")?),
+            "WIDTH" => st.width = Some(one("WIDTH")?),
+            "HEIGHT" => st.height = Some(one("HEIGHT")?),
+            "POINTS" => st.points = Some(one("POINTS")?),
+            "DATA" => return Ok((st, data_kind(&rest, ln)?, line_no)),
             other => return Err(ParseError::line(ln, format!("unknown PCD header keyword `{other}`"))),
         }
-    };
-    let names = names.ok_or_else(|| ParseError::field("FIELDS", "missing from the PCD header"))?;
-    let sizes = sizes.ok_or_else(|| ParseError::field("SIZE", "missing from the PCD header"))?;
-    let types = types.ok_or_else(|| ParseError::field("TYPE", "missing from the PCD header"))?;
-    let counts = counts.unwrap_or_else(|| vec![1; names.len()]);
+    }
+}
+
+fn fields_of(st: &Statements, line: usize) -> Result<Vec<Field>, ParseError> {
+    let missing = |what: &str| ParseError::field(what, "missing from the PCD header");
+    let names = st.names.as_ref().ok_or_else(|| missing("FIELDS"))?;
+    let sizes = st.sizes.as_ref().ok_or_else(|| missing("SIZE"))?;
+    let types = st.types.as_ref().ok_or_else(|| missing("TYPE"))?;
+    let counts = st.counts.clone().unwrap_or_else(|| vec![1; names.len()]);
     if sizes.len() != names.len() || types.len() != names.len() || counts.len() != names.len() {
         return Err(ParseError::field(
             "FIELDS",
@@ -119,154 +159,245 @@ pub fn parse(bytes: &[u8]) -> Result<PointCloud, ParseError> {
             ),
         ));
     }
-    let fields: Vec<Field> = (0..names.len())
+    (0..names.len())
         .map(|i| {
             Ok(Field {
                 name: names[i].clone(),
-                ty: field_type(&types[i], sizes[i], line_no)?,
+                ty: field_type(&types[i], sizes[i], line)?,
                 count: counts[i],
+                packed: false,
             })
         })
-        .collect::<Result<_, ParseError>>()?;
-    let n = match (points, width, height) {
-        (Some(p), Some(w), Some(h)) if w.checked_mul(h) != Some(p) => {
-            return Err(ParseError::field(
-                "POINTS",
-                format!("POINTS {p} disagrees with WIDTH {w} x HEIGHT {h}"),
-            ));
-        }
-        (Some(p), _, _) => p,
+        .collect()
+}
+
+fn point_count(st: &Statements) -> Result<usize, ParseError> {
+    match (st.points, st.width, st.height) {
+        (Some(p), Some(w), Some(h)) if w.checked_mul(h) != Some(p) => Err(ParseError::field(
+            "POINTS",
+            format!("POINTS {p} disagrees with WIDTH {w} x HEIGHT {h}"),
+        )),
+        (Some(p), _, _) => Ok(p),
         (None, Some(w), Some(h)) => w
             .checked_mul(h)
-            .ok_or_else(|| ParseError::field("WIDTH", "WIDTH x HEIGHT overflows"))?,
-        _ => {
-            return Err(ParseError::field(
-                "POINTS",
-                "the PCD header gives neither POINTS nor WIDTH and HEIGHT",
+            .ok_or_else(|| ParseError::field("WIDTH", "WIDTH x HEIGHT overflows")),
+        _ => Err(ParseError::field(
+            "POINTS",
+            "the PCD header gives neither POINTS nor WIDTH and HEIGHT",
+        )),
+    }
+}
+
+fn parse_header(cur: &mut Cursor) -> Result<Header, ParseError> {
+    let (st, data, lines) = read_statements(cur)?;
+    Ok(Header {
+        fields: fields_of(&st, lines)?,
+        points: point_count(&st)?,
+        data,
+        lines,
+    })
+}
+
+/// Where a point's colour comes from.
+#[derive(Clone, Copy)]
+enum ColorSource {
+    /// Separate channels, with the factor that brings each to 0..255.
+    Channels([usize; 3], [f64; 3]),
+    /// PCL's packed `0x00RRGGBB`.
+    Packed(usize),
+}
+
+/// Turns each point's flattened field values into the cloud's attributes.
+struct Sink {
+    cloud: PointCloud,
+    cols: Columns,
+    color: Option<ColorSource>,
+    /// Value offset of each field's first component within a point's flattened values.
+    first: Vec<usize>,
+    per_point: usize,
+}
+
+impl Sink {
+    /// Finds the attributes among the fields; marks a packed colour field so it is read as bits.
+    fn new(fields: &mut [Field], cap: usize) -> Result<Sink, ParseError> {
+        let names: Vec<Option<&str>> = fields.iter().map(|f| Some(f.name.as_str())).collect();
+        let cols =
+            Columns::find(&names).ok_or_else(|| ParseError::field("FIELDS", "the PCD needs fields x, y and z"))?;
+        let color = match (cols.colors, cols.packed_rgb) {
+            (Some(c), _) => Some(ColorSource::Channels(c, c.map(|i| color::scale_of(fields[i].ty)))),
+            (None, Some(i)) => {
+                let f = &mut fields[i];
+                if f.ty.size() != 4 || f.count != 1 {
+                    return Err(ParseError::field(
+                        &f.name,
+                        format!(
+                            "a packed colour must be one 4-byte value, not {} of {} bytes",
+                            f.count,
+                            f.ty.size()
+                        ),
+                    ));
+                }
+                f.packed = true;
+                Some(ColorSource::Packed(i))
+            }
+            (None, None) => None,
+        };
+        let mut first = Vec::with_capacity(fields.len());
+        let mut per_point = 0usize;
+        for f in fields.iter() {
+            first.push(per_point);
+            per_point += f.count;
+        }
+        let cloud = PointCloud {
+            points: Vec::with_capacity(cap),
+            normals: cols.normals.map(|_| Vec::new()),
+            intensity: cols.intensity.map(|_| Vec::new()),
+            colors: color.map(|_| Vec::new()),
+        };
+        Ok(Sink {
+            cloud,
+            cols,
+            color,
+            first,
+            per_point,
+        })
+    }
+
+    fn push(&mut self, vals: &[f64]) {
+        let at = |i: usize| vals[self.first[i]];
+        let cloud = &mut self.cloud;
+        cloud.points.push(self.cols.xyz.map(|i| at(i) as f32));
+        if let (Some(v), Some(idx)) = (cloud.normals.as_mut(), self.cols.normals) {
+            v.push(idx.map(|i| at(i) as f32));
+        }
+        if let (Some(v), Some(i)) = (cloud.intensity.as_mut(), self.cols.intensity) {
+            v.push(at(i) as f32);
+        }
+        if let (Some(v), Some(src)) = (cloud.colors.as_mut(), self.color) {
+            v.push(match src {
+                ColorSource::Channels(idx, scale) => [0, 1, 2].map(|k| color::channel(at(idx[k]), scale[k])),
+                ColorSource::Packed(i) => color::unpack_rgb(at(i) as u32),
+            });
+        }
+    }
+}
+
+/// Parses a PCD file (positions, plus normals, intensity and colours when present).
+pub fn parse(bytes: &[u8]) -> Result<PointCloud, ParseError> {
+    let mut cur = Cursor::new(bytes);
+    let mut h = parse_header(&mut cur)?;
+    let record: usize = h.fields.iter().map(|f| f.ty.size() * f.count).sum();
+    let mut sink = Sink::new(&mut h.fields, capacity(h.points, cur.remaining(), record.max(1)))?;
+    match h.data {
+        Data::Ascii => read_ascii(&bytes[cur.pos..], &h, &mut sink)?,
+        Data::Binary => read_binary(&mut cur, &h, record, &mut sink)?,
+        Data::Compressed => read_compressed(&mut cur, &h, record, &mut sink)?,
+    }
+    Ok(sink.cloud)
+}
+
+fn read_ascii(body: &[u8], h: &Header, sink: &mut Sink) -> Result<(), ParseError> {
+    let body = super::bytes::utf8(body)?;
+    let n = h.points;
+    let mut lines = body.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
+    let mut vals = vec![0.0f64; sink.per_point];
+    for k in 0..n {
+        let Some((i, line)) = lines.next() else {
+            return Err(ParseError::line(
+                h.lines + body.lines().count(),
+                format!("the file ends after {k} of {n} points"),
+            ));
+        };
+        let ln = h.lines + i + 1;
+        let toks: Vec<&str> = line.split_whitespace().collect();
+        if toks.len() < vals.len() {
+            return Err(ParseError::line(
+                ln,
+                format!("expected {} values, found {}", vals.len(), toks.len()),
             ));
         }
-    };
-    let names: Vec<Option<&str>> = fields.iter().map(|f| Some(f.name.as_str())).collect();
-    let Columns {
-        xyz,
-        normals,
-        intensity,
-    } = Columns::find(&names).ok_or_else(|| ParseError::field("FIELDS", "the PCD needs fields x, y and z"))?;
-    // Value offset of each field's first component within a point's flattened values.
-    let mut first = Vec::with_capacity(fields.len());
-    let mut per_point = 0usize;
-    for f in &fields {
-        first.push(per_point);
-        per_point += f.count;
+        let mut toks = toks.into_iter();
+        let mut slot = vals.iter_mut();
+        for f in &h.fields {
+            for (v, t) in slot.by_ref().zip(toks.by_ref()).take(f.count) {
+                *v = f.parse(t, ln)?;
+            }
+        }
+        sink.push(&vals);
     }
-    let record: usize = fields.iter().map(|f| f.ty.size() * f.count).sum();
-    let mut cloud = PointCloud {
-        points: Vec::with_capacity(capacity(n, cur.remaining(), record.max(1))),
-        normals: normals.map(|_| Vec::new()),
-        intensity: intensity.map(|_| Vec::new()),
-        colors: None,
-    };
-    let mut push = |vals: &[f64]| {
-        cloud.points.push(xyz.map(|i| vals[first[i]] as f32));
-        if let (Some(v), Some(idx)) = (cloud.normals.as_mut(), normals) {
-            v.push(idx.map(|i| vals[first[i]] as f32));
-        }
-        if let (Some(v), Some(i)) = (cloud.intensity.as_mut(), intensity) {
-            v.push(vals[first[i]] as f32);
-        }
-    };
-    let mut vals = vec![0.0f64; per_point];
-    match data {
-        Data::Ascii => {
-            let body = super::bytes::utf8(&bytes[cur.pos..])?;
-            let mut lines = body.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
-            for k in 0..n {
-                let Some((i, line)) = lines.next() else {
-                    return Err(ParseError::line(
-                        line_no + body.lines().count(),
-                        format!("the file ends after {k} of {n} points"),
-                    ));
-                };
-                let ln = line_no + i + 1;
-                let toks: Vec<&str> = line.split_whitespace().collect();
-                if toks.len() < per_point {
-                    return Err(ParseError::line(
-                        ln,
-                        format!("expected {per_point} values, found {}", toks.len()),
-                    ));
-                }
-                for (v, t) in vals.iter_mut().zip(&toks) {
-                    *v = number(t, ln, "PCD value")?;
-                }
-                push(&vals);
-            }
-        }
-        Data::Binary => {
-            if n.checked_mul(record).is_none_or(|b| b > cur.remaining()) {
-                return Err(ParseError::offset(
-                    cur.pos,
-                    format!(
-                        "{n} points of {record} bytes declared, but only {} bytes follow",
-                        cur.remaining()
-                    ),
-                ));
-            }
-            for _ in 0..n {
-                let mut k = 0;
-                for f in &fields {
-                    for _ in 0..f.count {
-                        vals[k] = f.ty.decode(cur.take(f.ty.size())?, false);
-                        k += 1;
-                    }
-                }
-                push(&vals);
-            }
-        }
-        Data::Compressed => {
-            let at = cur.pos;
-            let compressed = cur.u32_le()? as usize;
-            let uncompressed = cur.u32_le()? as usize;
-            if n.checked_mul(record) != Some(uncompressed) {
-                return Err(ParseError::offset(
-                    at,
-                    format!(
-                        "compressed block holds {uncompressed} bytes, but {n} points of {record} bytes need {}",
-                        n.saturating_mul(record)
-                    ),
-                ));
-            }
-            // LZF expands at most ~33x per back-reference byte pair: bound lying headers.
-            if uncompressed > compressed.saturating_mul(300) + 1024 {
-                return Err(ParseError::offset(
-                    at,
-                    format!("implausible compression ratio: {compressed} -> {uncompressed} bytes"),
-                ));
-            }
-            let block_at = cur.pos;
-            let block = cur.take(compressed)?;
-            let raw = lzf::decompress(block, uncompressed, block_at)?;
-            // Column-major: all values of field 0, then field 1, ...
-            let mut col_start = Vec::with_capacity(fields.len());
-            let mut off = 0;
-            for f in &fields {
-                col_start.push(off);
-                off += n * f.count * f.ty.size();
-            }
-            for p in 0..n {
-                let mut k = 0;
-                for (fi, f) in fields.iter().enumerate() {
-                    let s = f.ty.size();
-                    for c in 0..f.count {
-                        let o = col_start[fi] + (p * f.count + c) * s;
-                        vals[k] = f.ty.decode(&raw[o..o + s], false);
-                        k += 1;
-                    }
-                }
-                push(&vals);
-            }
-        }
+    Ok(())
+}
+
+fn read_binary(cur: &mut Cursor, h: &Header, record: usize, sink: &mut Sink) -> Result<(), ParseError> {
+    let n = h.points;
+    if n.checked_mul(record).is_none_or(|b| b > cur.remaining()) {
+        return Err(ParseError::offset(
+            cur.pos,
+            format!(
+                "{n} points of {record} bytes declared, but only {} bytes follow",
+                cur.remaining()
+            ),
+        ));
     }
-    Ok(cloud)
+    let mut vals = vec![0.0f64; sink.per_point];
+    for _ in 0..n {
+        let mut k = 0;
+        for f in &h.fields {
+            for _ in 0..f.count {
+                vals[k] = f.decode(cur.take(f.ty.size())?);
+                k += 1;
+            }
+        }
+        sink.push(&vals);
+    }
+    Ok(())
+}
+
+fn read_compressed(cur: &mut Cursor, h: &Header, record: usize, sink: &mut Sink) -> Result<(), ParseError> {
+    let n = h.points;
+    let at = cur.pos;
+    let compressed = cur.u32_le()? as usize;
+    let uncompressed = cur.u32_le()? as usize;
+    if n.checked_mul(record) != Some(uncompressed) {
+        return Err(ParseError::offset(
+            at,
+            format!(
+                "compressed block holds {uncompressed} bytes, but {n} points of {record} bytes need {}",
+                n.saturating_mul(record)
+            ),
+        ));
+    }
+    // LZF expands at most ~33x per back-reference byte pair: bound lying headers.
+    if uncompressed > compressed.saturating_mul(300) + 1024 {
+        return Err(ParseError::offset(
+            at,
+            format!("implausible compression ratio: {compressed} -> {uncompressed} bytes"),
+        ));
+    }
+    let block_at = cur.pos;
+    let block = cur.take(compressed)?;
+    let raw = lzf::decompress(block, uncompressed, block_at)?;
+    // Column-major: all values of field 0, then field 1, ...
+    let mut col_start = Vec::with_capacity(h.fields.len());
+    let mut off = 0;
+    for f in &h.fields {
+        col_start.push(off);
+        off += n * f.count * f.ty.size();
+    }
+    let mut vals = vec![0.0f64; sink.per_point];
+    for p in 0..n {
+        let mut k = 0;
+        for (fi, f) in h.fields.iter().enumerate() {
+            let s = f.ty.size();
+            for c in 0..f.count {
+                let o = col_start[fi] + (p * f.count + c) * s;
+                vals[k] = f.decode(&raw[o..o + s]);
+                k += 1;
+            }
+        }
+        sink.push(&vals);
+    }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -309,5 +440,37 @@ pub(crate) mod tests {
             .into_bytes();
         assert!(parse(&lie).unwrap_err().message.contains("disagrees"));
         assert!(parse(b"VERSION 0.7\nFIELDS a b\nSIZE 4 4\nTYPE F F\nPOINTS 1\nDATA ascii\n1 2\n").is_err());
+    }
+
+    /// A PCL `PointXYZRGB` cloud as `pcl::io::savePCDFile` writes it: the colour's bits
+    /// (alpha 255 in the top byte for `rgba`) in a float or unsigned field.
+    #[test]
+    fn pcl_packed_colours() {
+        let colour = 0x00C8_6420u32; // r 200, g 100, b 32
+        for (name, ty, bits) in [
+            ("rgb", "F", colour),
+            ("rgb", "U", colour),
+            ("rgba", "U", colour | 0xFF00_0000),
+        ] {
+            let mut b = format!("VERSION 0.7\nFIELDS x y z {name}\nSIZE 4 4 4 4\nTYPE F F F {ty}\nCOUNT 1 1 1 1\nWIDTH 1\nHEIGHT 1\nPOINTS 1\nDATA binary\n").into_bytes();
+            for v in [1.0f32, 2.0, 3.0] {
+                b.extend_from_slice(&v.to_le_bytes());
+            }
+            b.extend_from_slice(&bits.to_le_bytes());
+            let c = parse(&b).unwrap();
+            assert_eq!(c.colors, Some(vec![[200, 100, 32]]), "{name} {ty}");
+            assert_eq!(c.points, vec![[1.0, 2.0, 3.0]]);
+        }
+        // PCL's ascii writer prints the packed colour as an unsigned integer; others print the float.
+        let float = f32::from_bits(colour);
+        for tok in [colour.to_string(), format!("{float:e}")] {
+            let a = format!(
+                "VERSION 0.7\nFIELDS x y z rgb\nSIZE 4 4 4 4\nTYPE F F F F\nWIDTH 1\nHEIGHT 1\nDATA ascii\n1 2 3 {tok}\n"
+            );
+            assert_eq!(parse(a.as_bytes()).unwrap().colors, Some(vec![[200, 100, 32]]), "{tok}");
+        }
+        let wide = "VERSION 0.7\nFIELDS x y z rgb\nSIZE 4 4 4 8\nTYPE F F F F\nPOINTS 1\nDATA ascii\n1 2 3 4\n";
+        let e = parse(wide.as_bytes()).unwrap_err();
+        assert_eq!(e.location, crate::error::Location::Field("rgb".into()), "{e}");
     }
 }

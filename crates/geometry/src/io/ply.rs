@@ -1,7 +1,9 @@
 //! PLY: ascii, binary little and big endian; any elements and properties besides the vertex
-//! positions, normals and intensity are skipped. Writes binary little-endian PLY.
+//! positions, normals, intensity and colours are skipped. Writes binary little-endian PLY, with
+//! colours as `uchar red green blue`, the properties every PLY tool reads.
 
 use super::bytes::{Cursor, Scalar, capacity, count, number, utf8};
+use super::color;
 use super::columns::Columns;
 use crate::cloud::PointCloud;
 use crate::error::ParseError;
@@ -173,20 +175,31 @@ fn min_item_size(el: &Element) -> usize {
 
 struct Out {
     cloud: PointCloud,
+    /// Factor bringing each colour property's values to 0..255 (by its declared type).
+    color_scale: [f64; 3],
 }
 
 impl Out {
-    fn new(lay: &Columns, cap: usize) -> Self {
+    fn new(lay: &Columns, el: &Element, cap: usize) -> Self {
+        let scale = |i: usize| match el.props[i].kind {
+            Kind::Scalar(s) => color::scale_of(s),
+            Kind::List { .. } => 1.0,
+        };
         Out {
             cloud: PointCloud {
                 points: Vec::with_capacity(cap),
                 normals: lay.normals.map(|_| Vec::with_capacity(cap)),
                 intensity: lay.intensity.map(|_| Vec::with_capacity(cap)),
-                colors: None,
+                colors: lay.colors.map(|_| Vec::with_capacity(cap)),
             },
+            color_scale: lay.colors.map_or([1.0; 3], |c| c.map(scale)),
         }
     }
     fn push(&mut self, lay: &Columns, vals: &[f64]) {
+        if let (Some(c), Some(idx)) = (self.cloud.colors.as_mut(), lay.colors) {
+            let s = self.color_scale;
+            c.push([0, 1, 2].map(|k| color::channel(vals[idx[k]], s[k])));
+        }
         self.cloud.points.push(lay.xyz.map(|i| vals[i] as f32));
         if let (Some(n), Some(idx)) = (self.cloud.normals.as_mut(), lay.normals) {
             n.push(idx.map(|i| vals[i] as f32));
@@ -197,8 +210,8 @@ impl Out {
     }
 }
 
-/// Parses a PLY file into a point cloud (vertex positions, and normals / intensity when the
-/// vertex element has them).
+/// Parses a PLY file into a point cloud (vertex positions, and normals / intensity / colours
+/// when the vertex element has them). Float colour properties are fractions (0..1) of 255.
 pub fn parse(bytes: &[u8]) -> Result<PointCloud, ParseError> {
     let header = parse_header(bytes)?;
     let vi = header
@@ -236,7 +249,7 @@ fn parse_binary(bytes: &[u8], h: &Header, vi: usize, lay: &Columns) -> Result<Po
             ));
         }
         let is_vertex = std::ptr::eq(el, &h.elements[vi]);
-        let mut out = is_vertex.then(|| Out::new(lay, el.count));
+        let mut out = is_vertex.then(|| Out::new(lay, el, el.count));
         for _ in 0..el.count {
             vals.clear();
             for p in &el.props {
@@ -281,7 +294,7 @@ fn parse_ascii(bytes: &[u8], h: &Header, vi: usize, lay: &Columns) -> Result<Poi
     let mut vals = Vec::new();
     for el in &h.elements[..=vi] {
         let is_vertex = std::ptr::eq(el, &h.elements[vi]);
-        let mut out = is_vertex.then(|| Out::new(lay, capacity(el.count, text.len(), 6)));
+        let mut out = is_vertex.then(|| Out::new(lay, el, capacity(el.count, text.len(), 6)));
         for k in 0..el.count {
             let Some((ln, line)) = lines.next() else {
                 return Err(ParseError::line(
@@ -321,7 +334,8 @@ fn parse_ascii(bytes: &[u8], h: &Header, vi: usize, lay: &Columns) -> Result<Poi
     unreachable!("the vertex element is among the elements read")
 }
 
-/// Binary little-endian PLY with float positions, and normals / intensity when present.
+/// Binary little-endian PLY with float positions, and normals, `uchar` colours and intensity
+/// when present.
 pub fn to_bytes(cloud: &PointCloud) -> Vec<u8> {
     let mut head = format!(
         "ply\nformat binary_little_endian 1.0\ncomment written by superreg\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\n",
@@ -329,6 +343,9 @@ pub fn to_bytes(cloud: &PointCloud) -> Vec<u8> {
     );
     if cloud.normals.is_some() {
         head.push_str("property float nx\nproperty float ny\nproperty float nz\n");
+    }
+    if cloud.colors.is_some() {
+        head.push_str("property uchar red\nproperty uchar green\nproperty uchar blue\n");
     }
     if cloud.intensity.is_some() {
         head.push_str("property float intensity\n");
@@ -341,6 +358,10 @@ pub fn to_bytes(cloud: &PointCloud) -> Vec<u8> {
         if let Some(n) = &cloud.normals {
             n[i].iter().for_each(|&v| put(v));
         }
+        if let Some(c) = &cloud.colors {
+            out.extend_from_slice(&c[i]);
+        }
+        let mut put = |v: f32| out.extend_from_slice(&v.to_le_bytes());
         if let Some(v) = &cloud.intensity {
             put(v[i]);
         }
@@ -356,20 +377,27 @@ pub fn write(path: &std::path::Path, cloud: &PointCloud) -> Result<(), crate::Er
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn sample() -> PointCloud {
-        PointCloud {
-            points: vec![[1.0, 2.0, 3.0], [-4.5, 0.25, 1e-3]],
-            normals: Some(vec![[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]),
-            intensity: Some(vec![0.5, 7.0]),
-            colors: None,
-        }
-    }
+    use crate::io::tests::full_cloud;
 
     #[test]
     fn binary_round_trip() {
-        let c = sample();
+        let c = full_cloud();
         assert_eq!(parse(&to_bytes(&c)).unwrap(), c);
+    }
+
+    #[test]
+    fn positions_only_round_trip() {
+        let c = PointCloud::from_points(full_cloud().points);
+        assert_eq!(parse(&to_bytes(&c)).unwrap(), c);
+    }
+
+    #[test]
+    fn float_and_diffuse_colours() {
+        let text = "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nproperty float diffuse_red\nproperty double diffuse_green\nproperty uchar diffuse_blue\nend_header\n0 0 0 1 0.5 7\n1 1 1 0 2 300\n";
+        let c = parse(text.as_bytes()).unwrap();
+        assert_eq!(c.colors, Some(vec![[255, 128, 7], [0, 255, 255]]));
+        let text = "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nproperty ushort red\nproperty ushort green\nproperty ushort blue\nend_header\n0 0 0 65535 0 257\n";
+        assert_eq!(parse(text.as_bytes()).unwrap().colors, Some(vec![[255, 0, 1]]));
     }
 
     #[test]
@@ -395,12 +423,12 @@ mod tests {
 
     #[test]
     fn lying_and_truncated_files_are_errors() {
-        let ok = to_bytes(&sample());
+        let ok = to_bytes(&full_cloud());
         let cut = &ok[..ok.len() - 3];
         let e = parse(cut).unwrap_err();
         assert!(e.message.contains("only"), "{e}");
         let lying = String::from_utf8_lossy(&ok)
-            .replace("vertex 2", "vertex 99999999999")
+            .replace("vertex 3", "vertex 99999999999")
             .into_bytes();
         assert!(parse(&lying).is_err());
         assert!(parse(b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nend_header\n1\n").is_err());

@@ -1,7 +1,8 @@
 //! XYZ / CSV text: header detection (a first line that is not all numbers names the columns),
 //! delimiter detection (comma, semicolon, else whitespace), extra columns ignored.
 
-use super::bytes::{number, utf8};
+use super::bytes::{number, number_f32, utf8};
+use super::color;
 use super::columns::Columns;
 use crate::cloud::PointCloud;
 use crate::error::ParseError;
@@ -56,11 +57,7 @@ pub fn parse(bytes: &[u8]) -> Result<PointCloud, ParseError> {
         rows.next();
         columns_from_header(&head, first_ln)?
     } else {
-        Columns {
-            xyz: [0, 1, 2],
-            normals: None,
-            intensity: None,
-        }
+        Columns::first_three()
     };
     let needed = cols.width();
     let mut cloud = PointCloud {
@@ -69,6 +66,8 @@ pub fn parse(bytes: &[u8]) -> Result<PointCloud, ParseError> {
         intensity: cols.intensity.map(|_| Vec::new()),
         colors: None,
     };
+    // Channels are kept as read until every row is seen: their range tells 0..1 from 0..255.
+    let mut raw_colors: Option<Vec<[f64; 3]>> = cols.colors.map(|_| Vec::new());
     for (ln, line) in rows {
         let toks = split(line, delim);
         if toks.len() < needed {
@@ -77,7 +76,9 @@ pub fn parse(bytes: &[u8]) -> Result<PointCloud, ParseError> {
                 format!("expected at least {needed} columns, found {}", toks.len()),
             ));
         }
-        let get = |i: usize| number(toks[i], ln, &format!("column {}", i + 1)).map(|v| v as f32);
+        let what = |i: usize| format!("column {}", i + 1);
+        let get = |i: usize| number_f32(toks[i], ln, &what(i));
+        let get64 = |i: usize| number(toks[i], ln, &what(i));
         cloud
             .points
             .push([get(cols.xyz[0])?, get(cols.xyz[1])?, get(cols.xyz[2])?]);
@@ -87,10 +88,14 @@ pub fn parse(bytes: &[u8]) -> Result<PointCloud, ParseError> {
         if let (Some(v), Some(c)) = (cloud.intensity.as_mut(), cols.intensity) {
             v.push(get(c)?);
         }
+        if let (Some(v), Some(c)) = (raw_colors.as_mut(), cols.colors) {
+            v.push([get64(c[0])?, get64(c[1])?, get64(c[2])?]);
+        }
     }
     if cloud.is_empty() {
         return Err(ParseError::whole("a header but no data lines"));
     }
+    cloud.colors = raw_colors.map(|raw| color::from_text_values(&raw));
     Ok(cloud)
 }
 
@@ -107,6 +112,17 @@ mod tests {
         assert_eq!(c.intensity, Some(vec![0.5, 0.25]));
         let c = parse(b"x;y;z;nx;ny;nz\n1;2;3;0;0;1\n").unwrap();
         assert_eq!(c.normals, Some(vec![[0.0, 0.0, 1.0]]));
+    }
+
+    #[test]
+    fn colour_columns_by_name_and_range() {
+        let c = parse(b"x y z r g b\n0 0 0 255 128 0\n").unwrap();
+        assert_eq!(c.colors, Some(vec![[255, 128, 0]]));
+        // Open3D and CloudCompare write float colours in 0..1.
+        let c = parse(b"x,y,z,red,green,blue\n0,0,0,1,0.5,0\n1,1,1,0.25,0,1\n").unwrap();
+        assert_eq!(c.colors, Some(vec![[255, 128, 0], [64, 0, 255]]));
+        let e = parse(b"x y z r g b\n0 0 0 255 x 0\n").unwrap_err();
+        assert!(e.message.contains("column 5"), "{e}");
     }
 
     #[test]
