@@ -25,6 +25,11 @@ pub(crate) fn unpack_rgb(bits: u32) -> [u8; 3] {
     [(bits >> 16) as u8, (bits >> 8) as u8, bits as u8]
 }
 
+/// The inverse of [`unpack_rgb`], with the top (alpha) byte zero as PCL's `rgb` field has it.
+pub(crate) fn pack_rgb(c: [u8; 3]) -> u32 {
+    (c[0] as u32) << 16 | (c[1] as u32) << 8 | c[2] as u32
+}
+
 /// Text files name no type: channels are taken as fractions when every value lies in 0..1 and
 /// one is not a whole number (Open3D's and CloudCompare's float colours), else as 0..255.
 pub(crate) fn from_text_values(raw: &[[f64; 3]]) -> Vec<[u8; 3]> {
@@ -47,6 +52,7 @@ mod tests {
         assert_eq!(channel(-3.0, 1.0), 0);
         assert_eq!(channel(f64::NAN, 1.0), 0);
         assert_eq!(unpack_rgb(0xFF12_3456), [0x12, 0x34, 0x56]);
+        assert_eq!(pack_rgb([0x12, 0x34, 0x56]), 0x0012_3456);
         assert_eq!(from_text_values(&[[0.0, 0.5, 1.0]]), vec![[0, 128, 255]]);
         assert_eq!(
             from_text_values(&[[0.0, 1.0, 1.0], [2.0, 255.0, 9.0]]),

@@ -1,6 +1,7 @@
 //! Readers and writers for the formats datasets and users bring. Each reader parses a byte
 //! buffer into a typed result or a [`ParseError`] naming the line or byte offset; the
-//! path-taking wrappers attach the file name.
+//! path-taking wrappers attach the file name. [`write_cloud`] writes the format a file's name
+//! says, so a user who asks for `aligned.pcd` gets a PCD, with the input's attributes.
 
 pub mod atomic;
 mod bytes;
@@ -131,6 +132,46 @@ pub fn read_cloud(path: &Path, format: Option<Format>) -> Result<PointCloud, Err
     parse_cloud(&bytes, format).map_err(|e| e.in_file(path))
 }
 
+/// The extensions [`write_cloud`] writes, lower case.
+pub const WRITABLE_EXTENSIONS: [&str; 8] = ["ply", "pcd", "xyz", "xyzn", "txt", "pts", "asc", "csv"];
+
+/// The encoder for a file name: binary PLY, binary PCD, comma-separated text for `.csv`,
+/// space-separated text for the other text extensions.
+fn encoder_for(path: &Path) -> Result<fn(&PointCloud) -> Vec<u8>, Error> {
+    let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
+    Ok(match ext.as_deref() {
+        Some("ply") => ply::to_bytes,
+        Some("pcd") => pcd::to_bytes,
+        Some("csv") => text::to_csv,
+        Some("xyz" | "xyzn" | "txt" | "pts" | "asc") => text::to_bytes,
+        other => {
+            let why = match other {
+                Some(ext) => format!("point clouds cannot be written as `.{ext}`"),
+                None => "the name has no extension to choose the format by".to_string(),
+            };
+            let known = WRITABLE_EXTENSIONS.map(|e| format!(".{e}")).join(", ");
+            return Err(Error::Invalid(format!(
+                "{}: {why}; name the file with one of {known}",
+                path.display()
+            )));
+        }
+    })
+}
+
+/// Whether [`write_cloud`] can write to this name: lets a command refuse a bad output name
+/// before hours of work, with the same message.
+pub fn check_writable(path: &Path) -> Result<(), Error> {
+    encoder_for(path).map(|_| ())
+}
+
+/// Writes a point cloud in the format its extension names ([`WRITABLE_EXTENSIONS`]), with its
+/// normals, colours and intensity, atomically (a crash never leaves half a file). Any other
+/// extension, or none, is an error naming the path, and nothing is written.
+pub fn write_cloud(path: &Path, cloud: &PointCloud) -> Result<(), Error> {
+    let encode = encoder_for(path)?;
+    atomic::write_atomic(path, &encode(cloud))
+}
+
 /// The explicit format, or the one the extension implies.
 pub fn resolve_format(path: &Path, format: Option<Format>) -> Result<Format, Error> {
     format.or_else(|| Format::from_path(path)).ok_or_else(|| {
@@ -165,6 +206,40 @@ pub(crate) mod tests {
             normals: Some(vec![[0.0, 0.0, 1.0], [0.6, 0.8, 0.0], [-1.0, 0.0, 0.0]]),
             intensity: Some(vec![0.5, 1.0e-3, 4095.0]),
             colors: Some(vec![[255, 0, 17], [1, 128, 254], [0, 0, 0]]),
+        }
+    }
+
+    #[test]
+    fn every_writable_extension_reads_back_exactly() {
+        let dir = std::env::temp_dir().join(format!("superreg-write-cloud-{}", std::process::id()));
+        let full = full_cloud();
+        let positions = PointCloud::from_points(full.points.clone());
+        for ext in WRITABLE_EXTENSIONS {
+            for cloud in [&full, &positions] {
+                let path = dir.join(format!("out.{ext}"));
+                write_cloud(&path, cloud).unwrap();
+                let back = read_cloud(&path, None).unwrap();
+                assert_eq!(&back, cloud, ".{ext}");
+            }
+        }
+        let upper = dir.join("OUT.PCD");
+        check_writable(&upper).unwrap();
+        write_cloud(&upper, &full).unwrap();
+        assert!(std::fs::read(&upper).unwrap().starts_with(b"# .PCD v0.7"));
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn unwritable_names_are_refused_by_name() {
+        let dir = std::env::temp_dir().join(format!("superreg-refuse-{}", std::process::id()));
+        for name in ["x.jpg", "x"] {
+            let path = dir.join(name);
+            let e = write_cloud(&path, &full_cloud()).unwrap_err().to_string();
+            assert!(e.contains(&path.display().to_string()), "{e}");
+            assert!(e.contains(".ply, .pcd, .xyz"), "{e}");
+            assert_eq!(e.contains("`.jpg`"), name == "x.jpg", "{e}");
+            assert!(!path.exists());
+            assert_eq!(check_writable(&path).unwrap_err().to_string(), e);
         }
     }
 }

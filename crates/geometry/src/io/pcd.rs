@@ -1,5 +1,7 @@
 //! PCD (Point Cloud Library): ascii, binary and binary_compressed (LZF) data. The colour is
-//! PCL's one packed `rgb` / `rgba` field, read from its bits whatever its declared type;.
+//! PCL's one packed `rgb` / `rgba` field, read from its bits whatever its declared type; the
+//! writer writes binary PCD the way PCL does (`rgb` as `F 4` holding `0x00RRGGBB`), so PCL,
+//! Open3D and CloudCompare read it back.
 
 use super::bytes::{Cursor, Scalar, capacity, count, number};
 use super::color;
@@ -400,9 +402,51 @@ fn read_compressed(cur: &mut Cursor, h: &Header, record: usize, sink: &mut Sink)
     Ok(())
 }
 
+/// Binary PCD (v0.7): float x y z, then `normal_x normal_y normal_z`, `rgb` (PCL's packed
+/// `0x00RRGGBB` in an `F 4` field) and `intensity` when present.
+pub fn to_bytes(cloud: &PointCloud) -> Vec<u8> {
+    let mut fields = vec!["x", "y", "z"];
+    if cloud.normals.is_some() {
+        fields.extend(["normal_x", "normal_y", "normal_z"]);
+    }
+    if cloud.colors.is_some() {
+        fields.push("rgb");
+    }
+    if cloud.intensity.is_some() {
+        fields.push("intensity");
+    }
+    let k = fields.len();
+    let repeat = |v: &str| vec![v; k].join(" ");
+    let n = cloud.len();
+    let head = format!(
+        "# .PCD v0.7 - Point Cloud Data file format (written by superreg)\nVERSION 0.7\nFIELDS {}\nSIZE {}\nTYPE {}\nCOUNT {}\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA binary\n",
+        fields.join(" "),
+        repeat("4"),
+        repeat("F"),
+        repeat("1"),
+    );
+    let mut out = head.into_bytes();
+    out.reserve(n * 4 * k);
+    for i in 0..n {
+        let mut put = |v: f32| out.extend_from_slice(&v.to_le_bytes());
+        cloud.points[i].iter().for_each(|&v| put(v));
+        if let Some(nr) = &cloud.normals {
+            nr[i].iter().for_each(|&v| put(v));
+        }
+        if let Some(c) = &cloud.colors {
+            put(f32::from_bits(color::pack_rgb(c[i])));
+        }
+        if let Some(v) = &cloud.intensity {
+            put(v[i]);
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+    use crate::io::tests::full_cloud;
 
     const HEAD: &str = "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z intensity\nSIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\nWIDTH 2\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 2\n";
     const PTS: [[f32; 4]; 2] = [[1.0, 2.0, 3.0, 0.5], [-1.0, 0.0, 9.5, 1.0]];
@@ -440,6 +484,17 @@ pub(crate) mod tests {
             .into_bytes();
         assert!(parse(&lie).unwrap_err().message.contains("disagrees"));
         assert!(parse(b"VERSION 0.7\nFIELDS a b\nSIZE 4 4\nTYPE F F\nPOINTS 1\nDATA ascii\n1 2\n").is_err());
+    }
+
+    #[test]
+    fn binary_round_trip_with_every_attribute() {
+        for c in [full_cloud(), PointCloud::from_points(full_cloud().points)] {
+            assert_eq!(parse(&to_bytes(&c)).unwrap(), c);
+        }
+        let head = String::from_utf8_lossy(&to_bytes(&full_cloud())).into_owned();
+        assert!(head.contains(
+            "FIELDS x y z normal_x normal_y normal_z rgb intensity\nSIZE 4 4 4 4 4 4 4 4\nTYPE F F F F F F F F\n"
+        ));
     }
 
     /// A PCL `PointXYZRGB` cloud as `pcl::io::savePCDFile` writes it: the colour's bits

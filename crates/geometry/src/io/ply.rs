@@ -369,7 +369,8 @@ pub fn to_bytes(cloud: &PointCloud) -> Vec<u8> {
     out
 }
 
-/// Writes binary PLY atomically.
+/// Writes binary PLY atomically, whatever the extension; for a path a user named, use
+/// [`super::write_cloud`], which writes the format the extension says.
 pub fn write(path: &std::path::Path, cloud: &PointCloud) -> Result<(), crate::Error> {
     super::atomic::write_atomic(path, &to_bytes(cloud))
 }

@@ -1,5 +1,10 @@
 //! XYZ / CSV text: header detection (a first line that is not all numbers names the columns),
-//! delimiter detection (comma, semicolon, else whitespace), extra columns ignored.
+//! delimiter detection (comma, semicolon, else whitespace), extra columns ignored. The writer
+//! names its columns in a header only when there is more than x y z, so plain `.xyz` output
+//! stays readable by tools that expect three numbers a line, and writes each f32 in its
+//! shortest exact form, so a round trip loses nothing.
+
+use std::fmt::Write as _;
 
 use super::bytes::{number, number_f32, utf8};
 use super::color;
@@ -99,9 +104,59 @@ pub fn parse(bytes: &[u8]) -> Result<PointCloud, ParseError> {
     Ok(cloud)
 }
 
+/// Space-separated text (`.xyz`, `.txt`, `.pts`, `.asc`): x y z, then normals, colours (0..255)
+/// and intensity when present, under a header line naming them.
+pub fn to_bytes(cloud: &PointCloud) -> Vec<u8> {
+    rows(cloud, " ")
+}
+
+/// Comma-separated text (`.csv`), with the same columns as [`to_bytes`].
+pub fn to_csv(cloud: &PointCloud) -> Vec<u8> {
+    rows(cloud, ",")
+}
+
+fn header(cloud: &PointCloud) -> Vec<&'static str> {
+    let mut names = vec!["x", "y", "z"];
+    if cloud.normals.is_some() {
+        names.extend(["nx", "ny", "nz"]);
+    }
+    if cloud.colors.is_some() {
+        names.extend(["red", "green", "blue"]);
+    }
+    if cloud.intensity.is_some() {
+        names.push("intensity");
+    }
+    names
+}
+
+fn rows(cloud: &PointCloud, sep: &str) -> Vec<u8> {
+    let names = header(cloud);
+    let mut out = String::with_capacity(cloud.len() * 12 * names.len());
+    if names.len() > 3 {
+        out.push_str(&names.join(sep));
+        out.push('\n');
+    }
+    for i in 0..cloud.len() {
+        let mut fields: Vec<String> = cloud.points[i].iter().map(f32::to_string).collect();
+        if let Some(n) = &cloud.normals {
+            fields.extend(n[i].iter().map(f32::to_string));
+        }
+        if let Some(c) = &cloud.colors {
+            fields.extend(c[i].iter().map(u8::to_string));
+        }
+        if let Some(v) = &cloud.intensity {
+            fields.push(v[i].to_string());
+        }
+        // Writing to a String cannot fail.
+        let _ = writeln!(out, "{}", fields.join(sep));
+    }
+    out.into_bytes()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::io::tests::full_cloud;
 
     #[test]
     fn headers_delimiters_and_extra_columns() {
@@ -112,6 +167,26 @@ mod tests {
         assert_eq!(c.intensity, Some(vec![0.5, 0.25]));
         let c = parse(b"x;y;z;nx;ny;nz\n1;2;3;0;0;1\n").unwrap();
         assert_eq!(c.normals, Some(vec![[0.0, 0.0, 1.0]]));
+    }
+
+    #[test]
+    fn round_trips_space_and_comma_separated() {
+        let c = full_cloud();
+        let text = to_bytes(&c);
+        assert!(text.starts_with(b"x y z nx ny nz red green blue intensity\n"));
+        assert_eq!(parse(&text).unwrap(), c);
+        let csv = to_csv(&c);
+        assert!(csv.starts_with(b"x,y,z,nx,ny,nz,red,green,blue,intensity\n"));
+        assert_eq!(parse(&csv).unwrap(), c);
+        // Positions only: no header, three numbers a line.
+        let bare = PointCloud::from_points(c.points.clone());
+        let text = to_bytes(&bare);
+        assert!(
+            text.starts_with(b"1 -2.5 0.0000003\n"),
+            "{}",
+            String::from_utf8_lossy(&text)
+        );
+        assert_eq!(parse(&text).unwrap(), bare);
     }
 
     #[test]
