@@ -23,7 +23,6 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use superreg_geometry::Rigid;
 use superreg_geometry::io::{self, Format};
-use superreg_geometry::mesh::sample_surface;
 use superreg_geometry::scale::auto_voxel;
 use superreg_geometry::transform::reduce_to_cube;
 use superreg_geometry::voxel::voxel_subsample;
@@ -33,8 +32,8 @@ use crate::sample::{PairDataset, PairSample, mix_seed};
 
 /// A scan needs at least this many points (on its fine grid) to be cut into two views.
 pub const MIN_SCAN_POINTS: usize = 64;
-/// Points sampled on the surface of a mesh file (`.off`).
-pub const MESH_POINTS: usize = 100_000;
+/// Points sampled on the surface of a mesh file (`.off`): the count every reader of a mesh uses.
+pub const MESH_POINTS: usize = io::off::MESH_SAMPLES;
 /// A scan is kept on a grid this many times finer than its automatic grid: fine enough that
 /// every view's own grid (finer than the scan's, as a view is smaller) still averages several
 /// points, coarse enough that a 300k-point scan costs ~20k points per view.
@@ -87,9 +86,10 @@ fn read_scan(path: &Path, format: Format, target: usize, seed: u64) -> Result<Sc
     let points = match format {
         Format::Off => {
             let bytes = io::read_bytes(path).map_err(|e| e.to_string())?;
+            // As `read_cloud` reads a mesh, but with this scan's own seed.
             let mesh = io::off::parse(&bytes).map_err(|e| e.in_file(path).to_string())?;
-            sample_surface(&mesh, MESH_POINTS, seed)
-                .map_err(|e| format!("{}: {e}", path.display()))?
+            io::off::to_cloud(&mesh, seed)
+                .map_err(|e| e.in_file(path).to_string())?
                 .points
         }
         _ => {

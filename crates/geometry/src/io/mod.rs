@@ -38,7 +38,9 @@ pub enum Format {
     Npy,
     /// Legacy `torch.save` stream of a numpy array (3DMatch fragments).
     Pth,
-    /// OFF mesh; its vertices are the points.
+    /// OFF mesh, read as [`off::MESH_SAMPLES`] area-weighted samples of its surface with their
+    /// face normals (fixed seed, so always the same points); a mesh without faces is its
+    /// vertices.
     Off,
 }
 
@@ -121,7 +123,7 @@ pub fn parse_cloud(bytes: &[u8], format: Format) -> Result<PointCloud, ParseErro
         Format::KittiBin => kitti::parse(bytes),
         Format::Npy => npy::parse_cloud(bytes),
         Format::Pth => torch::parse_cloud(bytes),
-        Format::Off => off::parse(bytes).map(|m| PointCloud::from_points(m.vertices)),
+        Format::Off => off::parse_cloud(bytes),
     }
 }
 
@@ -241,5 +243,12 @@ pub(crate) mod tests {
             assert!(!path.exists());
             assert_eq!(check_writable(&path).unwrap_err().to_string(), e);
         }
+    }
+
+    #[test]
+    fn off_reads_as_a_surface_sample() {
+        let c = parse_cloud(b"OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n", Format::Off).unwrap();
+        assert_eq!(c.len(), off::MESH_SAMPLES);
+        assert!(c.normals.unwrap().iter().all(|n| *n == [0.0, 0.0, 1.0]));
     }
 }

@@ -1,8 +1,20 @@
 //! OFF meshes (ModelNet). Polygons are triangulated as fans. Tolerates the header glued to
 //! the counts (`OFF490 518 0`), as some ModelNet files have it.
+//!
+//! Read as a point cloud, a mesh is a sample of its surface, not its vertices: a CAD model's
+//! vertices crowd at its edges and corners and leave its faces empty, which is nothing like
+//! what a scanner sees of the object.
 
 use super::bytes::{count, number, utf8};
+use crate::cloud::PointCloud;
 use crate::error::ParseError;
+use crate::mesh::sample_surface;
+
+/// Points sampled, area-weighted, on the surface of a mesh read as a point cloud: dense enough
+/// that the automatic grid, not the sample, sets the detail of any mesh.
+pub const MESH_SAMPLES: usize = 100_000;
+/// Seed of that sample when nothing else chooses one, so a file always reads the same.
+pub const MESH_SEED: u64 = 0;
 
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Mesh {
@@ -97,9 +109,45 @@ pub fn parse(bytes: &[u8]) -> Result<Mesh, ParseError> {
     Ok(Mesh { vertices, triangles })
 }
 
+/// The mesh as a point cloud: [`MESH_SAMPLES`] points on its surface, each with its face's unit
+/// normal, drawn with `seed`. A mesh without faces (a point set stored as OFF) is its vertices.
+pub fn to_cloud(mesh: &Mesh, seed: u64) -> Result<PointCloud, ParseError> {
+    if mesh.triangles.is_empty() {
+        return Ok(PointCloud::from_points(mesh.vertices.clone()));
+    }
+    sample_surface(mesh, MESH_SAMPLES, seed).map_err(|e| ParseError::whole(e.to_string()))
+}
+
+/// Parses an OFF file as a point cloud (see [`to_cloud`]), with [`MESH_SEED`].
+pub fn parse_cloud(bytes: &[u8]) -> Result<PointCloud, ParseError> {
+    to_cloud(&parse(bytes)?, MESH_SEED)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_mesh_reads_as_a_surface_sample_and_a_point_set_as_its_vertices() {
+        let quad = b"OFF\n4 1 0\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n4 0 1 2 3\n";
+        let c = parse_cloud(quad).unwrap();
+        assert_eq!(c.len(), MESH_SAMPLES);
+        let normals = c.normals.as_ref().unwrap();
+        assert_eq!(normals.len(), MESH_SAMPLES);
+        assert!(
+            normals
+                .iter()
+                .all(|n| n.iter().all(|v| v.is_finite()) && n[2].abs() == 1.0)
+        );
+        assert!(c.points.iter().all(|p| p[2] == 0.0 && (0.0..=1.0).contains(&p[0])));
+        let spacing = crate::neighbors::median_spacing(&c.points, 1000).unwrap();
+        assert!(spacing > 0.0 && spacing < 0.01, "{spacing}");
+        assert_eq!(parse_cloud(quad).unwrap(), c);
+        let points = parse_cloud(b"OFF\n2 0 0\n0 0 0\n1 2 3\n").unwrap();
+        assert_eq!(points, PointCloud::from_points(vec![[0.0; 3], [1.0, 2.0, 3.0]]));
+        let flat = parse_cloud(b"OFF\n3 1 0\n0 0 0\n1 0 0\n2 0 0\n3 0 1 2\n").unwrap_err();
+        assert!(flat.message.contains("positive finite area"), "{flat}");
+    }
 
     #[test]
     fn glued_header_and_quads() {
