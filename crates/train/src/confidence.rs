@@ -15,17 +15,18 @@ use superreg_geometry::transform::Rigid;
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
 pub struct Evidence {
     /// Share of the kept correspondences (the strongest matches) that the estimate maps within
-    /// one superpoint grid cell of their partner.
-    pub kept_agreement: f64,
-    /// The same over every correspondence (one for each source superpoint).
+    /// `matcher.ransac_threshold` of their partner.
+    pub agreement: f64,
+    /// How many they are (RANSAC's inliers with the RANSAC filter).
+    pub agreeing: usize,
+    /// Share of every correspondence (one for each source superpoint) within the threshold.
     pub all_agreement: f64,
-    /// Kept correspondences within `matcher.ransac_threshold` (RANSAC's inliers with the RANSAC
-    /// filter).
-    pub ransac_inliers: usize,
-    /// Share of the source's level-0 points within one level-0 grid cell of a target point.
+    /// Share of the source's level-0 points within one grid cell of a target point.
     pub inlier_ratio: f64,
     /// RMS distance of those points to the target, in input units.
     pub residual: f64,
+    /// The grid cell these are measured at, in input units.
+    pub cell: f64,
 }
 
 /// How many correspondences `(i, j)` between points `sp`, `tp` the pose maps within `threshold`.
@@ -58,14 +59,24 @@ pub fn surface_fit(src: &[[f32; 3]], tgt: &[[f32; 3]], pose: &Rigid, threshold: 
     (n as f64 / src.len() as f64, rms)
 }
 
-/// A confidence from 0 to 1 (see the module's comment): the agreement of the estimate with
-/// the kept correspondences.
+/// The logistic model's weights on (agreement, inlier ratio, residual in grid cells) and its
+/// bias: `scripts/confidence.py fit` on 256 demo validation pairs (the demo checkpoint) and the
+/// 24 object views, 30 room pairs and 12 sweep pairs of the own-scans benchmark (their
+/// checkpoints), each set weighted equally (BENCHMARKS.md, "Issue 24: confidence").
+const WEIGHTS: [f64; 3] = [23.95, 1.07, -6.49];
+const BIAS: f64 = 0.18;
+
+/// The probability that the result is right, from 0 to 1: a logistic model of the evidence,
+/// scale-free (shares, and the residual over the grid cell) so that one calibration serves
+/// every checkpoint.
 pub fn confidence(e: &Evidence) -> f64 {
-    e.kept_agreement.clamp(0.0, 1.0)
+    let residual = if e.cell > 0.0 { e.residual / e.cell } else { 1.0 };
+    let z = WEIGHTS[0] * e.agreement + WEIGHTS[1] * e.inlier_ratio + WEIGHTS[2] * residual + BIAS;
+    1.0 / (1.0 + (-z).exp())
 }
 
 /// Below this confidence a result is reported as likely wrong.
-pub const LIKELY_WRONG: f64 = 0.3;
+pub const LIKELY_WRONG: f64 = 0.5;
 
 /// Area under the ROC curve of `scores` for telling `positives` apart (the probability that a
 /// random positive scores above a random negative, ties counting half); `None` without both.
@@ -120,6 +131,34 @@ mod tests {
         }
         assert!((auroc(&s, &y).unwrap() - wins / pairs).abs() < 1e-12);
         assert_eq!(auroc(&[1.0, 2.0], &[true, true]), None);
+    }
+
+    #[test]
+    fn the_confidence_rises_with_the_evidence() {
+        let good = Evidence {
+            agreement: 0.6,
+            agreeing: 60,
+            all_agreement: 0.5,
+            inlier_ratio: 0.7,
+            residual: 0.03,
+            cell: 0.1,
+        };
+        let bad = Evidence {
+            agreement: 0.05,
+            inlier_ratio: 0.3,
+            residual: 0.06,
+            ..good
+        };
+        assert!(confidence(&good) > 0.99 && confidence(&bad) < LIKELY_WRONG);
+        let loose = Evidence { residual: 0.09, ..good };
+        assert!(confidence(&loose) < confidence(&good));
+        // Scale-free: the same pair in millimetres.
+        let mm = Evidence {
+            residual: 30.0,
+            cell: 100.0,
+            ..good
+        };
+        assert!((confidence(&mm) - confidence(&good)).abs() < 1e-12);
     }
 
     #[test]

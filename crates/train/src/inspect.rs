@@ -20,6 +20,7 @@ pub struct Inspection {
     pub non_finite: usize,
     pub has_normals: bool,
     pub has_intensity: bool,
+    pub has_colors: bool,
     /// Size of the bounding box of the finite points (zeros when there are none).
     pub extent: [f64; 3],
     pub centroid: Option<[f64; 3]>,
@@ -123,6 +124,7 @@ pub fn inspect(path: &Path, format: Option<Format>, density: Option<Density>) ->
         non_finite: cloud.non_finite(),
         has_normals: cloud.normals.is_some(),
         has_intensity: cloud.intensity.is_some(),
+        has_colors: cloud.colors.is_some(),
         extent: cloud.bounds().map_or([0.0; 3], |b| b.extent()),
         centroid: cloud.centroid(),
         spacing,
@@ -285,11 +287,15 @@ pub fn render(r: &Inspection) -> String {
     let mut s = format!("{}\n", r.path);
     s += &format!("  format      {}\n", r.format);
     s += &format!("  points      {} ({} non-finite)\n", r.points, r.non_finite);
-    let attrs: Vec<&str> = [(r.has_normals, "normals"), (r.has_intensity, "intensity")]
-        .iter()
-        .filter(|(h, _)| *h)
-        .map(|(_, n)| *n)
-        .collect();
+    let attrs: Vec<&str> = [
+        (r.has_normals, "normals"),
+        (r.has_intensity, "intensity"),
+        (r.has_colors, "colours"),
+    ]
+    .iter()
+    .filter(|(h, _)| *h)
+    .map(|(_, n)| *n)
+    .collect();
     s += &format!(
         "  attributes  {}\n",
         if attrs.is_empty() {

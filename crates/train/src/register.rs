@@ -440,19 +440,20 @@ pub fn register(
     let refine_seconds = clock.elapsed().as_secs_f64();
     // The evidence for the final pose, with the superpoints of the chosen hypothesis.
     let on_turned = pose.compose(&back_turn);
-    let superpoint_cell = cfg.preprocessing.grid_at(cfg.preprocessing.num_levels - 1) * cell / dl;
     let tp = out.tgt.host_points(best);
     let (ki, kj) = kept.host_indices();
     let (ai, aj) = out.head.pairs[best].all.host_indices();
     let (ratio, rms) = surface_fit(&s, &t, &pose, cell);
+    let agreeing_kept = agreeing(&sp, &tp, &ki, &kj, &on_turned, threshold);
     let evidence = Evidence {
-        kept_agreement: agreeing(&sp, &tp, &ki, &kj, &on_turned, superpoint_cell) as f64 / ki.len().max(1) as f64,
-        all_agreement: agreeing(&sp, &tp, &ai, &aj, &on_turned, superpoint_cell) as f64 / ai.len().max(1) as f64,
-        ransac_inliers: agreeing(&sp, &tp, &ki, &kj, &on_turned, threshold),
+        agreement: agreeing_kept as f64 / ki.len().max(1) as f64,
+        agreeing: agreeing_kept,
+        all_agreement: agreeing(&sp, &tp, &ai, &aj, &on_turned, threshold) as f64 / ai.len().max(1) as f64,
         inlier_ratio: ratio,
         residual: rms * frame.unit,
+        cell: cell * frame.unit,
     };
-    if cfg.matcher.filter == superreg_model::filter::FilterKind::Ransac && evidence.ransac_inliers < 3 {
+    if cfg.matcher.filter == superreg_model::filter::FilterKind::Ransac && evidence.agreeing < 3 {
         warnings.push(format!(
             "RANSAC found no consensus among the {} kept correspondences (fewer than 3 within matcher.ransac_threshold); the pose is weighted Kabsch's",
             ki.len()
@@ -462,7 +463,7 @@ pub fn register(
     if confidence < LIKELY_WRONG {
         warnings.push(format!(
             "confidence {confidence:.2}: the result is likely wrong (only {:.0} % of the strongest matches agree with it)",
-            100.0 * evidence.kept_agreement
+            100.0 * evidence.agreement
         ));
     }
     let back = |p: &Rigid| frame.to_input(p).compose(&init).to_rows4();

@@ -11,14 +11,14 @@ use std::process::ExitCode;
 use anyhow::{Context, Result, bail};
 use clap::Parser;
 use superreg_geometry::io::atomic::write_atomic;
-use superreg_geometry::io::{Format, ply, read_cloud};
+use superreg_geometry::io::{Format, check_writable, read_cloud, write_cloud};
 use superreg_geometry::transform::Rigid;
 use superreg_model::inference_device;
 use superreg_model::precision::Precision;
 use superreg_train::checkpoint;
 use superreg_train::cli::{FILTERS, MATCHERS, check_precision, count, flag_sets, positive};
 use superreg_train::config::Config;
-use superreg_train::pictures::{SOURCE_RGB, TARGET_RGB, colored_ply, pair_picture};
+use superreg_train::pictures::{SOURCE_RGB, TARGET_RGB, colored_pair, pair_picture};
 use superreg_train::register::{Refine, RegisterOptions, ScaleRule, register};
 
 #[derive(Parser)]
@@ -66,7 +66,8 @@ struct Args {
     /// .pcd, .xyz / .txt / .csv), with the input's attributes.
     #[arg(long, value_name = "FILE")]
     out: Option<PathBuf>,
-    /// Write both clouds, aligned and coloured (source blue, target yellow), as one PLY file.
+    /// Write both clouds, aligned and coloured (source blue, target yellow), as one PLY file
+    /// (its colours are read by every 3D viewer).
     #[arg(long, value_name = "FILE.ply")]
     colored_ply: Option<PathBuf>,
     /// Render a PNG: left, the clouds as given; right, after registration, with the kept
@@ -161,7 +162,7 @@ fn run() -> Result<()> {
         check_extension(p, "--colored-ply", &["ply"])?;
     }
     if let Some(p) = &args.out {
-        check_extension(p, "--out", &["ply"])?;
+        check_writable(p).context("--out")?;
     }
     let init = args.init.as_deref().map(read_init).transpose()?;
     let device = inference_device();
@@ -219,16 +220,33 @@ fn run() -> Result<()> {
     let pose = Rigid::from_rows4(&r.transform);
     let aligned = src.transformed(&pose);
     if let Some(path) = &args.out {
-        ply::write(path, &aligned)?;
+        write_cloud(path, &aligned)?;
     }
     if let Some(path) = &args.colored_ply {
-        let bytes = colored_ply(&[(&aligned.points, SOURCE_RGB), (&tgt.points, TARGET_RGB)]);
-        write_atomic(path, &bytes)?;
+        write_cloud(
+            path,
+            &colored_pair(&[(&aligned.points, SOURCE_RGB), (&tgt.points, TARGET_RGB)]),
+        )?;
     }
+    let e = &r.evidence;
+    let figures = format!(
+        "confidence {:.2}: {:.0} % of {} matches agree, {:.0} % of the source on the target",
+        r.confidence,
+        100.0 * e.agreement,
+        r.correspondences,
+        100.0 * e.inlier_ratio
+    );
     if let Some(path) = &args.picture {
         let marks: Vec<([f32; 3], f32)> = r.kept_points.iter().map(|(p, w)| (pose.apply_f32(p), *w)).collect();
-        let png = pair_picture(&src.points, &aligned.points, &tgt.points, &marks)
-            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        let png = pair_picture(
+            &src.points,
+            &aligned.points,
+            &tgt.points,
+            &marks,
+            &figures,
+            r.likely_wrong,
+        )
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         write_atomic(path, &png)?;
     }
     if args.json {
@@ -239,12 +257,11 @@ fn run() -> Result<()> {
     for row in &r.transform {
         println!("  {:>12.6} {:>12.6} {:>12.6} {:>12.6}", row[0], row[1], row[2], row[3]);
     }
-    let e = &r.evidence;
     println!(
         "confidence {:.2}{}: {:.0} % of the {} strongest matches agree with it, {:.0} % of the source lies on the target within a grid cell (RMS {:.4})",
         r.confidence,
         if r.likely_wrong { " -- LIKELY WRONG" } else { "" },
-        100.0 * e.kept_agreement,
+        100.0 * e.agreement,
         r.correspondences,
         100.0 * e.inlier_ratio,
         e.residual
@@ -254,7 +271,7 @@ fn run() -> Result<()> {
         r.superpoints[0],
         r.superpoints[1],
         r.correspondences,
-        e.ransac_inliers,
+        e.agreeing,
         100.0 * r.predicted_overlap[0],
         100.0 * r.predicted_overlap[1]
     );
