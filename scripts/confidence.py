@@ -27,6 +27,8 @@ import subprocess
 
 import numpy as np
 
+from scale_rules import errors, read_ply
+
 FEATURES = [
     ("confidence", lambda r: r["confidence"]),
     ("agreement", lambda r: r["evidence"]["agreement"]),
@@ -40,28 +42,12 @@ FEATURES = [
 ]
 
 
-def errors(est, gt):
-    est, gt = np.asarray(est), np.asarray(gt)
-    c = (np.trace(gt[:3, :3].T @ est[:3, :3]) - 1.0) / 2.0
-    return math.degrees(math.acos(max(-1.0, min(1.0, c)))), float(np.linalg.norm(est[:3, 3] - gt[:3, 3]))
-
-
 def diagonal(path):
     """The bounding-box diagonal of a binary little-endian float PLY or a KITTI .bin."""
     if path.endswith(".bin"):
         p = np.fromfile(path, dtype=np.float32).reshape(-1, 4)[:, :3]
     else:
-        with open(path, "rb") as f:
-            n, props = 0, 0
-            while True:
-                line = f.readline().decode().strip()
-                if line.startswith("element vertex"):
-                    n = int(line.split()[-1])
-                elif line.startswith("property"):
-                    props += 1
-                elif line == "end_header":
-                    break
-            p = np.frombuffer(f.read(n * props * 4), dtype="<f4").reshape(n, props)[:, :3]
+        p = read_ply(path)
     return float(np.linalg.norm(p.max(0) - p.min(0)))
 
 

@@ -238,19 +238,15 @@ fn eval_errors_name_the_file_and_line() {
     write_estimates(&bench, &dir, |_, g| Some(g.pose));
     let bad = dir.join(common::SCENES[0]).join("est.log");
     std::fs::write(&bad, "0 1 -1\n1 0 0 0\n0 1 0 0\n0 0 1 oops\n0 0 0 1\n").unwrap();
-    let out = run(
-        "eval",
-        &[
-            "--protocol",
-            "3dmatch",
-            "--benchmark",
-            s(&bench),
-            "--estimates",
-            s(&dir),
-        ],
-    );
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    let refused = |protocol: &str, est: &Path| {
+        let out = run(
+            "eval",
+            &["--protocol", protocol, "--benchmark", s(&bench), "--estimates", s(est)],
+        );
+        assert!(!out.status.success());
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let err = refused("3dmatch", &dir);
     assert!(
         err.contains("est.log") && err.contains("line 4") && err.contains("oops"),
         "{err}"
@@ -260,19 +256,7 @@ fn eval_errors_name_the_file_and_line() {
         (dir.join("nope"), "no such folder"),
         (dir.join(common::SCENES[0]), "none of the benchmark's 8 scenes"),
     ] {
-        let out = run(
-            "eval",
-            &[
-                "--protocol",
-                "3dlomatch",
-                "--benchmark",
-                s(&bench),
-                "--estimates",
-                s(&missing),
-            ],
-        );
-        assert!(!out.status.success());
-        let err = String::from_utf8_lossy(&out.stderr);
+        let err = refused("3dlomatch", &missing);
         assert!(err.contains(s(&missing)) && err.contains(says), "{err}");
     }
 }
@@ -490,6 +474,153 @@ fn eval_and_register_agree(cfg: &superreg_train::config::Config, run_dir: &Path,
         &[s(&src), s(&tgt), "--checkpoint", s(&run_dir.join("nope.ckpt"))],
     );
     assert!(String::from_utf8_lossy(&bad.stderr).contains("nope.ckpt"));
+    register_outputs_and_options(&ckpt, &src, &tgt, run_dir);
+    inspect_folders_checkpoints_and_colours(run_dir);
+}
+
+/// `register`'s confidence, its outputs in the format their names say (normals and colours
+/// kept), `--init` and the ICP options.
+fn register_outputs_and_options(ckpt: &Path, src: &Path, tgt: &Path, dir: &Path) {
+    use superreg_geometry::PointCloud;
+    use superreg_geometry::io::{read_cloud, write_cloud};
+    let plain = read_cloud(src, None).unwrap();
+    let n = plain.len();
+    let rich = PointCloud {
+        normals: Some(
+            (0..n)
+                .map(|i| if i % 2 == 0 { [0.0, 0.0, 1.0] } else { [0.6, 0.8, 0.0] })
+                .collect(),
+        ),
+        colors: Some((0..n).map(|i| [(i % 256) as u8, 7, 200]).collect()),
+        ..plain.clone()
+    };
+    let rich_path = dir.join("rich.ply");
+    write_cloud(&rich_path, &rich).unwrap();
+    let register = |source: &Path, extra: &[&str]| -> Value {
+        let mut args = vec![s(source), s(tgt), "--checkpoint", s(ckpt), "--json", "--scale", "none"];
+        args.extend(extra);
+        serde_json::from_str(&ok(&run("register", &args))).unwrap()
+    };
+    let json = |extra: &[&str]| -> Value { register(&rich_path, extra) };
+    let base = json(&[]);
+    let c = base["confidence"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&c), "{base}");
+    assert_eq!(base["likely_wrong"].as_bool().unwrap(), c < 0.5);
+    let warned = base["warnings"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|w| w.as_str().unwrap().contains("likely wrong"));
+    assert_eq!(warned, c < 0.5);
+    // The demo's own kind of pair is at the checkpoint's density: no resampling advice.
+    assert!(
+        !base["warnings"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|w| w.as_str().unwrap().contains("--voxel")),
+        "{base}"
+    );
+    let e = &base["evidence"];
+    for k in ["agreement", "all_agreement", "inlier_ratio"] {
+        assert!((0.0..=1.0).contains(&e[k].as_f64().unwrap()), "{k}: {e}");
+    }
+    assert!(e["cell"].as_f64().unwrap() > 0.0 && e["residual"].as_f64().unwrap() >= 0.0);
+    let transform = |v: &Value| {
+        superreg_geometry::Rigid::from_rows4(&std::array::from_fn(|i| {
+            std::array::from_fn(|k| v["transform"][i][k].as_f64().unwrap())
+        }))
+    };
+    let pose = transform(&base);
+    // Each output in its named format, with the input's normals and colours.
+    for name in ["out.pcd", "out.xyz", "out.csv", "out.ply"] {
+        let path = dir.join(name);
+        json(&["--out", s(&path)]);
+        let back = read_cloud(&path, None).unwrap();
+        assert_eq!(back.len(), n, "{name}");
+        assert_eq!(back.colors, rich.colors, "{name}: colours kept");
+        let normals = back.normals.as_ref().unwrap_or_else(|| panic!("{name}: normals kept"));
+        let want = rich.transformed(&pose);
+        let close = |a: [f32; 3], b: [f32; 3]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-4);
+        for i in [0, 1, n - 1] {
+            assert!(close(back.points[i], want.points[i]), "{name}: point {i}");
+            assert!(
+                close(normals[i], want.normals.as_ref().unwrap()[i]),
+                "{name}: normal {i}"
+            );
+        }
+    }
+    assert!(
+        std::fs::read(dir.join("out.pcd")).unwrap().starts_with(b"# .PCD"),
+        "a PCD header"
+    );
+    // --init G on the source moved by G^-1 gives the same pair to the network: T' = T G.
+    let g = superreg_geometry::Rigid::from_axis_angle([0.3, -0.5, 0.8], 0.6)
+        .compose(&superreg_geometry::Rigid::from_translation([0.2, 0.1, -0.3]));
+    let moved = dir.join("moved.ply");
+    write_cloud(&moved, &plain.transformed(&g.inverse())).unwrap();
+    let init = dir.join("init.txt");
+    let rows = g.to_rows4();
+    std::fs::write(
+        &init,
+        rows.iter()
+            .map(|r| r.map(|v| format!("{v:.17}")).join(" "))
+            .collect::<Vec<_>>()
+            .join("\n"),
+    )
+    .unwrap();
+    let with_init = register(&moved, &["--init", s(&init)]);
+    let want = pose.compose(&g).to_rows4();
+    for i in 0..3 {
+        for k in 0..4 {
+            let got = with_init["transform"][i][k].as_f64().unwrap();
+            assert!((got - want[i][k]).abs() < 1e-3, "({i}, {k}): {got} vs {}", want[i][k]);
+        }
+    }
+    std::fs::write(&init, "1 0 0 0\n0 2 0 0\n0 0 1 0\n0 0 0 1\n").unwrap();
+    let bad = run(
+        "register",
+        &[s(&moved), s(tgt), "--checkpoint", s(ckpt), "--init", s(&init)],
+    );
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("not a rigid transform"));
+    // ICP with its threshold in input units and its iterations.
+    let icp = register(
+        &moved,
+        &["--refine", "icp", "--icp-threshold", "0.2", "--icp-iterations", "5"],
+    );
+    assert!((0.0..=1.0).contains(&icp["icp_fitness"].as_f64().unwrap()));
+}
+
+/// `inspect` on a folder (every cloud and checkpoint under it), colours, an OFF mesh sampled,
+/// and a bad file reported while the others still are.
+fn inspect_folders_checkpoints_and_colours(run_dir: &Path) {
+    let folder = run_dir.join("inspect");
+    std::fs::create_dir_all(folder.join("sub")).unwrap();
+    std::fs::copy(run_dir.join("rich.ply"), folder.join("sub/rich.ply")).unwrap();
+    std::fs::copy(run_dir.join("best.ckpt"), folder.join("best.ckpt")).unwrap();
+    std::fs::write(folder.join("broken.pcd"), "# .PCD v0.7\nFIELDS x y z\n").unwrap();
+    std::fs::write(folder.join("notes.md"), "not a cloud").unwrap();
+    let mesh = folder.join("tri.off");
+    std::fs::write(&mesh, "OFF\n4 2 0\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n3 0 1 2\n3 0 2 3\n").unwrap();
+    let out = run("inspect", &[s(&folder), "--json"]);
+    assert_eq!(out.status.code(), Some(1), "one file failed");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("broken.pcd"));
+    let j: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let all = j.as_array().unwrap();
+    assert_eq!(all.len(), 4, "the cloud files and the checkpoint, not notes.md: {j}");
+    let by = |end: &str| all.iter().find(|r| r["path"].as_str().unwrap().ends_with(end)).unwrap();
+    assert!(by("broken.pcd")["error"].as_str().is_some());
+    assert_eq!(by("rich.ply")["has_colors"], true);
+    assert_eq!(by("rich.ply")["has_normals"], true);
+    let off = by("tri.off");
+    assert_eq!(off["points"], 100_000);
+    assert!(off["spacing"].as_f64().unwrap() > 0.0, "{off}");
+    let ck = by("best.ckpt");
+    assert_eq!(ck["format"], "checkpoint");
+    assert_eq!(ck["header"]["position"]["step"], 2);
+    assert!(ck["has_optimizer"].as_bool().unwrap());
+    let text = ok(&run("inspect", &[s(&folder.join("best.ckpt"))]));
+    assert!(text.contains("step 2") && text.contains("[model]"), "{text}");
 }
 
 /// The tiny demo run of these tests, `steps` pairs for two epochs of batch 2.
@@ -516,14 +647,6 @@ fn with_sets<'a>(mut args: Vec<&'a str>, sets: &'a [String]) -> Vec<&'a str> {
         args.extend(["--set", set.as_str()]);
     }
     args
-}
-
-fn metrics(dir: &Path) -> Vec<Value> {
-    std::fs::read_to_string(dir.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
 }
 
 /// A run is never lost: an existing run folder is refused unless --overwrite; a refused
@@ -558,7 +681,7 @@ fn train_never_loses_a_run_and_resumes_after_ctrl_c() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(130), "{err}");
     assert!(err.contains(&format!("train --resume {}", int.display())), "{err}");
-    let done = metrics(&int).len();
+    let done = common::metrics(&int).len();
     assert!((3..200).contains(&done), "interrupted after {done} steps");
     assert!(int.join("last.ckpt").is_file());
     // The same command again: refused, nothing touched.
@@ -570,7 +693,7 @@ fn train_never_loses_a_run_and_resumes_after_ctrl_c() {
         err.contains("already holds a run") && err.contains("--overwrite"),
         "{err}"
     );
-    assert_eq!(metrics(&int).len(), done);
+    assert_eq!(common::metrics(&int).len(), done);
     // A resume with other training settings: refused, every key named, nothing written.
     let other = [
         "model.d_model=32".to_string(),
@@ -599,8 +722,8 @@ fn train_never_loses_a_run_and_resumes_after_ctrl_c() {
     let keep = ["training.workers=1".to_string(), "dataset.test_shapes=4".to_string()];
     ok(&run("train", &with_sets(vec!["--resume", s(&int)], &keep)));
     assert_eq!(
-        metrics(&int),
-        metrics(&full),
+        common::metrics(&int),
+        common::metrics(&full),
         "the resumed run retraces the uninterrupted one"
     );
     let summary: Value = serde_json::from_str(&std::fs::read_to_string(int.join("summary.json")).unwrap()).unwrap();
@@ -615,7 +738,7 @@ fn train_never_loses_a_run_and_resumes_after_ctrl_c() {
         "train",
         &with_sets(vec![cfg, "--out", s(&int), "--overwrite"], &small),
     ));
-    assert_eq!(metrics(&int).len(), 6 + 1, "6 steps and one validation line");
+    assert_eq!(common::metrics(&int).len(), 6 + 1, "6 steps and one validation line");
 }
 
 /// Every binary: `--version`, help on every argument, bad numbers and values refused by the
@@ -649,6 +772,19 @@ fn every_binary_has_one_command_line_shape() {
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(!out.status.success() && err.contains(flag), "{args:?}: {err}");
         assert!(!err.contains("demo.toml"), "{err}");
+    }
+    if !superreg_model::precision::Precision::Bf16.supported_on(&superreg_model::inference_device()) {
+        for (bin, args) in [
+            ("eval", vec![demo, "--checkpoint", "x.ckpt", "--precision", "bf16"]),
+            ("bench", vec![demo, a, a, "--precision", "bf16"]),
+        ] {
+            let out = run(bin, &args);
+            let err = String::from_utf8_lossy(&out.stderr);
+            assert!(
+                err.contains("--precision bf16") && !err.contains("invalid config"),
+                "{bin}: {err}"
+            );
+        }
     }
     let out = run("eval", &[demo, "--checkpoint", "x.ckpt", "--filter", "bogus"]);
     let err = String::from_utf8_lossy(&out.stderr);

@@ -45,14 +45,6 @@ checkpoint_every = 100
     )
 }
 
-fn lines(dir: &Path) -> Vec<Value> {
-    std::fs::read_to_string(dir.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
-}
-
 #[test]
 fn resumed_run_equals_the_uninterrupted_one() {
     let dir = common::temp_dir("resume");
@@ -65,7 +57,7 @@ fn resumed_run_equals_the_uninterrupted_one() {
     assert_eq!(train(&stopped, &part, None).unwrap().position.step, 4);
     let resumed = train(&cfg, &part, Some(&part.join("last.ckpt"))).unwrap();
     assert_eq!(resumed.position.step, 6);
-    let (a, b) = (lines(&full), lines(&part));
+    let (a, b) = (common::metrics(&full), common::metrics(&part));
     let steps = |v: &[Value]| {
         v.iter()
             .filter(|l| l.get("loss").is_some())
