@@ -1,6 +1,7 @@
 //! End-to-end tests of the binaries on the real samples of the shared data folder.
 
 mod common;
+mod runs;
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -681,7 +682,7 @@ fn train_never_loses_a_run_and_resumes_after_ctrl_c() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(130), "{err}");
     assert!(err.contains(&format!("train --resume {}", int.display())), "{err}");
-    let done = common::metrics(&int).len();
+    let done = runs::metrics(&int).len();
     assert!((3..200).contains(&done), "interrupted after {done} steps");
     assert!(int.join("last.ckpt").is_file());
     // The same command again: refused, nothing touched.
@@ -693,7 +694,7 @@ fn train_never_loses_a_run_and_resumes_after_ctrl_c() {
         err.contains("already holds a run") && err.contains("--overwrite"),
         "{err}"
     );
-    assert_eq!(common::metrics(&int).len(), done);
+    assert_eq!(runs::metrics(&int).len(), done);
     // A resume with other training settings: refused, every key named, nothing written.
     let other = [
         "model.d_model=32".to_string(),
@@ -722,8 +723,8 @@ fn train_never_loses_a_run_and_resumes_after_ctrl_c() {
     let keep = ["training.workers=1".to_string(), "dataset.test_shapes=4".to_string()];
     ok(&run("train", &with_sets(vec!["--resume", s(&int)], &keep)));
     assert_eq!(
-        common::metrics(&int),
-        common::metrics(&full),
+        runs::metrics(&int),
+        runs::metrics(&full),
         "the resumed run retraces the uninterrupted one"
     );
     let summary: Value = serde_json::from_str(&std::fs::read_to_string(int.join("summary.json")).unwrap()).unwrap();
@@ -738,7 +739,7 @@ fn train_never_loses_a_run_and_resumes_after_ctrl_c() {
         "train",
         &with_sets(vec![cfg, "--out", s(&int), "--overwrite"], &small),
     ));
-    assert_eq!(common::metrics(&int).len(), 6 + 1, "6 steps and one validation line");
+    assert_eq!(runs::metrics(&int).len(), 6 + 1, "6 steps and one validation line");
 }
 
 /// Every binary: `--version`, help on every argument, bad numbers and values refused by the

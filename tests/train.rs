@@ -3,6 +3,7 @@
 //! non-finite steps are skipped and then stop the run.
 
 mod common;
+mod runs;
 
 use std::path::Path;
 
@@ -57,7 +58,7 @@ fn resumed_run_equals_the_uninterrupted_one() {
     assert_eq!(train(&stopped, &part, None).unwrap().position.step, 4);
     let resumed = train(&cfg, &part, Some(&part.join("last.ckpt"))).unwrap();
     assert_eq!(resumed.position.step, 6);
-    let (a, b) = (common::metrics(&full), common::metrics(&part));
+    let (a, b) = (runs::metrics(&full), runs::metrics(&part));
     let steps = |v: &[Value]| {
         v.iter()
             .filter(|l| l.get("loss").is_some())

@@ -53,12 +53,3 @@ pub const SCENES: [&str; 8] = [
     "sun3d-mit_76_studyroom-76-1studyroom2",
     "sun3d-mit_lab_hj-lab_hj_tea_nov_2_2012_scan1_erika",
 ];
-
-/// The lines of a run folder's `metrics.jsonl`.
-pub fn metrics(dir: &Path) -> Vec<serde_json::Value> {
-    std::fs::read_to_string(dir.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
-}

@@ -152,6 +152,11 @@ impl PairFrame {
         std::array::from_fn(|k| (p[k] as f64 * self.unit + self.src_centre[k]) as f32)
     }
 
+    /// A target point in model units back in input units.
+    pub fn tgt_to_input(&self, p: [f32; 3]) -> [f32; 3] {
+        std::array::from_fn(|k| (p[k] as f64 * self.unit + self.tgt_centre[k]) as f32)
+    }
+
     /// A source-to-target pose in input units, in model units: `(R, (R c_s + t - c_t) / u)`.
     pub fn to_model(&self, pose: &Rigid) -> Rigid {
         let (cs, ct) = (Vector3::from(self.src_centre), Vector3::from(self.tgt_centre));

@@ -30,6 +30,17 @@ pub fn install() -> Result<()> {
     result.map_err(|e| anyhow::anyhow!("cannot install the Ctrl-C handler: {e}"))
 }
 
+/// Asks the running job to stop at its next step boundary (what the handler does; the Python
+/// package calls it when Python sees Ctrl-C).
+pub fn request() {
+    REQUESTED.store(true, Ordering::SeqCst);
+}
+
+/// Forgets an earlier request, before a new job in the same process.
+pub fn clear() {
+    REQUESTED.store(false, Ordering::SeqCst);
+}
+
 /// Whether a stop was asked for.
 pub fn requested() -> bool {
     REQUESTED.load(Ordering::SeqCst)

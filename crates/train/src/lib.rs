@@ -6,6 +6,7 @@
 /// the system and maps fresh zero pages for the next one; the first write to such a page is a
 /// copy-on-write fault with a TLB shoot-down on every core, which was a third of a 3DMatch
 /// pair's time (`BENCHMARKS.md`, "Issue 16"). mimalloc keeps and reuses the memory.
+#[cfg(feature = "mimalloc")]
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
@@ -14,8 +15,15 @@ static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 /// MiB per layer, and every page handed back comes back as a zeroed page fault (`perf` gave
 /// the kernel's page clearing ~16 % of a 3DMatch pair). The resident size stays at the
 /// process's peak instead of shrinking between passes. `MIMALLOC_PURGE_DELAY` in the
-/// environment still overrides it. Every binary calls it first.
+/// environment still overrides it. Every binary calls it first; without the `mimalloc`
+/// feature (the Python module) it does nothing.
 pub fn keep_freed_memory() {
+    #[cfg(feature = "mimalloc")]
+    keep_freed_mimalloc_memory();
+}
+
+#[cfg(feature = "mimalloc")]
+fn keep_freed_mimalloc_memory() {
     /// `mi_option_purge_delay` in mimalloc's `mi_option_t` (v2 and v3).
     const PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
     if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
@@ -40,5 +48,6 @@ pub mod progress;
 pub mod register;
 pub mod run;
 pub mod score;
+pub mod session;
 pub mod threedmatch_protocol;
 pub mod trainer;

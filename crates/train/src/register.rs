@@ -107,6 +107,25 @@ pub struct RegisterOptions {
     pub training_spacing: Option<f64>,
 }
 
+impl RegisterOptions {
+    /// What `register` does with a checkpoint unless told otherwise: its own scale rule, its
+    /// config's `[register] refine`, the cube search it was trained for, ICP's defaults.
+    pub fn for_checkpoint(ck: &crate::checkpoint::Checkpoint) -> RegisterOptions {
+        let trained_on = ck.header.trained_on;
+        RegisterOptions {
+            voxel: None,
+            refine_icp: ck.config.register.refine == Refine::Icp,
+            icp_threshold: None,
+            icp_iterations: 60,
+            init: None,
+            max_superpoints: 5000,
+            scale: ScaleRule::for_checkpoint(&ck.config, trained_on.as_ref().map(|t| &t.scale)),
+            cube_search: trained_on.is_some_and(|t| t.cube_search),
+            training_spacing: trained_on.map(|t| t.scale.spacing),
+        }
+    }
+}
+
 /// Whether a checkpoint's dataset is object-scale (its clouds live in the unit sphere: the
 /// demo shapes, ModelNet / ModelLoNet), so a user's part in millimetres needs rescaling.
 pub fn object_scale(cfg: &Config) -> bool {
@@ -164,6 +183,9 @@ pub struct Registration {
     /// The kept correspondences' source superpoints (source frame) and weights.
     #[serde(skip)]
     pub kept_points: Vec<([f32; 3], f32)>,
+    /// Their partners, the target superpoints (target frame), in the same order.
+    #[serde(skip)]
+    pub kept_targets: Vec<[f32; 3]>,
 }
 
 /// Warnings when a cloud's density (model units) is off the checkpoint's, with every figure
@@ -408,7 +430,14 @@ pub fn register(
     let kept = &out.head.pairs[best].kept;
     let w = crate::benchmark::host_weights(&kept.weights);
     let sp = out.src.host_points(best);
+    let tp = out.tgt.host_points(best);
     let back_turn = turns[best].inverse();
+    let kept_targets = kept
+        .host_indices()
+        .1
+        .iter()
+        .map(|&j| frame.tgt_to_input(tp[j as usize]))
+        .collect();
     let kept_points = kept
         .host_indices()
         .0
@@ -440,7 +469,6 @@ pub fn register(
     let refine_seconds = clock.elapsed().as_secs_f64();
     // The evidence for the final pose, with the superpoints of the chosen hypothesis.
     let on_turned = pose.compose(&back_turn);
-    let tp = out.tgt.host_points(best);
     let (ki, kj) = kept.host_indices();
     let (ai, aj) = out.head.pairs[best].all.host_indices();
     let (ratio, rms) = surface_fit(&s, &t, &pose, cell);
@@ -496,6 +524,7 @@ pub fn register(
             refine: if opts.refine_icp { refine_seconds } else { 0.0 },
         },
         kept_points,
+        kept_targets,
     })
 }
 

@@ -13,13 +13,9 @@ use std::process::ExitCode;
 use anyhow::{Context, Result, bail};
 use clap::{Parser, ValueEnum};
 use superreg_geometry::io::atomic::write_atomic;
-use superreg_model::inference_device;
 use superreg_model::precision::Precision;
-use superreg_train::benchmark::{assemble, export_pairs, run_pairs, write_outputs};
-use superreg_train::checkpoint;
-use superreg_train::cli::{FILTERS, MATCHERS, check_precision, flag_sets};
-use superreg_train::config::Config;
-use superreg_train::progress::Progress;
+use superreg_train::cli::{FILTERS, MATCHERS, flag_sets};
+use superreg_train::session::{EvalRequest, Split, eval_run};
 use superreg_train::threedmatch_protocol::{Report, evaluate_3dmatch, render};
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -30,12 +26,6 @@ enum Protocol {
     /// 3DLoMatch: the same protocol on the low-overlap benchmark's gt.log / gt.info.
     #[value(name = "3dlomatch")]
     ThreeDLoMatch,
-}
-
-#[derive(Clone, Copy, PartialEq, ValueEnum)]
-enum Split {
-    Test,
-    Val,
 }
 
 #[derive(Parser)]
@@ -123,54 +113,25 @@ fn run() -> Result<()> {
     if args.protocol.is_some() {
         return protocol_only(&args);
     }
-    let Some(ckpt_path) = &args.checkpoint else {
+    let Some(checkpoint) = args.checkpoint.clone() else {
         bail!("eval needs --checkpoint CKPT (or --protocol 3dmatch --benchmark DIR --estimates DIR)");
     };
-    let device = inference_device();
-    check_precision(args.precision, &device)?;
-    let mut ck = checkpoint::load(ckpt_path, &device)?;
-    let mut sets = flag_sets(args.matcher.as_deref(), args.filter.as_deref(), args.precision);
+    let mut sets = flag_sets(args.matcher.as_deref(), args.filter.as_deref(), None);
     sets.extend(args.sets.iter().cloned());
-    let given = match args.config_arg.as_ref().or(args.config_flag.as_ref()) {
-        Some(p) => Config::load_with(p, &sets)?,
-        None => Config::parse_with(&ck.config.to_toml(), &sets).context("invalid --set value")?,
-    };
-    // The model and its preprocessing are the checkpoint's; the dataset, the matcher ablation
-    // and the evaluation settings are the given config's.
-    ck.apply_settings(&given)?;
-    let cfg = ck.config.clone();
-    let s = cfg.splits()?;
-    let (dataset, label) = match args.split {
-        Split::Test => (s.test.as_ref(), "test"),
-        Split::Val => (s.val.as_ref(), "val"),
-    };
-    let name = cfg.dataset.as_ref().map_or("none", |d| d.name());
-    let out = args.out.clone().unwrap_or_else(|| {
-        ckpt_path
-            .parent()
-            .unwrap_or(std::path::Path::new("."))
-            .join(format!("eval-{name}-{label}"))
-    });
-    std::fs::create_dir_all(&out).with_context(|| format!("{}: cannot create", out.display()))?;
-    if let Some(dir) = &args.export_pairs {
-        let list = export_pairs(&cfg, dataset, dir)?;
-        tracing::info!("wrote the {} {label} pairs and {}", dataset.len(), list.display());
-    }
-    let progress = Progress::new(dataset.len() as u64, label);
-    let records = run_pairs(&cfg, &ck.model, dataset, s.overlap_radius, &device, |n| {
-        progress.inc(n as u64)
+    let e = eval_run(&EvalRequest {
+        config: args.config_arg.clone().or(args.config_flag.clone()),
+        checkpoint,
+        sets,
+        precision: args.precision,
+        split: args.split,
+        out: args.out.clone(),
+        export_pairs: args.export_pairs.clone(),
     })?;
-    progress.finish_and_clear();
-    let report = assemble(&cfg, dataset, &records, &out, matches!(args.split, Split::Test))?;
-    let files = write_outputs(&out, &report, &records, &format!("{name} {label}"))?;
     if args.json {
-        println!(
-            "{}",
-            std::fs::read_to_string(&files[0]).with_context(|| format!("{}: cannot read", files[0].display()))?
-        );
+        println!("{}", serde_json::to_string_pretty(&e.report)?);
     } else {
-        print!("{}", report.table);
-        println!("{}", files[0].display());
+        print!("{}", e.table);
+        println!("{}", e.files[0].display());
     }
     Ok(())
 }

@@ -210,8 +210,7 @@ fn run() -> Result<()> {
         init,
         max_superpoints: args.max_superpoints,
         scale,
-        cube_search: trained_on.is_some_and(|t| t.cube_search),
-        training_spacing: trained_on.map(|t| t.scale.spacing),
+        ..RegisterOptions::for_checkpoint(&ck)
     };
     let r = register(&ck.config, &ck.model, &device, &src.points, &tgt.points, &opts)?;
     for w in &r.warnings {

@@ -6,17 +6,11 @@
 
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::time::Instant;
 
-use anyhow::{Context, Result, bail};
+use anyhow::Result;
 use clap::Parser;
-use serde_json::json;
-use superreg_model::inference_device;
-use superreg_train::checkpoint;
-use superreg_train::config::Config;
-use superreg_train::interrupt::{self, Interrupted};
-use superreg_train::run::{RunPaths, claim_new, resume_config};
-use superreg_train::trainer::{train, validate};
+use superreg_train::interrupt;
+use superreg_train::session::{TrainRequest, train_run};
 
 #[derive(Parser)]
 #[command(
@@ -51,84 +45,14 @@ fn main() -> ExitCode {
 
 fn run() -> Result<()> {
     let args = Args::parse();
-    let start = Instant::now();
-    let config = args.config_arg.clone().or(args.config_flag.clone());
-    let (cfg, run_dir, resume) = match &args.resume {
-        Some(dir) => {
-            if let Some(out) = &args.out
-                && out != dir
-            {
-                bail!(
-                    "--out {} with --resume {}: a resumed run continues in its own folder (copy the folder first to branch a run)",
-                    out.display(),
-                    dir.display()
-                );
-            }
-            let cfg = resume_config(dir, config.as_deref(), &args.sets)?;
-            (cfg, dir.clone(), Some(RunPaths::new(dir).last()))
-        }
-        None => {
-            let Some(path) = &config else {
-                bail!("no config: give one (e.g. `train configs/demo.toml`), or `--resume RUN_DIR` to continue a run");
-            };
-            let cfg = Config::load_with(path, &args.sets)?;
-            let stem = path
-                .file_stem()
-                .map_or("run".into(), |s| s.to_string_lossy().into_owned());
-            let run_dir = args.out.clone().unwrap_or_else(|| PathBuf::from("runs").join(stem));
-            claim_new(&run_dir, args.overwrite)?;
-            (cfg, run_dir, None)
-        }
-    };
     interrupt::install()?;
-    let trainer = train(&cfg, &run_dir, resume.as_deref())?;
-    let paths = RunPaths::new(&run_dir);
-    let trained_seconds = trainer.seconds();
-    let total_steps = trainer.position.step;
-    drop(trainer);
-    let scoring = Instant::now();
-    let s = cfg.splits()?;
-    let device = inference_device();
-    let untrained = validate(
-        &cfg,
-        &cfg.model().init(&device),
-        s.test.as_ref(),
-        s.overlap_radius,
-        "untrained",
-    )?;
-    let best = checkpoint::load(&paths.best(), &device)?;
-    let trained = validate(&cfg, &best.model, s.test.as_ref(), s.overlap_radius, "test")?;
-    if interrupt::requested() {
-        return Err(Interrupted {
-            run_dir: run_dir.clone(),
-            step: total_steps,
-            total_steps,
-        })
-        .context("training had finished; the test scoring was interrupted (a resume scores it)");
-    }
-    let summary = json!({
-        "untrained": untrained,
-        "trained": trained,
-        // The whole run's time, over every session of it, and this session's final scoring.
-        "seconds": trained_seconds + scoring.elapsed().as_secs_f64(),
-        "session_seconds": start.elapsed().as_secs_f64(),
-        "run_dir": run_dir.display().to_string(),
-        "best_epoch": best.header.position.best_epoch,
-        "steps": best.header.position.step,
-    });
-    let path = paths.summary();
-    superreg_geometry::io::atomic::write_atomic(&path, serde_json::to_string_pretty(&summary)?.as_bytes())
-        .with_context(|| format!("{}: cannot write", path.display()))?;
-    tracing::info!(
-        "test split ({} pairs): success {:.1} % (untrained {:.1} %), mean RRE {:.2} deg (untrained {:.2}), mean RTE {:.4} (untrained {:.4})",
-        trained.pairs,
-        100.0 * trained.success_rate,
-        100.0 * untrained.success_rate,
-        trained.rre_mean,
-        untrained.rre_mean,
-        trained.rte_mean,
-        untrained.rte_mean
-    );
+    let (path, _) = train_run(&TrainRequest {
+        config: args.config_arg.or(args.config_flag),
+        sets: args.sets,
+        out: args.out,
+        overwrite: args.overwrite,
+        resume: args.resume,
+    })?;
     println!("{}", path.display());
     Ok(())
 }
