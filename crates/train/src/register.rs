@@ -285,8 +285,9 @@ struct IcpPlan {
 }
 
 /// ICP from the network's estimate, in model units: point-to-plane on the registered clouds
-/// `s`, `t` (grid `cell`) within two cells, then on the clouds at a third of the grid within
-/// half a cell, where the samples are fine enough for the precision ICP is asked for.
+/// `s`, `t` (grid `cell`) within the plan's reach (two cells by default), then on the clouds at
+/// a third of the grid within a quarter of it, where the samples are fine enough for the
+/// precision ICP is asked for.
 fn refine(
     src: &[[f32; 3]],
     tgt: &[[f32; 3]],
