@@ -3,7 +3,7 @@
 protocol's pairs: clouds already at the training scale), side by side: for each rule, how many
 pairs `register` gets right (RRE < 10 deg and RTE < 0.1, the ModelNet and demo criterion), and
 the same with every pair's source and target moved apart by a further translation (a crop or a
-shift must not change the scale a rule picks).
+shift must not change the scale a rule picks), and the pairs in millimetres (x 1000).
 
     python3 scripts/scale_rules.py --checkpoint runs/demo/best.ckpt DIR [DIR ...] \\
         [--register target/release/register] [--shift 2.0]
@@ -63,21 +63,24 @@ def main():
             pairs.append((os.path.join(d, p["src"]), os.path.join(d, p["tgt"]), np.asarray(p["gt"])))
     tmp = tempfile.mkdtemp()
     shift = np.array([args.shift, -0.5 * args.shift, 0.25 * args.shift])
-    for moved in [False, True]:
+    variants = [("as exported", 1.0, False), (f"target shifted by {args.shift}", 1.0, True),
+                ("in millimetres (x 1000)", 1000.0, False)]
+    for label, factor, moved in variants:
         ok = {r: 0 for r in args.rules}
         for k, (src, tgt, gt) in enumerate(pairs):
-            if moved:
-                t = os.path.join(tmp, f"{k}_tgt.ply")
-                write_ply(t, read_ply(tgt) + shift)
-                tgt, gt = t, gt.copy()
-                gt[:3, 3] += shift
+            gt = gt.copy()
+            if moved or factor != 1.0:
+                s, t = os.path.join(tmp, f"{k}_src.ply"), os.path.join(tmp, f"{k}_tgt.ply")
+                write_ply(s, factor * read_ply(src))
+                write_ply(t, factor * read_ply(tgt) + (shift if moved else 0.0))
+                src, tgt = s, t
+                gt[:3, 3] = factor * gt[:3, 3] + (shift if moved else 0.0)
             for r in args.rules:
                 out = subprocess.run([args.register, src, tgt, "--checkpoint", args.checkpoint, "--json", "--scale", r],
                                      capture_output=True, text=True, check=True)
                 rre, rte = errors(json.loads(out.stdout)["transform"], gt)
-                ok[r] += rre < 10.0 and rte < 0.1
-        label = f"target shifted by {args.shift}" if moved else "as exported"
-        print(f"{len(pairs)} pairs, {label}: " + ", ".join(f"{r} {n}/{len(pairs)}" for r, n in ok.items()))
+                ok[r] += rre < 10.0 and rte < 0.1 * factor
+        print(f"{len(pairs)} pairs, {label}: " + ", ".join(f"{r} {n}/{len(pairs)}" for r, n in ok.items()), flush=True)
 
 
 if __name__ == "__main__":

@@ -33,9 +33,11 @@ pub enum ScaleRule {
     /// grids ([`PairFrame::auto`]).
     Auto { points: usize },
     /// Object-scale checkpoints (demo, ModelNet: fixed-size samples in the unit sphere): each
-    /// cloud thinned to the training point count if larger, and both scaled so that their
-    /// median spacing is the training clouds' ([`DataScale`]). The spacing moves with neither
-    /// a crop nor a translation, and a cloud at the training scale stays within its spread.
+    /// cloud thinned to the training point count if larger; a pair whose median spacing is
+    /// within [`KEEP_SCALE`] of the training clouds' ([`DataScale`]) is taken at its scale,
+    /// another scaled to that spacing; both clouds are moved by one vector, the target's
+    /// bounding-box centre, unless their centres are further apart than [`MAX_OFFSET`]. A crop
+    /// or a translation of the pair moves neither the scale nor the relative pose.
     Spacing { spacing: f64, points: usize },
     /// The former object rule, kept to compare with: one centre and scale for both clouds,
     /// their joint centroid and the largest distance from it (as the ModelNet release
@@ -244,6 +246,32 @@ fn extent_frame(src: &[[f32; 3]], tgt: &[[f32; 3]]) -> PairFrame {
 
 type Cloud = Vec<[f32; 3]>;
 
+/// The spacing ratios (the pair's to the training clouds') that [`ScaleRule::Spacing`] takes
+/// as the training scale. Measured with the demo checkpoint on 100 ModelNet-protocol pairs of
+/// the real meshes (BENCHMARKS.md, "The scale rule"): pairs in the unit sphere come at
+/// 0.65-1.11 and register best as they are; scaled by 0.7 (ratio ~0.56) still better as given
+/// (57 against 51 pairs), by 0.5 or 2 (~0.4, ~1.6) better scaled (51 against 30 and 40).
+pub const KEEP_SCALE: (f64, f64) = (0.5, std::f64::consts::SQRT_2);
+
+/// Model units between the two clouds' bounding-box centres beyond which
+/// [`ScaleRule::Spacing`] brings the source's onto the target's: the object protocols move the
+/// source by at most 0.5 a coordinate (0.87) and their crops move the centres by a little more
+/// (at most 0.97 over 200 pairs), so a pair further apart than the unit sphere's radius is no
+/// pose the model has seen.
+pub const MAX_OFFSET: f64 = 1.0;
+
+/// The centre of a cloud's axis-aligned bounding box (finite points).
+fn box_centre(points: &[[f32; 3]]) -> [f64; 3] {
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for p in points.iter().filter(|p| superreg_geometry::cloud::is_finite(p)) {
+        for k in 0..3 {
+            lo[k] = lo[k].min(p[k] as f64);
+            hi[k] = hi[k].max(p[k] as f64);
+        }
+    }
+    std::array::from_fn(|k| if lo[k] <= hi[k] { 0.5 * (lo[k] + hi[k]) } else { 0.0 })
+}
+
 /// The frame of a pair under `rule` (`voxel` in input units overrides the automatic grid), and
 /// the clouds to register in it (thinned for [`ScaleRule::Spacing`]).
 fn frame(rule: ScaleRule, src: &[[f32; 3]], tgt: &[[f32; 3]], voxel: Option<f64>) -> Result<(PairFrame, Cloud, Cloud)> {
@@ -268,8 +296,20 @@ fn frame(rule: ScaleRule, src: &[[f32; 3]], tgt: &[[f32; 3]], voxel: Option<f64>
                     .filter(|v| *v > 0.0)
                     .ok_or_else(|| anyhow::anyhow!("the {which} cloud has no two distinct points"))
             };
-            let unit = (sp(&s, "source")? * sp(&t, "target")?).sqrt() / spacing;
-            (PairFrame::with_unit(&s, &t, unit), s, t)
+            let ratio = (sp(&s, "source")? * sp(&t, "target")?).sqrt() / spacing;
+            let unit = if (KEEP_SCALE.0..=KEEP_SCALE.1).contains(&ratio) {
+                1.0
+            } else {
+                ratio
+            };
+            let (bs, bt) = (box_centre(&s), box_centre(&t));
+            let apart = (0..3).map(|k| (bs[k] - bt[k]).powi(2)).sum::<f64>().sqrt() / unit;
+            let frame = PairFrame {
+                src_centre: if apart > MAX_OFFSET { bs } else { bt },
+                tgt_centre: bt,
+                unit,
+            };
+            (frame, s, t)
         }
         ScaleRule::Extent => (extent_frame(src, tgt), src.to_vec(), tgt.to_vec()),
     })
@@ -553,8 +593,10 @@ mod tests {
         }
     }
 
-    /// A pair scaled by 1000 and shifted registers, under the object rules, to the same
-    /// rotation as the pair itself, with the translation in its own units.
+    /// Under the object rules a pair registers to the same rotation, with the translation in
+    /// its own units, whatever its units and position: in micrometres and in kilometres, both
+    /// rescaled to the training spacing (the former extent rule: at any scale); and a pair at
+    /// the training scale is taken as it is, moved as a whole.
     #[test]
     fn object_registration_is_invariant_to_units_and_position() {
         let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/demo.toml");
@@ -564,33 +606,45 @@ mod tests {
         let model = cfg.model().init(&device);
         let pair = DemoDataset::new(Split::Test, 4, cfg.seed, 0.7).get(2, 7).unwrap();
         let d = [120.0, -35.5, 980.25];
-        let far = |c: &[[f32; 3]]| -> Vec<[f32; 3]> {
+        let moved = |c: &[[f32; 3]], s: f64, d: [f64; 3]| -> Vec<[f32; 3]> {
             c.iter()
-                .map(|p| std::array::from_fn(|k| (p[k] as f64 * 1000.0 + d[k]) as f32))
+                .map(|p| std::array::from_fn(|k| (p[k] as f64 * s + d[k]) as f32))
                 .collect()
         };
-        for scale in [
-            ScaleRule::Extent,
-            ScaleRule::Spacing {
-                spacing: 0.04,
-                points: 717,
-            },
-        ] {
-            let opts = RegisterOptions {
-                voxel: None,
-                refine_icp: false,
-                icp_threshold: None,
-                icp_iterations: 60,
-                init: None,
-                max_superpoints: 10_000,
-                scale,
-                cube_search: false,
-                training_spacing: None,
+        let spacing = ScaleRule::Spacing {
+            spacing: 0.04,
+            points: 717,
+        };
+        let opts = |scale| RegisterOptions {
+            voxel: None,
+            refine_icp: false,
+            icp_threshold: None,
+            icp_iterations: 60,
+            init: None,
+            max_superpoints: 10_000,
+            scale,
+            cube_search: false,
+            training_spacing: None,
+        };
+        for (scale, small, large) in [(ScaleRule::Extent, 1.0, 1e3), (spacing, 1e-3, 1e3)] {
+            let opts = opts(scale);
+            let run = |s: f64, d: [f64; 3]| {
+                let (src, tgt) = (moved(&pair.src, s, d), moved(&pair.tgt, s, d));
+                register(&cfg, &model, &device, &src, &tgt, &opts).unwrap()
             };
-            let a = register(&cfg, &model, &device, &pair.src, &pair.tgt, &opts).unwrap();
-            let b = register(&cfg, &model, &device, &far(&pair.src), &far(&pair.tgt), &opts).unwrap();
-            assert_same_up_to(&a, &b, 1000.0, d, 2e-4);
-            assert!((b.frame.unit / a.frame.unit - 1000.0).abs() < 1e-2);
+            let a = run(small, [0.0; 3]);
+            let s = large / small;
+            let b = run(large, d);
+            assert_same_up_to(&a, &b, s, d, 2e-4);
+            assert!((b.frame.unit / a.frame.unit - s).abs() < 1e-2 * s);
         }
+        // At the training scale the spacing rule keeps the unit, and moves both clouds alike.
+        let kept = register(&cfg, &model, &device, &pair.src, &pair.tgt, &opts(spacing)).unwrap();
+        assert_eq!(kept.frame.unit, 1.0);
+        assert_eq!(kept.frame.src_centre, kept.frame.tgt_centre);
+        // The target moved far from the source: the source's centre is brought to it.
+        let far = moved(&pair.tgt, 1.0, [5.0, 0.0, 0.0]);
+        let apart = register(&cfg, &model, &device, &pair.src, &far, &opts(spacing)).unwrap();
+        assert!((apart.frame.tgt_centre[0] - apart.frame.src_centre[0] - 5.0).abs() < 1.0);
     }
 }
