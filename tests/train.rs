@@ -1,5 +1,6 @@
 //! Training on the embedded demo with a tiny config: an interrupted and resumed run retraces
-//! the uninterrupted one exactly, checkpoints from another config are refused by name, and
+//! the uninterrupted one exactly, checkpoints from another config are refused by name, a run
+//! starts from another run's weights by `training.init`, and
 //! non-finite steps are skipped and then stop the run.
 
 mod common;
@@ -83,6 +84,30 @@ fn resumed_run_equals_the_uninterrupted_one() {
         .err()
         .unwrap();
     assert!(e.to_string().contains("model.d_ff"), "{e:#}");
+    // `training.init` starts a fresh run from the checkpoint's weights (step 0, its own
+    // optimizer); under another model it is refused with the key that differs, before any file.
+    let init = format!("training.init={}", full.join("last.ckpt").display());
+    let started = Trainer::start(Config::parse_with(&tiny(), std::slice::from_ref(&init)).unwrap()).unwrap();
+    assert_eq!(started.position.step, 0);
+    let weights = |t: &Trainer| t.model.feat_proj.weight.val().into_data();
+    assert_eq!(
+        weights(&started),
+        weights(&end),
+        "the run starts from the checkpoint's weights"
+    );
+    assert_ne!(weights(&Trainer::new(cfg.clone())), weights(&end));
+    let e = train(
+        &Config::parse_with(&tiny(), &["model.d_model=32".into(), "model.d_ff=64".into(), init]).unwrap(),
+        &dir.join("init"),
+        None,
+    )
+    .err()
+    .unwrap();
+    assert!(
+        format!("{e:#}").contains("training.init") && e.to_string().contains("model.d_ff = 64 here, 32 there"),
+        "{e:#}"
+    );
+    assert!(!dir.join("init").exists(), "refused before the run folder is made");
     // Corrupt checkpoints are errors, not panics.
     let bytes = std::fs::read(full.join("last.ckpt")).unwrap();
     std::fs::write(dir.join("cut.ckpt"), &bytes[..bytes.len() / 2]).unwrap();

@@ -173,6 +173,10 @@ pub struct TrainingSection {
     pub checkpoint_every: usize,
     /// Validate every this many epochs.
     pub validate_every: usize,
+    /// A checkpoint whose network weights this run starts from (fine-tuning, e.g. the demo
+    /// model on a folder of object scans); its `[model]` must be this config's. The optimizer
+    /// and the schedule start afresh.
+    pub init: Option<std::path::PathBuf>,
 }
 
 impl Default for TrainingSection {
@@ -186,6 +190,7 @@ impl Default for TrainingSection {
             max_nonfinite_steps: 10,
             checkpoint_every: 500,
             validate_every: 1,
+            init: None,
         }
     }
 }

@@ -135,6 +135,46 @@ impl Trainer {
         }
     }
 
+    /// A fresh run: the network initialised from `training.init` when the config names a
+    /// checkpoint (whose `[model]` must be this config's), else from the seed.
+    pub fn start(cfg: Config) -> Result<Trainer> {
+        let mut trainer = Trainer::new(cfg);
+        let Some(path) = trainer.cfg.training.init.clone() else {
+            return Ok(trainer);
+        };
+        let ck = checkpoint::load(&path, &trainer.device).with_context(|| "training.init".to_string())?;
+        let mut diffs = trainer.cfg.trajectory_mismatches(&ck.config);
+        diffs.retain(|d| d.starts_with("model.") && !d.starts_with("model.precision "));
+        if !diffs.is_empty() {
+            bail!(
+                "training.init = {}: the checkpoint's network is another one; its weights fit only this [model]:\n  {}",
+                path.display(),
+                diffs.join("\n  ")
+            );
+        }
+        let (a, b) = (&trainer.cfg.preprocessing, &ck.config.preprocessing);
+        if (a.conv_radius, a.kp_extent, a.num_levels) != (b.conv_radius, b.kp_extent, b.num_levels) {
+            tracing::warn!(
+                "training.init = {}: its kernels were trained at conv_radius {}, kp_extent {}, {} levels, this run uses {}, {}, {}",
+                path.display(),
+                b.conv_radius,
+                b.kp_extent,
+                b.num_levels,
+                a.conv_radius,
+                a.kp_extent,
+                a.num_levels
+            );
+        }
+        tracing::info!(
+            "training.init: the network starts from {} (step {} of a {} run)",
+            path.display(),
+            ck.header.position.step,
+            ck.header.dataset
+        );
+        trainer.model = ck.model.with_precision(trainer.cfg.model.precision);
+        Ok(trainer)
+    }
+
     /// Continues from a checkpoint written by a run of a compatible config.
     pub fn resume(cfg: Config, path: &Path) -> Result<Trainer> {
         let device = training_device();
@@ -393,7 +433,7 @@ pub fn train(cfg: &Config, run_dir: &Path, resume: Option<&Path>) -> Result<Trai
     } = cfg.splits()?;
     let mut trainer = match resume {
         Some(p) => Trainer::resume(cfg.clone(), p)?,
-        None => Trainer::new(cfg.clone()),
+        None => Trainer::start(cfg.clone())?,
     };
     std::fs::create_dir_all(run_dir).with_context(|| format!("{}: cannot create the run folder", run_dir.display()))?;
     superreg_geometry::io::atomic::write_atomic(&paths.config(), cfg.to_toml().as_bytes())
