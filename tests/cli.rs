@@ -774,7 +774,7 @@ fn every_binary_has_one_command_line_shape() {
         assert!(!out.status.success() && err.contains(flag), "{args:?}: {err}");
         assert!(!err.contains("demo.toml"), "{err}");
     }
-    if !superreg_model::precision::Precision::Bf16.supported_on(&superreg_model::inference_device()) {
+    if !superreg_kernels::precision::Precision::Bf16.supported_on(&superreg_model::inference_device()) {
         for (bin, args) in [
             ("eval", vec![demo, "--checkpoint", "x.ckpt", "--precision", "bf16"]),
             ("bench", vec![demo, a, a, "--precision", "bf16"]),

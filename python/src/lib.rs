@@ -14,8 +14,8 @@ use pyo3::exceptions::{PyFileNotFoundError, PyKeyboardInterrupt, PyOSError, PyVa
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use superreg_geometry::io::read_cloud as read_file;
+use superreg_kernels::precision::Precision;
 use superreg_model::inference_device;
-use superreg_model::precision::Precision;
 use superreg_train::checkpoint::{self, Checkpoint};
 use superreg_train::cli::{check_precision, message};
 use superreg_train::interrupt::{self, Interrupted};

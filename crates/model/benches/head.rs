@@ -50,7 +50,7 @@ fn main() {
     });
     let scores = fx.clone().matmul(fy.clone());
     let sm = median_ms(9, || {
-        black_box(superreg_model::ops::softmax::softmax(scores.clone(), 2));
+        black_box(superreg_kernels::softmax::softmax(scores.clone(), 2));
     });
     println!("context: F_x F_y^T matmul {mm:.1} ms, softmax over [4, 1000, 1000] {sm:.1} ms");
     let train = run(Filter::default(), true, 9);

@@ -9,13 +9,13 @@ use burn::module::Module;
 use burn::nn::Linear;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
-use crate::backend::uses_host_kernels;
-use crate::host::index_tensor;
-use crate::init::Seeder;
 use crate::kpconv::{KpConv, KpConvConfig, Neighbourhood, SHADOW_COORDINATE};
-use crate::ops::instance_norm::instance_norm;
-use crate::ops::pool::{PoolGeometry, device_max_pool, max_pool};
-use crate::precision::{Precision, linear};
+use superreg_kernels::backend::uses_host_kernels;
+use superreg_kernels::host::index_tensor;
+use superreg_kernels::init::Seeder;
+use superreg_kernels::instance_norm::instance_norm;
+use superreg_kernels::pool::{PoolGeometry, device_max_pool, max_pool};
+use superreg_kernels::precision::{Precision, linear};
 
 const SLOPE: f64 = 0.1;
 

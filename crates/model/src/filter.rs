@@ -5,8 +5,8 @@
 use burn::tensor::{IndexingUpdateOp, Int, Tensor};
 use superreg_geometry::ransac::RansacConfig;
 
-use crate::backend::uses_host_kernels;
 use crate::matching::Correspondences;
+use superreg_kernels::backend::uses_host_kernels;
 
 /// A filter by name (`[matcher] filter` and `train_filter` in a config); its parameters sit
 /// beside it in the config and complete it into a [`Filter`].
@@ -79,7 +79,7 @@ pub fn device_top_k(w: Tensor<1>, count: usize) -> Tensor<1, Int> {
 
 /// Host copy of a weight vector (one counted read).
 pub fn host_weights(w: &Tensor<1>) -> Vec<f64> {
-    crate::host::floats_f64(w.clone())
+    superreg_kernels::host::floats_f64(w.clone())
 }
 
 #[cfg(test)]
@@ -98,7 +98,7 @@ mod tests {
         order.sort_by(|&a, &b| w[b].total_cmp(&w[a]).then(a.cmp(&b)));
         let t = Tensor::<1>::from_data(TensorData::new(w.clone(), [w.len()]), &device);
         for count in [1, 5, 36, 37] {
-            let got = crate::host::indices(device_top_k(t.clone(), count));
+            let got = superreg_kernels::host::indices(device_top_k(t.clone(), count));
             let want: Vec<u32> = order[..count].iter().map(|&i| i as u32).collect();
             assert_eq!(got, want, "count {count}");
         }

@@ -6,8 +6,8 @@
 use burn::module::Module;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
-use crate::host::floats_f64;
 use superreg_geometry::ransac::ransac;
+use superreg_kernels::host::floats_f64;
 
 use crate::filter::{Filter, host_weights, keep_top, top_k_count};
 use crate::kabsch::weighted_kabsch;
@@ -15,7 +15,7 @@ use crate::matching::{
     Correspondences, MatcherConfig, MatcherKind, SinkhornParams, correlation, correspondences,
     global_softmax_from_features,
 };
-use crate::precision::Precision;
+use superreg_kernels::precision::Precision;
 
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct HeadConfig {
@@ -140,7 +140,7 @@ impl RegistrationHead {
         let clock = std::time::Instant::now();
         let from_scores = cfg.matcher.kind == MatcherKind::GlobalSoftmax
             && !fx.device().is_autodiff()
-            && crate::backend::uses_host_kernels(&fx.device());
+            && superreg_kernels::backend::uses_host_kernels(&fx.device());
         let (c, all) = if from_scores {
             let all = global_softmax_from_features(fx, fy, &cfg.matcher, self.precision, lengths_x, lengths_y);
             (None, all)
@@ -170,7 +170,7 @@ impl RegistrationHead {
             })
             .collect();
         if sync && let Some(p) = pairs.last() {
-            crate::model::sync(&p.kept.weights);
+            superreg_kernels::host::sync(&p.kept.weights);
         }
         let matching_seconds = clock.elapsed().as_secs_f64();
         let (rotation, translation) = match filter {

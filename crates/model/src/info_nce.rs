@@ -5,7 +5,7 @@
 use burn::module::{Module, Param};
 use burn::tensor::{Device, Tensor};
 
-use crate::init::Seeder;
+use superreg_kernels::init::Seeder;
 
 /// The bilinear form of InfoNCE, a model parameter (it receives weight decay).
 #[derive(Module, Debug)]

@@ -17,7 +17,7 @@ use burn::tensor::{Shape, Tensor, TensorData};
 use nalgebra::Matrix3;
 use superreg_geometry::horn::{HornSolution, horn_backward, horn_rotation};
 
-use crate::host::read_f64;
+use superreg_kernels::host::read_f64;
 
 /// The rotation step of weighted Kabsch: `[B, 3, 3]` cross-covariances in, rotations out.
 #[backend_extension(

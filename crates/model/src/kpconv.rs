@@ -1,7 +1,7 @@
 //! Rigid kernel point convolution (KPConv): linear influence `max(0, 1 - d / extent)` of each
 //! of the kernel points on each neighbour, summed, then divided by the number of neighbours
 //! whose features sum to a positive value (the reference's normalisation). Computed as the
-//! fused aggregation of [`crate::ops::aggregate`] followed by one matmul with the weights.
+//! fused aggregation of [`superreg_kernels::aggregate`] followed by one matmul with the weights.
 //!
 //! Positions carry no gradient. On burn-ndarray the influences `[Q, L, K]` are computed on
 //! the host (rayon) from the pyramid's own arrays: there the 4-d broadcast of the same
@@ -21,11 +21,11 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use superreg_geometry::kernel_points::kernel_points;
 
-use crate::ops::aggregate::{
+use superreg_kernels::aggregate::{
     ConvGeometry, ConvSites, DeviceConv, device_aggregate, influence_row, kp_aggregate, kp_aggregate_sites,
     kp_conv_sites,
 };
-use crate::precision::{Precision, dense_matmul};
+use superreg_kernels::precision::{Precision, dense_matmul};
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct KpConvConfig {
@@ -156,7 +156,7 @@ pub fn influences(
 impl KpConv {
     /// The kernel points on the host.
     pub fn host_kernel(&self) -> Vec<[f32; 3]> {
-        let v = crate::host::floats(self.kernel_points.val());
+        let v = superreg_kernels::host::floats(self.kernel_points.val());
         v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
     }
 
@@ -171,7 +171,9 @@ impl KpConv {
                 support,
                 neighbors,
                 limit,
-            } if !features.device().is_autodiff() && crate::backend::uses_host_kernels(&features.device()) => {
+            } if !features.device().is_autodiff()
+                && superreg_kernels::backend::uses_host_kernels(&features.device()) =>
+            {
                 // Inference: the influences are computed inside the aggregation.
                 let sites = ConvSites {
                     query: query.to_vec(),
@@ -184,7 +186,7 @@ impl KpConv {
                 let weights = self.weights.val().reshape([k * c_in, c_out]);
                 // With a host arithmetic for `precision` the product consumes the aggregation
                 // block by block; else the aggregation is kept whole for the backend's matmul.
-                return match crate::precision::host_arith(precision) {
+                return match superreg_kernels::precision::host_arith(precision) {
                     Some(arith) => kp_conv_sites(features, weights, Arc::new(sites), arith),
                     None => dense_matmul(kp_aggregate_sites(features, Arc::new(sites)), weights, precision),
                 };
@@ -233,7 +235,7 @@ mod tests {
     use burn::tensor::Distribution;
 
     fn host(t: Tensor<2>) -> Vec<f64> {
-        crate::host::floats_f64(t)
+        superreg_kernels::host::floats_f64(t)
     }
 
     /// `n` random neighbour indices into `supports` points, every `shadow_every`-th the shadow.
@@ -302,7 +304,7 @@ mod tests {
         Neighbourhood::Device {
             query: rows(query, false),
             support: rows(support, true),
-            neighbors: crate::host::index_tensor(neighbors, device),
+            neighbors: superreg_kernels::host::index_tensor(neighbors, device),
             limit,
         }
     }
@@ -368,7 +370,7 @@ mod tests {
         let qp: Vec<f64> = query.iter().flatten().map(|&v| v as f64).collect();
         let f = host(feats);
         let kp = host(conv.kernel_points.val());
-        let w: Vec<f64> = crate::host::floats_f64(conv.weights.val());
+        let w: Vec<f64> = superreg_kernels::host::floats_f64(conv.weights.val());
         for qi in 0..q {
             let mut acc = vec![0.0f64; c_out];
             let mut count = 0;
@@ -449,7 +451,7 @@ mod tests {
             TensorData::new(nb.iter().map(|&v| v as i64).collect::<Vec<_>>(), [q * l]),
             &device,
         );
-        let nf = crate::ops::aggregate::with_shadow_row(b.clone())
+        let nf = superreg_kernels::aggregate::with_shadow_row(b.clone())
             .select(0, idx)
             .reshape([q, l, c]);
         let h = Tensor::<3>::from_data(TensorData::new(influence, [q, l, k]), &device);

@@ -8,10 +8,10 @@ use burn::module::{Module, Param};
 use burn::tensor::activation::softplus;
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 
-use crate::host::index_tensor;
-use crate::ops::argmax::{block_max, softmax_block_max, softmax_product_max};
-use crate::ops::softmax::softmax;
-use crate::precision::{Precision, matmul_abt};
+use superreg_kernels::argmax::{block_max, softmax_block_max, softmax_product_max};
+use superreg_kernels::host::index_tensor;
+use superreg_kernels::precision::{Precision, matmul_abt};
+use superreg_kernels::softmax::softmax;
 
 /// Stand-in for minus infinity in masked logits (keeps softmax free of NaN).
 const MASKED: f64 = -1e9;
@@ -118,8 +118,8 @@ pub fn global_softmax_from_features(
     lengths_y: &[usize],
 ) -> Vec<Correspondences> {
     let device = fx.device();
-    let arith = crate::precision::host_arith(precision)
-        .filter(|_| !device.is_autodiff() && crate::backend::uses_host_kernels(&device));
+    let arith = superreg_kernels::precision::host_arith(precision)
+        .filter(|_| !device.is_autodiff() && superreg_kernels::backend::uses_host_kernels(&device));
     let Some(arith) = arith else {
         return global_softmax_correspondences(&scores(fx, fy, cfg, precision), lengths_x, lengths_y);
     };
@@ -249,8 +249,8 @@ impl Correspondences {
     /// Source and target indices on the host (two counted reads).
     pub fn host_indices(&self) -> (Vec<u32>, Vec<u32>) {
         (
-            crate::host::indices(self.src.clone()),
-            crate::host::indices(self.tgt.clone()),
+            superreg_kernels::host::indices(self.src.clone()),
+            superreg_kernels::host::indices(self.tgt.clone()),
         )
     }
 
@@ -268,7 +268,7 @@ impl Correspondences {
 /// partner in `C` (computed on the device; nothing is read back).
 pub fn correspondences(c: &Tensor<3>, lengths_x: &[usize], lengths_y: &[usize]) -> Vec<Correspondences> {
     let device = c.device();
-    let host = crate::backend::uses_host_kernels(&device);
+    let host = superreg_kernels::backend::uses_host_kernels(&device);
     (0..lengths_x.len())
         .map(|b| {
             let (m, n) = (lengths_x[b], lengths_y[b]);

@@ -12,10 +12,10 @@ use burn::tensor::{Device, Tensor, TensorData};
 use crate::backbone::{Backbone, BackboneConfig, LevelInput};
 use crate::head::{HeadConfig, RegistrationHead};
 use crate::info_nce::InfoNce;
-use crate::init::Seeder;
 use crate::output::{ModelOutput, Superpoints};
-use crate::precision::Precision;
 use crate::transformer::{Side, Transformer, TransformerConfig, sine_encoding};
+use superreg_kernels::init::Seeder;
+use superreg_kernels::precision::Precision;
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct ModelConfig {
@@ -105,16 +105,6 @@ pub struct StageTimes {
     pub solve: f64,
 }
 
-/// Waits until `t` is computed (lazy backends queue work) by reading one element back (a
-/// counted transfer: only timed passes do it).
-pub fn sync<const D: usize>(t: &Tensor<D>) {
-    if t.dims().contains(&0) {
-        return;
-    }
-    let ranges: [std::ops::Range<usize>; D] = std::array::from_fn(|_| 0..1);
-    let _ = crate::host::floats(t.clone().slice(ranges));
-}
-
 impl RegistrationModel {
     /// The same weights with the matmuls in `precision` (an inference choice as much as a
     /// training one: a checkpoint trained in f32 runs in f16 and back).
@@ -131,7 +121,7 @@ impl RegistrationModel {
 
     /// The forward pass; with `times`, each stage is synchronised and timed.
     pub fn forward_timed(&self, batch: &Batch, times: Option<&mut StageTimes>) -> ModelOutput {
-        crate::host::on_pool(|| self.forward_stages(batch, times))
+        superreg_kernels::host::on_pool(|| self.forward_stages(batch, times))
     }
 
     fn forward_stages(&self, batch: &Batch, mut times: Option<&mut StageTimes>) -> ModelOutput {
@@ -145,7 +135,7 @@ impl RegistrationModel {
         let last = batch.levels.last().expect("a batch has at least one level");
         let feats = self.feat_proj.forward(self.backbone.forward(&batch.levels));
         if times.is_some() {
-            sync(&feats);
+            superreg_kernels::host::sync(&feats);
         }
         lap(&mut times, |t| &mut t.backbone);
         let points = Tensor::<2>::from_data(
@@ -186,7 +176,7 @@ impl RegistrationModel {
         let (t, tp, tl, th) = side(b..2 * b);
         let (fs, ft) = self.transformer.forward(s, t);
         if times.is_some() {
-            sync(&ft);
+            superreg_kernels::host::sync(&ft);
         }
         lap(&mut times, |t| &mut t.transformer);
         let logits = |f: &Tensor<3>| {
@@ -197,7 +187,7 @@ impl RegistrationModel {
             .head
             .forward(fs.clone(), ft.clone(), &sp, &tp, [&sl, &tl], times.is_some());
         if times.is_some() {
-            sync(&head.rotation);
+            superreg_kernels::host::sync(&head.rotation);
         }
         lap(&mut times, |t| &mut t.head);
         if let Some(st) = times {

@@ -7,10 +7,10 @@ use burn::module::Module;
 use burn::nn::{LayerNorm, LayerNormConfig, Linear};
 use burn::tensor::{Device, Tensor, TensorData};
 
-use crate::init::Seeder;
-use crate::ops::attention::attention;
-use crate::ops::layer_norm::{EPSILON, layer_norm};
-use crate::precision::{Precision, linear, linear_add, linear_relu};
+use superreg_kernels::attention::attention;
+use superreg_kernels::init::Seeder;
+use superreg_kernels::layer_norm::{EPSILON, layer_norm};
+use superreg_kernels::precision::{Precision, linear, linear_add, linear_relu};
 
 /// `PositionEmbeddingCoordsSine(3, d)`: per axis `f = d / 3 / 2 * 2` features
 /// `[sin(x / t_0), cos(x / t_1), sin(x / t_2), ...]` with `t_k = 10000^(2 floor(k / 2) / f)`
@@ -184,7 +184,7 @@ mod tests {
     fn sine_encoding_layout() {
         let device = crate::inference_device();
         let xyz = Tensor::<3>::from_data(TensorData::new(vec![0.1f32, -0.2, 0.3], [1, 1, 3]), &device);
-        let e: Vec<f32> = crate::host::floats(sine_encoding(xyz, 256));
+        let e: Vec<f32> = superreg_kernels::host::floats(sine_encoding(xyz, 256));
         assert_eq!(e.len(), 256);
         let f = 84;
         for (axis, v) in [0.1f64, -0.2, 0.3].into_iter().enumerate() {

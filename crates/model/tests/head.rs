@@ -7,12 +7,12 @@ use rand_chacha::ChaCha8Rng;
 use superreg_geometry::metrics::pose::{rotation_error_deg, translation_error};
 use superreg_geometry::ransac::RansacConfig;
 use superreg_geometry::transform::Rigid;
+use superreg_kernels::precision::Precision;
 use superreg_model::filter::Filter;
 use superreg_model::matching::{
     MatcherConfig, MatcherKind, SinkhornParams, correlation, correspondences, global_softmax_correspondences,
     global_softmax_from_features, scores,
 };
-use superreg_model::precision::Precision;
 use superreg_model::{HeadConfig, inference_device, training_device};
 
 fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {

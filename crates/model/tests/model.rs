@@ -96,7 +96,7 @@ fn the_transformation_loss_is_the_papers_l1_norm() {
             l1 / pts.len() as f64
         })
         .sum();
-    let value = |r| superreg_model::host::floats(transform_loss(&out, &poses, r))[0] as f64;
+    let value = |r| superreg_kernels::host::floats(transform_loss(&out, &poses, r))[0] as f64;
     let (paper, release) = (value(TransformL1::Paper), value(TransformL1::Release));
     assert!((paper - want).abs() < 1e-4 * want, "{paper} against {want}");
     assert!(
@@ -112,7 +112,7 @@ fn the_transformation_loss_is_the_papers_l1_norm() {
 #[cfg(feature = "ndarray")]
 #[test]
 fn inference_paths_match_the_training_paths() {
-    use superreg_model::host::floats;
+    use superreg_kernels::host::floats;
     let (cfg, pcfg) = configs();
     let (pyr, _) = two_pairs(&pcfg);
     let pairs = [&pyr[0], &pyr[2]];
@@ -149,7 +149,7 @@ fn worst(a: &[f32], b: &[f32]) -> f32 {
 #[test]
 #[allow(deprecated)] // burn-ndarray is deprecated upstream; it is the reference here
 fn wgpu_forward_matches_ndarray() {
-    use superreg_model::host::floats;
+    use superreg_kernels::host::floats;
     let (cfg, pcfg) = configs();
     let (pyr, _) = two_pairs(&pcfg);
     let pairs = [&pyr[0], &pyr[2]];
@@ -190,7 +190,7 @@ impl ModuleVisitor for AllGrads<'_> {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
         if let Some(g) = param.val().grad(self.grads) {
             let name = format!("#{} {:?}", self.out.len(), param.val().dims());
-            self.out.push((name, superreg_model::host::floats(g)));
+            self.out.push((name, superreg_kernels::host::floats(g)));
         }
     }
 }
@@ -253,10 +253,10 @@ fn wgpu_gradients_match_ndarray() {
 fn forward_in(
     cfg: &superreg_model::ModelConfig,
     pcfg: &superreg_data::pyramid::PyramidConfig,
-    precision: superreg_model::precision::Precision,
+    precision: superreg_kernels::precision::Precision,
     device: &burn::tensor::Device,
 ) -> [Vec<f32>; 3] {
-    use superreg_model::host::floats;
+    use superreg_kernels::host::floats;
     let (pyr, _) = two_pairs(pcfg);
     let pairs = [&pyr[0], &pyr[2]];
     let model = superreg_model::ModelConfig {
@@ -275,8 +275,8 @@ fn forward_in(
 #[cfg(all(feature = "ndarray", feature = "wgpu"))]
 #[test]
 fn wgpu_half_precision_forward_is_close_to_f32() {
-    use superreg_model::host::floats;
-    use superreg_model::precision::Precision;
+    use superreg_kernels::host::floats;
+    use superreg_kernels::precision::Precision;
     let device = wgpu();
     if !Precision::F16.supported_on(&device) {
         eprintln!("this wgpu adapter has no f16 arithmetic: nothing to compare");
@@ -337,7 +337,7 @@ fn wgpu_half_precision_forward_is_close_to_f32() {
 #[cfg(feature = "ndarray")]
 #[test]
 fn host_bf16_forward_is_close_to_f32() {
-    use superreg_model::precision::Precision;
+    use superreg_kernels::precision::Precision;
     let device = superreg_model::inference_device();
     if !Precision::Bf16.supported_on(&device) {
         eprintln!("no bf16 arithmetic on this CPU: nothing to compare");

@@ -1,5 +1,5 @@
 //! Device -> host reads of one training step and one inference on wgpu, counted by the one
-//! place reads happen (`superreg_model::host`). A binary of its own: the counters are
+//! place reads happen (`superreg_kernels::host`). A binary of its own: the counters are
 //! process-wide, and this is its only test.
 
 #![cfg(all(feature = "ndarray", feature = "wgpu"))]
@@ -8,7 +8,7 @@ mod common;
 
 use burn::tensor::{Device, DeviceKind, Tensor};
 use common::{configs, loss_of, to_batch, two_pairs};
-use superreg_model::host::{Transfers, floats, reset_transfers, transfers};
+use superreg_kernels::host::{Transfers, floats, reset_transfers, transfers};
 
 /// A training step of two pairs reads the Kabsch blocks (9 values a pair, forward and
 /// backward) and one batch of logged scalars; inference reads the Kabsch blocks and the final

@@ -76,13 +76,13 @@ pub fn run_pairs(
                 let (ms, mt) = m.host_indices();
                 let s: Vec<[f32; 3]> = ms.iter().map(|&i| sp[i as usize]).collect();
                 let t: Vec<[f32; 3]> = mt.iter().map(|&i| tp[i as usize]).collect();
-                let w = host_weights(&m.weights);
+                let w = superreg_kernels::host::floats(m.weights.clone());
                 let all = &o.head.pairs[b].all;
                 let (all_src, all_tgt) = all.host_indices();
                 let weights = all_src
                     .iter()
                     .zip(&all_tgt)
-                    .zip(host_weights(&all.weights))
+                    .zip(superreg_kernels::host::floats(all.weights.clone()))
                     .map(|((&i, &j), w)| {
                         let d = p.poses[b].apply_f32(&sp[i as usize]);
                         let t = tp[j as usize];
@@ -142,10 +142,6 @@ pub fn export_pairs(cfg: &Config, dataset: &dyn PairDataset, dir: &Path) -> Resu
     write_atomic(&path, serde_json::to_string_pretty(&list)?.as_bytes())
         .with_context(|| format!("{}: cannot write", path.display()))?;
     Ok(path)
-}
-
-pub fn host_weights(t: &burn::tensor::Tensor<1>) -> Vec<f32> {
-    superreg_model::host::floats(t.clone())
 }
 
 fn mean_times(records: &[PairRecord]) -> PairTimes {

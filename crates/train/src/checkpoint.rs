@@ -288,7 +288,7 @@ mod tests {
             let mut v = Vec::new();
             for b in &m.backbone.blocks {
                 if let superreg_model::backbone::Block::Resnet(r) = b {
-                    v.extend(superreg_model::host::floats(r.unary2.weight.val().flatten::<1>(0, 1)));
+                    v.extend(superreg_kernels::host::floats(r.unary2.weight.val().flatten::<1>(0, 1)));
                 }
             }
             v

@@ -69,7 +69,7 @@ pub const FILTERS: [&str; 3] = ["top_k", "none", "ransac"];
 pub fn flag_sets(
     matcher: Option<&str>,
     filter: Option<&str>,
-    precision: Option<superreg_model::precision::Precision>,
+    precision: Option<superreg_kernels::precision::Precision>,
 ) -> Vec<String> {
     let mut sets = Vec::new();
     sets.extend(matcher.map(|m| format!("matcher.kind=\"{m}\"")));
@@ -80,7 +80,7 @@ pub fn flag_sets(
 
 /// Refuses a `--precision` this build cannot run on `device`, naming the flag.
 pub fn check_precision(
-    precision: Option<superreg_model::precision::Precision>,
+    precision: Option<superreg_kernels::precision::Precision>,
     device: &burn::tensor::Device,
 ) -> anyhow::Result<()> {
     if let Some(p) = precision

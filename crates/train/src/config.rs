@@ -7,11 +7,11 @@ use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 use superreg_data::pyramid::PyramidConfig;
 use superreg_geometry::ransac::RansacConfig;
+use superreg_kernels::precision::Precision;
 use superreg_model::backbone::{BackboneConfig, BlockKind};
 use superreg_model::filter::{Filter, FilterKind};
 use superreg_model::loss::TransformL1;
 use superreg_model::matching::{MatcherConfig, MatcherKind};
-use superreg_model::precision::Precision;
 use superreg_model::transformer::TransformerConfig;
 use superreg_model::{HeadConfig, ModelConfig};
 
@@ -44,12 +44,21 @@ pub struct Config {
     pub register: RegisterSection,
 }
 
+/// How `register` refines the network's estimate.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Refine {
+    #[default]
+    None,
+    Icp,
+}
+
 /// What `register` does with a checkpoint of this config unless told otherwise.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RegisterSection {
     /// Refine the network's estimate: `none` or `icp` (point-to-plane, two stages).
-    pub refine: crate::register::Refine,
+    pub refine: Refine,
 }
 
 /// Loss weights and the InfoNCE radii (method-notes §2). Radii left out are 2 and 4 superpoint
@@ -470,6 +479,12 @@ fn positive(v: f64, key: &str) -> Result<()> {
 }
 
 impl Config {
+    /// Whether the dataset is object-scale (its clouds live in the unit sphere: the demo
+    /// shapes, ModelNet / ModelLoNet), so a user's part in millimetres needs rescaling.
+    pub fn object_scale(&self) -> bool {
+        self.dataset.as_ref().is_some_and(|d| d.benchmark().object_scale())
+    }
+
     /// Parses and checks a config held in a string.
     pub fn parse(text: &str) -> Result<Config> {
         Self::parse_with(text, &[])
@@ -802,12 +817,24 @@ mod tests {
 
     const OK: &str = "[preprocessing]\nfirst_subsampling_dl = 0.025\nvoxelize_input = false\nnum_levels = 3\nconv_radius = 2.5\nkp_extent = 2.0\nneighborhood_limits = [40, 40, 40]\n[model]\narchitecture = [\"simple\", \"resnetb_strided\", \"resnetb_strided\"]\nfirst_feats_dim = 64\n";
 
+    /// Every file in `configs/` parses and validates (a new one is covered by being there).
     #[test]
     fn shipped_configs_parse() {
         let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
-        for name in ["3dmatch", "kitti", "modelnet", "modellonet", "demo", "scans"] {
-            Config::load(&root.join(format!("{name}.toml"))).unwrap();
+        let mut names = Vec::new();
+        for entry in std::fs::read_dir(&root).unwrap() {
+            let path = entry.unwrap().path();
+            assert_eq!(
+                path.extension().and_then(|e| e.to_str()),
+                Some("toml"),
+                "{}",
+                path.display()
+            );
+            Config::load(&path).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
+            names.push(path.file_stem().unwrap().to_string_lossy().into_owned());
         }
+        names.sort();
+        assert_eq!(names, ["3dmatch", "demo", "kitti", "modellonet", "modelnet", "scans"]);
         assert_eq!(Config::parse(OK).unwrap().preprocessing.num_levels, 3);
     }
 
@@ -850,7 +877,7 @@ mod tests {
         assert_eq!(with("f32").unwrap().model().precision, Precision::F32);
         let e = with("f16x").unwrap_err().to_string();
         assert!(e.contains("f16x"), "{e}");
-        if superreg_model::backend::uses_host_kernels(&superreg_model::inference_device()) {
+        if superreg_kernels::backend::uses_host_kernels(&superreg_model::inference_device()) {
             let e = with("f16").unwrap_err().to_string();
             assert!(e.contains("model.precision") && e.contains("ndarray"), "{e}");
         }

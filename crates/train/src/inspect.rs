@@ -84,7 +84,7 @@ impl Density {
     pub fn of(cfg: &crate::config::Config) -> Density {
         match cfg.preprocessing.auto_points() {
             Some(n) => Density::Auto(n),
-            None if crate::register::object_scale(cfg) => Density::Object,
+            None if cfg.object_scale() => Density::Object,
             None => Density::Grid(cfg.preprocessing.grid()),
         }
     }

@@ -19,7 +19,7 @@ use superreg_model::RegistrationModel;
 use superreg_model::model::StageTimes;
 
 use crate::confidence::{Evidence, LIKELY_WRONG, agreeing, confidence, surface_fit};
-use crate::config::Config;
+use crate::config::{Config, Refine};
 use crate::inspect::density_hint;
 use crate::loader::DataScale;
 use crate::pipeline::{batch, pyramids};
@@ -51,7 +51,7 @@ impl ScaleRule {
         if let Some(points) = cfg.preprocessing.auto_points() {
             return ScaleRule::Auto { points };
         }
-        if !object_scale(cfg) {
+        if !cfg.object_scale() {
             return ScaleRule::AsGiven;
         }
         match scale {
@@ -72,15 +72,6 @@ impl ScaleRule {
             ScaleRule::Extent => "extent",
         }
     }
-}
-
-/// How `register` refines the network's estimate.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, serde::Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "snake_case")]
-pub enum Refine {
-    #[default]
-    None,
-    Icp,
 }
 
 /// Options of one registration.
@@ -126,12 +117,6 @@ impl RegisterOptions {
             training_spacing: trained_on.map(|t| t.scale.spacing),
         }
     }
-}
-
-/// Whether a checkpoint's dataset is object-scale (its clouds live in the unit sphere: the
-/// demo shapes, ModelNet / ModelLoNet), so a user's part in millimetres needs rescaling.
-pub fn object_scale(cfg: &Config) -> bool {
-    cfg.dataset.as_ref().is_some_and(|d| d.benchmark().object_scale())
 }
 
 /// How the pair was put in model units: `x -> (x - centre) / unit`, per cloud.
@@ -469,7 +454,7 @@ pub fn register(
         .unwrap_or(0);
     let net = poses[best].compose(&turns[best]);
     let kept = &out.head.pairs[best].kept;
-    let w = crate::benchmark::host_weights(&kept.weights);
+    let w = superreg_kernels::host::floats(kept.weights.clone());
     let sp = out.src.host_points(best);
     let tp = out.tgt.host_points(best);
     let back_turn = turns[best].inverse();
@@ -491,7 +476,7 @@ pub fn register(
         .collect();
     let logits = |sp: &superreg_model::output::Superpoints| {
         let n = sp.lengths[best];
-        superreg_model::host::floats(sp.overlap_logits.clone().slice([best..best + 1, 0..n]))
+        superreg_kernels::host::floats(sp.overlap_logits.clone().slice([best..best + 1, 0..n]))
     };
     let clock = Instant::now();
     let cell = voxel.unwrap_or(dl);
@@ -601,7 +586,7 @@ mod tests {
     fn object_registration_is_invariant_to_units_and_position() {
         let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/demo.toml");
         let cfg = Config::load(std::path::Path::new(path)).unwrap();
-        assert!(object_scale(&cfg));
+        assert!(cfg.object_scale());
         let device = superreg_model::inference_device();
         let model = cfg.model().init(&device);
         let pair = DemoDataset::new(Split::Test, 4, cfg.seed, 0.7).get(2, 7).unwrap();

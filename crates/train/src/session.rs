@@ -7,8 +7,8 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use serde_json::{Value, json};
+use superreg_kernels::precision::Precision;
 use superreg_model::inference_device;
-use superreg_model::precision::Precision;
 
 use crate::benchmark::{assemble, export_pairs, run_pairs, write_outputs};
 use crate::checkpoint;

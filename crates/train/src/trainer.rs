@@ -207,9 +207,9 @@ impl Trainer {
     }
 
     /// One optimisation step on a prepared batch at learning rate `lr` (on rayon's pool: see
-    /// [`superreg_model::host::on_pool`]).
+    /// [`superreg_kernels::host::on_pool`]).
     pub fn step(&mut self, p: &Prepared, lr: f64) -> Result<StepRecord> {
-        superreg_model::host::on_pool(|| self.step_here(p, lr))
+        superreg_kernels::host::on_pool(|| self.step_here(p, lr))
     }
 
     fn step_here(&mut self, p: &Prepared, lr: f64) -> Result<StepRecord> {
@@ -244,7 +244,7 @@ impl Trainer {
         let t_loss = clock.elapsed().as_secs_f64();
         let mut grads = GradientsParams::from_grads(l.total.backward(), &self.model);
         let norm2 = squared_grad_norm(&self.model, &grads, &self.device);
-        let v: Vec<f64> = superreg_model::host::floats_f64(Tensor::cat(vec![logged, norm2.detach()], 0));
+        let v: Vec<f64> = superreg_kernels::host::floats_f64(Tensor::cat(vec![logged, norm2.detach()], 0));
         let (losses_v, rest) = v.split_at(5);
         let (poses_v, norm2_v) = rest.split_at(rest.len() - 1);
         let results = score(&self.cfg.evaluation, &p.indices, &poses_from_values(poses_v), &p.poses);

@@ -13,7 +13,7 @@ use std::process::ExitCode;
 use anyhow::{Context, Result, bail};
 use clap::{Parser, ValueEnum};
 use superreg_geometry::io::atomic::write_atomic;
-use superreg_model::precision::Precision;
+use superreg_kernels::precision::Precision;
 use superreg_train::cli::{FILTERS, MATCHERS, flag_sets};
 use superreg_train::session::{EvalRequest, Split, eval_run};
 use superreg_train::threedmatch_protocol::{Report, evaluate_3dmatch, render};

@@ -13,13 +13,13 @@ use clap::Parser;
 use superreg_geometry::io::atomic::write_atomic;
 use superreg_geometry::io::{Format, check_writable, read_cloud, write_cloud};
 use superreg_geometry::transform::Rigid;
+use superreg_kernels::precision::Precision;
 use superreg_model::inference_device;
-use superreg_model::precision::Precision;
 use superreg_train::checkpoint;
 use superreg_train::cli::{FILTERS, MATCHERS, check_precision, count, flag_sets, positive};
-use superreg_train::config::Config;
+use superreg_train::config::{Config, Refine};
 use superreg_train::pictures::{SOURCE_RGB, TARGET_RGB, colored_pair, pair_picture};
-use superreg_train::register::{Refine, RegisterOptions, ScaleRule, register};
+use superreg_train::register::{RegisterOptions, ScaleRule, register};
 
 #[derive(Parser)]
 #[command(

@@ -85,7 +85,7 @@ mod rows {
     use rayon::prelude::*;
 
     use crate::host::{read, write};
-    use crate::ops::simd::{softmax_backward_row, softmax_row};
+    use crate::simd::{softmax_backward_row, softmax_row};
 
     /// Values and row length when `dim` is the last dimension of an f32 tensor.
     fn last(t: &FloatTensor<NdArray>, dim: usize) -> Option<(Vec<f32>, usize)> {
@@ -200,7 +200,7 @@ mod tests {
 
     #[test]
     fn matches_burn_softmax_forward_and_backward() {
-        let device = crate::training_device();
+        let device = crate::backend::training_device();
         // f64 where the backend has it: under lavapipe, burn's own (composed) softmax backward
         // returns NaN in f64 on wgpu, so the reference comparison runs in f32 there.
         let dtype = if crate::BACKEND == "wgpu" {
@@ -232,7 +232,7 @@ mod tests {
 
     #[test]
     fn masked_softmax_ignores_padded_keys() {
-        let device = crate::training_device();
+        let device = crate::backend::training_device();
         let x = Tensor::<4>::random([2, 3, 4, 6], Distribution::Normal(0.0, 2.0), &device);
         let w = Tensor::<4>::random([2, 3, 4, 6], Distribution::Normal(0.0, 1.0), &device);
         let a = x.clone().require_grad();

@@ -154,7 +154,7 @@ pub fn max_pool(features: Tensor<2>, geometry: Arc<PoolGeometry>) -> Tensor<2> {
 pub fn device_max_pool(features: Tensor<2>, neighbors: Tensor<1, Int>, limit: usize) -> Tensor<2> {
     let c = features.dims()[1];
     let q = neighbors.dims()[0] / limit.max(1);
-    crate::ops::aggregate::with_shadow_row(features)
+    crate::aggregate::with_shadow_row(features)
         .select(0, neighbors)
         .reshape([q, limit, c])
         .max_dim(1)
@@ -169,7 +169,7 @@ mod tests {
 
     #[test]
     fn host_kernel_matches_the_device_path_forward_and_backward() {
-        let device = crate::training_device();
+        let device = crate::backend::training_device();
         let (s, q, l, c) = (9usize, 5usize, 4usize, 6usize);
         // Every query has a different mix of real and empty (index s) slots, one has none real.
         let neighbors: Vec<u32> = (0..q * l)
@@ -205,7 +205,7 @@ mod tests {
         assert_eq!(host(fused.clone()), host(composed));
         assert_eq!(host(a.grad(&ga).unwrap()), host(b.grad(&gb).unwrap()));
         // The inference path (no winners kept) gives the same maxima.
-        let inference = crate::inference_device();
+        let inference = crate::backend::inference_device();
         let feats = Tensor::<2>::from_data(TensorData::new(host(feats_copy), [s, c]), &inference);
         let untracked = max_pool(feats, Arc::new(geometry_copy));
         assert_eq!(host(untracked), host(fused));

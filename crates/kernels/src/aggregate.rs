@@ -28,8 +28,10 @@ use crate::host::{read, values, write};
 
 mod avx512;
 mod inference;
+mod sites;
 
-pub use inference::{ConvSites, kp_aggregate_sites, kp_conv_sites};
+pub use inference::{kp_aggregate_sites, kp_conv_sites};
+pub use sites::ConvSites;
 
 /// KPConv's linear influences `max(0, 1 - |s_j - q - k| / extent)` of the kernel points on
 /// the neighbours `nb` of query point `q`, as `h [nb.len(), K]`; empty slots (an index past

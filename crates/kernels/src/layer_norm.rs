@@ -13,7 +13,7 @@ use burn::tensor::Tensor;
 use rayon::prelude::*;
 
 use crate::host::{values, write};
-use crate::ops::simd::lane_sum;
+use crate::simd::lane_sum;
 
 /// The epsilon of every LayerNorm of the model (burn's and PyTorch's default). burn keeps a
 /// built layer's epsilon private, so the layers are built with this one and the host op reads
@@ -108,7 +108,7 @@ mod tests {
     /// mean is far from zero (where a one-pass variance would lose digits).
     #[test]
     fn matches_f64_with_and_without_the_sum() {
-        let device = crate::inference_device();
+        let device = crate::backend::inference_device();
         if !crate::backend::uses_host_kernels(&device) {
             eprintln!("not burn-ndarray: the host op does not apply; skipped");
             return;

@@ -164,3 +164,12 @@ pub fn index_tensor(values: &[u32], device: &burn::tensor::Device) -> Tensor<1, 
         device,
     )
 }
+/// Waits until `t` is computed (lazy backends queue work) by reading one element back (a
+/// counted transfer: only timed passes do it).
+pub fn sync<const D: usize>(t: &Tensor<D>) {
+    if t.dims().contains(&0) {
+        return;
+    }
+    let ranges: [std::ops::Range<usize>; D] = std::array::from_fn(|_| 0..1);
+    let _ = floats(t.clone().slice(ranges));
+}

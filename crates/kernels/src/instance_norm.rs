@@ -195,7 +195,7 @@ mod tests {
     fn matches_f64_on_both_paths() {
         let (lengths, c) = ([1_100usize, 37], 19);
         let n: usize = lengths.iter().sum();
-        for device in [crate::inference_device(), crate::training_device()] {
+        for device in [crate::backend::inference_device(), crate::backend::training_device()] {
             let x = Tensor::<2>::random([n, c], Distribution::Normal(0.0, 2.0), &device).add_scalar(30.0);
             let add = Tensor::<2>::random([n, c], Distribution::Normal(0.0, 1.0), &device);
             let (xv, av) = (crate::host::floats(x.clone()), crate::host::floats(add.clone()));

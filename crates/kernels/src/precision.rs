@@ -15,8 +15,8 @@ use burn::tensor::activation::relu;
 use burn::tensor::{DType, Device, FloatDType, Tensor};
 use serde::{Deserialize, Serialize};
 
-use crate::ops::dense::{batched_abt, dense, dense_fused};
-use crate::ops::gemm::Arith;
+use crate::dense::{batched_abt, dense, dense_fused};
+use crate::gemm::Arith;
 
 /// Arithmetic precision of the matmuls.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -163,7 +163,7 @@ mod tests {
 
     #[test]
     fn f32_is_the_layer_itself_and_the_host_kernels_have_bf16_only() {
-        let device = crate::inference_device();
+        let device = crate::backend::inference_device();
         let layer = crate::init::Seeder::new(3).linear(8, 5, true, &device);
         let x = Tensor::<3>::random([2, 4, 8], Distribution::Normal(0.0, 1.0), &device);
         let a = crate::host::floats(linear(&layer, x.clone(), Precision::F32));
@@ -184,6 +184,35 @@ mod tests {
                     "bf16 linear off by {err} (scale {scale})"
                 );
             }
+        }
+    }
+
+    /// The fused epilogues at inference against burn's layer, ReLU and sum, on 61 rows (a
+    /// 48-row task and a rest) in each arithmetic the CPU has (bf16 within its rounding).
+    #[test]
+    fn fused_epilogues_match_the_composition() {
+        use burn::tensor::activation::relu;
+
+        let device = crate::backend::inference_device();
+        if !crate::backend::uses_host_kernels(&device) || !Arith::F32.available() {
+            eprintln!("no host kernels here: skipped");
+            return;
+        }
+        let layer = crate::init::Seeder::new(3).linear(40, 37, true, &device);
+        let x = Tensor::<3>::random([1, 61, 40], Distribution::Normal(0.0, 1.0), &device);
+        let add = Tensor::<3>::random([1, 61, 37], Distribution::Normal(0.0, 1.0), &device);
+        let want_relu = crate::host::floats(relu(layer.forward(x.clone())));
+        let want_add = crate::host::floats(add.clone() + layer.forward(x.clone()));
+        for (p, tolerance) in [(Precision::F32, 1e-5), (Precision::Bf16, 5e-2)] {
+            if host_arith(p).is_none() {
+                continue;
+            }
+            let got_relu = crate::host::floats(linear_relu(&layer, x.clone(), p));
+            let got_add = crate::host::floats(linear_add(&layer, x.clone(), add.clone(), p));
+            let err = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
+            assert!(err(&got_relu, &want_relu) < tolerance, "{p:?} relu");
+            assert!(err(&got_add, &want_add) < tolerance, "{p:?} sum");
+            assert!(got_relu.contains(&0.0) && got_relu.iter().all(|&v| v >= 0.0));
         }
     }
 }

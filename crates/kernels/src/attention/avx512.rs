@@ -19,14 +19,7 @@ const MR: usize = 12;
 
 /// Whether the CPU runs these kernels.
 pub fn available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx512f")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
+    crate::cpu::features().avx512f
 }
 
 /// Columns of a score tile (two vectors).
@@ -118,7 +111,7 @@ pub unsafe fn block(block: Rows, head: Head) {
 #[cfg(target_arch = "x86_64")]
 #[inline]
 fn tail_masks(left: usize) -> (__mmask16, __mmask16) {
-    crate::ops::simd::tile_masks(left)
+    crate::simd::tile_masks(left)
 }
 
 /// `p[r, j..j + 32] = scale * q[r, :dh] . k[j..j + 32, :dh]` for `R` rows (masked columns

@@ -10,17 +10,17 @@
 
 #[cfg(target_arch = "x86_64")]
 use super::avx512::exp_to_tiles;
-use crate::ops::gemm::Strided;
-use crate::ops::gemm::amx::{T, TILE, TK, pack_b};
+use crate::gemm::Strided;
+use crate::gemm::amx::{T, TILE, TK, pack_b};
 #[cfg(target_arch = "x86_64")]
-use crate::ops::gemm::amx::{block, block_to, configure_tiles, convert_row, pack_a};
+use crate::gemm::amx::{block, block_to, configure_tiles, convert_row, pack_a};
 
 /// Rows of queries per task (two tiles).
 pub const ROWS: usize = 2 * 16;
 
 /// Whether these kernels run here and take heads `dh` wide.
 pub fn available(dh: usize) -> bool {
-    dh > 0 && dh.is_multiple_of(32) && crate::ops::gemm::amx::available()
+    dh > 0 && dh.is_multiple_of(32) && crate::gemm::amx::available()
 }
 
 /// One head's keys and values, packed as the tiles load them.

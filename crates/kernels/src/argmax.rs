@@ -60,7 +60,7 @@ pub trait SoftmaxMaxOps: Backend {
         x: FloatTensor<Self>,
         y: FloatTensor<Self>,
         spec: Arc<BlockMax>,
-        arith: crate::ops::gemm::Arith,
+        arith: crate::gemm::Arith,
     ) -> FloatTensor<Self> {
         let (xs, ys) = (x.shape(), y.shape());
         let (m, n, d) = (xs[1], ys[1], xs[2]);
@@ -80,11 +80,11 @@ impl SoftmaxMaxOps for burn::backend::NdArray {}
 /// `simd::row_stats` on AVX-512 where the CPU has it (its exponential is twice as wide).
 fn row_stats(row: &[f32]) -> (f32, f32) {
     #[cfg(target_arch = "x86_64")]
-    if crate::ops::attention::avx512::available() {
+    if crate::attention::avx512::available() {
         // SAFETY: the CPU has AVX-512F.
-        return unsafe { crate::ops::attention::avx512::row_stats(row) };
+        return unsafe { crate::attention::avx512::row_stats(row) };
     }
-    crate::ops::simd::row_stats(row)
+    crate::simd::row_stats(row)
 }
 
 /// Per row: `max_j C = 1 / sum_j exp(s_ij - max_j s_ij)` at `argmax_j s_ij`. Per column:
@@ -133,9 +133,9 @@ fn product_max(
     y: &[f32],
     (m, n, d): (usize, usize, usize),
     per_row: bool,
-    arith: crate::ops::gemm::Arith,
+    arith: crate::gemm::Arith,
 ) -> (Vec<f32>, Vec<u32>) {
-    use crate::ops::gemm::{Epilogue, Strided, matmul_consume};
+    use crate::gemm::{Epilogue, Strided, matmul_consume};
     let out_len = if per_row { m } else { n };
     let found = Mutex::new(vec![(f32::NEG_INFINITY, 0u32); out_len]);
     if m == 0 || n == 0 {
@@ -311,7 +311,7 @@ pub fn softmax_product_max(
     y: &Tensor<3>,
     (pair, rows, cols): (usize, usize, usize),
     per_row: bool,
-    arith: crate::ops::gemm::Arith,
+    arith: crate::gemm::Arith,
 ) -> (Tensor<1>, Vec<u32>) {
     let spec = BlockMax::new(pair, rows, cols, per_row);
     let out = <Dispatch as SoftmaxMaxOps>::softmax_product_max(
@@ -334,7 +334,7 @@ mod tests {
     /// on the second pair of a padded batch.
     #[test]
     fn matches_max_dim_with_indices_forward_and_backward() {
-        let device = crate::training_device();
+        let device = crate::backend::training_device();
         if !crate::backend::uses_host_kernels(&device) {
             return;
         }
@@ -362,7 +362,7 @@ mod tests {
     /// Against the softmax formed and scanned: values within f32 rounding, same positions.
     #[test]
     fn softmax_maxima_match_the_formed_softmax() {
-        let device = crate::inference_device();
+        let device = crate::backend::inference_device();
         if !crate::backend::uses_host_kernels(&device) {
             return;
         }

@@ -14,8 +14,8 @@ use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::{Autodiff, Backend, Dispatch, TensorMetadata, backend_extension, tensor::FloatTensor};
 use burn::tensor::Tensor;
 
+use crate::gemm::{Arith, Epilogue, Left, Strided, matmul, matmul_new};
 use crate::host::{values, write};
-use crate::ops::gemm::{Arith, Epilogue, Left, Strided, matmul, matmul_new};
 
 #[backend_extension(
     NdArray: cfg(feature = "ndarray"),
@@ -325,11 +325,11 @@ mod tests {
     /// without a bias, on a 3-D input with row tails.
     #[test]
     fn matches_the_backend_matmul_forward_and_backward() {
-        if !crate::backend::uses_host_kernels(&crate::training_device()) || !Arith::F32.available() {
+        if !crate::backend::uses_host_kernels(&crate::backend::training_device()) || !Arith::F32.available() {
             eprintln!("no host kernels here: skipped");
             return;
         }
-        let device = crate::training_device();
+        let device = crate::backend::training_device();
         let (b, rows, k, n) = (2, 29, 37, 45);
         let x = Tensor::<3>::random([b, rows, k], Distribution::Normal(0.0, 1.0), &device);
         let w = Tensor::<2>::random([k, n], Distribution::Normal(0.0, 1.0), &device);
@@ -374,43 +374,13 @@ mod tests {
         }
     }
 
-    /// The fused epilogues at inference against burn's layer, ReLU and sum, on 61 rows (a
-    /// 48-row task and a rest) in each arithmetic the CPU has (bf16 within its rounding).
-    #[test]
-    fn fused_epilogues_match_the_composition() {
-        use burn::tensor::activation::relu;
-
-        use crate::precision::{Precision, linear_add, linear_relu};
-        let device = crate::inference_device();
-        if !crate::backend::uses_host_kernels(&device) || !Arith::F32.available() {
-            eprintln!("no host kernels here: skipped");
-            return;
-        }
-        let layer = crate::init::Seeder::new(3).linear(40, 37, true, &device);
-        let x = Tensor::<3>::random([1, 61, 40], Distribution::Normal(0.0, 1.0), &device);
-        let add = Tensor::<3>::random([1, 61, 37], Distribution::Normal(0.0, 1.0), &device);
-        let want_relu = crate::host::floats(relu(layer.forward(x.clone())));
-        let want_add = crate::host::floats(add.clone() + layer.forward(x.clone()));
-        for (p, tolerance) in [(Precision::F32, 1e-5), (Precision::Bf16, 5e-2)] {
-            if crate::precision::host_arith(p).is_none() {
-                continue;
-            }
-            let got_relu = crate::host::floats(linear_relu(&layer, x.clone(), p));
-            let got_add = crate::host::floats(linear_add(&layer, x.clone(), add.clone(), p));
-            let err = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
-            assert!(err(&got_relu, &want_relu) < tolerance, "{p:?} relu");
-            assert!(err(&got_add, &want_add) < tolerance, "{p:?} sum");
-            assert!(got_relu.contains(&0.0) && got_relu.iter().all(|&v| v >= 0.0));
-        }
-    }
-
     #[test]
     fn batched_abt_matches_the_backend_forward_and_backward() {
-        if !crate::backend::uses_host_kernels(&crate::training_device()) || !Arith::F32.available() {
+        if !crate::backend::uses_host_kernels(&crate::backend::training_device()) || !Arith::F32.available() {
             eprintln!("no host kernels here: skipped");
             return;
         }
-        let device = crate::training_device();
+        let device = crate::backend::training_device();
         let (b, m, n, k) = (2, 23, 35, 19);
         let x = Tensor::<3>::random([b, m, k], Distribution::Normal(0.0, 1.0), &device);
         let y = Tensor::<3>::random([b, n, k], Distribution::Normal(0.0, 1.0), &device);

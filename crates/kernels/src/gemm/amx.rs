@@ -19,7 +19,7 @@ use std::arch::x86_64::*;
 use rayon::prelude::*;
 
 use super::{Epilogue, Left, Out, Strided, for_each_block, to_bf16};
-use crate::ops::simd::{lane_mask, tile_masks};
+use crate::simd::{lane_mask, tile_masks};
 
 /// Depth of one tile product (bf16 elements), rows of an `A` tile, columns of a `B` tile.
 pub(crate) const TK: usize = 32;
@@ -27,51 +27,9 @@ pub(crate) const T: usize = 16;
 /// u16 values in one packed tile (16 rows x 64 bytes).
 pub(crate) const TILE: usize = T * TK;
 
-/// Whether the CPU has AMX-BF16 and the OS granted the tile state (asked once).
+/// Whether the CPU has AMX-BF16 and the OS granted the tile state ([`crate::cpu`]).
 pub fn available() -> bool {
-    static GRANTED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *GRANTED.get_or_init(|| cpu_has_amx_bf16() && request_tile_state())
-}
-
-#[cfg(target_arch = "x86_64")]
-fn cpu_has_amx_bf16() -> bool {
-    // CPUID leaf 7: EDX bit 22 is AMX-BF16, bit 24 AMX-TILE.
-    #[allow(unused_unsafe)]
-    // SAFETY: CPUID leaf 7 exists on every x86-64 CPU with AVX-512 (checked first).
-    let edx = std::is_x86_feature_detected!("avx512f").then(|| unsafe { __cpuid_count(7, 0) }.edx);
-    edx.is_some_and(|edx| edx >> 22 & 1 == 1 && edx >> 24 & 1 == 1)
-}
-
-#[cfg(not(target_arch = "x86_64"))]
-fn cpu_has_amx_bf16() -> bool {
-    false
-}
-
-/// `arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`: 0 when Linux grants the tile data.
-#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
-fn request_tile_state() -> bool {
-    const SYS_ARCH_PRCTL: i64 = 158;
-    const ARCH_REQ_XCOMP_PERM: i64 = 0x1023;
-    const XFEATURE_XTILEDATA: i64 = 18;
-    let ret: i64;
-    // SAFETY: a plain system call; it changes only this process's permitted xsave features.
-    unsafe {
-        asm!(
-            "syscall",
-            inlateout("rax") SYS_ARCH_PRCTL => ret,
-            in("rdi") ARCH_REQ_XCOMP_PERM,
-            in("rsi") XFEATURE_XTILEDATA,
-            lateout("rcx") _,
-            lateout("r11") _,
-            options(nostack),
-        );
-    }
-    ret == 0
-}
-
-#[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
-fn request_tile_state() -> bool {
-    false
+    crate::cpu::features().amx_bf16
 }
 
 /// Packs `b [k, n]` into column groups of 16, each `max(1, ceil(k / 32))` VNNI tiles (groups

@@ -14,21 +14,10 @@ use burn::backend::{Backend, Dispatch, backend_extension, tensor::FloatTensor};
 use burn::tensor::Tensor;
 use rayon::prelude::*;
 
+use super::sites::{Conv, ConvSites, Level};
 use super::{influence_row, positive_rows};
+use crate::gemm::{Arith, Epilogue, Left, Strided, matmul_new};
 use crate::host::{values, write};
-use crate::ops::gemm::{Arith, Epilogue, Left, Strided, matmul_new};
-
-/// One convolution's geometry as points: queries, supports, the `[queries, limit]` neighbour
-/// indices (`supports` marks an empty slot) and the kernel.
-#[derive(Debug, Clone)]
-pub struct ConvSites {
-    pub query: Vec<[f32; 3]>,
-    pub support: Vec<[f32; 3]>,
-    pub neighbors: Vec<u32>,
-    pub limit: usize,
-    pub kernel: Vec<[f32; 3]>,
-    pub extent: f32,
-}
 
 #[backend_extension(NdArray: cfg(feature = "ndarray"))]
 pub trait SiteAggregateOps: Backend {
@@ -66,18 +55,6 @@ pub fn kp_aggregate_sites(features: Tensor<2>, sites: Arc<ConvSites>) -> Tensor<
         features.into_dispatch(),
         sites,
     ))
-}
-
-/// One convolution's inputs as the per-query kernels read them.
-pub(crate) struct Conv<'a> {
-    pub sites: &'a ConvSites,
-    /// `[supports, c]`.
-    pub f: &'a [f32],
-    pub c: usize,
-    /// Whether each support's features sum above zero (the neighbours that count).
-    pub positive: Vec<bool>,
-    /// The kernel each query runs.
-    pub level: Level,
 }
 
 impl<'a> Conv<'a> {
@@ -138,20 +115,11 @@ pub fn kp_conv_sites(features: Tensor<2>, weights: Tensor<2>, sites: Arc<ConvSit
     ))
 }
 
-/// Which kernel runs.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub(crate) enum Level {
-    Portable,
-    /// The portable query compiled for AVX2 + FMA (256-bit vectors for its channel loops).
-    Avx2,
-    Avx512,
-}
-
 impl Level {
     fn best() -> Level {
         if super::avx512::available() {
             Level::Avx512
-        } else if crate::ops::gemm::avx2::available() {
+        } else if crate::gemm::avx2::available() {
             Level::Avx2
         } else {
             Level::Portable
@@ -253,7 +221,7 @@ mod tests {
             extent: 0.25,
         };
         let mut levels = vec![Level::Portable];
-        if crate::ops::gemm::avx2::available() {
+        if crate::gemm::avx2::available() {
             levels.push(Level::Avx2);
         }
         if super::super::avx512::available() {
@@ -311,7 +279,7 @@ mod tests {
         let f: Vec<f32> = (0..s * c).map(|_| rng.random_range(-0.5f32..1.0)).collect();
         let w: Vec<f32> = (0..15 * c * c_out).map(|_| rng.random_range(-0.3f32..0.3)).collect();
         let mut levels = vec![Level::Portable];
-        if crate::ops::gemm::avx2::available() {
+        if crate::gemm::avx2::available() {
             levels.push(Level::Avx2);
         }
         if super::super::avx512::available() {
@@ -322,7 +290,7 @@ mod tests {
                 let a = aggregate(&f, &sites, level);
                 let mut want = vec![0.0f32; q * c_out];
                 let (ab, bb) = (Strided::row_major(&a, 15 * c), Strided::row_major(&w, c_out));
-                crate::ops::gemm::matmul(arith, (q, c_out, 15 * c), ab, bb, &mut want, Epilogue::default());
+                crate::gemm::matmul(arith, (q, c_out, 15 * c), ab, bb, &mut want, Epilogue::default());
                 let got = convolve(&f, &w, c_out, &sites, level, arith);
                 assert_eq!(got, want, "{arith:?} {level:?}");
                 assert!(got.iter().any(|&v| v != 0.0));

@@ -117,7 +117,7 @@ fn softmax_backward_avx2(g: &mut [f32], y: &[f32]) {
 
 #[cfg(target_arch = "x86_64")]
 fn has_avx2() -> bool {
-    std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+    crate::cpu::features().avx2_fma
 }
 
 /// Softmax of one row in place.

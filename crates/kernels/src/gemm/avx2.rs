@@ -24,14 +24,7 @@ pub(super) const KC: usize = 256;
 
 /// Whether this CPU has AVX2 and FMA.
 pub(crate) fn available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
+    crate::cpu::features().avx2_fma
 }
 
 /// One 12 x 32 register tile (see `gemm::run_tile`): its `rows x cols` values as 6 x 16

@@ -62,21 +62,13 @@ enum Isa {
 impl Isa {
     /// Whether this CPU runs `arith` on `self`.
     fn runs(self, arith: Arith) -> bool {
-        #[cfg(target_arch = "x86_64")]
-        {
-            let avx512 = std::is_x86_feature_detected!("avx512f");
-            match (self, arith) {
-                (Isa::Avx2, Arith::F32) => avx2::available(),
-                (Isa::Avx512, Arith::F32) => avx512,
-                (Isa::Avx512, Arith::Bf16) => avx512 && std::is_x86_feature_detected!("avx512bf16"),
-                (Isa::Amx, Arith::Bf16) => amx::available(),
-                (Isa::Avx2, Arith::Bf16) | (Isa::Amx, Arith::F32) => false,
-            }
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        {
-            let _ = (self, arith);
-            false
+        let f = crate::cpu::features();
+        match (self, arith) {
+            (Isa::Avx2, Arith::F32) => f.avx2_fma,
+            (Isa::Avx512, Arith::F32) => f.avx512f,
+            (Isa::Avx512, Arith::Bf16) => f.avx512bf16,
+            (Isa::Amx, Arith::Bf16) => f.amx_bf16,
+            (Isa::Avx2, Arith::Bf16) | (Isa::Amx, Arith::F32) => false,
         }
     }
 
@@ -676,7 +668,7 @@ unsafe fn tile_rows<K: Kernel, const R: usize, const DIRECT: bool>(
     ep: Epilogue,
     col0: usize,
 ) {
-    let (m0, m1) = crate::ops::simd::tile_masks(out.cols);
+    let (m0, m1) = crate::simd::tile_masks(out.cols);
     let mut acc = [[_mm512_setzero_ps(); 2]; R];
     // SAFETY: the caller's contract; every access to `c` and the bias is masked to the
     // tile's columns.

@@ -15,7 +15,7 @@ use std::arch::x86_64::*;
 
 use super::packed::{Head, Rows};
 #[cfg(target_arch = "x86_64")]
-use crate::ops::gemm::avx2::{lanes, load, store};
+use crate::gemm::avx2::{lanes, load, store};
 
 /// Query rows of a micro-tile.
 const MR: usize = 6;
@@ -23,7 +23,7 @@ const MR: usize = 6;
 /// Columns of a score tile and of an output tile (two vectors), and of a key panel.
 pub const TILE: usize = 16;
 
-pub(crate) use crate::ops::gemm::avx2::available;
+pub(crate) use crate::gemm::avx2::available;
 
 /// A block of query rows attends to `head` (keys in [`TILE`]-column panels; see [`Rows`]).
 ///

@@ -18,7 +18,7 @@ use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::{Autodiff, Backend, Dispatch, TensorMetadata, backend_extension, tensor::FloatTensor};
 use burn::tensor::{FloatDType, Shape, Tensor};
 
-use crate::ops::softmax::FusedSoftmaxOps;
+use crate::softmax::FusedSoftmaxOps;
 
 mod amx;
 mod avx2;
@@ -149,7 +149,7 @@ mod host {
         }
     }
     use crate::host::{read, values, write};
-    use crate::ops::simd::{softmax_backward_row, softmax_row};
+    use crate::simd::{softmax_backward_row, softmax_row};
 
     /// A pointer the (pair, head) tasks share; each writes its own disjoint blocks.
     #[derive(Clone, Copy)]
@@ -515,7 +515,7 @@ pub fn attention(
 mod tests {
     use burn::tensor::{Distribution, Tensor};
 
-    use crate::ops::softmax::masked_softmax;
+    use crate::softmax::masked_softmax;
 
     /// The attention from reshapes, swaps, batched matmuls and the masked softmax.
     fn reference(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, heads: usize, lengths: &[usize]) -> Tensor<3> {
@@ -530,7 +530,7 @@ mod tests {
 
     #[test]
     fn matches_the_composed_attention_forward_and_backward() {
-        let device = crate::training_device();
+        let device = crate::backend::training_device();
         let (b, n, m, d, heads) = (2, 7, 9, 12, 3);
         let lengths = [9, 5];
         let rand = |rows: usize| Tensor::<3>::random([b, rows, d], Distribution::Normal(0.0, 1.0), &device);
@@ -663,7 +663,7 @@ mod tests {
     #[test]
     fn inference_blocks_match_the_composed_attention() {
         // 150 queries: two full row blocks and a partial one, without the saved probabilities.
-        let device = crate::inference_device();
+        let device = crate::backend::inference_device();
         let (b, n, m, d, heads) = (2, 150, 80, 16, 4);
         let lengths = [61, 80];
         let rand = |rows: usize| Tensor::<3>::random([b, rows, d], Distribution::Normal(0.0, 1.0), &device);

@@ -1,4 +1,4 @@
-//! `cargo bench -p superreg-model --bench kernels`: the transformer's products at the 3DMatch
+//! `cargo bench -p superreg-kernels --bench kernels`: the transformer's products at the 3DMatch
 //! model's sizes (1,445 superpoints a cloud, or `KERNELS_N`; d = 256, 8 heads, d_ff = 1,024) on the inference
 //! device, as milliseconds and GFLOP/s: a linear layer, the feed-forward's first layer and
 //! one multi-head attention. The arithmetic ceiling of the machine is the yardstick (see
@@ -13,11 +13,11 @@ mod timing;
 use timing::median_ms;
 
 use burn::tensor::{Distribution, Tensor};
-use superreg_model::init::Seeder;
-use superreg_model::ops::attention::attention;
-use superreg_model::ops::gemm::{self, Arith, Epilogue, Strided};
-use superreg_model::precision::{Precision, linear};
-use superreg_model::{BACKEND, inference_device};
+use superreg_kernels::attention::attention;
+use superreg_kernels::gemm::{self, Arith, Epilogue, Strided};
+use superreg_kernels::init::Seeder;
+use superreg_kernels::precision::{Precision, linear};
+use superreg_kernels::{BACKEND, inference_device};
 
 fn main() {
     // `KERNELS_N=512` for the ModelNet model's superpoints (its d_ff is the same).

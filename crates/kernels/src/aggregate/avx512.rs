@@ -7,18 +7,11 @@
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
 
-use super::inference::Conv;
+use super::sites::Conv;
 
 /// Whether the CPU runs this kernel.
 pub fn available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx512f")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
+    crate::cpu::features().avx512f
 }
 
 /// Kernel sizes this kernel is built for: KPConv's 15-point disposition, the size of every
@@ -81,7 +74,7 @@ pub unsafe fn query(conv: &Conv, q: usize, row: &mut [f32], scratch: &mut [f32],
     let inv = _mm512_set1_ps(1.0 / count.max(1) as f32);
     let (fp, hp, out) = (f.as_ptr(), scratch.as_ptr(), row.as_mut_ptr());
     for c0 in (0..c).step_by(16) {
-        let mask = crate::ops::simd::lane_mask(c - c0);
+        let mask = crate::simd::lane_mask(c - c0);
         let mut acc = [zero; KP];
         for (n, &j) in slots.iter().enumerate() {
             // SAFETY: channels c0.. of row j, masked to the row's end; influences of slot n.
