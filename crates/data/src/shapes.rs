@@ -9,7 +9,7 @@ use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use superreg_geometry::PointCloud;
-use superreg_geometry::io::off::Mesh;
+use superreg_geometry::mesh::Mesh;
 use superreg_geometry::mesh::sample_surface;
 use superreg_geometry::transform::Rigid;
 

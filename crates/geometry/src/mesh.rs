@@ -6,7 +6,13 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::cloud::PointCloud;
 use crate::error::Error;
-use crate::io::off::Mesh;
+
+/// A triangle mesh (what `io::off` reads).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Mesh {
+    pub vertices: Vec<[f32; 3]>,
+    pub triangles: Vec<[u32; 3]>,
+}
 
 fn sub(a: [f32; 3], b: [f32; 3]) -> [f64; 3] {
     [(a[0] - b[0]) as f64, (a[1] - b[1]) as f64, (a[2] - b[2]) as f64]

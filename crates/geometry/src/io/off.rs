@@ -8,19 +8,13 @@
 use super::bytes::{count, number, utf8};
 use crate::cloud::PointCloud;
 use crate::error::ParseError;
-use crate::mesh::sample_surface;
+use crate::mesh::{Mesh, sample_surface};
 
 /// Points sampled, area-weighted, on the surface of a mesh read as a point cloud: dense enough
 /// that the automatic grid, not the sample, sets the detail of any mesh.
 pub const MESH_SAMPLES: usize = 100_000;
 /// Seed of that sample when nothing else chooses one, so a file always reads the same.
 pub const MESH_SEED: u64 = 0;
-
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct Mesh {
-    pub vertices: Vec<[f32; 3]>,
-    pub triangles: Vec<[u32; 3]>,
-}
 
 pub fn parse(bytes: &[u8]) -> Result<Mesh, ParseError> {
     let text = utf8(bytes)?;
