@@ -193,3 +193,17 @@ pub fn eval_run(req: &EvalRequest) -> Result<Evaluation> {
         files,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    /// The report comes back from `report.json` as the file holds it: serde_json parses floats
+    /// exactly (its `float_roundtrip` feature; by default this value came back one ulp off,
+    /// so the Python package's report differed from the file in the last digit).
+    #[test]
+    fn reports_read_back_bit_for_bit() {
+        for v in [0.002464995333333334f64, 0.1 + 0.2, 1.0 / 3.0, 6.02214076e23, 5e-324] {
+            let back: f64 = serde_json::from_str(&serde_json::to_string(&v).unwrap()).unwrap();
+            assert_eq!(back.to_bits(), v.to_bits(), "{v:e}");
+        }
+    }
+}
