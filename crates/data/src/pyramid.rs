@@ -27,7 +27,7 @@ pub struct PyramidConfig {
 
 impl PyramidConfig {
     pub fn grid_size(&self, level: usize) -> f32 {
-        self.first_subsampling_dl * (1u32 << level) as f32
+        superreg_geometry::voxel::level_grid(self.first_subsampling_dl as f64, level) as f32
     }
     pub fn radius(&self, level: usize) -> f32 {
         self.conv_radius * self.grid_size(level)

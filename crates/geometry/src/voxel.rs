@@ -89,6 +89,13 @@ fn group_sorted<K: PartialEq>(sorted: &[(K, u32)]) -> VoxelGroups {
 }
 
 /// A voxel size is usable when it is positive and finite.
+/// The grid of pyramid level `level` when level 0's is `first`: doubled at each level (KPConv's
+/// rule, and the one place it is written: the pyramid, the backbone's kernel radii and the
+/// config's defaults all call this).
+pub fn level_grid(first: f64, level: usize) -> f64 {
+    first * 2f64.powi(level as i32)
+}
+
 pub fn check_voxel_size(dl: f32) -> Result<(), String> {
     if dl.is_finite() && dl > 0.0 {
         Ok(())

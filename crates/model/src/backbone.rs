@@ -43,7 +43,6 @@ pub struct BackboneConfig {
     pub conv_radius: f64,
     pub kp_extent: f64,
     pub num_kernel_points: usize,
-    pub seed: u64,
 }
 
 impl BackboneConfig {
@@ -87,13 +86,9 @@ impl BackboneConfig {
             .collect()
     }
 
-    pub fn init(&self, device: &Device) -> Backbone {
-        let mut seeder = Seeder::new(self.seed);
-        let blocks = self
-            .plan()
-            .into_iter()
-            .map(|p| p.init(self, &mut seeder, device))
-            .collect();
+    /// The backbone with its weights drawn from `seeder`.
+    pub fn init(&self, seeder: &mut Seeder, device: &Device) -> Backbone {
+        let blocks = self.plan().into_iter().map(|p| p.init(self, seeder, device)).collect();
         Backbone {
             blocks,
             precision: Precision::F32,
@@ -112,7 +107,7 @@ struct BlockPlan {
 impl BlockPlan {
     fn init(&self, cfg: &BackboneConfig, seeder: &mut Seeder, device: &Device) -> Block {
         let seed = seeder.next_seed();
-        let dl = cfg.first_subsampling_dl * (1u64 << self.level) as f64;
+        let dl = superreg_geometry::voxel::level_grid(cfg.first_subsampling_dl, self.level);
         let conv = |i: usize, o: usize| {
             KpConvConfig {
                 in_channels: i,

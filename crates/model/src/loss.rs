@@ -23,17 +23,77 @@ pub enum TransformL1 {
     Release,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// The losses' weights and InfoNCE radii: the `[loss]` section of a config as it is. Keys left
+/// out take the paper's values (weights 1 / 0.1 / 1); radii left out are 2 and 4 superpoint
+/// grid cells ([`LossConfig::radii`], the ModelNet and 3DMatch values).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct LossConfig {
+    /// `paper` (the L1 norm over x, y, z, averaged over points) or `release` (averaged over
+    /// the coordinates too: a third of the paper's weight).
     pub transform_l1: TransformL1,
     pub transform_weight: f64,
     pub feature_weight: f64,
     pub overlap_weight: f64,
     /// InfoNCE positive radius: an anchor counts when its nearest target superpoint under the
     /// ground-truth pose is closer than this.
-    pub positive_radius: f64,
+    pub positive_radius: Option<f64>,
     /// Other targets within this radius of the anchor are neither positive nor negative.
-    pub negative_radius: f64,
+    pub negative_radius: Option<f64>,
+}
+
+impl Default for LossConfig {
+    fn default() -> Self {
+        Self {
+            transform_l1: TransformL1::Paper,
+            transform_weight: 1.0,
+            feature_weight: 0.1,
+            overlap_weight: 1.0,
+            positive_radius: None,
+            negative_radius: None,
+        }
+    }
+}
+
+/// InfoNCE's radii on a given superpoint grid.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Radii {
+    pub positive: f64,
+    pub negative: f64,
+}
+
+impl LossConfig {
+    /// The radii on a superpoint grid of `cell`: the configured ones, or 2 cells and twice
+    /// the positive radius.
+    pub fn radii(&self, cell: f64) -> Radii {
+        let positive = self.positive_radius.unwrap_or(2.0 * cell);
+        Radii {
+            positive,
+            negative: self.negative_radius.unwrap_or(2.0 * positive),
+        }
+    }
+
+    /// Non-negative weights, positive radii; the error names the key (`loss.<key>`).
+    pub fn validate(&self) -> Result<(), String> {
+        for (v, k) in [
+            (self.transform_weight, "transform_weight"),
+            (self.feature_weight, "feature_weight"),
+            (self.overlap_weight, "overlap_weight"),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(format!("loss.{k}: must be a non-negative number, got {v}"));
+            }
+        }
+        for (r, k) in [
+            (self.positive_radius, "positive_radius"),
+            (self.negative_radius, "negative_radius"),
+        ] {
+            if let Some(r) = r.filter(|r| !(r.is_finite() && *r > 0.0)) {
+                return Err(format!("loss.{k}: must be a positive number, got {r}"));
+            }
+        }
+        Ok(())
+    }
 }
 
 /// Ground truth of a batch.
@@ -120,7 +180,7 @@ pub fn overlap_loss(sp: &Superpoints, labels: &[Vec<f32>]) -> Tensor<1> {
 
 /// InfoNCE from source anchors to target superpoints under the ground-truth pose, averaged
 /// over anchors then over pairs (pairs without a valid anchor are skipped).
-pub fn feature_loss(nce: &InfoNce, out: &ModelOutput, poses: &[Rigid], cfg: &LossConfig) -> Tensor<1> {
+pub fn feature_loss(nce: &InfoNce, out: &ModelOutput, poses: &[Rigid], radii: Radii) -> Tensor<1> {
     let device = out.src.feats.device();
     let w = nce.w();
     let d = w.dims()[0];
@@ -130,10 +190,7 @@ pub fn feature_loss(nce: &InfoNce, out: &ModelOutput, poses: &[Rigid], cfg: &Los
         let moved: Vec<[f32; 3]> = out.src.host_points(b).iter().map(|p| pose.apply_f32(p)).collect();
         let tgt = out.tgt.host_points(b);
         let index = KdIndex::new(&tgt);
-        let (rp2, rn2) = (
-            (cfg.positive_radius.powi(2)) as f32,
-            (cfg.negative_radius.powi(2)) as f32,
-        );
+        let (rp2, rn2) = ((radii.positive.powi(2)) as f32, (radii.negative.powi(2)) as f32);
         let mut anchors = Vec::new();
         let mut positives = Vec::new();
         let mut excluded = vec![false; m * n];
@@ -154,7 +211,7 @@ pub fn feature_loss(nce: &InfoNce, out: &ModelOutput, poses: &[Rigid], cfg: &Los
         if anchors.is_empty() {
             tracing::warn!(
                 "InfoNCE: pair {b} has no source superpoint within the positive radius {} of a target one under the ground truth; it adds no feature loss",
-                cfg.positive_radius
+                radii.positive
             );
             continue;
         }
@@ -186,9 +243,10 @@ pub fn feature_loss(nce: &InfoNce, out: &ModelOutput, poses: &[Rigid], cfg: &Los
 }
 
 /// All losses and their weighted total.
-pub fn losses(nce: &InfoNce, out: &ModelOutput, targets: &Targets, cfg: &LossConfig) -> Losses {
+/// The weighted losses of a batch, InfoNCE at `radii` (see [`LossConfig::radii`]).
+pub fn losses(nce: &InfoNce, out: &ModelOutput, targets: &Targets, cfg: &LossConfig, radii: Radii) -> Losses {
     let transform = transform_loss(out, &targets.poses, cfg.transform_l1);
-    let feature = feature_loss(nce, out, &targets.poses, cfg);
+    let feature = feature_loss(nce, out, &targets.poses, radii);
     let overlap_src = overlap_loss(&out.src, &targets.src_overlap);
     let overlap_tgt = overlap_loss(&out.tgt, &targets.tgt_overlap);
     let total = transform.clone() * cfg.transform_weight

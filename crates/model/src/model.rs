@@ -32,11 +32,8 @@ impl ModelConfig {
     pub fn init(&self, device: &Device) -> RegistrationModel {
         let mut seeder = Seeder::new(self.seed);
         let d = self.transformer.d_model;
-        let backbone = BackboneConfig {
-            seed: seeder.next_seed(),
-            ..self.backbone.clone()
-        }
-        .init(device);
+        // The backbone draws from a stream of its own, seeded by the model's first draw.
+        let backbone = self.backbone.init(&mut Seeder::new(seeder.next_seed()), device);
         // The seeder's draws keep their order: projection, transformer, overlap, InfoNCE.
         let feat_proj = seeder.linear(self.backbone.out_dim(), d, true, device);
         let transformer = self.transformer.init(&mut seeder, device);

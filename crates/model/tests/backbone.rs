@@ -25,7 +25,6 @@ fn config() -> (BackboneConfig, PyramidConfig) {
         conv_radius: 2.5,
         kp_extent: 2.0,
         num_kernel_points: 15,
-        seed: 3,
     };
     let p = PyramidConfig {
         first_subsampling_dl: 0.1,
@@ -67,7 +66,7 @@ fn features(points: &[[f32; 3]], shift: [f32; 3], b: &BackboneConfig, p: &Pyrami
             LevelInput::new(&pts, &s.neighbors, s.neighbor_limit, pools, s.lengths.clone(), &device)
         })
         .collect();
-    let net = b.init(&device);
+    let net = b.init(&mut superreg_kernels::init::Seeder::new(3), &device);
     let out: Tensor<2> = net.forward(&levels);
     let [n, c] = out.dims();
     assert_eq!(c, b.out_dim());

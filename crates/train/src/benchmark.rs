@@ -57,7 +57,7 @@ pub fn run_pairs(
         let p = prepare(dataset, &items, &pcfg, overlap_radius)?;
         Ok((p, clock.elapsed().as_secs_f64()))
     };
-    let inlier_radius = cfg.loss_radii().0;
+    let inlier_radius = cfg.loss_radii().positive;
     let mut out = Vec::with_capacity(dataset.len());
     prefetch(
         dataset.len().div_ceil(bs),

@@ -10,7 +10,7 @@ use superreg_geometry::ransac::RansacConfig;
 use superreg_kernels::precision::Precision;
 use superreg_model::backbone::{BackboneConfig, BlockKind};
 use superreg_model::filter::{Filter, FilterKind};
-use superreg_model::loss::TransformL1;
+use superreg_model::loss::{LossConfig, Radii};
 use superreg_model::matching::{MatcherConfig, MatcherKind};
 use superreg_model::transformer::TransformerConfig;
 use superreg_model::{HeadConfig, ModelConfig};
@@ -33,7 +33,7 @@ pub struct Config {
     /// What to train and evaluate on; `train` and `eval` need it, `bench` does not.
     pub dataset: Option<DatasetSection>,
     #[serde(default)]
-    pub loss: LossSection,
+    pub loss: LossConfig,
     #[serde(default)]
     pub optimizer: OptimizerSection,
     #[serde(default)]
@@ -59,34 +59,6 @@ pub enum Refine {
 pub struct RegisterSection {
     /// Refine the network's estimate: `none` or `icp` (point-to-plane, two stages).
     pub refine: Refine,
-}
-
-/// Loss weights and the InfoNCE radii (method-notes §2). Radii left out are 2 and 4 superpoint
-/// grid cells (the ModelNet and 3DMatch values).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct LossSection {
-    /// `paper` (the L1 norm over x, y, z, averaged over points) or `release` (averaged over
-    /// the coordinates too: a third of the paper's weight).
-    pub transform_l1: TransformL1,
-    pub transform_weight: f64,
-    pub feature_weight: f64,
-    pub overlap_weight: f64,
-    pub positive_radius: Option<f64>,
-    pub negative_radius: Option<f64>,
-}
-
-impl Default for LossSection {
-    fn default() -> Self {
-        Self {
-            transform_l1: TransformL1::Paper,
-            transform_weight: 1.0,
-            feature_weight: 0.1,
-            overlap_weight: 1.0,
-            positive_radius: None,
-            negative_radius: None,
-        }
-    }
 }
 
 /// How the learning rate moves over a run (per iteration, after the warm-up).
@@ -385,10 +357,9 @@ impl PreprocessingConfig {
         (self.first_subsampling_dl == FirstGrid::Auto).then(|| self.auto_points.unwrap_or(DEFAULT_AUTO_POINTS))
     }
 
-    /// The grid size of level `level` in model units: the one place the `dl * 2^l` rule lives
-    /// in the config.
+    /// The grid size of level `level` in model units.
     pub fn grid_at(&self, level: usize) -> f64 {
-        self.grid() * 2f64.powi(level as i32)
+        superreg_geometry::voxel::level_grid(self.grid(), level)
     }
 }
 
@@ -548,24 +519,10 @@ impl Config {
     }
 
     /// The model crate's loss settings: `[loss]` with its radii resolved.
-    pub fn loss_config(&self) -> superreg_model::loss::LossConfig {
-        let (positive_radius, negative_radius) = self.loss_radii();
-        let l = &self.loss;
-        superreg_model::loss::LossConfig {
-            transform_l1: l.transform_l1,
-            transform_weight: l.transform_weight,
-            feature_weight: l.feature_weight,
-            overlap_weight: l.overlap_weight,
-            positive_radius,
-            negative_radius,
-        }
-    }
-
-    /// InfoNCE radii: the config's, or 2 and 4 superpoint grid cells.
-    pub fn loss_radii(&self) -> (f64, f64) {
-        let cell = self.preprocessing.grid_at(self.preprocessing.num_levels - 1);
-        let rp = self.loss.positive_radius.unwrap_or(2.0 * cell);
-        (rp, self.loss.negative_radius.unwrap_or(2.0 * rp))
+    /// InfoNCE radii on the superpoint grid (the coarsest level's).
+    pub fn loss_radii(&self) -> Radii {
+        self.loss
+            .radii(self.preprocessing.grid_at(self.preprocessing.num_levels - 1))
     }
 
     /// Every key whose value differs between `self` and `other` among those that shape a
@@ -687,22 +644,7 @@ impl Config {
         if let Some(d) = &self.dataset {
             d.benchmark().validate()?;
         }
-        let l = &self.loss;
-        for (v, k) in [
-            (l.transform_weight, "transform_weight"),
-            (l.feature_weight, "feature_weight"),
-            (l.overlap_weight, "overlap_weight"),
-        ] {
-            if !(v.is_finite() && v >= 0.0) {
-                bail!("loss.{k}: must be a non-negative number, got {v}");
-            }
-        }
-        if let Some(r) = l.positive_radius {
-            positive(r, "loss.positive_radius")?;
-        }
-        if let Some(r) = l.negative_radius {
-            positive(r, "loss.negative_radius")?;
-        }
+        self.loss.validate().map_err(anyhow::Error::msg)?;
         let o = &self.optimizer;
         positive(o.lr, "optimizer.lr")?;
         positive(o.epsilon, "optimizer.epsilon")?;
@@ -787,7 +729,6 @@ impl Config {
                 conv_radius: p.conv_radius,
                 kp_extent: p.kp_extent,
                 num_kernel_points: m.num_kernel_points,
-                seed: 0,
             },
             transformer: TransformerConfig {
                 d_model: m.d_model,
@@ -981,6 +922,12 @@ mod tests {
         for (line, key) in m.iter().zip(["matcher.kind", "model.d_model", "training.batch_size"]) {
             assert!(line.starts_with(key), "{m:?}");
         }
-        assert_eq!(base.loss_radii(), (2.0 * 0.1, 4.0 * 0.1));
+        assert_eq!(
+            base.loss_radii(),
+            Radii {
+                positive: 2.0 * 0.1,
+                negative: 4.0 * 0.1
+            }
+        );
     }
 }

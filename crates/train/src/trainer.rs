@@ -226,7 +226,13 @@ impl Trainer {
             src_overlap: p.src_labels.clone(),
             tgt_overlap: p.tgt_labels.clone(),
         };
-        let l = losses(&self.model.info_nce, &out, &targets, &self.cfg.loss_config());
+        let l = losses(
+            &self.model.info_nce,
+            &out,
+            &targets,
+            &self.cfg.loss,
+            self.cfg.loss_radii(),
+        );
         // What the step logs, gathered on the device and read once after the backward pass
         // (on a GPU every read is a synchronisation): the loss terms, the poses, the norm.
         let logged = Tensor::cat(

@@ -7,7 +7,7 @@ use superreg_data::pyramid::{Pyramid, PyramidConfig, build_pyramid, stack};
 use superreg_geometry::overlap::overlap_masks;
 use superreg_geometry::transform::Rigid;
 use superreg_model::backbone::{BackboneConfig, BlockKind, LevelInput};
-use superreg_model::loss::{LossConfig, Losses, Targets, losses};
+use superreg_model::loss::{LossConfig, Losses, Radii, Targets, losses};
 use superreg_model::output::{ModelOutput, Superpoints};
 use superreg_model::transformer::TransformerConfig;
 use superreg_model::{Batch, HeadConfig, ModelConfig, RegistrationModel};
@@ -21,7 +21,6 @@ pub fn configs() -> (ModelConfig, PyramidConfig) {
         conv_radius: 2.75,
         kp_extent: 2.0,
         num_kernel_points: 15,
-        seed: 0,
     };
     let pyramid = PyramidConfig {
         first_subsampling_dl: 0.08,
@@ -120,13 +119,15 @@ pub fn targets(out: &ModelOutput, poses: &[Rigid]) -> Targets {
 
 /// The paper's loss weights at this test's scale.
 pub fn loss_of(model: &RegistrationModel, out: &ModelOutput, poses: &[Rigid]) -> Losses {
-    let lcfg = LossConfig {
-        transform_l1: Default::default(),
-        transform_weight: 1.0,
-        feature_weight: 0.1,
-        overlap_weight: 1.0,
-        positive_radius: 0.2,
-        negative_radius: 0.4,
+    let radii = Radii {
+        positive: 0.2,
+        negative: 0.4,
     };
-    losses(&model.info_nce, out, &targets(out, poses), &lcfg)
+    losses(
+        &model.info_nce,
+        out,
+        &targets(out, poses),
+        &LossConfig::default(),
+        radii,
+    )
 }
