@@ -342,7 +342,7 @@ fn train_writes_a_summary_and_names_it_last() {
     assert!(j["seconds"].as_f64().unwrap() > 0.0);
     assert_eq!(j["run_dir"], s(&run_dir));
     let resolved = superreg_train::config::Config::load(&run_dir.join("config.toml")).unwrap();
-    assert_eq!(resolved.model.d_model, 16);
+    assert_eq!(resolved.model.transformer.d_model, 16);
     eval_and_register_agree(&resolved, &run_dir, &j);
     // Unknown keys and bad values fail with the key's name.
     let bad = run(

@@ -10,22 +10,20 @@ mod timing;
 use timing::median_ms;
 
 use burn::tensor::{Distribution, Tensor};
-use superreg_geometry::ransac::RansacConfig;
-use superreg_model::filter::Filter;
+use superreg_model::filter::{Filter, FilterConfig};
 use superreg_model::{BACKEND, HeadConfig, inference_device, training_device};
 
 fn main() {
     let (b, m, n, d) = (4, 1000, 1000, 256);
     println!("backend {BACKEND}, B = {b}, M' = N' = {m}, d = {d}");
     let lengths = vec![m; b];
-    let run = |filter: Filter, train: bool, repeats: usize| {
+    let run = |filters: FilterConfig, train: bool, repeats: usize| {
         let device = if train { training_device() } else { inference_device() };
         let head = HeadConfig {
-            filter,
-            train_filter: filter,
+            filters,
             ..Default::default()
         }
-        .init(&device);
+        .init(0, &device);
         let fx = Tensor::<3>::random([b, m, d], Distribution::Normal(0.0, 1.0), &device);
         let fy = Tensor::<3>::random([b, n, d], Distribution::Normal(0.0, 1.0), &device);
         let px = Tensor::<3>::random([b, m, 3], Distribution::Uniform(-1.0, 1.0), &device);
@@ -53,30 +51,24 @@ fn main() {
         black_box(superreg_kernels::softmax::softmax(scores.clone(), 2));
     });
     println!("context: F_x F_y^T matmul {mm:.1} ms, softmax over [4, 1000, 1000] {sm:.1} ms");
-    let train = run(Filter::default(), true, 9);
+    let train = run(FilterConfig::default(), true, 9);
     println!("matcher + top-15 % + Kabsch, forward + backward: {train:.1} ms");
-    let infer = run(Filter::default(), false, 9);
+    let infer = run(FilterConfig::default(), false, 9);
     println!("matcher + top-15 % + Kabsch, inference: {infer:.1} ms");
-    let ransac = Filter::Ransac {
-        ransac: RansacConfig {
-            iterations: 1000,
-            inlier_threshold: 0.1,
-            seed: 0,
-        },
-        top_k: None,
+    let ransac = FilterConfig {
+        filter: Filter::Ransac,
+        ransac_iterations: 1000,
+        ransac_threshold: 0.1,
+        ..Default::default()
     };
     let r = run(ransac, false, 5);
     println!(
         "matcher + RANSAC (1,000 iterations, all correspondences), inference: {r:.1} ms ({:.2}x)",
         r / infer
     );
-    let ransac15 = Filter::Ransac {
-        ransac: RansacConfig {
-            iterations: 1000,
-            inlier_threshold: 0.1,
-            seed: 0,
-        },
-        top_k: Some(0.15),
+    let ransac15 = FilterConfig {
+        ransac_top_k: Some(0.15),
+        ..ransac
     };
     let r15 = run(ransac15, false, 5);
     println!(

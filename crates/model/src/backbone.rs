@@ -35,17 +35,51 @@ pub enum BlockKind {
     Unary,
 }
 
-#[derive(Debug, Clone, PartialEq)]
+/// The encoder's keys of a config's `[model]` section (the transformer's sit beside them).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct BackboneConfig {
+    /// KPConv blocks: `simple`, `resnetb`, `resnetb_strided`, `unary`.
     pub architecture: Vec<BlockKind>,
+    /// The width the channel rule starts from (`simple` outputs half of it).
     pub first_feats_dim: usize,
-    pub first_subsampling_dl: f64,
-    pub conv_radius: f64,
-    pub kp_extent: f64,
+    #[serde(default = "default_kernel_points")]
     pub num_kernel_points: usize,
 }
 
+fn default_kernel_points() -> usize {
+    DEFAULT_KERNEL_POINTS
+}
+
+/// Where the kernels sit: the pyramid's level-0 grid and the radii in multiples of each
+/// level's grid. Taken from a config's `[preprocessing]`, which the pyramid reads too.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KernelGeometry {
+    /// The level-0 grid in model units (level `l` uses [`superreg_geometry::voxel::level_grid`]).
+    pub first_subsampling_dl: f64,
+    /// The neighbourhood radius.
+    pub conv_radius: f64,
+    /// The kernel points' influence extent.
+    pub kp_extent: f64,
+}
+
 impl BackboneConfig {
+    /// The checks of `[model]`'s encoder keys; the error names the key (`model.<key>`).
+    pub fn validate(&self) -> Result<(), String> {
+        if self.architecture.first() != Some(&BlockKind::Simple) {
+            return Err("model.architecture: must start with `simple` (the first block convolves the input)".into());
+        }
+        if self.first_feats_dim < 8 || !self.first_feats_dim.is_multiple_of(8) {
+            return Err(format!(
+                "model.first_feats_dim: must be a positive multiple of 8, got {}",
+                self.first_feats_dim
+            ));
+        }
+        if self.num_kernel_points == 0 {
+            return Err("model.num_kernel_points: must be at least 1".into());
+        }
+        Ok(())
+    }
+
     /// Levels the architecture visits (one more than its strided blocks).
     pub fn num_levels(&self) -> usize {
         1 + self
@@ -86,9 +120,13 @@ impl BackboneConfig {
             .collect()
     }
 
-    /// The backbone with its weights drawn from `seeder`.
-    pub fn init(&self, seeder: &mut Seeder, device: &Device) -> Backbone {
-        let blocks = self.plan().into_iter().map(|p| p.init(self, seeder, device)).collect();
+    /// The backbone with its kernels placed by `geometry` and its weights drawn from `seeder`.
+    pub fn init(&self, geometry: &KernelGeometry, seeder: &mut Seeder, device: &Device) -> Backbone {
+        let blocks = self
+            .plan()
+            .into_iter()
+            .map(|p| p.init(self, geometry, seeder, device))
+            .collect();
         Backbone {
             blocks,
             precision: Precision::F32,
@@ -105,16 +143,16 @@ struct BlockPlan {
 }
 
 impl BlockPlan {
-    fn init(&self, cfg: &BackboneConfig, seeder: &mut Seeder, device: &Device) -> Block {
+    fn init(&self, cfg: &BackboneConfig, geometry: &KernelGeometry, seeder: &mut Seeder, device: &Device) -> Block {
         let seed = seeder.next_seed();
-        let dl = superreg_geometry::voxel::level_grid(cfg.first_subsampling_dl, self.level);
+        let dl = superreg_geometry::voxel::level_grid(geometry.first_subsampling_dl, self.level);
         let conv = |i: usize, o: usize| {
             KpConvConfig {
                 in_channels: i,
                 out_channels: o,
                 num_kernel_points: cfg.num_kernel_points,
-                radius: cfg.conv_radius * dl,
-                extent: cfg.kp_extent * dl,
+                radius: geometry.conv_radius * dl,
+                extent: geometry.kp_extent * dl,
                 seed,
             }
             .init(device)

@@ -8,32 +8,99 @@ use superreg_geometry::ransac::RansacConfig;
 use crate::matching::Correspondences;
 use superreg_kernels::backend::uses_host_kernels;
 
-/// A filter by name (`[matcher] filter` and `train_filter` in a config); its parameters sit
-/// beside it in the config and complete it into a [`Filter`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+/// An outlier filter by name: `[matcher] filter` (at inference) and `train_filter`; its
+/// parameters are the other fields of [`FilterConfig`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
-pub enum FilterKind {
+pub enum Filter {
+    /// Keep the `top_k_fraction` with the highest weights (`floor(fraction K)`, at least
+    /// `min_keep`): the paper's correlation filter (15 %).
+    #[default]
     TopK,
+    /// Use every correspondence with its weight.
     None,
+    /// RANSAC on the correspondences (the `ransac_top_k` fraction of them when set); no
+    /// gradient.
     Ransac,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Filter {
-    /// Keep the `fraction` with the highest weights (`floor(fraction K)`, at least `min_keep`):
-    /// the paper's correlation filter (15 %).
-    TopK { fraction: f64, min_keep: usize },
-    /// Use every correspondence with its weight.
-    None,
-    /// RANSAC on the (optionally top-k filtered) correspondences; no gradient.
-    Ransac { ransac: RansacConfig, top_k: Option<f64> },
+/// The filters and their parameters: the keys of a config's `[matcher]` after the
+/// matcher's own. Keys left out take the paper's values (top 15 %) and RANSAC's defaults.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct FilterConfig {
+    /// At inference (`eval`, `register`, validation): the paper's Table 4 treats the filter
+    /// as an inference choice.
+    pub filter: Filter,
+    /// In training, i.e. on an autodiff device: `top_k` (the default; superreg's demo trains
+    /// better with it, BENCHMARKS.md) or `none` (the released code).
+    pub train_filter: Filter,
+    pub top_k_fraction: f64,
+    pub min_keep: usize,
+    pub ransac_iterations: usize,
+    /// A correspondence is an inlier when it lands closer than this (model units).
+    pub ransac_threshold: f64,
+    /// RANSAC on the top fraction only (absent: on all correspondences).
+    pub ransac_top_k: Option<f64>,
 }
 
-impl Default for Filter {
+impl Default for FilterConfig {
     fn default() -> Self {
-        Filter::TopK {
-            fraction: 0.15,
+        let r = RansacConfig::default();
+        Self {
+            filter: Filter::TopK,
+            train_filter: Filter::TopK,
+            top_k_fraction: 0.15,
             min_keep: 3,
+            ransac_iterations: r.iterations,
+            ransac_threshold: r.inlier_threshold,
+            ransac_top_k: None,
+        }
+    }
+}
+
+impl FilterConfig {
+    /// The checks of the filter keys; the error names the key (`matcher.<key>`).
+    pub fn validate(&self) -> Result<(), String> {
+        if self.train_filter == Filter::Ransac {
+            return Err(
+                "matcher.train_filter: \"ransac\" has no gradient; use \"top_k\" or \"none\" in training".into(),
+            );
+        }
+        if !(self.top_k_fraction > 0.0 && self.top_k_fraction <= 1.0) {
+            return Err(format!(
+                "matcher.top_k_fraction: must be in (0, 1], got {}",
+                self.top_k_fraction
+            ));
+        }
+        if let Some(f) = self.ransac_top_k.filter(|f| !(*f > 0.0 && *f <= 1.0)) {
+            return Err(format!("matcher.ransac_top_k: must be in (0, 1], got {f}"));
+        }
+        if !(self.ransac_threshold.is_finite() && self.ransac_threshold > 0.0) {
+            return Err(format!(
+                "matcher.ransac_threshold: must be a positive number, got {}",
+                self.ransac_threshold
+            ));
+        }
+        Ok(())
+    }
+
+    /// How many of `k` correspondences `filter` passes on, the highest-weighted first;
+    /// `None`: all of them, as they are.
+    pub fn kept(&self, filter: Filter, k: usize) -> Option<usize> {
+        match filter {
+            Filter::TopK => Some(top_k_count(k, self.top_k_fraction, self.min_keep)),
+            Filter::Ransac => self.ransac_top_k.map(|f| top_k_count(k, f, 3)),
+            Filter::None => None,
+        }
+    }
+
+    /// RANSAC's settings, drawing from `seed`.
+    pub fn ransac(&self, seed: u64) -> RansacConfig {
+        RansacConfig {
+            iterations: self.ransac_iterations,
+            inlier_threshold: self.ransac_threshold,
+            seed,
         }
     }
 }

@@ -9,7 +9,7 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 use superreg_geometry::ransac::ransac;
 use superreg_kernels::host::floats_f64;
 
-use crate::filter::{Filter, host_weights, keep_top, top_k_count};
+use crate::filter::{Filter, FilterConfig, host_weights, keep_top};
 use crate::kabsch::weighted_kabsch;
 use crate::matching::{
     Correspondences, MatcherConfig, MatcherKind, SinkhornParams, correlation, correspondences,
@@ -17,22 +17,29 @@ use crate::matching::{
 };
 use superreg_kernels::precision::Precision;
 
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+/// Matching and filtering: a config's `[matcher]` section, the matcher's keys then the
+/// filters'. It serialises flat; the train crate reads the section into the two parts.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
 pub struct HeadConfig {
+    #[serde(flatten)]
     pub matcher: MatcherConfig,
-    /// At inference (`eval`, `register`, validation): the paper's Table 4 treats the filter as
-    /// an inference choice.
-    pub filter: Filter,
-    /// In training, i.e. on an autodiff device (the released code trains without one;
-    /// superreg's demo trains better with the top-k filter, see BENCHMARKS.md).
-    pub train_filter: Filter,
+    #[serde(flatten)]
+    pub filters: FilterConfig,
 }
 
 impl HeadConfig {
-    pub fn init(&self, device: &Device) -> RegistrationHead {
+    /// The checks of `[matcher]`; the error names the key.
+    pub fn validate(&self) -> Result<(), String> {
+        self.matcher.validate()?;
+        self.filters.validate()
+    }
+
+    /// The head; RANSAC, when it filters, draws from `seed` (the same for every pair).
+    pub fn init(&self, seed: u64, device: &Device) -> RegistrationHead {
         RegistrationHead {
             sinkhorn: (self.matcher.kind == MatcherKind::Sinkhorn).then(|| SinkhornParams::new(device)),
             config: *self,
+            seed,
             precision: Precision::F32,
         }
     }
@@ -43,6 +50,9 @@ pub struct RegistrationHead {
     pub sinkhorn: Option<SinkhornParams>,
     #[module(skip)]
     pub config: HeadConfig,
+    /// RANSAC's seed.
+    #[module(skip)]
+    pub seed: u64,
     /// Of the correlation's product.
     #[module(skip)]
     pub precision: Precision,
@@ -133,9 +143,9 @@ impl RegistrationHead {
     ) -> HeadOutput {
         let cfg = &self.config;
         let filter = if fx.device().is_autodiff() {
-            cfg.train_filter
+            cfg.filters.train_filter
         } else {
-            cfg.filter
+            cfg.filters.filter
         };
         let clock = std::time::Instant::now();
         let from_scores = cfg.matcher.kind == MatcherKind::GlobalSoftmax
@@ -160,11 +170,9 @@ impl RegistrationHead {
         let pairs: Vec<PairMatches> = all
             .into_iter()
             .map(|a| {
-                let k = a.len();
-                let kept = match filter {
-                    Filter::TopK { fraction, min_keep } => keep_top(&a, top_k_count(k, fraction, min_keep)),
-                    Filter::Ransac { top_k: Some(f), .. } => keep_top(&a, top_k_count(k, f, 3)),
-                    Filter::None | Filter::Ransac { top_k: None, .. } => a.clone(),
+                let kept = match cfg.filters.kept(filter, a.len()) {
+                    Some(count) => keep_top(&a, count),
+                    None => a.clone(),
                 };
                 PairMatches { all: a, kept }
             })
@@ -174,8 +182,8 @@ impl RegistrationHead {
         }
         let matching_seconds = clock.elapsed().as_secs_f64();
         let (rotation, translation) = match filter {
-            Filter::Ransac { ransac: rc, .. } => self.ransac_poses(&pairs, px, py, rc),
-            _ => Self::kabsch_poses(&pairs, px, py),
+            Filter::Ransac => self.ransac_poses(&pairs, px, py, cfg.filters.ransac(self.seed)),
+            Filter::TopK | Filter::None => Self::kabsch_poses(&pairs, px, py),
         };
         HeadOutput {
             correlation: c,

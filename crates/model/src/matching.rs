@@ -28,7 +28,10 @@ pub enum MatcherKind {
     Sinkhorn,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// The matcher's keys of a config's `[matcher]` section; keys left out take the paper's
+/// global softmax.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct MatcherConfig {
     pub kind: MatcherKind,
     /// Multiplies `F_x F_y^T`; `None` means `1 / sqrt(d)`.
@@ -47,6 +50,16 @@ impl Default for MatcherConfig {
             sinkhorn_iterations: 3,
             sinkhorn_released_sign: false,
         }
+    }
+}
+
+impl MatcherConfig {
+    /// The checks of the matcher's keys; the error names the key (`matcher.<key>`).
+    pub fn validate(&self) -> Result<(), String> {
+        if self.scale.is_some_and(|s| !(s.is_finite() && s > 0.0)) {
+            return Err("matcher.scale: must be a positive number".into());
+        }
+        Ok(())
     }
 }
 

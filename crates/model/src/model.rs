@@ -9,7 +9,7 @@ use burn::module::Module;
 use burn::nn::Linear;
 use burn::tensor::{Device, Tensor, TensorData};
 
-use crate::backbone::{Backbone, BackboneConfig, LevelInput};
+use crate::backbone::{Backbone, BackboneConfig, KernelGeometry, LevelInput};
 use crate::head::{HeadConfig, RegistrationHead};
 use crate::info_nce::InfoNce;
 use crate::output::{ModelOutput, Superpoints};
@@ -20,6 +20,7 @@ use superreg_kernels::precision::Precision;
 #[derive(Debug, Clone, PartialEq)]
 pub struct ModelConfig {
     pub backbone: BackboneConfig,
+    pub kernels: KernelGeometry,
     pub transformer: TransformerConfig,
     pub head: HeadConfig,
     pub seed: u64,
@@ -33,7 +34,9 @@ impl ModelConfig {
         let mut seeder = Seeder::new(self.seed);
         let d = self.transformer.d_model;
         // The backbone draws from a stream of its own, seeded by the model's first draw.
-        let backbone = self.backbone.init(&mut Seeder::new(seeder.next_seed()), device);
+        let backbone = self
+            .backbone
+            .init(&self.kernels, &mut Seeder::new(seeder.next_seed()), device);
         // The seeder's draws keep their order: projection, transformer, overlap, InfoNCE.
         let feat_proj = seeder.linear(self.backbone.out_dim(), d, true, device);
         let transformer = self.transformer.init(&mut seeder, device);
@@ -41,7 +44,7 @@ impl ModelConfig {
             feat_proj,
             transformer,
             overlap: seeder.linear(d, 1, true, device),
-            head: self.head.init(device),
+            head: self.head.init(self.seed, device),
             info_nce: InfoNce::new(d, &mut seeder, device),
             backbone,
             d_model: d,

@@ -3,14 +3,19 @@
 //! post-self-attention states) and a ReLU feed-forward, shared by both clouds, then a final
 //! LayerNorm. The encoding is added to queries, keys and values.
 
+mod attention;
+mod feed_forward;
+
+pub use attention::{Attention, AttentionConfig};
+pub use feed_forward::{FeedForward, FeedForwardConfig};
+
 use burn::module::Module;
-use burn::nn::{LayerNorm, LayerNormConfig, Linear};
+use burn::nn::{LayerNorm, LayerNormConfig};
 use burn::tensor::{Device, Tensor, TensorData};
 
-use superreg_kernels::attention::attention;
 use superreg_kernels::init::Seeder;
 use superreg_kernels::layer_norm::{EPSILON, layer_norm};
-use superreg_kernels::precision::{Precision, linear, linear_add, linear_relu};
+use superreg_kernels::precision::Precision;
 
 /// `PositionEmbeddingCoordsSine(3, d)`: per axis `f = d / 3 / 2 * 2` features
 /// `[sin(x / t_0), cos(x / t_1), sin(x / t_2), ...]` with `t_k = 10000^(2 floor(k / 2) / f)`
@@ -36,11 +41,16 @@ pub fn sine_encoding(xyz: Tensor<3>, d_model: usize) -> Tensor<3> {
     }
 }
 
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// The transformer's keys of a config's `[model]` section; keys left out take the paper's
+/// values (d = 256, 8 heads, 1024 hidden, 6 layers).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct TransformerConfig {
     pub d_model: usize,
     pub heads: usize,
+    /// The feed-forward's hidden width.
     pub d_ff: usize,
+    #[serde(rename = "transformer_layers")]
     pub layers: usize,
 }
 
@@ -55,61 +65,41 @@ impl Default for TransformerConfig {
     }
 }
 
-/// Multi-head scaled dot-product attention (torch's `nn.MultiheadAttention` without dropout)
-/// over the fused attention operation, which skips padded keys.
-#[derive(Module, Debug)]
-pub struct Attention {
-    pub query: Linear,
-    pub key: Linear,
-    pub value: Linear,
-    pub output: Linear,
-    pub heads: usize,
-}
-
-impl Attention {
-    fn new(cfg: &TransformerConfig, seeder: &mut Seeder, device: &Device) -> Attention {
-        let d = cfg.d_model;
-        Attention {
-            query: seeder.linear(d, d, true, device),
-            key: seeder.linear(d, d, true, device),
-            value: seeder.linear(d, d, true, device),
-            output: seeder.linear(d, d, true, device),
-            heads: cfg.heads,
-        }
-    }
-
-    /// `q [B, N, D]` attends to `kv [B, M, D]`, of which batch `b` has `key_lengths[b]` valid rows.
-    /// `residual + attention(q, kv)`.
-    pub fn forward(
-        &self,
-        q: Tensor<3>,
-        kv: Tensor<3>,
-        key_lengths: &[usize],
-        residual: Tensor<3>,
-        p: Precision,
-    ) -> Tensor<3> {
-        let (k, v) = (linear(&self.key, kv.clone(), p), linear(&self.value, kv, p));
-        let context = attention(linear(&self.query, q, p), k, v, self.heads, key_lengths, p);
-        linear_add(&self.output, context, residual, p)
-    }
-}
-
 impl TransformerConfig {
+    /// Whole heads; the error names the key (`model.<key>`).
+    pub fn validate(&self) -> Result<(), String> {
+        if self.d_model == 0 || self.heads == 0 || !self.d_model.is_multiple_of(self.heads) {
+            return Err(format!(
+                "model.d_model: {} must be a positive multiple of model.heads ({})",
+                self.d_model, self.heads
+            ));
+        }
+        Ok(())
+    }
+
     pub fn init(&self, seeder: &mut Seeder, device: &Device) -> Transformer {
+        let attention = AttentionConfig {
+            d_model: self.d_model,
+            heads: self.heads,
+        };
+        let feed_forward = FeedForwardConfig {
+            d_model: self.d_model,
+            d_ff: self.d_ff,
+        };
+        let norm = || LayerNormConfig::new(self.d_model).with_epsilon(EPSILON).init(device);
         let layers = (0..self.layers)
             .map(|_| CrossLayer {
-                self_attn: Attention::new(self, seeder, device),
-                cross_attn: Attention::new(self, seeder, device),
-                norm1: LayerNormConfig::new(self.d_model).with_epsilon(EPSILON).init(device),
-                norm2: LayerNormConfig::new(self.d_model).with_epsilon(EPSILON).init(device),
-                norm3: LayerNormConfig::new(self.d_model).with_epsilon(EPSILON).init(device),
-                ff1: seeder.linear(self.d_model, self.d_ff, true, device),
-                ff2: seeder.linear(self.d_ff, self.d_model, true, device),
+                self_attn: attention.init(seeder, device),
+                cross_attn: attention.init(seeder, device),
+                norm1: norm(),
+                norm2: norm(),
+                norm3: norm(),
+                feed_forward: feed_forward.init(seeder, device),
             })
             .collect();
         Transformer {
             layers,
-            norm: LayerNormConfig::new(self.d_model).with_epsilon(EPSILON).init(device),
+            norm: norm(),
             precision: Precision::F32,
         }
     }
@@ -122,8 +112,7 @@ pub struct CrossLayer {
     pub norm1: LayerNorm,
     pub norm2: LayerNorm,
     pub norm3: LayerNorm,
-    pub ff1: Linear,
-    pub ff2: Linear,
+    pub feed_forward: FeedForward,
 }
 
 /// One side of a pair batch: padded features, their encoding and each pair's true length.
@@ -147,8 +136,8 @@ impl CrossLayer {
         let s2 = self.cross_attn.forward(hs.clone(), ht.clone(), &t.lengths, s1, p);
         let t2 = self.cross_attn.forward(ht, hs, &s.lengths, t1, p);
         let ff = |x: Tensor<3>| {
-            let h = linear_relu(&self.ff1, layer_norm(&self.norm3, x.clone(), None), p);
-            linear_add(&self.ff2, h, x, p)
+            self.feed_forward
+                .forward(layer_norm(&self.norm3, x.clone(), None), x, p)
         };
         (Side { feats: ff(s2), ..s }, Side { feats: ff(t2), ..t })
     }

@@ -3,7 +3,7 @@
 
 use burn::tensor::Tensor;
 use superreg_data::pyramid::{PyramidConfig, build_pyramid, stack};
-use superreg_model::backbone::{BackboneConfig, BlockKind, LevelInput};
+use superreg_model::backbone::{BackboneConfig, BlockKind, KernelGeometry, LevelInput};
 use superreg_model::inference_device;
 
 fn config() -> (BackboneConfig, PyramidConfig) {
@@ -21,9 +21,6 @@ fn config() -> (BackboneConfig, PyramidConfig) {
             ResnetB,
         ],
         first_feats_dim: 16,
-        first_subsampling_dl: 0.1,
-        conv_radius: 2.5,
-        kp_extent: 2.0,
         num_kernel_points: 15,
     };
     let p = PyramidConfig {
@@ -66,7 +63,15 @@ fn features(points: &[[f32; 3]], shift: [f32; 3], b: &BackboneConfig, p: &Pyrami
             LevelInput::new(&pts, &s.neighbors, s.neighbor_limit, pools, s.lengths.clone(), &device)
         })
         .collect();
-    let net = b.init(&mut superreg_kernels::init::Seeder::new(3), &device);
+    let net = b.init(
+        &KernelGeometry {
+            first_subsampling_dl: 0.1,
+            conv_radius: 2.5,
+            kp_extent: 2.0,
+        },
+        &mut superreg_kernels::init::Seeder::new(3),
+        &device,
+    );
     let out: Tensor<2> = net.forward(&levels);
     let [n, c] = out.dims();
     assert_eq!(c, b.out_dim());

@@ -5,10 +5,9 @@ use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use superreg_geometry::metrics::pose::{rotation_error_deg, translation_error};
-use superreg_geometry::ransac::RansacConfig;
 use superreg_geometry::transform::Rigid;
 use superreg_kernels::precision::Precision;
-use superreg_model::filter::Filter;
+use superreg_model::filter::{Filter, FilterConfig};
 use superreg_model::matching::{
     MatcherConfig, MatcherKind, SinkhornParams, correlation, correspondences, global_softmax_correspondences,
     global_softmax_from_features, scores,
@@ -242,9 +241,17 @@ fn outlier_problem(device: &Device) -> (Tensor<3>, Tensor<3>, Tensor<3>, Tensor<
     )
 }
 
+/// The paper's matcher with these filters.
+fn filtered(filters: FilterConfig) -> HeadConfig {
+    HeadConfig {
+        filters,
+        ..Default::default()
+    }
+}
+
 fn estimate(cfg: HeadConfig, device: &Device) -> (Rigid, superreg_model::HeadOutput) {
     let (fx, fy, px, py, _) = outlier_problem(device);
-    let head = cfg.init(device);
+    let head = cfg.init(3, device);
     let out = head.forward(fx, fy, &px, &py, [&[100], &[100]], false);
     let r = values(out.rotation.clone());
     let t = values(out.translation.clone());
@@ -263,10 +270,10 @@ fn head_recovers_the_pose_through_70_percent_outliers() {
     let (.., truth) = outlier_problem(&device);
     // All correspondences, weighted: outliers carry little weight, the pose is close.
     let (est, out) = estimate(
-        HeadConfig {
+        filtered(FilterConfig {
             filter: Filter::None,
             ..Default::default()
-        },
+        }),
         &device,
     );
     assert_eq!(out.pairs[0].kept.len(), 100);
@@ -280,34 +287,26 @@ fn head_recovers_the_pose_through_70_percent_outliers() {
         "{est:?}"
     );
     // RANSAC on all correspondences finds the inliers too.
-    let ransac = Filter::Ransac {
-        ransac: RansacConfig {
-            iterations: 500,
-            inlier_threshold: 0.05,
-            seed: 3,
-        },
-        top_k: None,
+    let ransac = FilterConfig {
+        filter: Filter::Ransac,
+        ransac_iterations: 500,
+        ransac_threshold: 0.05,
+        ..Default::default()
     };
-    let (est, _) = estimate(
-        HeadConfig {
-            filter: ransac,
-            ..Default::default()
-        },
-        &device,
-    );
+    let (est, _) = estimate(filtered(ransac), &device);
     assert!(rotation_error_deg(&est, &truth) < 0.01 && translation_error(&est, &truth) < 1e-4);
 }
 
 /// Training and inference filter separately: the autodiff device takes `train_filter`.
 #[test]
 fn training_and_inference_have_their_own_filter() {
-    let cfg = HeadConfig {
+    let cfg = filtered(FilterConfig {
         filter: Filter::None,
         ..Default::default()
-    };
+    });
     for (device, kept) in [(inference_device(), 100), (training_device(), 15)] {
         let (fx, fy, px, py, _) = outlier_problem(&device);
-        let out = cfg.init(&device).forward(fx, fy, &px, &py, [&[100], &[100]], false);
+        let out = cfg.init(0, &device).forward(fx, fy, &px, &py, [&[100], &[100]], false);
         assert_eq!(out.pairs[0].kept.len(), kept, "autodiff: {}", device.is_autodiff());
     }
 }
@@ -325,7 +324,7 @@ fn the_pose_is_differentiable_in_the_features() {
             },
             ..Default::default()
         }
-        .init(&device);
+        .init(0, &device);
         let out = head.forward(fx.clone(), fy.clone(), &px, &py, [&[100], &[100]], false);
         let grads = (out.rotation.sum() + out.translation.sum()).backward();
         let g = values(fx.grad(&grads).unwrap());

@@ -22,9 +22,46 @@ use crate::config::Config;
 use crate::loader::DataScale;
 
 const MAGIC: &[u8] = b"SUPERREG-CKPT\n";
-/// 2: KPConv blocks are a module enum (`Block::{Simple, Unary, Resnet}`), so the record names
-/// each block's kind. Version 1 (a `u8` kind code) is refused: its records do not fit.
-pub const FORMAT_VERSION: u32 = 2;
+/// 3: the transformer's feed-forward is a module, so its record paths end in
+/// `feed_forward.linear_inner` / `linear_outer` where version 2 had `ff1` / `ff2`. Version 2
+/// is read by renaming those paths ([`RENAMED_IN_3`]), in the model record and in the
+/// optimizer record's path table. Version 1 (KPConv blocks by a `u8` kind code, before the
+/// block modules) is refused: its records do not fit.
+pub const FORMAT_VERSION: u32 = 3;
+
+/// The record path segments version 3 renamed.
+const RENAMED_IN_3: [(&str, &str); 2] = [
+    (".ff1.", ".feed_forward.linear_inner."),
+    (".ff2.", ".feed_forward.linear_outer."),
+];
+
+/// A record written at `version` as this build names its paths (tensor names and the path
+/// table of an optimizer record; the optimizer's own tensors are named by parameter id).
+fn upgrade_record(bytes: &[u8], version: u32) -> std::result::Result<Bytes, burn_pack::Error> {
+    let bytes = Bytes::from_bytes_vec(bytes.to_vec());
+    if version == FORMAT_VERSION {
+        return Ok(bytes);
+    }
+    let rename = |path: &str| {
+        RENAMED_IN_3
+            .iter()
+            .fold(path.to_string(), |p, (old, new)| p.replace(old, new))
+    };
+    let reader = burn_pack::Reader::from_bytes(bytes)?;
+    let (metadata, scalars) = (reader.metadata().clone(), reader.scalars().clone());
+    let mut tensors = reader.into_tensors()?;
+    for t in &mut tensors {
+        t.name = rename(&t.name);
+    }
+    let mut writer = burn_pack::Writer::new(tensors);
+    for (k, v) in &metadata {
+        writer = writer.with_metadata(k, &rename(v));
+    }
+    for (k, v) in scalars {
+        writer = writer.with_scalar(&k, v);
+    }
+    writer.into_bytes()
+}
 
 /// What the training pairs were like: what `register` needs to present a user's pair the same
 /// way.
@@ -103,16 +140,16 @@ impl Checkpoint {
             );
         }
         let sinkhorn = |k: MatcherKind| k == MatcherKind::Sinkhorn;
-        if sinkhorn(given.matcher.kind) != sinkhorn(cfg.matcher.kind) {
+        if sinkhorn(given.head.matcher.kind) != sinkhorn(cfg.head.matcher.kind) {
             bail!(
                 "matcher.kind = {:?}: the checkpoint was trained with another matcher family (Sinkhorn has learned parameters); use its own",
-                given.matcher.kind
+                given.head.matcher.kind
             );
         }
         cfg.model.precision = given.model.precision;
         cfg.dataset = given.dataset.clone();
         cfg.evaluation = given.evaluation.clone();
-        cfg.matcher = given.matcher.clone();
+        cfg.head = given.head;
         cfg.register = given.register.clone();
         cfg.training.workers = given.training.workers;
         self.model = self.model.clone().with_precision(cfg.model.precision);
@@ -205,7 +242,7 @@ pub fn read_header(path: &Path) -> Result<(Header, Config, Vec<u8>)> {
         bail!("{}: not a superreg checkpoint (bad magic)", path.display());
     }
     let version = u32::from_le_bytes(r.take(4, "the version")?.try_into().expect("4 bytes"));
-    if version != FORMAT_VERSION {
+    if version != FORMAT_VERSION && version != 2 {
         let why = match version {
             1 => {
                 " (version 1 stored the KPConv blocks by a kind code, from before superreg's block modules; retrain it, or evaluate it with a superreg built before the change)"
@@ -233,10 +270,13 @@ pub fn load(path: &Path, device: &Device) -> Result<Checkpoint> {
         at: 0,
         path,
     };
+    let version = header.format_version;
     let model_bytes = r.block("the model record")?;
     let optim_bytes = r.block("the optimizer record")?;
-    let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(model_bytes.to_vec()))
-        .map_err(|e| anyhow!("{}: the model record is unreadable: {e:?}", path.display()))?;
+    let unreadable =
+        |what: &str, e: &dyn std::fmt::Debug| anyhow!("{}: the {what} record is unreadable: {e:?}", path.display());
+    let model_bytes = upgrade_record(model_bytes, version).map_err(|e| unreadable("model", &e))?;
+    let record = ModuleRecord::from_bytes(model_bytes).map_err(|e| unreadable("model", &e))?;
     let model = config.model().init(device).try_load_record(record).map_err(|e| {
         anyhow!(
             "{}: the model record does not fit the stored config: {e:?}",
@@ -247,8 +287,10 @@ pub fn load(path: &Path, device: &Device) -> Result<Checkpoint> {
         None
     } else {
         Some(
-            burn::optim::OptimizerRecord::from_bytes(Bytes::from_bytes_vec(optim_bytes.to_vec()))
-                .map_err(|e| anyhow!("{}: the optimizer record is unreadable: {e:?}", path.display()))?,
+            burn::optim::OptimizerRecord::from_bytes(
+                upgrade_record(optim_bytes, version).map_err(|e| unreadable("optimizer", &e))?,
+            )
+            .map_err(|e| unreadable("optimizer", &e))?,
         )
     };
     Ok(Checkpoint {
@@ -305,6 +347,112 @@ mod tests {
             e.contains("version 1") && e.contains(&format!("reads {FORMAT_VERSION}")),
             "{e}"
         );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// A version-2 checkpoint (the feed-forward as `ff1` / `ff2`) loads into today's
+    /// modules with every weight in its place, optimizer state included.
+    #[test]
+    fn version_2_loads_with_its_feed_forward_renamed() {
+        use burn::optim::GradientsParams;
+        let cfg = Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/demo.toml")).unwrap();
+        let device = superreg_model::training_device();
+        let model = cfg.model().init(&device);
+        // One optimizer step, so that the record holds per-parameter state and its path table.
+        let mut optim = cfg.optimizer.adamw().init();
+        let layer = &model.transformer.layers[0];
+        let loss = layer.feed_forward.linear_inner.weight.val().sum() + layer.self_attn.query.weight.val().sum();
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        let model = optim.step(1e-3, model, grads);
+        let dir = std::env::temp_dir().join(format!("superreg-ckpt2-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("v3.ckpt");
+        let position = Position {
+            step: 1,
+            epoch: 0,
+            batch_in_epoch: 1,
+            nonfinite_run: 0,
+            best_success: None,
+            best_epoch: None,
+            seconds: 0.0,
+        };
+        save(&path, &cfg, &model, Some(&optim), position, None).unwrap();
+        // Written back as version 2 would have written it.
+        let bytes = std::fs::read(&path).unwrap();
+        let mut r = Reader {
+            bytes: &bytes,
+            at: MAGIC.len() + 4,
+            path: &path,
+        };
+        let mut header: Header = serde_json::from_slice(r.block("header").unwrap()).unwrap();
+        header.format_version = 2;
+        let back_to_2 = |b: &[u8]| -> Vec<u8> {
+            let old = |p: &str| {
+                p.replace(".feed_forward.linear_inner.", ".ff1.")
+                    .replace(".feed_forward.linear_outer.", ".ff2.")
+            };
+            let reader = burn_pack::Reader::from_bytes(Bytes::from_bytes_vec(b.to_vec())).unwrap();
+            let (metadata, scalars) = (reader.metadata().clone(), reader.scalars().clone());
+            let mut tensors = reader.into_tensors().unwrap();
+            let mut renamed = 0;
+            for t in &mut tensors {
+                renamed += (old(&t.name) != t.name) as usize;
+                t.name = old(&t.name);
+            }
+            let mut w = burn_pack::Writer::new(tensors);
+            for (k, v) in &metadata {
+                renamed += (old(v) != *v) as usize;
+                w = w.with_metadata(k, &old(v));
+            }
+            for (k, v) in scalars {
+                w = w.with_scalar(&k, v);
+            }
+            assert!(renamed > 0, "nothing named the feed-forward");
+            w.into_bytes().unwrap().to_vec()
+        };
+        let (model_bytes, optim_bytes) = (
+            back_to_2(r.block("model").unwrap()),
+            back_to_2(r.block("optim").unwrap()),
+        );
+        let mut v2 = MAGIC.to_vec();
+        v2.extend_from_slice(&2u32.to_le_bytes());
+        block(&mut v2, &serde_json::to_vec(&header).unwrap());
+        block(&mut v2, &model_bytes);
+        block(&mut v2, &optim_bytes);
+        let old = dir.join("v2.ckpt");
+        std::fs::write(&old, v2).unwrap();
+        assert!(
+            ModuleRecord::from_bytes(Bytes::from_bytes_vec(model_bytes.clone()))
+                .and_then(|rec| cfg.model().init(&device).try_load_record(rec))
+                .is_err(),
+            "a version-2 record must not fit without the renaming"
+        );
+        let loaded = load(&old, &device).unwrap();
+        let host = |m: &RegistrationModel| -> Vec<f32> {
+            let l = &m.transformer.layers[0];
+            let mut v = superreg_kernels::host::floats(l.feed_forward.linear_inner.weight.val().flatten::<1>(0, 1));
+            v.extend(superreg_kernels::host::floats(
+                l.feed_forward.linear_outer.bias.as_ref().unwrap().val(),
+            ));
+            v.extend(superreg_kernels::host::floats(
+                l.self_attn.query.weight.val().flatten::<1>(0, 1),
+            ));
+            v
+        };
+        assert_eq!(host(&loaded.model), host(&model));
+        // The optimizer state continues: the same next step from the loaded pair as from the original.
+        let step = |m: RegistrationModel, mut o: burn::optim::ModuleOptimizer| {
+            let l = &m.transformer.layers[0];
+            let loss = l.feed_forward.linear_inner.weight.val().sum();
+            let grads = GradientsParams::from_grads(loss.backward(), &m);
+            host(&o.step(1e-3, m, grads))
+        };
+        let resumed = cfg
+            .optimizer
+            .adamw()
+            .init()
+            .load_record(loaded.optimizer.expect("a training checkpoint"));
+        assert_eq!(step(loaded.model, resumed), step(model, optim));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

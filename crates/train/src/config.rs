@@ -1,23 +1,32 @@
 //! TOML configs. Plain serde structs that reject unknown keys; values are checked after
-//! parsing and every error names the file and the key.
+//! parsing and every error names the file and the key. A section that configures modules
+//! of the network deserializes into the model crate's own configs (`[model]`: the backbone's
+//! and the transformer's, read in parts by [`split`]; `[matcher]`: the head's; `[loss]`),
+//! so each key is declared once, on its module.
+
+mod optimizer;
+mod preprocessing;
+mod split;
+mod text;
+mod training;
 
 use std::path::Path;
 
 use anyhow::{Context, Result, bail};
-use serde::{Deserialize, Serialize};
+use serde::{Deserialize, Deserializer, Serialize};
 use superreg_data::pyramid::PyramidConfig;
-use superreg_geometry::ransac::RansacConfig;
 use superreg_kernels::precision::Precision;
-use superreg_model::backbone::{BackboneConfig, BlockKind};
-use superreg_model::filter::{Filter, FilterKind};
+use superreg_model::backbone::{BackboneConfig, KernelGeometry};
 use superreg_model::loss::{LossConfig, Radii};
-use superreg_model::matching::{MatcherConfig, MatcherKind};
 use superreg_model::transformer::TransformerConfig;
 use superreg_model::{HeadConfig, ModelConfig};
 
 pub use crate::datasets::DatasetSection;
 use crate::datasets::SplitContext;
 pub use crate::score::EvaluationSection;
+pub use optimizer::{LrSchedule, OptimizerSection};
+pub use preprocessing::{DEFAULT_AUTO_POINTS, FirstGrid, PreprocessingConfig};
+pub use training::TrainingSection;
 
 /// A whole config file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -28,8 +37,9 @@ pub struct Config {
     pub seed: u64,
     pub preprocessing: PreprocessingConfig,
     pub model: ModelSection,
-    #[serde(default)]
-    pub matcher: MatcherSection,
+    /// Matching and outlier filtering (the paper's defaults; the ablations by name).
+    #[serde(rename = "matcher", default, deserialize_with = "matcher_section")]
+    pub head: HeadConfig,
     /// What to train and evaluate on; `train` and `eval` need it, `bench` does not.
     pub dataset: Option<DatasetSection>,
     #[serde(default)]
@@ -61,385 +71,44 @@ pub struct RegisterSection {
     pub refine: Refine,
 }
 
-/// How the learning rate moves over a run (per iteration, after the warm-up).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum LrSchedule {
-    /// Multiplied by `lr_gamma` every `lr_step` iterations (the released code's StepLR).
-    Step,
-    /// Half a cosine from `lr` down to 0 at the run's last step.
-    Cosine,
-}
-
-/// AdamW with global gradient-norm clipping and a per-iteration learning-rate schedule (the
-/// released step decay by default). Epsilon defaults to PyTorch's 1e-8 (burn's own default is
-/// 1e-5).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct OptimizerSection {
-    pub lr: f64,
-    pub weight_decay: f64,
-    pub beta1: f64,
-    pub beta2: f64,
-    pub epsilon: f64,
-    /// Global L2 norm the gradients are scaled down to (0 disables clipping).
-    pub grad_clip_norm: f64,
-    pub schedule: LrSchedule,
-    /// `step`: the learning rate is multiplied by `lr_gamma` every `lr_step` iterations.
-    pub lr_step: usize,
-    pub lr_gamma: f64,
-    /// Iterations of a linear ramp from `lr / warmup_steps` up to `lr` (0: none).
-    pub warmup_steps: usize,
-}
-
-impl OptimizerSection {
-    /// burn's AdamW with this section's moments, epsilon and decoupled weight decay (the
-    /// learning rate and the clipping are applied per step by the trainer).
-    pub fn adamw(&self) -> burn::optim::AdamWConfig {
-        burn::optim::AdamWConfig::new()
-            .with_beta_1(self.beta1 as f32)
-            .with_beta_2(self.beta2 as f32)
-            .with_epsilon(self.epsilon as f32)
-            .with_weight_decay(self.weight_decay as f32)
-    }
-
-    /// The learning rate of iteration `step` (0-based) of a run of `total_steps`.
-    pub fn learning_rate(&self, step: usize, total_steps: usize) -> f64 {
-        if step < self.warmup_steps {
-            return self.lr * (step + 1) as f64 / self.warmup_steps as f64;
-        }
-        match self.schedule {
-            LrSchedule::Step => self.lr * self.lr_gamma.powi((step / self.lr_step) as i32),
-            LrSchedule::Cosine => {
-                let span = total_steps.saturating_sub(self.warmup_steps).max(1) as f64;
-                let done = ((step - self.warmup_steps) as f64 / span).min(1.0);
-                0.5 * self.lr * (1.0 + (std::f64::consts::PI * done).cos())
-            }
-        }
-    }
-}
-
-impl Default for OptimizerSection {
-    fn default() -> Self {
-        Self {
-            lr: 1e-4,
-            weight_decay: 1e-4,
-            beta1: 0.9,
-            beta2: 0.999,
-            epsilon: 1e-8,
-            grad_clip_norm: 0.1,
-            schedule: LrSchedule::Step,
-            lr_step: 127_800,
-            lr_gamma: 0.5,
-            warmup_steps: 0,
-        }
-    }
-}
-
-/// The training loop.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct TrainingSection {
-    pub epochs: usize,
-    pub batch_size: usize,
-    /// Stop after this many optimisation steps in all (for short runs and benchmarks).
-    pub max_steps: Option<usize>,
-    /// Background threads preparing batches (samples, augmentation, pyramids).
-    pub workers: usize,
-    /// Prepared batches waiting for the model at most.
-    pub queue: usize,
-    /// Consecutive steps with a non-finite loss or gradient before training stops.
-    pub max_nonfinite_steps: usize,
-    /// Write the `last` checkpoint every this many steps (and at every epoch's end).
-    pub checkpoint_every: usize,
-    /// Validate every this many epochs.
-    pub validate_every: usize,
-    /// A checkpoint whose network weights this run starts from (fine-tuning, e.g. the demo
-    /// model on a folder of object scans); its `[model]` must be this config's. The optimizer
-    /// and the schedule start afresh.
-    pub init: Option<std::path::PathBuf>,
-}
-
-impl Default for TrainingSection {
-    fn default() -> Self {
-        Self {
-            epochs: 100,
-            batch_size: 2,
-            max_steps: None,
-            workers: 1,
-            queue: 4,
-            max_nonfinite_steps: 10,
-            checkpoint_every: 500,
-            validate_every: 1,
-            init: None,
-        }
-    }
-}
-
-/// The network (method-notes §1-§2). Keys left out take the model crate's defaults (the
-/// paper's transformer).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+/// The network (method-notes §1-§2): the backbone's keys, the transformer's, and the
+/// precision of the matmuls. Keys left out take the model crate's defaults (the paper's
+/// transformer).
+#[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct ModelSection {
-    /// KPConv blocks: `simple`, `resnetb`, `resnetb_strided`, `unary`.
-    pub architecture: Vec<BlockKind>,
-    pub first_feats_dim: usize,
-    #[serde(default = "defaults::kernel_points")]
-    pub num_kernel_points: usize,
-    #[serde(default = "defaults::d_model")]
-    pub d_model: usize,
-    #[serde(default = "defaults::heads")]
-    pub heads: usize,
-    #[serde(default = "defaults::d_ff")]
-    pub d_ff: usize,
-    #[serde(default = "defaults::layers")]
-    pub transformer_layers: usize,
+    #[serde(flatten)]
+    pub backbone: BackboneConfig,
+    #[serde(flatten)]
+    pub transformer: TransformerConfig,
     /// Of the backbone's and the transformer's matmuls: `f32` (default), or `f16` / `bf16`
     /// with f32 accumulation on GPU backends that have the arithmetic; on the CPU backend
     /// `bf16` where the CPU has AVX-512 BF16 (fast with AMX). An inference choice: `eval`,
     /// `register` and `bench` take `--precision`.
-    #[serde(default)]
     pub precision: Precision,
 }
 
-/// Matching and outlier filtering (the paper's defaults; the ablations by name). Keys left
-/// out take the defaults.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct MatcherSection {
-    pub kind: MatcherKind,
-    /// Multiplies `F_x F_y^T`; absent means `1 / sqrt(d_model)`.
-    pub scale: Option<f64>,
-    pub sinkhorn_iterations: usize,
-    pub sinkhorn_released_sign: bool,
-    /// At inference (`eval`, `register`, validation).
-    pub filter: FilterKind,
-    /// In training: `top_k` (default; the demo trains better with it, BENCHMARKS.md) or
-    /// `none` (the released code); RANSAC has no gradient.
-    pub train_filter: FilterKind,
-    pub top_k_fraction: f64,
-    pub min_keep: usize,
-    pub ransac_iterations: usize,
-    pub ransac_threshold: f64,
-    /// RANSAC on the top fraction only (absent: on all correspondences).
-    pub ransac_top_k: Option<f64>,
-}
-
-/// The model crate's and the geometry crate's defaults (the paper's global softmax and top 15 %).
-impl Default for MatcherSection {
-    fn default() -> Self {
-        let m = MatcherConfig::default();
-        let Filter::TopK { fraction, min_keep } = Filter::default() else {
-            unreachable!("the default filter is the paper's top-k")
+impl<'de> Deserialize<'de> for ModelSection {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        let mut s = split::Section::new(toml::Table::deserialize(d)?);
+        let section = ModelSection {
+            backbone: s.part()?,
+            transformer: s.part()?,
+            precision: s.value("precision")?,
         };
-        let r = RansacConfig::default();
-        Self {
-            kind: m.kind,
-            scale: m.scale,
-            sinkhorn_iterations: m.sinkhorn_iterations,
-            sinkhorn_released_sign: m.sinkhorn_released_sign,
-            filter: FilterKind::TopK,
-            train_filter: FilterKind::TopK,
-            top_k_fraction: fraction,
-            min_keep,
-            ransac_iterations: r.iterations,
-            ransac_threshold: r.inlier_threshold,
-            ransac_top_k: None,
-        }
+        s.finish()?;
+        Ok(section)
     }
 }
 
-/// The model crate's defaults, for the keys a `[model]` section leaves out.
-mod defaults {
-    use superreg_model::backbone::DEFAULT_KERNEL_POINTS;
-    use superreg_model::transformer::TransformerConfig;
-
-    pub fn kernel_points() -> usize {
-        DEFAULT_KERNEL_POINTS
-    }
-    pub fn d_model() -> usize {
-        TransformerConfig::default().d_model
-    }
-    pub fn heads() -> usize {
-        TransformerConfig::default().heads
-    }
-    pub fn d_ff() -> usize {
-        TransformerConfig::default().d_ff
-    }
-    pub fn layers() -> usize {
-        TransformerConfig::default().layers
-    }
-}
-
-/// The grid of level 0: a size in the data's units, or taken from each pair's own clouds.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum FirstGrid {
-    Fixed(f64),
-    /// `"auto"`: each pair is centred cloud by cloud and measured in grid cells, the grid being
-    /// what `superreg_geometry::scale` derives from the clouds (`auto_points` voxels a cloud).
-    /// Every length of the config is then in grid cells.
-    Auto,
-}
-
-impl Serialize for FirstGrid {
-    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
-        match self {
-            FirstGrid::Fixed(v) => s.serialize_f64(*v),
-            FirstGrid::Auto => s.serialize_str("auto"),
-        }
-    }
-}
-
-impl<'de> Deserialize<'de> for FirstGrid {
-    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
-        struct V;
-        impl serde::de::Visitor<'_> for V {
-            type Value = FirstGrid;
-            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
-                f.write_str("a grid size (a positive number) or \"auto\"")
-            }
-            fn visit_f64<E: serde::de::Error>(self, v: f64) -> std::result::Result<FirstGrid, E> {
-                Ok(FirstGrid::Fixed(v))
-            }
-            fn visit_i64<E: serde::de::Error>(self, v: i64) -> std::result::Result<FirstGrid, E> {
-                Ok(FirstGrid::Fixed(v as f64))
-            }
-            fn visit_u64<E: serde::de::Error>(self, v: u64) -> std::result::Result<FirstGrid, E> {
-                Ok(FirstGrid::Fixed(v as f64))
-            }
-            fn visit_str<E: serde::de::Error>(self, v: &str) -> std::result::Result<FirstGrid, E> {
-                match v {
-                    "auto" => Ok(FirstGrid::Auto),
-                    _ => Err(E::invalid_value(serde::de::Unexpected::Str(v), &self)),
-                }
-            }
-        }
-        d.deserialize_any(V)
-    }
-}
-
-/// Voxels per cloud of the automatic grid, when the config leaves it out.
-pub const DEFAULT_AUTO_POINTS: usize = 2048;
-
-/// The KPConv preprocessing pyramid (method-notes §1).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct PreprocessingConfig {
-    /// Grid size of level 0 (metres or model units), or `"auto"`; level `l` uses `dl * 2^l`.
-    pub first_subsampling_dl: FirstGrid,
-    /// With `first_subsampling_dl = "auto"`: the grid at which each cloud keeps about this
-    /// many voxels (default 2048).
-    pub auto_points: Option<usize>,
-    /// Voxelize the input at `first_subsampling_dl` (false when the data is already at that
-    /// density or, as for ModelNet, level 0 is the raw sampled points; true with `"auto"`).
-    pub voxelize_input: bool,
-    /// Levels of the pyramid; the last one holds the superpoints.
-    pub num_levels: usize,
-    /// Neighbour radius in multiples of the level's grid size.
-    pub conv_radius: f64,
-    /// Kernel influence extent in multiples of the level's grid size.
-    pub kp_extent: f64,
-    /// Cap on neighbours per point, one per level.
-    pub neighborhood_limits: Vec<usize>,
-}
-
-impl PreprocessingConfig {
-    /// The level-0 grid in model units (1 with `"auto"`: lengths are then in grid cells).
-    pub fn grid(&self) -> f64 {
-        match self.first_subsampling_dl {
-            FirstGrid::Fixed(v) => v,
-            FirstGrid::Auto => 1.0,
-        }
-    }
-
-    /// The automatic grid's voxels per cloud, `None` for a fixed grid.
-    pub fn auto_points(&self) -> Option<usize> {
-        (self.first_subsampling_dl == FirstGrid::Auto).then(|| self.auto_points.unwrap_or(DEFAULT_AUTO_POINTS))
-    }
-
-    /// The grid size of level `level` in model units.
-    pub fn grid_at(&self, level: usize) -> f64 {
-        superreg_geometry::voxel::level_grid(self.grid(), level)
-    }
-}
-
-fn flatten(prefix: &str, v: &toml::Value, out: &mut std::collections::BTreeMap<String, String>) {
-    match v {
-        toml::Value::Table(t) => {
-            for (k, v) in t {
-                let key = if prefix.is_empty() {
-                    k.clone()
-                } else {
-                    format!("{prefix}.{k}")
-                };
-                flatten(&key, v, out);
-            }
-        }
-        other => {
-            out.insert(prefix.to_string(), other.to_string());
-        }
-    }
-}
-
-/// Sets `a.b.c=value` in a parsed config, creating tables on the way.
-fn apply_override(root: &mut toml::Value, assignment: &str) -> Result<()> {
-    let Some((key, raw)) = assignment.split_once('=') else {
-        bail!("--set {assignment}: expected key=value");
+/// `[matcher]` into the head's two configs, the matcher's keys and the filters'.
+fn matcher_section<'de, D: Deserializer<'de>>(d: D) -> std::result::Result<HeadConfig, D::Error> {
+    let mut s = split::Section::new(toml::Table::deserialize(d)?);
+    let head = HeadConfig {
+        matcher: s.part()?,
+        filters: s.part()?,
     };
-    let (key, raw) = (key.trim(), raw.trim());
-    let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
-        .ok()
-        .and_then(|mut t| t.remove("v"))
-        .unwrap_or_else(|| toml::Value::String(raw.to_string()));
-    let parts: Vec<&str> = key.split('.').collect();
-    if parts.iter().any(|p| p.is_empty()) {
-        bail!("--set {assignment}: empty key component");
-    }
-    let mut node = root;
-    for p in &parts[..parts.len() - 1] {
-        let table = node
-            .as_table_mut()
-            .ok_or_else(|| anyhow::anyhow!("--set {key}: `{p}` is not a table"))?;
-        node = table
-            .entry(p.to_string())
-            .or_insert_with(|| toml::Value::Table(Default::default()));
-    }
-    node.as_table_mut()
-        .ok_or_else(|| anyhow::anyhow!("--set {key}: the parent is not a table"))?
-        .insert(parts[parts.len() - 1].to_string(), value);
-    Ok(())
-}
-
-/// A serde error of a config value as a user reads it: the key first, the expected kind in
-/// words (`training.epochs: expected a whole number >= 0, got string "abc"`).
-fn plain_error(raw: &str) -> String {
-    let raw = raw.trim_end();
-    let (what, key) = match raw.rsplit_once("\nin `") {
-        Some((w, k)) => (w.trim(), Some(k.trim_end_matches('`'))),
-        None => (raw, None),
-    };
-    let mut what = what.to_string();
-    for (rust, words) in [
-        ("expected usize", "expected a whole number >= 0"),
-        ("expected u64", "expected a whole number >= 0"),
-        ("expected u32", "expected a whole number >= 0"),
-        ("expected f64", "expected a number"),
-        ("expected f32", "expected a number"),
-        ("expected a boolean", "expected true or false"),
-    ] {
-        what = what.replace(rust, words);
-    }
-    if let Some(rest) = what
-        .strip_prefix("invalid type: ")
-        .or(what.strip_prefix("invalid value: "))
-        && let Some((got, expected)) = rest.split_once(", expected ")
-    {
-        what = format!("expected {expected}, got {got}");
-    }
-    match key {
-        Some(k) => format!("{k}: {what}"),
-        None => what,
-    }
+    s.finish()?;
+    Ok(head)
 }
 
 fn positive(v: f64, key: &str) -> Result<()> {
@@ -467,11 +136,11 @@ impl Config {
         let mut value: toml::Value =
             toml::from_str(text).map_err(|e| anyhow::anyhow!("{}", e.to_string().trim_end()))?;
         for o in overrides {
-            apply_override(&mut value, o)?;
+            text::apply_override(&mut value, o)?;
         }
         let cfg: Config = value
             .try_into()
-            .map_err(|e: toml::de::Error| anyhow::anyhow!("{}", plain_error(&e.to_string())))?;
+            .map_err(|e: toml::de::Error| anyhow::anyhow!("{}", text::plain_error(&e.to_string())))?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -532,7 +201,7 @@ impl Config {
     pub fn trajectory_mismatches(&self, other: &Config) -> Vec<String> {
         let flat = |c: &Config| {
             let mut out = std::collections::BTreeMap::new();
-            flatten("", &toml::Value::try_from(c).expect("a config serialises"), &mut out);
+            text::flatten("", &toml::Value::try_from(c).expect("a config serialises"), &mut out);
             out.retain(|k, _| {
                 ![
                     "training.epochs",
@@ -559,66 +228,20 @@ impl Config {
             .collect()
     }
 
+    /// Every section's checks, then those between sections.
     pub fn validate(&self) -> Result<()> {
-        let p = &self.preprocessing;
-        positive(p.grid(), "preprocessing.first_subsampling_dl")?;
-        match (p.first_subsampling_dl, p.auto_points) {
-            (FirstGrid::Auto, _) if !p.voxelize_input => {
-                bail!(
-                    "preprocessing.voxelize_input: must be true with first_subsampling_dl = \"auto\" (each pair is voxelized in its own frame)"
-                )
-            }
-            (FirstGrid::Auto, Some(n)) if n < 16 => bail!("preprocessing.auto_points: must be at least 16, got {n}"),
-            (FirstGrid::Fixed(_), Some(_)) => {
-                bail!("preprocessing.auto_points: only with first_subsampling_dl = \"auto\"")
-            }
-            _ => {}
-        }
-        positive(p.conv_radius, "preprocessing.conv_radius")?;
-        positive(p.kp_extent, "preprocessing.kp_extent")?;
-        if p.num_levels == 0 {
-            bail!("preprocessing.num_levels: must be at least 1");
-        }
-        if p.neighborhood_limits.len() < p.num_levels {
+        let msg = anyhow::Error::msg;
+        let (p, m) = (&self.preprocessing, &self.model);
+        p.validate()?;
+        m.backbone.validate().map_err(msg)?;
+        m.transformer.validate().map_err(msg)?;
+        if m.backbone.num_levels() != p.num_levels {
             bail!(
-                "preprocessing.neighborhood_limits: {} limits for {} levels",
-                p.neighborhood_limits.len(),
+                "model.architecture: {} strided blocks need {} levels, but preprocessing.num_levels is {}",
+                m.backbone.num_levels() - 1,
+                m.backbone.num_levels(),
                 p.num_levels
             );
-        }
-        if p.neighborhood_limits.contains(&0) {
-            bail!("preprocessing.neighborhood_limits: every limit must be at least 1");
-        }
-        let m = &self.model;
-        let mut strided = 0;
-        for &kind in &m.architecture {
-            strided += (kind == BlockKind::ResnetBStrided) as usize;
-        }
-        if m.architecture.first() != Some(&BlockKind::Simple) {
-            bail!("model.architecture: must start with `simple` (the first block convolves the input)");
-        }
-        if strided + 1 != p.num_levels {
-            bail!(
-                "model.architecture: {strided} strided blocks need {} levels, but preprocessing.num_levels is {}",
-                strided + 1,
-                p.num_levels
-            );
-        }
-        if m.first_feats_dim < 8 || !m.first_feats_dim.is_multiple_of(8) {
-            bail!(
-                "model.first_feats_dim: must be a positive multiple of 8, got {}",
-                m.first_feats_dim
-            );
-        }
-        if m.d_model == 0 || m.heads == 0 || !m.d_model.is_multiple_of(m.heads) {
-            bail!(
-                "model.d_model: {} must be a positive multiple of model.heads ({})",
-                m.d_model,
-                m.heads
-            );
-        }
-        if m.num_kernel_points == 0 {
-            bail!("model.num_kernel_points: must be at least 1");
         }
         if m.precision != Precision::F32 && !m.precision.supported_on(&superreg_model::inference_device()) {
             bail!(
@@ -627,64 +250,13 @@ impl Config {
                 superreg_model::BACKEND
             );
         }
-        let x = &self.matcher;
-        if x.train_filter == FilterKind::Ransac {
-            bail!("matcher.train_filter: \"ransac\" has no gradient; use \"top_k\" or \"none\" in training");
-        }
-        if !(x.top_k_fraction > 0.0 && x.top_k_fraction <= 1.0) {
-            bail!("matcher.top_k_fraction: must be in (0, 1], got {}", x.top_k_fraction);
-        }
-        if let Some(f) = x.ransac_top_k.filter(|f| !(*f > 0.0 && *f <= 1.0)) {
-            bail!("matcher.ransac_top_k: must be in (0, 1], got {f}");
-        }
-        if x.scale.is_some_and(|s| !(s.is_finite() && s > 0.0)) {
-            bail!("matcher.scale: must be a positive number");
-        }
-        positive(x.ransac_threshold, "matcher.ransac_threshold")?;
+        self.head.validate().map_err(msg)?;
         if let Some(d) = &self.dataset {
             d.benchmark().validate()?;
         }
-        self.loss.validate().map_err(anyhow::Error::msg)?;
-        let o = &self.optimizer;
-        positive(o.lr, "optimizer.lr")?;
-        positive(o.epsilon, "optimizer.epsilon")?;
-        for (v, k) in [(o.beta1, "beta1"), (o.beta2, "beta2")] {
-            if !(0.0..1.0).contains(&v) {
-                bail!("optimizer.{k}: must be in [0, 1), got {v}");
-            }
-        }
-        if !(o.weight_decay.is_finite() && o.weight_decay >= 0.0) {
-            bail!(
-                "optimizer.weight_decay: must be a non-negative number, got {}",
-                o.weight_decay
-            );
-        }
-        if !(o.grad_clip_norm.is_finite() && o.grad_clip_norm >= 0.0) {
-            bail!(
-                "optimizer.grad_clip_norm: must be a non-negative number (0 disables), got {}",
-                o.grad_clip_norm
-            );
-        }
-        if o.lr_step == 0 {
-            bail!("optimizer.lr_step: must be at least 1");
-        }
-        if !(o.lr_gamma > 0.0 && o.lr_gamma <= 1.0) {
-            bail!("optimizer.lr_gamma: must be in (0, 1], got {}", o.lr_gamma);
-        }
-        let t = &self.training;
-        for (v, k) in [
-            (t.epochs, "epochs"),
-            (t.batch_size, "batch_size"),
-            (t.workers, "workers"),
-            (t.queue, "queue"),
-            (t.max_nonfinite_steps, "max_nonfinite_steps"),
-            (t.checkpoint_every, "checkpoint_every"),
-            (t.validate_every, "validate_every"),
-        ] {
-            if v == 0 {
-                bail!("training.{k}: must be at least 1");
-            }
-        }
+        self.loss.validate().map_err(msg)?;
+        self.optimizer.validate()?;
+        self.training.validate()?;
         positive(self.evaluation.success_rre_deg, "evaluation.success_rre_deg")?;
         positive(self.evaluation.success_rte, "evaluation.success_rte")?;
         Ok(())
@@ -705,47 +277,16 @@ impl Config {
 
     /// The network this config describes (validated configs only).
     pub fn model(&self) -> ModelConfig {
-        let (p, m, x) = (&self.preprocessing, &self.model, &self.matcher);
-        let filter = |kind: FilterKind| match kind {
-            FilterKind::TopK => Filter::TopK {
-                fraction: x.top_k_fraction,
-                min_keep: x.min_keep,
-            },
-            FilterKind::None => Filter::None,
-            FilterKind::Ransac => Filter::Ransac {
-                ransac: RansacConfig {
-                    iterations: x.ransac_iterations,
-                    inlier_threshold: x.ransac_threshold,
-                    seed: self.seed,
-                },
-                top_k: x.ransac_top_k,
-            },
-        };
+        let (p, m) = (&self.preprocessing, &self.model);
         ModelConfig {
-            backbone: BackboneConfig {
-                architecture: m.architecture.clone(),
-                first_feats_dim: m.first_feats_dim,
+            backbone: m.backbone.clone(),
+            kernels: KernelGeometry {
                 first_subsampling_dl: p.grid(),
                 conv_radius: p.conv_radius,
                 kp_extent: p.kp_extent,
-                num_kernel_points: m.num_kernel_points,
             },
-            transformer: TransformerConfig {
-                d_model: m.d_model,
-                heads: m.heads,
-                d_ff: m.d_ff,
-                layers: m.transformer_layers,
-            },
-            head: HeadConfig {
-                matcher: MatcherConfig {
-                    kind: x.kind,
-                    scale: x.scale,
-                    sinkhorn_iterations: x.sinkhorn_iterations,
-                    sinkhorn_released_sign: x.sinkhorn_released_sign,
-                },
-                filter: filter(x.filter),
-                train_filter: filter(x.train_filter),
-            },
+            transformer: m.transformer,
+            head: self.head,
             seed: self.seed,
             precision: m.precision,
         }
@@ -895,6 +436,36 @@ mod tests {
             e.contains("training.epochs: expected a whole number >= 0, got integer `-3`"),
             "{e}"
         );
+        // The sections read in parts keep the key of a bad value, and name an unknown one.
+        for (set, want) in [
+            (
+                "model.d_model=\"wide\"",
+                "model.d_model: expected a whole number >= 0, got string \"wide\"",
+            ),
+            ("model.precision=16", "model.precision: "),
+            (
+                "matcher.top_k_fraction=true",
+                "matcher.top_k_fraction: expected a number, got boolean `true`",
+            ),
+            ("matcher.kind=7", "matcher.kind: "),
+            (
+                "model.d_modle=64",
+                "model: unknown field `d_modle`, expected one of `architecture`",
+            ),
+            (
+                "matcher.filtr=\"none\"",
+                "matcher: unknown field `filtr`, expected one of `kind`",
+            ),
+        ] {
+            let e = format!("{:#}", Config::parse_with(OK, &[set.into()]).unwrap_err());
+            assert!(e.contains(want), "{set}: {e}");
+        }
+        let e = format!(
+            "{:#}",
+            Config::parse(&OK.replace("first_feats_dim = 64\n", "")).unwrap_err()
+        );
+        assert!(e.contains("model: missing field `first_feats_dim`"), "{e}");
+        assert_eq!(Config::parse(OK).unwrap().head, HeadConfig::default());
     }
 
     #[test]
@@ -906,8 +477,8 @@ mod tests {
         ];
         let c = Config::parse_with(OK, &sets).unwrap();
         assert_eq!(c.training.batch_size, 3);
-        assert_eq!(c.model.d_model, 128);
-        assert_eq!(c.matcher.kind, MatcherKind::Sinkhorn);
+        assert_eq!(c.model.transformer.d_model, 128);
+        assert_eq!(c.head.matcher.kind, superreg_model::matching::MatcherKind::Sinkhorn);
         let e = Config::parse_with(OK, &["training.bach=1".into()])
             .unwrap_err()
             .to_string();

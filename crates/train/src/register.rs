@@ -440,7 +440,7 @@ pub fn register(
     let mut st = StageTimes::default();
     let out = model.forward_timed(&batch(&pyr, device), Some(&mut st));
     // The hypothesis whose estimate the most correspondences agree with.
-    let threshold = cfg.matcher.ransac_threshold;
+    let threshold = cfg.head.filters.ransac_threshold;
     let poses = out.head.host_poses();
     let support: Vec<usize> = (0..turns.len())
         .map(|k| {
@@ -507,7 +507,7 @@ pub fn register(
         residual: rms * frame.unit,
         cell: cell * frame.unit,
     };
-    if cfg.matcher.filter == superreg_model::filter::FilterKind::Ransac && evidence.agreeing < 3 {
+    if cfg.head.filters.filter == superreg_model::filter::Filter::Ransac && evidence.agreeing < 3 {
         warnings.push(format!(
             "RANSAC found no consensus among the {} kept correspondences (fewer than 3 within matcher.ransac_threshold); the pose is weighted Kabsch's",
             ki.len()

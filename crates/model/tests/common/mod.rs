@@ -6,7 +6,7 @@ use burn::tensor::Device;
 use superreg_data::pyramid::{Pyramid, PyramidConfig, build_pyramid, stack};
 use superreg_geometry::overlap::overlap_masks;
 use superreg_geometry::transform::Rigid;
-use superreg_model::backbone::{BackboneConfig, BlockKind, LevelInput};
+use superreg_model::backbone::{BackboneConfig, BlockKind, KernelGeometry, LevelInput};
 use superreg_model::loss::{LossConfig, Losses, Radii, Targets, losses};
 use superreg_model::output::{ModelOutput, Superpoints};
 use superreg_model::transformer::TransformerConfig;
@@ -17,10 +17,12 @@ pub fn configs() -> (ModelConfig, PyramidConfig) {
     let backbone = BackboneConfig {
         architecture: vec![Simple, ResnetB, ResnetBStrided, ResnetB],
         first_feats_dim: 16,
+        num_kernel_points: 15,
+    };
+    let kernels = KernelGeometry {
         first_subsampling_dl: 0.08,
         conv_radius: 2.75,
         kp_extent: 2.0,
-        num_kernel_points: 15,
     };
     let pyramid = PyramidConfig {
         first_subsampling_dl: 0.08,
@@ -39,6 +41,7 @@ pub fn configs() -> (ModelConfig, PyramidConfig) {
     (
         ModelConfig {
             backbone,
+            kernels,
             transformer,
             head: HeadConfig::default(),
             seed: 11,
