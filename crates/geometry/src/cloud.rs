@@ -21,6 +21,26 @@ pub struct Bounds {
 }
 
 impl Bounds {
+    /// Bounds of the finite points of `points`; `None` when there are none.
+    pub fn of(points: &[[f32; 3]]) -> Option<Bounds> {
+        let mut min = [f64::INFINITY; 3];
+        let mut max = [f64::NEG_INFINITY; 3];
+        let mut any = false;
+        for p in points.iter().filter(|p| is_finite(p)) {
+            any = true;
+            for k in 0..3 {
+                min[k] = min[k].min(p[k] as f64);
+                max[k] = max[k].max(p[k] as f64);
+            }
+        }
+        any.then_some(Bounds { min, max })
+    }
+
+    /// The middle of the box.
+    pub fn centre(&self) -> [f64; 3] {
+        std::array::from_fn(|k| 0.5 * (self.min[k] + self.max[k]))
+    }
+
     pub fn extent(&self) -> [f64; 3] {
         [
             self.max[0] - self.min[0],
@@ -61,17 +81,7 @@ impl PointCloud {
 
     /// Bounds of the finite points; `None` when there are none.
     pub fn bounds(&self) -> Option<Bounds> {
-        let mut min = [f64::INFINITY; 3];
-        let mut max = [f64::NEG_INFINITY; 3];
-        let mut any = false;
-        for p in self.points.iter().filter(|p| is_finite(p)) {
-            any = true;
-            for k in 0..3 {
-                min[k] = min[k].min(p[k] as f64);
-                max[k] = max[k].max(p[k] as f64);
-            }
-        }
-        any.then_some(Bounds { min, max })
+        Bounds::of(&self.points)
     }
 
     /// Mean of the finite points (accumulated in f64).

@@ -18,7 +18,7 @@
 
 use nalgebra::Vector3;
 
-use crate::cloud::is_finite;
+use crate::cloud::{Bounds, is_finite};
 use crate::neighbors::median_spacing;
 use crate::transform::Rigid;
 
@@ -46,15 +46,8 @@ fn occupied(points: &[[f32; 3]], origin: [f64; 3], v: f64) -> usize {
 /// the cloud leaves it.
 pub fn auto_voxel(points: &[[f32; 3]], target: usize) -> Option<f64> {
     let finite: Vec<[f32; 3]> = points.iter().copied().filter(is_finite).collect();
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for p in &finite {
-        for k in 0..3 {
-            lo[k] = lo[k].min(p[k] as f64);
-            hi[k] = hi[k].max(p[k] as f64);
-        }
-    }
-    let diagonal = (0..3).map(|k| (hi[k] - lo[k]).powi(2)).sum::<f64>().sqrt();
+    let bounds = Bounds::of(&finite)?;
+    let (lo, diagonal) = (bounds.min, bounds.diagonal());
     if finite.len() < 2 || !(diagonal > 0.0 && diagonal.is_finite()) {
         return None;
     }

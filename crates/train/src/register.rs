@@ -247,14 +247,7 @@ pub const MAX_OFFSET: f64 = 1.0;
 
 /// The centre of a cloud's axis-aligned bounding box (finite points).
 fn box_centre(points: &[[f32; 3]]) -> [f64; 3] {
-    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
-    for p in points.iter().filter(|p| superreg_geometry::cloud::is_finite(p)) {
-        for k in 0..3 {
-            lo[k] = lo[k].min(p[k] as f64);
-            hi[k] = hi[k].max(p[k] as f64);
-        }
-    }
-    std::array::from_fn(|k| if lo[k] <= hi[k] { 0.5 * (lo[k] + hi[k]) } else { 0.0 })
+    superreg_geometry::cloud::Bounds::of(points).map_or([0.0; 3], |b| b.centre())
 }
 
 /// The frame of a pair under `rule` (`voxel` in input units overrides the automatic grid), and
