@@ -11,9 +11,11 @@
 //! 256-deep slices of `k`, so a panel slice (32 KiB) stays in L1 across the task's four tiles.
 //! Rows of `A` and `B` may have any strides (a transposed operand is a stride swap), which the
 //! backward passes use.
-
-#[cfg(target_arch = "x86_64")]
-use std::arch::x86_64::*;
+//!
+//! This file is ISA-free: packing, blocking and the epilogue's contract. Each ISA's register
+//! tile is a file of this folder implementing [`Tiles`] (`avx512`, `avx2`), plus its `Isa`
+//! variant and its line in `matmul_on`; AMX, whose tiles are matrices in tile registers,
+//! drives its own blocks (`amx`).
 
 use std::cell::Cell;
 use std::mem::MaybeUninit;
@@ -22,6 +24,8 @@ use rayon::prelude::*;
 
 pub(crate) mod amx;
 pub(crate) mod avx2;
+#[cfg(target_arch = "x86_64")]
+mod avx512;
 
 /// Rows of a register tile.
 const MR: usize = 12;
@@ -29,8 +33,6 @@ const MR: usize = 12;
 const NR: usize = 32;
 /// Tiles of rows per task.
 const MB: usize = 4;
-/// Depth of a slice of `k` (in f32 elements; bf16 slices hold the same number of pairs / 2).
-const KC: usize = 256;
 
 /// The arithmetic of a product.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -271,9 +273,11 @@ fn matmul_on(arith: Arith, isa: Isa, (m, n, k): (usize, usize, usize), a: Left, 
     }
     #[cfg(target_arch = "x86_64")]
     match (arith, isa) {
+        (Arith::F32, Isa::Avx2) => driver::<f32, avx2::Avx2>(m, n, k, a, b, c, ep),
+        (Arith::F32, Isa::Avx512) => driver::<f32, avx512::Avx512>(m, n, k, a, b, c, ep),
+        (Arith::Bf16, Isa::Avx512) => driver::<Bf16, avx512::Avx512>(m, n, k, a, b, c, ep),
         (Arith::Bf16, Isa::Amx) => amx::matmul(m, n, k, a, b, c, ep),
-        (Arith::Bf16, _) => driver::<Bf16>(isa, m, n, k, a, b, c, ep),
-        (Arith::F32, _) => driver::<f32>(isa, m, n, k, a, b, c, ep),
+        (Arith::Bf16, Isa::Avx2) | (Arith::F32, Isa::Amx) => unreachable!("refused by Isa::runs above"),
     }
 }
 
@@ -295,7 +299,8 @@ thread_local! {
     static BF16_PANELS: Cell<Vec<Bf16>> = const { Cell::new(Vec::new()) };
 }
 
-/// The packed element type and the micro-kernel of one arithmetic.
+/// The packed element of one arithmetic: how values pack and where a thread keeps its panels.
+/// The instructions that multiply them are an ISA's [`Tiles`].
 trait Kernel: Copy + Default + Send + Sync + 'static {
     /// Depth of `k` one packed element covers (1 for f32, a pair for bf16).
     const DEPTH: usize;
@@ -307,20 +312,22 @@ trait Kernel: Copy + Default + Send + Sync + 'static {
     /// product on this thread holds it) and given back ([`Kernel::put_scratch`]) after it.
     fn take_scratch() -> Vec<Self>;
     fn put_scratch(v: Vec<Self>);
-    /// `acc[r] += a[kk, r] * b[kk, 0..32]` over `kc` packed depths: `a` packed (`a[kk * MR +
-    /// r]`) or, with `DIRECT`, row-major in place (`a[r * lda + kk]`).
+}
+
+/// One ISA's 12 x 32 register tile over packed panels of `K`: what an ISA of this folder
+/// implements (its file, beside its `Isa` variant and its line in [`matmul_on`]).
+trait Tiles<K: Kernel> {
+    /// Depth of a slice of `k` in f32 elements (a bf16 slice holds half as many pairs).
+    const KC: usize;
+
+    /// `rows x cols` values of `out` (rows `<= MR`, cols `<= NR`) from `inp.depth` packed
+    /// depths: `out` overwritten on the first slice of `k`, added to after it, the epilogue
+    /// (bias from column `col0`, sum, ReLU) applied on the last. `A` is read in place
+    /// (`a[r * lda + kk]`) when `inp.lda > 0`, packed (`a[kk * MR + r]`) otherwise.
     ///
     /// # Safety
-    /// The CPU has the arithmetic; `a` holds `kc * MR` elements (packed) or `R` rows of `kc`
-    /// at stride `lda` (direct), `b` `kc * NR` elements; `DIRECT` only where [`Kernel::DIRECT`].
-    #[cfg(target_arch = "x86_64")]
-    unsafe fn tile<const R: usize, const DIRECT: bool>(
-        kc: usize,
-        a: *const Self,
-        lda: usize,
-        b: *const Self,
-        acc: &mut [[__m512; 2]; R],
-    );
+    /// The CPU has the ISA; `inp` and `out` point at that many values (see `driver`).
+    unsafe fn run(inp: TileIn<K>, out: TileOut, ep: Epilogue, col0: usize);
 }
 
 impl Kernel for f32 {
@@ -335,43 +342,6 @@ impl Kernel for f32 {
     fn pack(values: [f32; 2]) -> Self {
         values[0]
     }
-    #[cfg(target_arch = "x86_64")]
-    #[inline]
-    unsafe fn tile<const R: usize, const DIRECT: bool>(
-        kc: usize,
-        a: *const f32,
-        lda: usize,
-        b: *const f32,
-        acc: &mut [[__m512; 2]; R],
-    ) {
-        // SAFETY: the caller's contract.
-        unsafe { tile_f32::<R, DIRECT>(kc, a, lda, b, acc) }
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-#[inline]
-unsafe fn tile_f32<const R: usize, const DIRECT: bool>(
-    kc: usize,
-    a: *const f32,
-    lda: usize,
-    b: *const f32,
-    acc: &mut [[__m512; 2]; R],
-) {
-    let mut t = *acc;
-    // SAFETY: the caller's contract.
-    unsafe {
-        for kk in 0..kc {
-            let (b0, b1) = (_mm512_loadu_ps(b.add(kk * NR)), _mm512_loadu_ps(b.add(kk * NR + 16)));
-            for (r, t) in t.iter_mut().enumerate() {
-                let x = _mm512_set1_ps(*a.add(if DIRECT { r * lda + kk } else { kk * MR + r }));
-                t[0] = _mm512_fmadd_ps(x, b0, t[0]);
-                t[1] = _mm512_fmadd_ps(x, b1, t[1]);
-            }
-        }
-    }
-    *acc = t;
 }
 
 /// A pair of bf16 values along `k` (the even one in the low half), as `vdpbf16ps` reads them.
@@ -391,40 +361,6 @@ impl Kernel for Bf16 {
     fn pack(values: [f32; 2]) -> Self {
         Bf16(to_bf16(values[0]) as u32 | (to_bf16(values[1]) as u32) << 16)
     }
-    #[cfg(target_arch = "x86_64")]
-    #[inline]
-    unsafe fn tile<const R: usize, const DIRECT: bool>(
-        kc: usize,
-        a: *const Bf16,
-        _lda: usize,
-        b: *const Bf16,
-        acc: &mut [[__m512; 2]; R],
-    ) {
-        // SAFETY: the caller's contract (never `DIRECT`: `Bf16::DIRECT` is false).
-        unsafe { tile_bf16::<R>(kc, a, b, acc) }
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bf16")]
-#[inline]
-unsafe fn tile_bf16<const R: usize>(kc: usize, a: *const Bf16, b: *const Bf16, acc: &mut [[__m512; 2]; R]) {
-    let mut t = *acc;
-    // SAFETY: the caller's contract; `Bf16` is a `u32`, and a vector of 16 of them is the
-    // 32 bf16 values `vdpbf16ps` takes.
-    unsafe {
-        for kk in 0..kc {
-            let bp = b.add(kk * NR) as *const i32;
-            let b0: __m512bh = std::mem::transmute(_mm512_loadu_si512(bp as *const __m512i));
-            let b1: __m512bh = std::mem::transmute(_mm512_loadu_si512(bp.add(16) as *const __m512i));
-            for (r, t) in t.iter_mut().enumerate() {
-                let x: __m512bh = std::mem::transmute(_mm512_set1_epi32((*a.add(kk * MR + r)).0 as i32));
-                t[0] = _mm512_dpbf16_ps(t[0], x, b0);
-                t[1] = _mm512_dpbf16_ps(t[1], x, b1);
-            }
-        }
-    }
-    *acc = t;
 }
 
 /// Packs `b [k, n]` into `ceil(n / 32)` panels of `[max(1, ceil(k / DEPTH)), 32]` elements
@@ -511,18 +447,12 @@ fn pack_a<K: Kernel>(r0: usize, m: usize, k: usize, a: Strided, out: &mut [K]) {
     }
 }
 
-/// The blocked product on the register tiles of `isa` (AVX2 only for f32).
+/// The blocked product on the register tiles `T` (whose ISA the CPU must have).
 #[cfg(target_arch = "x86_64")]
-#[allow(clippy::too_many_arguments)]
-fn driver<K: Kernel>(isa: Isa, m: usize, n: usize, k: usize, a: Left, b: Strided, c: Out, ep: Epilogue) {
-    let avx2 = isa == Isa::Avx2;
-    assert!(
-        !avx2 || std::any::TypeId::of::<K>() == std::any::TypeId::of::<f32>(),
-        "AVX2 tiles are f32 only"
-    );
+fn driver<K: Kernel, T: Tiles<K>>(m: usize, n: usize, k: usize, a: Left, b: Strided, c: Out, ep: Epilogue) {
     // An empty `k` packs one depth of zeros (the output is the epilogue of zero).
     let kd = k.div_ceil(K::DEPTH).max(1);
-    let kc = (if avx2 { avx2::KC } else { KC } / K::DEPTH).max(1);
+    let kc = (T::KC / K::DEPTH).max(1);
     let mut bp = K::take_scratch();
     pack_b::<K>(k, n, b, &mut bp);
     let panels = n.div_ceil(NR);
@@ -586,13 +516,7 @@ fn driver<K: Kernel>(isa: Isa, m: usize, n: usize, k: usize, a: Left, b: Strided
                                 lda,
                                 b: b_slice,
                             };
-                            match (avx2, lda) {
-                                // `K` is f32 (asserted above).
-                                (true, 0) => avx2::run_tile::<false>(inp.cast(), tile, ep, p * NR),
-                                (true, _) => avx2::run_tile::<true>(inp.cast(), tile, ep, p * NR),
-                                (false, 0) => run_tile::<K, false>(inp, tile, ep, p * NR),
-                                (false, _) => run_tile::<K, true>(inp, tile, ep, p * NR),
-                            }
+                            T::run(inp, tile, ep, p * NR);
                         }
                     }
                 }
@@ -623,84 +547,6 @@ struct TileIn<K> {
     a: *const K,
     lda: usize,
     b: *const K,
-}
-
-impl<K> TileIn<K> {
-    /// The same operands as f32 (for the AVX2 tiles, where `K` is f32).
-    fn cast(self) -> TileIn<f32> {
-        TileIn {
-            depth: self.depth,
-            a: self.a as *const f32,
-            lda: self.lda,
-            b: self.b as *const f32,
-        }
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn run_tile<K: Kernel, const DIRECT: bool>(inp: TileIn<K>, out: TileOut, ep: Epilogue, col0: usize) {
-    // SAFETY: the caller's contract (see `driver`).
-    unsafe {
-        match out.rows {
-            12 => tile_rows::<K, 12, DIRECT>(inp, out, ep, col0),
-            11 => tile_rows::<K, 11, DIRECT>(inp, out, ep, col0),
-            10 => tile_rows::<K, 10, DIRECT>(inp, out, ep, col0),
-            9 => tile_rows::<K, 9, DIRECT>(inp, out, ep, col0),
-            8 => tile_rows::<K, 8, DIRECT>(inp, out, ep, col0),
-            7 => tile_rows::<K, 7, DIRECT>(inp, out, ep, col0),
-            6 => tile_rows::<K, 6, DIRECT>(inp, out, ep, col0),
-            5 => tile_rows::<K, 5, DIRECT>(inp, out, ep, col0),
-            4 => tile_rows::<K, 4, DIRECT>(inp, out, ep, col0),
-            3 => tile_rows::<K, 3, DIRECT>(inp, out, ep, col0),
-            2 => tile_rows::<K, 2, DIRECT>(inp, out, ep, col0),
-            _ => tile_rows::<K, 1, DIRECT>(inp, out, ep, col0),
-        }
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-#[inline]
-unsafe fn tile_rows<K: Kernel, const R: usize, const DIRECT: bool>(
-    TileIn { depth, a, lda, b }: TileIn<K>,
-    out: TileOut,
-    ep: Epilogue,
-    col0: usize,
-) {
-    let (m0, m1) = crate::simd::tile_masks(out.cols);
-    let mut acc = [[_mm512_setzero_ps(); 2]; R];
-    // SAFETY: the caller's contract; every access to `c` and the bias is masked to the
-    // tile's columns.
-    unsafe {
-        K::tile::<R, DIRECT>(depth, a, lda, b, &mut acc);
-        let (bias0, bias1) = match ep.bias.filter(|_| out.last) {
-            Some(bias) => (
-                _mm512_maskz_loadu_ps(m0, bias.as_ptr().add(col0)),
-                _mm512_maskz_loadu_ps(m1, bias.as_ptr().add(col0 + 16)),
-            ),
-            None => (_mm512_setzero_ps(), _mm512_setzero_ps()),
-        };
-        for (r, acc) in acc.iter().enumerate() {
-            let dst = out.c.add(r * out.ldc);
-            let (mut v0, mut v1) = (_mm512_add_ps(acc[0], bias0), _mm512_add_ps(acc[1], bias1));
-            if !out.first {
-                v0 = _mm512_add_ps(v0, _mm512_maskz_loadu_ps(m0, dst));
-                v1 = _mm512_add_ps(v1, _mm512_maskz_loadu_ps(m1, dst.add(16)));
-            }
-            if out.last && !out.add.is_null() {
-                let src = out.add.add(r * out.ldc);
-                v0 = _mm512_add_ps(v0, _mm512_maskz_loadu_ps(m0, src));
-                v1 = _mm512_add_ps(v1, _mm512_maskz_loadu_ps(m1, src.add(16)));
-            }
-            if out.last && ep.relu {
-                v0 = _mm512_max_ps(v0, _mm512_setzero_ps());
-                v1 = _mm512_max_ps(v1, _mm512_setzero_ps());
-            }
-            _mm512_mask_storeu_ps(dst, m0, v0);
-            _mm512_mask_storeu_ps(dst.add(16), m1, v1);
-        }
-    }
 }
 
 #[cfg(test)]

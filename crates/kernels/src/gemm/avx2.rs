@@ -12,7 +12,7 @@
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
 
-use super::{Epilogue, MR, NR, TileIn, TileOut};
+use super::{Epilogue, MR, NR, TileIn, TileOut, Tiles};
 
 /// Rows of a sub-tile.
 const SR: usize = 6;
@@ -20,21 +20,40 @@ const SR: usize = 6;
 const SC: usize = 16;
 /// Depth of a slice of `k`: a 16-column half of a panel slice (16 KiB) and six rows of `A`
 /// (6 KiB) stay in a 32 KiB L1 together.
-pub(super) const KC: usize = 256;
+const KC: usize = 256;
+
+/// The AVX2 + FMA tiles (f32 only).
+pub(super) struct Avx2;
+
+#[cfg(target_arch = "x86_64")]
+impl Tiles<f32> for Avx2 {
+    const KC: usize = KC;
+
+    unsafe fn run(inp: TileIn<f32>, out: TileOut, ep: Epilogue, col0: usize) {
+        // SAFETY: the caller's contract.
+        unsafe {
+            if inp.lda == 0 {
+                run_tile::<false>(inp, out, ep, col0)
+            } else {
+                run_tile::<true>(inp, out, ep, col0)
+            }
+        }
+    }
+}
 
 /// Whether this CPU has AVX2 and FMA.
 pub(crate) fn available() -> bool {
     crate::cpu::features().avx2_fma
 }
 
-/// One 12 x 32 register tile (see `gemm::run_tile`): its `rows x cols` values as 6 x 16
+/// One 12 x 32 register tile (see `Tiles::run`): its `rows x cols` values as 6 x 16
 /// sub-tiles.
 ///
 /// # Safety
-/// The CPU has AVX2 and FMA; `inp` and `out` as for `gemm::run_tile`.
+/// The CPU has AVX2 and FMA; `inp` and `out` as for `Tiles::run`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-pub(super) unsafe fn run_tile<const DIRECT: bool>(inp: TileIn<f32>, out: TileOut, ep: Epilogue, col0: usize) {
+unsafe fn run_tile<const DIRECT: bool>(inp: TileIn<f32>, out: TileOut, ep: Epilogue, col0: usize) {
     for half in 0..out.cols.div_ceil(SC) {
         let c0 = half * SC;
         for r0 in (0..out.rows).step_by(SR) {
