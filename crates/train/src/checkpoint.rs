@@ -305,6 +305,19 @@ pub fn load(path: &Path, device: &Device) -> Result<Checkpoint> {
 mod tests {
     use super::*;
 
+    /// A position `step` steps into a run, in epoch `epoch`.
+    fn at_step(step: usize, epoch: usize) -> Position {
+        Position {
+            step,
+            epoch,
+            batch_in_epoch: step,
+            nonfinite_run: 0,
+            best_success: None,
+            best_epoch: None,
+            seconds: 0.0,
+        }
+    }
+
     /// A checkpoint round-trips to the same parameters; one of another format version is
     /// refused by a message that names both versions.
     #[test]
@@ -315,16 +328,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("superreg-ckpt-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("a.ckpt");
-        let position = Position {
-            step: 3,
-            epoch: 1,
-            batch_in_epoch: 3,
-            nonfinite_run: 0,
-            best_success: None,
-            best_epoch: None,
-            seconds: 0.0,
-        };
-        save(&path, &cfg, &model, None, position, None).unwrap();
+        save(&path, &cfg, &model, None, at_step(3, 1), None).unwrap();
         let back = load(&path, &device).unwrap();
         let flat = |m: &RegistrationModel| -> Vec<f32> {
             let mut v = Vec::new();
@@ -367,16 +371,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("superreg-ckpt2-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("v3.ckpt");
-        let position = Position {
-            step: 1,
-            epoch: 0,
-            batch_in_epoch: 1,
-            nonfinite_run: 0,
-            best_success: None,
-            best_epoch: None,
-            seconds: 0.0,
-        };
-        save(&path, &cfg, &model, Some(&optim), position, None).unwrap();
+        save(&path, &cfg, &model, Some(&optim), at_step(1, 0), None).unwrap();
         // Written back as version 2 would have written it.
         let bytes = std::fs::read(&path).unwrap();
         let mut r = Reader {
