@@ -21,9 +21,10 @@ use burn::backend::autodiff::checkpoint::{base::Checkpointer, strategy::Checkpoi
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind, unary};
 use burn::backend::{Autodiff, Backend, Dispatch, backend_extension, tensor::FloatTensor};
-use burn::tensor::{Int, Tensor};
+use burn::tensor::Tensor;
 use rayon::prelude::*;
 
+use crate::gather::{RowGather, gather_rows};
 use crate::host::{read, values, write};
 
 mod avx512;
@@ -208,26 +209,26 @@ pub fn with_shadow_row(features: Tensor<2>) -> Tensor<2> {
 /// Neighbourhoods and kernel influences of one convolution, on the device.
 #[derive(Debug, Clone)]
 pub struct DeviceConv {
-    /// `[queries * limit]` indices into the supports; `supports` marks an empty slot.
-    pub neighbors: Tensor<1, Int>,
+    /// `[queries * limit]` indices into the supports (`supports` marks an empty slot), with
+    /// their inverse for the backward pass.
+    pub neighbors: RowGather,
     /// `[queries, limit, kernel]`, zero on empty slots.
     pub influence: Tensor<3>,
 }
 
 /// The aggregation from composed device operations: `features [supports, C]` ->
 /// `[queries, kernel * C]`. The neighbour count is a constant of the step, as on the host.
+/// The gathers are [`gather_rows`], whose backward is parallel over the supports.
 pub fn device_aggregate(features: Tensor<2>, g: &DeviceConv) -> Tensor<2> {
     let [q, l, k] = g.influence.dims();
     let c = features.dims()[1];
-    let padded = with_shadow_row(features);
-    // The shadow row sums to zero, so it never counts.
-    let positive = padded.clone().detach().sum_dim(1).greater_elem(0.0).float();
-    let count = positive
-        .select(0, g.neighbors.clone())
+    // An empty slot reads a zero row, which never counts.
+    let positive = features.clone().detach().sum_dim(1).greater_elem(0.0).float();
+    let count = gather_rows(positive, &g.neighbors)
         .reshape([q, l])
         .sum_dim(1)
         .clamp_min(1.0)
         .reshape([q, 1, 1]);
-    let gathered = padded.select(0, g.neighbors.clone()).reshape([q, l, c]);
+    let gathered = gather_rows(features, &g.neighbors).reshape([q, l, c]);
     (g.influence.clone().swap_dims(1, 2).matmul(gathered) / count).reshape([q, k * c])
 }

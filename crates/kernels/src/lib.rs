@@ -5,7 +5,8 @@
 //! one place values leave the device ([`host`]) and the matmul precision ([`precision`]).
 //! Nothing here knows a layer: the model crate composes its modules from these.
 //!
-//! Floors, each importing only those below it: `cpu`, `backend`, `host`, `init` -> `simd` ->
+//! Floors, each importing only those below it: `cpu`, `backend`, `host`, `init` -> `simd`,
+//! `gather` ->
 //! `gemm` -> `dense`, `softmax`, the norms, `aggregate` -> `precision`, `argmax` (which reuses
 //! `attention/avx512`'s row kernel), `pool` -> `attention`.
 
@@ -15,6 +16,7 @@ pub mod attention;
 pub mod backend;
 pub mod cpu;
 pub mod dense;
+pub mod gather;
 pub mod gemm;
 pub mod host;
 pub mod init;

@@ -15,9 +15,10 @@ use burn::backend::autodiff::checkpoint::{base::Checkpointer, strategy::Checkpoi
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind, unary};
 use burn::backend::{Autodiff, Backend, Dispatch, backend_extension, tensor::FloatTensor};
-use burn::tensor::{Int, Tensor};
+use burn::tensor::Tensor;
 use rayon::prelude::*;
 
+use crate::gather::{RowGather, gather_rows};
 use crate::host::{read, values, write};
 
 /// Pooling neighbourhoods of one strided block, on the host.
@@ -150,12 +151,12 @@ pub fn max_pool(features: Tensor<2>, geometry: Arc<PoolGeometry>) -> Tensor<2> {
 }
 
 /// The max pool from composed device operations: `features [supports, C]` and
-/// `[queries * limit]` indices (`supports` = the shadow row of zeros) -> `[queries, C]`.
-pub fn device_max_pool(features: Tensor<2>, neighbors: Tensor<1, Int>, limit: usize) -> Tensor<2> {
+/// `[queries * limit]` indices (`supports` = a row of zeros) -> `[queries, C]`; the gather is
+/// [`gather_rows`], whose backward is parallel over the supports.
+pub fn device_max_pool(features: Tensor<2>, neighbors: &RowGather, limit: usize) -> Tensor<2> {
     let c = features.dims()[1];
-    let q = neighbors.dims()[0] / limit.max(1);
-    crate::aggregate::with_shadow_row(features)
-        .select(0, neighbors)
+    let q = neighbors.index.dims()[0] / limit.max(1);
+    gather_rows(features, neighbors)
         .reshape([q, limit, c])
         .max_dim(1)
         .reshape([q, c])
@@ -163,7 +164,7 @@ pub fn device_max_pool(features: Tensor<2>, neighbors: Tensor<1, Int>, limit: us
 
 #[cfg(test)]
 mod tests {
-    use burn::tensor::{Distribution, Int, Tensor, TensorData};
+    use burn::tensor::{Distribution, Tensor, TensorData};
 
     use super::*;
 
@@ -195,11 +196,8 @@ mod tests {
         let fused = max_pool(a.clone(), geometry);
         let ga = (fused.clone() * w.clone()).sum().backward();
         let b = feats.require_grad();
-        let idx = Tensor::<1, Int>::from_data(
-            TensorData::new(neighbors.iter().map(|&v| v as i64).collect::<Vec<_>>(), [q * l]),
-            &device,
-        );
-        let composed = device_max_pool(b.clone(), idx, l);
+        let gather = crate::gather::RowGather::new(&neighbors, s, &device);
+        let composed = device_max_pool(b.clone(), &gather, l);
         let gb = (composed.clone() * w).sum().backward();
         let host = crate::host::floats::<2>;
         assert_eq!(host(fused.clone()), host(composed));

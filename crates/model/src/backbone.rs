@@ -7,11 +7,11 @@ use std::sync::Arc;
 
 use burn::module::Module;
 use burn::nn::Linear;
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::kpconv::{KpConv, KpConvConfig, Neighbourhood, SHADOW_COORDINATE};
 use superreg_kernels::backend::uses_host_kernels;
-use superreg_kernels::host::index_tensor;
+use superreg_kernels::gather::RowGather;
 use superreg_kernels::init::Seeder;
 use superreg_kernels::instance_norm::instance_norm;
 use superreg_kernels::pool::{PoolGeometry, device_max_pool, max_pool};
@@ -205,10 +205,10 @@ pub struct LevelInput {
 pub struct DeviceLevel {
     /// `[N + 1, 3]`: the points, then the shadow point (beyond every kernel's reach).
     pub points: Tensor<2>,
-    /// `[N * limit]` neighbour indices (`N` = empty).
-    pub neighbors: Tensor<1, Int>,
+    /// `[N * limit]` neighbour indices (`N` = empty), with their inverse lists.
+    pub neighbors: RowGather,
     /// `[next * limit]` pooling indices into this level, on all but the last level.
-    pub pool: Option<Tensor<1, Int>>,
+    pub pool: Option<RowGather>,
 }
 
 impl LevelInput {
@@ -225,8 +225,8 @@ impl LevelInput {
             xyz.extend([SHADOW_COORDINATE; 3]);
             DeviceLevel {
                 points: Tensor::from_data(TensorData::new(xyz, [points.len() + 1, 3]), device),
-                neighbors: index_tensor(neighbors, device),
-                pool: pools.map(|(p, _)| index_tensor(p, device)),
+                neighbors: RowGather::new(neighbors, points.len(), device),
+                pool: pools.map(|(p, _)| RowGather::new(p, points.len(), device)),
             }
         });
         LevelInput {
@@ -294,7 +294,7 @@ impl LevelInput {
         match &self.on_device {
             Some(d) => device_max_pool(
                 features,
-                d.pool.clone().expect("a strided block needs pooling neighbours"),
+                d.pool.as_ref().expect("a strided block needs pooling neighbours"),
                 self.limit,
             ),
             None => max_pool(

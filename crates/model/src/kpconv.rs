@@ -25,6 +25,7 @@ use superreg_kernels::aggregate::{
     ConvGeometry, ConvSites, DeviceConv, device_aggregate, influence_row, kp_aggregate, kp_aggregate_sites,
     kp_conv_sites,
 };
+use superreg_kernels::gather::RowGather;
 use superreg_kernels::precision::{Precision, dense_matmul};
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -98,8 +99,8 @@ pub enum Neighbourhood<'a> {
         query: Tensor<2>,
         /// `[supports + 1, 3]`: the supports, then a shadow point beyond every kernel's reach.
         support: Tensor<2>,
-        /// `[queries * limit]`.
-        neighbors: Tensor<1, Int>,
+        /// `[queries * limit]` indices into the supports, with their inverse lists.
+        neighbors: RowGather,
         limit: usize,
     },
 }
@@ -221,7 +222,7 @@ impl KpConv {
                 limit,
             } => {
                 let kernel = self.kernel_points.val().detach();
-                let influence = device_influences(query, support, neighbors.clone(), limit, kernel, self.extent);
+                let influence = device_influences(query, support, neighbors.index.clone(), limit, kernel, self.extent);
                 device_aggregate(features, &DeviceConv { neighbors, influence })
             }
         };
@@ -304,7 +305,7 @@ mod tests {
         Neighbourhood::Device {
             query: rows(query, false),
             support: rows(support, true),
-            neighbors: superreg_kernels::host::index_tensor(neighbors, device),
+            neighbors: RowGather::new(neighbors, support.len(), device),
             limit,
         }
     }
