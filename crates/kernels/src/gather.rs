@@ -49,43 +49,58 @@ pub struct Stage {
 /// `r` with `index[r] == s`, in increasing `r`. A table's padding points past the rows of
 /// the stage before (a zero row).
 pub fn inverse_stages(index: &[u32], supports: usize) -> (Vec<u32>, Vec<Stage>) {
-    // What each source row still has to sum, as rows of the stage before (first: the gathered rows).
-    let mut lists: Vec<Vec<u32>> = vec![Vec::new(); supports];
+    // Each source row's list, as rows of the stage before (first: the gathered rows), in
+    // compressed rows: row `j`'s items are `items[offsets[j]..offsets[j + 1]]`.
+    let mut offsets = vec![0usize; supports + 1];
+    for &j in index {
+        if (j as usize) < supports {
+            offsets[j as usize + 1] += 1;
+        }
+    }
+    for j in 0..supports {
+        offsets[j + 1] += offsets[j];
+    }
+    let mut items = vec![0u32; offsets[supports]];
+    let mut fill = offsets.clone();
     for (r, &j) in index.iter().enumerate() {
-        if let Some(l) = lists.get_mut(j as usize) {
-            l.push(u32::try_from(r).expect("fewer than 2^32 gathered rows"));
+        let j = j as usize;
+        if j < supports {
+            items[fill[j]] = u32::try_from(r).expect("fewer than 2^32 gathered rows");
+            fill[j] += 1;
         }
     }
     let (mut tables, mut stages) = (Vec::new(), Vec::new());
     let mut before = index.len();
     loop {
         let pad = u32::try_from(before).expect("fewer than 2^32 rows");
-        let longest = lists.iter().map(Vec::len).max().unwrap_or(0);
+        let longest = offsets.windows(2).map(|w| w[1] - w[0]).max().unwrap_or(0);
         if longest <= CHUNK {
             let width = longest.max(1);
-            for l in &lists {
-                tables.extend_from_slice(l);
-                tables.extend(std::iter::repeat_n(pad, width - l.len()));
+            for w in offsets.windows(2) {
+                tables.extend_from_slice(&items[w[0]..w[1]]);
+                tables.extend(std::iter::repeat_n(pad, width - (w[1] - w[0])));
             }
             stages.push(Stage { rows: supports, width });
             return (tables, stages);
         }
-        let mut rows = 0u32;
-        for l in &mut lists {
-            let mut chunks = Vec::with_capacity(l.len().div_ceil(CHUNK));
-            for c in l.chunks(CHUNK) {
+        // Groups of CHUNK items: one row of the next stage each.
+        let (mut next_offsets, mut chunks) = (vec![0usize; supports + 1], 0usize);
+        for (j, w) in offsets.windows(2).enumerate() {
+            for c in items[w[0]..w[1]].chunks(CHUNK) {
                 tables.extend_from_slice(c);
                 tables.extend(std::iter::repeat_n(pad, CHUNK - c.len()));
-                chunks.push(rows);
-                rows += 1;
+                chunks += 1;
             }
-            *l = chunks;
+            next_offsets[j + 1] = chunks;
         }
         stages.push(Stage {
-            rows: rows as usize,
+            rows: chunks,
             width: CHUNK,
         });
-        before = rows as usize;
+        before = chunks;
+        // Stage k + 1 lists each row's chunks, which are numbered in row order.
+        items = (0..u32::try_from(chunks).expect("fewer than 2^32 rows")).collect();
+        offsets = next_offsets;
     }
 }
 
