@@ -15,8 +15,8 @@ use std::sync::Arc;
 use burn::backend::autodiff::checkpoint::{base::Checkpointer, strategy::CheckpointStrategy};
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
-use burn::backend::{Autodiff, Backend, Dispatch, TensorMetadata, backend_extension, tensor::FloatTensor};
-use burn::tensor::{FloatDType, Shape, Tensor};
+use burn::backend::{Autodiff, Backend, Dispatch, backend_extension, tensor::FloatTensor};
+use burn::tensor::Tensor;
 
 use crate::softmax::FusedSoftmaxOps;
 
@@ -50,32 +50,93 @@ pub trait AttentionOps: Backend {
     ) -> FloatTensor<Self>;
 }
 
-/// The attention from the backend's own operations (and the fused masked softmax), for
-/// backends without the host kernel; on an autodiff backend its backward is recorded op by op.
-fn composed<B: Backend + FusedSoftmaxOps>(
-    q: FloatTensor<B>,
-    k: FloatTensor<B>,
-    v: FloatTensor<B>,
-    s: &AttentionShape,
-) -> FloatTensor<B> {
-    let (qs, m) = (q.shape(), k.shape()[1]);
-    let (b, n, d) = (qs[0], qs[1], qs[2]);
-    let (h, dh) = (s.heads, d / s.heads);
-    let split =
-        |x: FloatTensor<B>, len: usize| B::float_swap_dims(B::float_reshape(x, Shape::new([b, len, h, dh])), 1, 2);
-    // Each product in the configured precision, back in f32 for the softmax and the output.
-    let matmul = |a: FloatTensor<B>, b: FloatTensor<B>| match s.precision.half() {
-        None => B::float_matmul(a, b),
-        Some(h) => B::float_cast(
-            B::float_matmul(B::float_cast(a, h), B::float_cast(b, h)),
-            FloatDType::F32,
-        ),
-    };
-    let qh = B::float_mul_scalar(split(q, n), (1.0 / (dh as f64).sqrt()).into());
-    let kt = B::float_swap_dims(split(k, m), 2, 3);
-    let weights = B::fused_masked_softmax(matmul(qh, kt), Arc::new(s.key_lengths.clone()));
-    let context = B::float_swap_dims(matmul(weights, split(v, m)), 1, 2);
-    B::float_reshape(context, Shape::new([b, n, d]))
+/// The attention from the backend's own operations (and the fused masked softmax), for the
+/// backends without the host kernel. On an autodiff backend it is one recorded operation that
+/// keeps only `q`, `k` and `v`: its backward recomputes the probabilities (one more `q k^T`
+/// product and softmax per layer) rather than keeping a `[B, H, N, M]` map of every layer
+/// from the forward to the backward pass, in f32 and again in half precision.
+mod device {
+    use std::sync::Arc;
+
+    use burn::backend::{Backend, TensorMetadata, tensor::FloatTensor};
+    use burn::tensor::{FloatDType, Shape};
+
+    use super::AttentionShape;
+    use crate::softmax::FusedSoftmaxOps;
+
+    /// `[B, len, D]` -> `[B, H, len, dh]` (a view).
+    fn split<B: Backend>(x: FloatTensor<B>, heads: usize) -> FloatTensor<B> {
+        let s = x.shape();
+        let (b, len, d) = (s[0], s[1], s[2]);
+        B::float_swap_dims(B::float_reshape(x, Shape::new([b, len, heads, d / heads])), 1, 2)
+    }
+
+    /// `[B, H, len, dh]` -> `[B, len, D]`.
+    fn merge<B: Backend>(x: FloatTensor<B>) -> FloatTensor<B> {
+        let s = x.shape();
+        let (b, h, len, dh) = (s[0], s[1], s[2], s[3]);
+        B::float_reshape(B::float_swap_dims(x, 1, 2), Shape::new([b, len, h * dh]))
+    }
+
+    /// A product in the configured precision, back in f32 for the softmax and the output.
+    fn matmul<B: Backend>(a: FloatTensor<B>, b: FloatTensor<B>, s: &AttentionShape) -> FloatTensor<B> {
+        match s.precision.half() {
+            None => B::float_matmul(a, b),
+            Some(h) => B::float_cast(
+                B::float_matmul(B::float_cast(a, h), B::float_cast(b, h)),
+                FloatDType::F32,
+            ),
+        }
+    }
+
+    fn transpose<B: Backend>(x: FloatTensor<B>) -> FloatTensor<B> {
+        B::float_swap_dims(x, 2, 3)
+    }
+
+    /// The scaled head queries `[B, H, N, dh]`, head keys and the probabilities `[B, H, N, M]`.
+    fn probabilities<B: Backend + FusedSoftmaxOps>(
+        q: FloatTensor<B>,
+        k: FloatTensor<B>,
+        s: &AttentionShape,
+    ) -> [FloatTensor<B>; 3] {
+        let dh = q.shape()[2] / s.heads;
+        let qh = B::float_mul_scalar(split::<B>(q, s.heads), (1.0 / (dh as f64).sqrt()).into());
+        let kh = split::<B>(k, s.heads);
+        let scores = matmul::<B>(qh.clone(), transpose::<B>(kh.clone()), s);
+        let p = B::fused_masked_softmax(scores, Arc::new(s.key_lengths.clone()));
+        [qh, kh, p]
+    }
+
+    pub fn forward<B: Backend + FusedSoftmaxOps>(
+        q: FloatTensor<B>,
+        k: FloatTensor<B>,
+        v: FloatTensor<B>,
+        s: &AttentionShape,
+    ) -> FloatTensor<B> {
+        let [_, _, p] = probabilities::<B>(q, k, s);
+        merge::<B>(matmul::<B>(p, split::<B>(v, s.heads), s))
+    }
+
+    /// Gradients of `q`, `k` and `v` from the output gradient, the probabilities recomputed:
+    /// `dV = P^T dO`, `dP = dO V^T`, `dS = P (dP - rowsum(dP P))`, `dQ = dS K / sqrt(dh)`,
+    /// `dK = dS^T Q / sqrt(dh)`, per head.
+    pub fn backward<B: Backend + FusedSoftmaxOps>(
+        grad: FloatTensor<B>,
+        [q, k, v]: [FloatTensor<B>; 3],
+        s: &AttentionShape,
+    ) -> [FloatTensor<B>; 3] {
+        let dh = q.shape()[2] / s.heads;
+        let scale = 1.0 / (dh as f64).sqrt();
+        let [qh, kh, p] = probabilities::<B>(q, k, s);
+        let go = split::<B>(grad, s.heads);
+        let dv = matmul::<B>(transpose::<B>(p.clone()), go.clone(), s);
+        let dp = matmul::<B>(go, transpose::<B>(split::<B>(v, s.heads)), s);
+        let last = p.shape().num_dims() - 1;
+        let ds = B::fused_softmax_backward(p, dp, last);
+        let dq = B::float_mul_scalar(matmul::<B>(ds.clone(), kh, s), scale.into());
+        let dk = matmul::<B>(transpose::<B>(ds), qh, s);
+        [merge::<B>(dq), merge::<B>(dk), merge::<B>(dv)]
+    }
 }
 
 #[cfg(feature = "cube")]
@@ -86,7 +147,7 @@ impl AttentionOps for burn::backend::Cube {
         v: FloatTensor<Self>,
         shape: Arc<AttentionShape>,
     ) -> FloatTensor<Self> {
-        composed::<Self>(q, k, v, &shape)
+        device::forward::<Self>(q, k, v, &shape)
     }
 }
 
@@ -456,6 +517,26 @@ impl<B: Backend> Backward<B, 3> for AttentionBackward {
     }
 }
 
+/// The device path's backward: the probabilities recomputed from `q`, `k` and `v`.
+#[derive(Debug)]
+struct DeviceAttentionBackward;
+
+impl<B: Backend + FusedSoftmaxOps> Backward<B, 3> for DeviceAttentionBackward {
+    /// `q`, `k`, `v` and the shape: nothing of the scores' size.
+    type State = ([FloatTensor<B>; 3], Arc<AttentionShape>);
+
+    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let grad = grads.consume::<B>(&ops.node);
+        let (inputs, shape) = ops.state;
+        let out = device::backward::<B>(grad, inputs, &shape);
+        for (parent, g) in ops.parents.into_iter().zip(out) {
+            if let Some(node) = parent {
+                grads.register::<B>(node.id, g);
+            }
+        }
+    }
+}
+
 /// Whether `B` runs the host kernel (burn-ndarray) rather than the composed operations.
 fn uses_host<B: Backend>() -> bool {
     #[cfg(feature = "ndarray")]
@@ -472,12 +553,17 @@ impl<B: Backend + AttentionOps + FusedSoftmaxOps, C: CheckpointStrategy> Attenti
         v: FloatTensor<Self>,
         shape: Arc<AttentionShape>,
     ) -> FloatTensor<Self> {
-        if !uses_host::<B>() {
-            return composed::<Self>(q, k, v, &shape);
-        }
         let parents = [q.node(), k.node(), v.node()];
         let inputs = [q.into_primitive(), k.into_primitive(), v.into_primitive()];
         let [qp, kp, vp] = inputs.clone();
+        if !uses_host::<B>() {
+            return match DeviceAttentionBackward.prepare::<C>(parents).compute_bound().stateful() {
+                OpsKind::Tracked(prep) => {
+                    prep.finish((inputs, shape.clone()), device::forward::<B>(qp, kp, vp, &shape))
+                }
+                OpsKind::UnTracked(prep) => prep.finish(device::forward::<B>(qp, kp, vp, &shape)),
+            };
+        }
         match AttentionBackward.prepare::<C>(parents).compute_bound().stateful() {
             OpsKind::Tracked(prep) => {
                 let (out, probs) = host::forward::<B>(qp, kp, vp, &shape, true);
@@ -657,6 +743,57 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    /// The device path's backward, which recomputes the probabilities (run here on
+    /// burn-ndarray's own operations), against autodiff through the composed reference.
+    #[cfg(feature = "ndarray")]
+    #[test]
+    fn device_backward_matches_the_composed_gradients() {
+        #![allow(deprecated)]
+        use burn::backend::{Backend, NdArray};
+        use burn::tensor::TensorData;
+
+        let reference_device = crate::backend::training_device();
+        let (b, n, m, d, heads) = (2, 7, 9, 12, 3);
+        let lengths = vec![9, 5];
+        let values = |rows: usize, seed: usize| -> Vec<f32> {
+            (0..b * rows * d)
+                .map(|i| (((i * 7919 + seed * 104_729) % 2003) as f32 / 1001.0 - 1.0) * 1.3)
+                .collect()
+        };
+        let (q, k, v, w) = (values(n, 1), values(m, 2), values(m, 3), values(n, 4));
+        fn from_data<B: Backend>(data: TensorData) -> burn::backend::tensor::FloatTensor<B> {
+            B::float_from_data(data, &Default::default())
+        }
+        let prim = |x: &Vec<f32>, rows: usize| from_data::<NdArray>(TensorData::new(x.clone(), [b, rows, d]));
+        let shape = super::AttentionShape {
+            heads,
+            key_lengths: lengths.clone(),
+            precision: crate::precision::Precision::F32,
+        };
+        let out = super::device::forward::<NdArray>(prim(&q, n), prim(&k, m), prim(&v, m), &shape);
+        let grads = super::device::backward::<NdArray>(prim(&w, n), [prim(&q, n), prim(&k, m), prim(&v, m)], &shape);
+
+        let tensor = |x: &Vec<f32>, rows: usize| {
+            Tensor::<3>::from_data(TensorData::new(x.clone(), [b, rows, d]), &reference_device).require_grad()
+        };
+        let inputs = [tensor(&q, n), tensor(&k, m), tensor(&v, m)];
+        let [rq, rk, rv] = inputs.clone();
+        let composed = reference(rq, rk, rv, heads, &lengths);
+        let host = crate::host::floats::<3>;
+        let diff = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        let want = host(composed.clone());
+        assert!(diff(&crate::host::read::<NdArray>(out), &want) < 1e-5);
+        let weight = Tensor::<3>::from_data(TensorData::new(w, [b, n, d]), &reference_device);
+        let gr = (composed * weight).sum().backward();
+        for ((name, got), input) in ["q", "k", "v"].iter().zip(grads).zip(&inputs) {
+            let want = host(input.grad(&gr).unwrap());
+            let scale = want.iter().fold(0.0f32, |s, x| s.max(x.abs()));
+            assert!(scale > 0.0, "{name}: no gradient");
+            let got = crate::host::read::<NdArray>(got);
+            assert!(diff(&got, &want) < 1e-5 * scale.max(1.0), "{name} gradient differs");
         }
     }
 

@@ -62,6 +62,31 @@ pub fn uses_host_kernels(device: &Device) -> bool {
     }
 }
 
+/// What a device's allocator holds, in bytes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DeviceMemory {
+    /// Live tensors now (padding excluded).
+    pub in_use: u64,
+    /// Reserved from the driver now: `in_use`, padding and pages kept for reuse.
+    pub reserved: u64,
+    /// The high-water mark: the most the paged pools held at once (at least `reserved`).
+    pub peak: u64,
+}
+
+/// The allocator's state on a GPU device (waiting for the queued work first); `None` on the
+/// host backends, which keep no pools of their own.
+pub fn device_memory(device: &Device) -> Option<DeviceMemory> {
+    let usage = device.memory_pool_usage()?;
+    let peak = device
+        .memory_pool_report()
+        .map_or(0, |pools| pools.iter().map(|p| p.pages_peak * p.page_size).sum());
+    Some(DeviceMemory {
+        in_use: usage.bytes_in_use,
+        reserved: usage.bytes_reserved,
+        peak: peak.max(usage.bytes_reserved),
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use burn::tensor::Tensor;

@@ -27,4 +27,4 @@ pub mod precision;
 pub mod simd;
 pub mod softmax;
 
-pub use backend::{BACKEND, inference_device, training_device};
+pub use backend::{BACKEND, DeviceMemory, device_memory, inference_device, training_device};
