@@ -8,6 +8,7 @@
 use burn::tensor::{Bool, Device, Tensor, TensorData};
 use superreg_geometry::neighbors::KdIndex;
 use superreg_geometry::transform::Rigid;
+use superreg_kernels::gather::{RowGather, gather_rows};
 
 use crate::info_nce::InfoNce;
 use crate::output::{ModelOutput, Superpoints};
@@ -218,13 +219,13 @@ pub fn feature_loss(nce: &InfoNce, out: &ModelOutput, poses: &[Rigid], radii: Ra
         let a = anchors.len();
         excluded.truncate(a * n);
         let idx = |v: Vec<i64>| Tensor::<1, burn::tensor::Int>::from_data(TensorData::new(v, [a]), &device);
-        let fs: Tensor<2> = out
-            .src
-            .feats
-            .clone()
-            .slice([b..b + 1, 0..m, 0..d])
-            .squeeze_dim::<2>(0)
-            .select(0, idx(anchors));
+        // A gather whose backward is parallel over the rows on every backend (burn-cubecl's
+        // `select` backward is one thread a channel looping over the anchors).
+        let rows: Vec<u32> = anchors.iter().map(|&i| i as u32).collect();
+        let fs = gather_rows(
+            out.src.feats.clone().slice([b..b + 1, 0..m, 0..d]).squeeze_dim::<2>(0),
+            &RowGather::new(&rows, m, &device),
+        );
         let ft: Tensor<2> = out.tgt.feats.clone().slice([b..b + 1, 0..n, 0..d]).squeeze_dim(0);
         let logits = fs.matmul(w.clone()).matmul(ft.transpose()); // [A, N]
         let pos_idx = idx(positives).reshape([a, 1]);

@@ -269,12 +269,28 @@ impl Correspondences {
 
     /// The correspondences at `positions` (an index tensor into these), in that order.
     pub fn select(&self, positions: Tensor<1, Int>) -> Correspondences {
+        let weights = if superreg_kernels::backend::uses_host_kernels(&self.weights.device()) {
+            self.weights.clone().select(0, positions.clone())
+        } else {
+            select_by_one_hot(self.weights.clone(), positions.clone())
+        };
         Correspondences {
             src: self.src.clone().select(0, positions.clone()),
-            tgt: self.tgt.clone().select(0, positions.clone()),
-            weights: self.weights.clone().select(0, positions),
+            tgt: self.tgt.clone().select(0, positions),
+            weights,
         }
     }
+}
+
+/// `w[positions]` as `sum_k onehot[p, k] w[k]`, exact (the other terms add zeros). Its
+/// backward is a column sum, parallel over `w`'s `K` entries, where burn-cubecl's `select`
+/// backward is one thread looping over every position; `[P, K]` is at most a pair's
+/// correlation matrix, small work on a device.
+fn select_by_one_hot(w: Tensor<1>, positions: Tensor<1, Int>) -> Tensor<1> {
+    let (k, p) = (w.dims()[0], positions.dims()[0]);
+    let columns = Tensor::<1, Int>::arange(0..k as i64, &w.device()).reshape([1, k]);
+    let one_hot = positions.reshape([p, 1]).equal(columns).float();
+    (one_hot * w.reshape([1, k])).sum_dim(1).reshape([p])
 }
 
 /// Anchored on the cloud with fewer superpoints: each of its superpoints gets its argmax
@@ -308,4 +324,33 @@ pub fn correspondences(c: &Tensor<3>, lengths_x: &[usize], lengths_y: &[usize]) 
             }
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use superreg_kernels::host::floats;
+
+    /// The one-hot selection against burn's `select`: the same values, in order, and the same
+    /// gradient (positions that repeat and entries nobody selects included).
+    #[test]
+    fn one_hot_selection_equals_select_with_its_gradient() {
+        let device = crate::training_device();
+        let values = vec![0.3f32, -1.2, 2.5, 0.0, 7.0, -0.4];
+        let positions = || index_tensor(&[4, 0, 2, 4, 5], &device);
+        let weight = Tensor::<1>::from_data(TensorData::new(vec![1.0f32, -2.0, 0.5, 3.0, 0.25], [5]), &device);
+        let w = || Tensor::<1>::from_data(TensorData::new(values.clone(), [6]), &device).require_grad();
+        let (ours_in, theirs_in) = (w(), w());
+        let ours = select_by_one_hot(ours_in.clone(), positions());
+        let theirs = theirs_in.clone().select(0, positions());
+        assert_eq!(floats::<1>(ours.clone()), vec![7.0, 0.3, 2.5, 7.0, -0.4]);
+        assert_eq!(floats::<1>(ours.clone()), floats::<1>(theirs.clone()));
+        let (g_ours, g_theirs) = (
+            (ours * weight.clone()).sum().backward(),
+            (theirs * weight).sum().backward(),
+        );
+        let grad = |t: &Tensor<1>, g| floats::<1>(t.grad(g).unwrap());
+        assert_eq!(grad(&ours_in, &g_ours), vec![-2.0, 0.0, 0.5, 0.0, 4.0, 0.25]);
+        assert_eq!(grad(&ours_in, &g_ours), grad(&theirs_in, &g_theirs));
+    }
 }
