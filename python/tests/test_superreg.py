@@ -207,4 +207,11 @@ def test_ctrl_c_leaves_a_resumable_run(tmp_path):
     done = len(metrics.read_text().splitlines())
     assert 3 <= done < 200
     superreg.train(resume=str(part))
-    assert metrics.read_text() == (full / "metrics.jsonl").read_text()
+    # Equal to the uninterrupted run's, line by line, but for the steps' wall times.
+    def lines(path):
+        rows = [json.loads(line) for line in path.read_text().splitlines()]
+        for row in rows:
+            row.pop("seconds", None)
+        return rows
+
+    assert lines(metrics) == lines(full / "metrics.jsonl")

@@ -13,10 +13,8 @@ use superreg_data::kitti::standard_velo_to_cam;
 use superreg_data::modelnet::CATEGORIES;
 use superreg_data::shapes::Shape;
 use superreg_geometry::PointCloud;
-use superreg_geometry::io::npy::Array;
-use superreg_geometry::io::pickle::Value;
-use superreg_geometry::io::threedmatch::{LogEntry, format_log};
-use superreg_geometry::io::{kitti, pickler};
+use superreg_geometry::io::kitti;
+use superreg_geometry::io::threedmatch::LogEntry;
 use superreg_geometry::transform::Rigid;
 
 fn write(path: &Path, bytes: &[u8]) {
@@ -52,111 +50,10 @@ pub fn modelnet_h5(dir: &Path, per_file: usize, labels: &[u8]) {
     }
 }
 
-/// A cloud as a legacy `torch.save` of a float64 `(N, 3)` array (a 3DMatch fragment).
-pub fn pth(points: &[[f32; 3]]) -> Vec<u8> {
-    pickler::torch_legacy(&Value::Array(Array {
-        shape: vec![points.len(), 3],
-        data: points.iter().flatten().map(|&v| v as f64).collect(),
-    }))
-}
-
-/// Fragment `k` of a scene: the part of `base` in a window over 70 % of its x extent, slid by
-/// 8 % a fragment, in its own frame (`world_from` maps it to the scene).
-fn fragment(base: &[[f32; 3]], k: usize, world_from: &Rigid) -> Vec<[f32; 3]> {
-    let (min, max) = base
-        .iter()
-        .fold((f32::MAX, f32::MIN), |(a, b), p| (a.min(p[0]), b.max(p[0])));
-    let lo = min + 0.08 * k as f32 * (max - min);
-    let hi = lo + 0.7 * (max - min);
-    let to_frag = world_from.inverse();
-    base.iter()
-        .filter(|p| p[0] >= lo && p[0] <= hi)
-        .map(|p| to_frag.apply_f32(p))
-        .collect()
-}
-
-/// The preprocessed 3DMatch release for one training scene and the benchmark scene
-/// `7-scenes-redkitchen`, each with `frags` fragments cut from `base` (metres). Returns the
-/// benchmark's gt.log entries.
+/// The preprocessed 3DMatch release for one training scene and the benchmark scene, each with
+/// `frags` fragments cut from `base` (metres): [`superreg_data::standin::threedmatch`].
 pub fn threedmatch(dir: &Path, base: &[[f32; 3]], frags: usize) -> Vec<LogEntry> {
-    let poses: Vec<Rigid> = (0..frags)
-        .map(|k| {
-            Rigid::from_translation([0.3 * k as f64, -0.2, 0.1]).compose(&Rigid::from_euler_xyz(
-                0.2 * k as f64,
-                -0.1,
-                0.3,
-            ))
-        })
-        .collect();
-    let mut log = Vec::new();
-    for (split, scene) in [("train", "7-scenes-chess"), ("test", "7-scenes-redkitchen")] {
-        let (mut src, mut tgt, mut rot, mut trans, mut overlap) = (vec![], vec![], vec![], vec![], vec![]);
-        for (k, pose) in poses.iter().enumerate() {
-            write(
-                &dir.join(format!("{split}/{scene}/cloud_bin_{k}.pth")),
-                &pth(&fragment(base, k, pose)),
-            );
-        }
-        // Consecutive fragments; the test scene also pairs every other one (the benchmark
-        // protocol only counts pairs with j - i > 1).
-        let gap = if split == "test" { 2 } else { 1 };
-        let links: Vec<(usize, usize)> = (1..=gap)
-            .flat_map(|g| (0..frags.saturating_sub(g)).map(move |k| (k, k + g)))
-            .collect();
-        for (k, l) in links {
-            let rel = poses[l].inverse().compose(&poses[k]);
-            src.push(Value::Str(format!("{split}/{scene}/cloud_bin_{k}.pth")));
-            tgt.push(Value::Str(format!("{split}/{scene}/cloud_bin_{l}.pth")));
-            let r = rel.rotation;
-            rot.push(Value::Array(Array {
-                shape: vec![3, 3],
-                data: (0..9).map(|i| r[(i / 3, i % 3)]).collect(),
-            }));
-            trans.push(Value::Array(Array {
-                shape: vec![3, 1],
-                data: rel.translation.iter().copied().collect(),
-            }));
-            overlap.push(Value::Float(0.5));
-            if split == "test" {
-                log.push(LogEntry {
-                    i: l,
-                    j: k,
-                    n_frames: frags,
-                    pose: rel,
-                });
-            }
-        }
-        let list = Value::Dict(vec![
-            (Value::Str("src".into()), Value::List(src)),
-            (Value::Str("tgt".into()), Value::List(tgt)),
-            (Value::Str("rot".into()), Value::List(rot)),
-            (Value::Str("trans".into()), Value::List(trans)),
-            (Value::Str("overlap".into()), Value::List(overlap)),
-        ]);
-        let file = if split == "train" {
-            "train_info.pkl"
-        } else {
-            "val_info.pkl"
-        };
-        write(&dir.join("metadata").join(file), &pickler::to_bytes(&list));
-    }
-    let bench = dir.join("benchmarks/3DMatch/7-scenes-redkitchen");
-    write(&bench.join("gt.log"), format_log(&log).as_bytes());
-    let eye: String = (0..6)
-        .map(|r| {
-            (0..6)
-                .map(|c| if r == c { "1" } else { "0" })
-                .collect::<Vec<_>>()
-                .join(" ")
-                + "\n"
-        })
-        .collect();
-    let info: String = log
-        .iter()
-        .map(|e| format!("{} {} {}\n{eye}", e.i, e.j, e.n_frames))
-        .collect();
-    write(&bench.join("gt.info"), info.as_bytes());
-    log
+    superreg_data::standin::threedmatch(dir, base, frags).unwrap()
 }
 
 /// A synthetic street in the camera-0 world frame (x right, y down, z forward): the ground

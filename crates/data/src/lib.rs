@@ -11,6 +11,7 @@ pub mod pyramid;
 pub mod sample;
 pub mod scans;
 pub mod shapes;
+pub mod standin;
 pub mod threedmatch;
 
 pub use sample::{PairDataset, PairSample, Split, mix_seed};

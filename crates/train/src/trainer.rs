@@ -404,6 +404,8 @@ fn validate_epoch(
     Ok(())
 }
 
+const MIB: f64 = (1 << 20) as f64;
+
 /// Steps of a run of `cfg` over a train split of `train_len` pairs.
 pub fn total_steps(cfg: &Config, train_len: usize) -> usize {
     let t = &cfg.training;
@@ -510,7 +512,9 @@ pub fn train(cfg: &Config, run_dir: &Path, resume: Option<&Path>) -> Result<Trai
         };
         prefetch(jobs, t.workers, t.queue, make, |_, prepared| {
             let lr = cfg.optimizer.learning_rate(trainer.position.step, total_steps);
+            let clock = std::time::Instant::now();
             let rec = trainer.step(&prepared, lr)?;
+            let seconds = clock.elapsed().as_secs_f64();
             trainer.position.batch_in_epoch += 1;
             let step = trainer.position.step;
             window.push_back((rec.successes, rec.pairs));
@@ -523,7 +527,7 @@ pub fn train(cfg: &Config, run_dir: &Path, resume: Option<&Path>) -> Result<Trai
                 json!({"step": step, "epoch": epoch + 1, "loss": rec.loss, "transform": rec.transform,
                        "feature": rec.feature, "overlap": rec.overlap, "grad_norm": rec.grad_norm,
                        "lr": lr, "success": rec.successes as f64 / rec.pairs.max(1) as f64,
-                       "skipped": rec.skipped}),
+                       "skipped": rec.skipped, "seconds": seconds}),
             )?;
             progress.set_position(step as u64);
             progress.set_message(format!(
@@ -565,6 +569,14 @@ pub fn train(cfg: &Config, run_dir: &Path, resume: Option<&Path>) -> Result<Trai
         stop_if_asked(&mut trainer, &paths, total_steps)?;
     }
     progress.finish_and_clear();
+    if let Some(m) = superreg_kernels::device_memory(&training_device()) {
+        tracing::info!(
+            "device memory: high-water mark {:.0} MiB, {:.0} MiB reserved, {:.0} MiB in use",
+            m.peak as f64 / MIB,
+            m.reserved as f64 / MIB,
+            m.in_use as f64 / MIB
+        );
+    }
     if trainer.position.best_success.is_none() {
         // Stopped before any validation (max_steps): the final model is the best one known.
         validate_epoch(&mut trainer, val.as_ref(), overlap_radius, &paths)?;

@@ -2,15 +2,23 @@
 //! TGT`, as in the other binaries): median time of each
 //! stage of one registration (preprocessing, backbone, transformer, head) and the peak memory. The model
 //! has the config's architecture with seeded random weights: speed does not depend on them.
+//! On a GPU backend it also reports the device memory's high-water mark.
+//!
+//! `bench --standin DIR` writes data to time with where no dataset can be downloaded (the GPU
+//! check, `scripts/gpu-check.sh`): the 3DMatch release layout of a synthetic room and a
+//! ModelNet-size pair.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use clap::Parser;
 use serde_json::json;
-use superreg_geometry::io::{Format, read_cloud};
+use superreg_data::shapes::Shape;
+use superreg_data::standin;
+use superreg_geometry::io::{Format, read_cloud, write_cloud};
+use superreg_kernels::device_memory;
 use superreg_kernels::precision::Precision;
 use superreg_model::model::StageTimes;
 use superreg_model::{BACKEND, inference_device};
@@ -26,8 +34,19 @@ use superreg_train::pipeline::{batch, pyramids};
 )]
 struct Args {
     /// [CONFIG] SRC TGT: the config whose model is timed (or --config), and the pair.
-    #[arg(value_name = "PATH", num_args = 2..=3, required = true)]
+    #[arg(value_name = "PATH", num_args = 2..=3, required_unless_present = "standin")]
     paths: Vec<PathBuf>,
+    /// Write stand-in data under DIR and exit: the preprocessed 3DMatch release of a synthetic
+    /// room (DIR/3dmatch, for `train configs/3dmatch.toml --set dataset.root=...`) and a
+    /// ModelNet-size pair (DIR/modelnet/src.ply and tgt.ply).
+    #[arg(long, value_name = "DIR", conflicts_with = "paths")]
+    standin: Option<PathBuf>,
+    /// Side of the stand-in room in metres (3: fragments of ~20k points at 3DMatch's 2.5 cm).
+    #[arg(long, value_name = "METRES", default_value = "3", requires = "standin")]
+    standin_room: f32,
+    /// Fragments of each stand-in scene.
+    #[arg(long, value_name = "N", default_value = "24", value_parser = count, requires = "standin")]
+    standin_fragments: usize,
     /// The config, as a flag (the same as the positional CONFIG).
     #[arg(long, value_name = "CONFIG")]
     config: Option<PathBuf>,
@@ -62,8 +81,43 @@ fn main() -> ExitCode {
     superreg_train::cli::main(run)
 }
 
+/// The stand-in data of `--standin`.
+fn write_standin(dir: &Path, room: f32, fragments: usize) -> Result<()> {
+    if !(room.is_finite() && room >= 1.0) {
+        bail!("--standin-room {room}: expected a side of at least 1 metre");
+    }
+    if fragments < 3 {
+        bail!("--standin-fragments {fragments}: expected at least 3 (the benchmark pairs fragments two apart)");
+    }
+    let scene = standin::room(room, 0.025, 7);
+    let tm = dir.join("3dmatch");
+    standin::threedmatch(&tm, &scene, fragments)?;
+    let shape = Shape::random(3);
+    for (name, seed) in [("src", 1), ("tgt", 2)] {
+        let cloud = shape.sample(717, seed).map_err(anyhow::Error::msg)?;
+        let path = dir.join(format!("modelnet/{name}.ply"));
+        std::fs::create_dir_all(path.parent().expect("a folder"))
+            .with_context(|| format!("{}: cannot create", dir.display()))?;
+        write_cloud(&path, &cloud)?;
+    }
+    let frag = |k: usize| tm.join(format!("test/{}/cloud_bin_{k}.pth", standin::TEST_SCENE));
+    println!(
+        "stand-ins under {}: 3DMatch release ({fragments} fragments a scene, {} points in the first), pair {} {}; ModelNet-size pair {} {}",
+        dir.display(),
+        read_cloud(&frag(0), None)?.points.len(),
+        frag(0).display(),
+        frag(1).display(),
+        dir.join("modelnet/src.ply").display(),
+        dir.join("modelnet/tgt.ply").display(),
+    );
+    Ok(())
+}
+
 fn run() -> Result<()> {
     let args = Args::parse();
+    if let Some(dir) = &args.standin {
+        return write_standin(dir, args.standin_room, args.standin_fragments);
+    }
     let (config, src_path, tgt_path) = match (&args.config, args.paths.as_slice()) {
         (Some(c), [s, t]) => (c, s, t),
         (None, [c, s, t]) => (c, s, t),
@@ -101,12 +155,14 @@ fn run() -> Result<()> {
     }
     let (pre, bb, tr, hd, total) = (median(pre), median(bb), median(tr), median(hd), median(total));
     let peak = peak_rss_mb();
+    let device_peak = device_memory(&device).map(|m| m.peak as f64 / (1 << 20) as f64);
     if args.json {
         let report = json!({
             "stages": { "preprocess": pre, "backbone": bb, "transformer": tr, "head": hd },
             "head_matching": median(hm),
             "total": total,
             "peak_rss_mb": peak,
+            "device_peak_mb": device_peak,
             "superpoints": superpoints,
             "backend": BACKEND,
             "points": [src.len(), tgt.len()],
@@ -127,6 +183,9 @@ fn run() -> Result<()> {
         println!("total        {:8.1} ms (median of {})", total * 1e3, args.repeat);
         if let Some(p) = peak {
             println!("peak RSS     {p:8.0} MiB");
+        }
+        if let Some(p) = device_peak {
+            println!("device peak  {p:8.0} MiB");
         }
     }
     Ok(())
