@@ -8,8 +8,10 @@
 #   scripts/gpu-check.sh target/release [OUT_DIR]
 #
 # Sizes (environment): STEPS (200), REPEAT (20 timed registrations a size), ROOM (the stand-in
-# room's side, 3 m: ~20k-point fragments) and FRAGMENTS (24 a scene). A check of the script
-# itself on Mesa's software Vulkan driver: STEPS=3 REPEAT=1 ROOM=1 FRAGMENTS=4.
+# room's side, 3 m: ~20k-point fragments), FRAGMENTS (24 a scene) and TRAIN_SET (one more
+# `--set` for train). A check of the script itself on Mesa's software Vulkan driver, whose
+# buffers stop at 128 MiB (batch 2 needs a 199 MB one even on the 1 m room):
+# STEPS=1 REPEAT=1 ROOM=1 FRAGMENTS=3 TRAIN_SET=training.batch_size=1.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -19,6 +21,7 @@ STEPS=${STEPS:-200}
 REPEAT=${REPEAT:-20}
 ROOM=${ROOM:-3}
 FRAGMENTS=${FRAGMENTS:-24}
+TRAIN_SET=${TRAIN_SET:-training.workers=1}
 for b in bench train; do
   [ -x "$BIN/$b" ] || { echo "gpu-check: no $BIN/$b (build it first, see the top of $0)" >&2; exit 2; }
 done
@@ -45,11 +48,11 @@ echo "== inference: bench at 3DMatch size and at ModelNet size"
 "$BIN/bench" configs/modelnet.toml "$OUT_DIR/standin/modelnet/src.ply" "$OUT_DIR/standin/modelnet/tgt.ply" \
   --repeat "$REPEAT" --json | tee "$OUT_DIR/bench-modelnet.json"
 
-echo "== training: $STEPS steps of configs/3dmatch.toml on the stand-in release"
+echo "== training: $STEPS steps of configs/3dmatch.toml on the stand-in release ($TRAIN_SET)"
 "$BIN/train" configs/3dmatch.toml --out "$OUT_DIR/run" --overwrite \
   --set "dataset.root=\"$OUT_DIR/standin/3dmatch\"" --set "training.max_steps=$STEPS" \
   --set training.epochs=100000 --set training.validate_every=100000 --set training.checkpoint_every=100000 \
-  2>&1 | tee "$OUT_DIR/train.log"
+  --set "$TRAIN_SET" 2>&1 | tee "$OUT_DIR/train.log"
 stop_smi
 
 # A number from the pretty-printed JSON of `bench --json` ("key": value).
@@ -68,7 +71,7 @@ points=$(tr -d ' \n' <"$OUT_DIR/bench-3dmatch.json" | sed -n 's/.*"points":\[\([
   echo
   echo "| gpu-check ($(cat "$OUT_DIR/gpu.txt" 2>/dev/null || echo "backend $(grep -o '"backend": *"[a-z]*"' "$OUT_DIR/bench-3dmatch.json" | cut -d'"' -f4)")) | figure |"
   echo "| --- | --- |"
-  echo "| training step, configs/3dmatch.toml, batch 2 (median of steps $((STEPS / 10 + 1))-$STEPS) | $(ms "$step_median") |"
+  echo "| training step, configs/3dmatch.toml, $TRAIN_SET (median of steps $((STEPS / 10 + 1))-$STEPS) | $(ms "$step_median") |"
   echo "| inference, 3DMatch-size pair ($points points, $superpoints superpoints) | $(ms "$(field "$OUT_DIR/bench-3dmatch.json" total)") |"
   echo "| inference, ModelNet-size pair | $(ms "$(field "$OUT_DIR/bench-modelnet.json" total)") |"
   echo "| device memory high-water mark, training (burn's pools) | ${train_peak:--} MiB |"
