@@ -8,7 +8,7 @@
 #   scripts/gpu-check.sh target/release [OUT_DIR]
 #
 # Sizes (environment): STEPS (200), REPEAT (20 timed registrations a size), ROOM (the stand-in
-# room's side, 3 m: ~20k-point fragments), FRAGMENTS (24 a scene) and TRAIN_SET (one more
+# room's side, 3 m: ~40k-point fragments), FRAGMENTS (24 a scene) and TRAIN_SET (one more
 # `--set` for train). A check of the script itself on Mesa's software Vulkan driver, whose
 # buffers stop at 128 MiB (batch 2 needs a 199 MB one even on the 1 m room):
 # STEPS=1 REPEAT=1 ROOM=1 FRAGMENTS=3 TRAIN_SET=training.batch_size=1.

@@ -41,7 +41,7 @@ struct Args {
     /// ModelNet-size pair (DIR/modelnet/src.ply and tgt.ply).
     #[arg(long, value_name = "DIR", conflicts_with = "paths")]
     standin: Option<PathBuf>,
-    /// Side of the stand-in room in metres (3: fragments of ~20k points at 3DMatch's 2.5 cm).
+    /// Side of the stand-in room in metres (3: fragments of ~40k points, one a 2.5 cm square).
     #[arg(long, value_name = "METRES", default_value = "3", requires = "standin")]
     standin_room: f32,
     /// Fragments of each stand-in scene.
