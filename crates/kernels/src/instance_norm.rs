@@ -166,16 +166,17 @@ pub fn instance_norm(x: Tensor<2>, lengths: &[usize], add: Option<Tensor<2>>, sl
     }
 }
 
-/// burn's composition, differentiable on every backend.
+/// burn's composition, differentiable on every backend; the means over a cloud's points are
+/// [`crate::reduce`]'s, spread over a cube of threads a channel on a GPU.
 fn composed(x: Tensor<2>, lengths: &[usize]) -> Tensor<2> {
     let c = x.dims()[1];
     let mut parts = Vec::with_capacity(lengths.len());
     let mut start = 0;
     for &n in lengths {
         let seg = x.clone().slice([start..start + n, 0..c]);
-        let mean = seg.clone().mean_dim(0);
+        let mean = crate::reduce::mean_dim(seg.clone(), 0);
         let centred = seg - mean;
-        let var = centred.clone().powi_scalar(2).mean_dim(0);
+        let var = crate::reduce::mean_dim(centred.clone().powi_scalar(2), 0);
         parts.push(centred / var.add_scalar(EPSILON).sqrt());
         start += n;
     }

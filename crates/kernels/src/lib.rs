@@ -6,7 +6,7 @@
 //! Nothing here knows a layer: the model crate composes its modules from these.
 //!
 //! Floors, each importing only those below it: `cpu`, `backend`, `host`, `init` -> `simd`,
-//! `gather` ->
+//! `gather`, `reduce` ->
 //! `gemm` -> `dense`, `softmax`, the norms, `aggregate` -> `precision`, `argmax` (which reuses
 //! `attention/avx512`'s row kernel), `pool` -> `attention`.
 
@@ -24,6 +24,7 @@ pub mod instance_norm;
 pub mod layer_norm;
 pub mod pool;
 pub mod precision;
+pub mod reduce;
 pub mod simd;
 pub mod softmax;
 

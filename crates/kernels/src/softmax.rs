@@ -30,7 +30,7 @@ pub trait FusedSoftmaxOps: Backend {
     /// Softmax over the last dimension of `[B, ..., M]` where batch `b` has only
     /// `lengths[b]` valid keys: the others get probability 0 (attention key padding).
     fn fused_masked_softmax(tensor: FloatTensor<Self>, lengths: Arc<Vec<usize>>) -> FloatTensor<Self> {
-        composed_masked::<Self>(tensor, &lengths)
+        composed_masked::<Self>(tensor, &lengths, composed_forward::<Self>)
     }
 
     /// The input gradient `y * (g - sum_dim(g * y))` from the output `y` and its gradient `g`.
@@ -49,13 +49,19 @@ fn padding_bias(b: usize, m: usize, lengths: &[usize]) -> Vec<f32> {
         .collect()
 }
 
-fn composed_masked<B: Backend>(tensor: FloatTensor<B>, lengths: &[usize]) -> FloatTensor<B> {
+/// The masked softmax from a `softmax` of the backend: the padded keys' scores shifted by
+/// `-1e9`.
+fn composed_masked<B: Backend>(
+    tensor: FloatTensor<B>,
+    lengths: &[usize],
+    softmax: fn(FloatTensor<B>, usize) -> FloatTensor<B>,
+) -> FloatTensor<B> {
     let shape = tensor.shape();
     let dims = shape.as_slice();
     let (b, m) = (dims[0], dims[dims.len() - 1]);
     let last = shape.num_dims() - 1;
     if lengths.iter().take(b).all(|&l| l >= m) {
-        return B::softmax(tensor, last);
+        return softmax(tensor, last);
     }
     let mut small = vec![1; dims.len()];
     small[0] = b;
@@ -64,7 +70,7 @@ fn composed_masked<B: Backend>(tensor: FloatTensor<B>, lengths: &[usize]) -> Flo
         TensorData::new(padding_bias(b, m, lengths), Shape::from(small)).convert_dtype(tensor.dtype()),
         &tensor.device(),
     );
-    B::softmax(B::float_add(tensor, B::float_expand(bias, shape.clone())), last)
+    softmax(B::float_add(tensor, B::float_expand(bias, shape.clone())), last)
 }
 
 fn composed_forward<B: Backend>(t: FloatTensor<B>, dim: usize) -> FloatTensor<B> {
@@ -75,6 +81,26 @@ fn composed_backward<B: Backend>(y: FloatTensor<B>, g: FloatTensor<B>, dim: usiz
     let gy = B::float_mul(g.clone(), y.clone());
     let s = B::float_sum_dim(gy, dim);
     B::float_mul(y, B::float_sub(g, s))
+}
+
+/// Softmax and its backward with the reductions of [`AxisReduceOps`] (a cube of threads a
+/// row on the unfused Cube backends, rather than one thread a row of superpoints).
+#[cfg(feature = "cube")]
+mod by_axis {
+    use burn::backend::tensor::FloatTensor;
+
+    use crate::reduce::AxisReduceOps;
+
+    pub fn forward<B: AxisReduceOps>(t: FloatTensor<B>, dim: usize) -> FloatTensor<B> {
+        let shifted = B::float_sub(t.clone(), B::axis_max_detached(t, dim));
+        let e = B::float_exp(shifted);
+        B::float_div(e.clone(), B::axis_sum(e, dim))
+    }
+
+    pub fn backward<B: AxisReduceOps>(y: FloatTensor<B>, g: FloatTensor<B>, dim: usize) -> FloatTensor<B> {
+        let s = B::axis_sum(B::float_mul(g.clone(), y.clone()), dim);
+        B::float_mul(y, B::float_sub(g, s))
+    }
 }
 
 /// Row loops over the last dimension, on burn-ndarray's arrays directly.
@@ -131,7 +157,8 @@ impl FusedSoftmaxOps for burn::backend::NdArray {
     }
 
     fn fused_masked_softmax(tensor: FloatTensor<Self>, lengths: Arc<Vec<usize>>) -> FloatTensor<Self> {
-        rows::masked_forward(&tensor, &lengths).unwrap_or_else(|| composed_masked::<Self>(tensor, &lengths))
+        rows::masked_forward(&tensor, &lengths)
+            .unwrap_or_else(|| composed_masked::<Self>(tensor, &lengths, composed_forward::<Self>))
     }
 
     fn fused_softmax_backward(y: FloatTensor<Self>, g: FloatTensor<Self>, dim: usize) -> FloatTensor<Self> {
@@ -140,7 +167,19 @@ impl FusedSoftmaxOps for burn::backend::NdArray {
 }
 
 #[cfg(feature = "cube")]
-impl FusedSoftmaxOps for burn::backend::Cube {}
+impl FusedSoftmaxOps for burn::backend::Cube {
+    fn fused_softmax(tensor: FloatTensor<Self>, dim: usize) -> FloatTensor<Self> {
+        by_axis::forward::<Self>(tensor, dim)
+    }
+
+    fn fused_masked_softmax(tensor: FloatTensor<Self>, lengths: Arc<Vec<usize>>) -> FloatTensor<Self> {
+        composed_masked::<Self>(tensor, &lengths, by_axis::forward::<Self>)
+    }
+
+    fn fused_softmax_backward(y: FloatTensor<Self>, g: FloatTensor<Self>, dim: usize) -> FloatTensor<Self> {
+        by_axis::backward::<Self>(y, g, dim)
+    }
+}
 
 #[derive(Debug)]
 struct SoftmaxBackward;

@@ -9,6 +9,7 @@ use burn::tensor::{Bool, Device, Tensor, TensorData};
 use superreg_geometry::neighbors::KdIndex;
 use superreg_geometry::transform::Rigid;
 use superreg_kernels::gather::{RowGather, gather_rows};
+use superreg_kernels::reduce;
 
 use crate::info_nce::InfoNce;
 use crate::output::{ModelOutput, Superpoints};
@@ -158,7 +159,7 @@ pub fn transform_loss(out: &ModelOutput, poses: &[Rigid], reduction: TransformL1
             };
             let pred = apply(out.head.rotation.clone(), out.head.translation.clone());
             let gt = apply(rg.clone(), tg.clone());
-            ((pred - gt).abs().mean() * per_point).reshape([1])
+            reduce::mean((pred - gt).abs()) * per_point
         })
         .collect();
     Tensor::cat(parts, 0).sum()
@@ -176,7 +177,7 @@ pub fn overlap_loss(sp: &Superpoints, labels: &[Vec<f32>]) -> Tensor<1> {
             z.clone().clamp_min(0.0) - z.clone() * y + z.abs().neg().exp().add_scalar(1.0).log()
         })
         .collect();
-    Tensor::cat(parts, 0).mean()
+    reduce::mean(Tensor::cat(parts, 0))
 }
 
 /// InfoNCE from source anchors to target superpoints under the ground-truth pose, averaged
@@ -232,9 +233,7 @@ pub fn feature_loss(nce: &InfoNce, out: &ModelOutput, poses: &[Rigid], radii: Ra
         let pos = logits.clone().gather(1, pos_idx);
         let mask = Tensor::<2, Bool>::from_bool(TensorData::new(excluded, [a, n]), &device);
         let logits = logits.mask_fill(mask, -1e9);
-        let max = logits.clone().max_dim(1).detach();
-        let lse = (logits - max.clone()).exp().sum_dim(1).log() + max;
-        parts.push((lse - pos).mean().reshape([1]));
+        parts.push(reduce::mean(reduce::logsumexp(logits, 1) - pos));
     }
     if parts.is_empty() {
         // Warned per pair above; the other losses still train the step.

@@ -11,6 +11,7 @@ use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 use superreg_kernels::argmax::{block_max, softmax_block_max, softmax_product_max};
 use superreg_kernels::host::index_tensor;
 use superreg_kernels::precision::{Precision, matmul_abt};
+use superreg_kernels::reduce;
 use superreg_kernels::softmax::softmax;
 
 /// Stand-in for minus infinity in masked logits (keeps softmax free of NaN).
@@ -83,11 +84,6 @@ impl SinkhornParams {
 pub fn valid_mask(lengths: &[usize], len: usize, device: &Device) -> Tensor<2, Bool> {
     let flags: Vec<bool> = lengths.iter().flat_map(|&l| (0..len).map(move |i| i < l)).collect();
     Tensor::from_bool(TensorData::new(flags, [lengths.len(), len]), device)
-}
-
-fn logsumexp(x: Tensor<3>, dim: usize) -> Tensor<3> {
-    let m = x.clone().max_dim(dim).detach();
-    (x - m.clone()).exp().sum_dim(dim).log() + m
 }
 
 /// The scaled similarities `F_x F_y^T s` `[B, M, N]` before normalisation, the product in
@@ -229,10 +225,10 @@ fn sinkhorn_plan(affinity: Tensor<3>, cfg: &MatcherConfig) -> Tensor<3> {
     z = Tensor::cat(vec![z, Tensor::zeros([b, 1, n + 1], &device)], 1);
     for _ in 0..cfg.sinkhorn_iterations {
         let body = z.clone().slice([0..b, 0..m, 0..n + 1]);
-        let body = body.clone() - logsumexp(body, 2);
+        let body = body.clone() - reduce::logsumexp(body, 2);
         z = Tensor::cat(vec![body, z.slice([0..b, m..m + 1, 0..n + 1])], 1);
         let body = z.clone().slice([0..b, 0..m + 1, 0..n]);
-        let body = body.clone() - logsumexp(body, 1);
+        let body = body.clone() - reduce::logsumexp(body, 1);
         z = Tensor::cat(vec![body, z.slice([0..b, 0..m + 1, n..n + 1])], 2);
     }
     z.slice([0..b, 0..m, 0..n]).exp()
@@ -308,14 +304,14 @@ pub fn correspondences(c: &Tensor<3>, lengths_x: &[usize], lengths_y: &[usize]) 
             }
             let cb: Tensor<2> = c.clone().slice([b..b + 1, 0..m, 0..n]).squeeze_dim(0);
             if m <= n {
-                let (w, j) = cb.max_dim_with_indices(1);
+                let (w, j) = reduce::max_dim_with_indices(cb, 1);
                 Correspondences {
                     src: Tensor::arange(0..m as i64, &device),
                     tgt: j.squeeze_dim(1),
                     weights: w.squeeze_dim(1),
                 }
             } else {
-                let (w, i) = cb.max_dim_with_indices(0);
+                let (w, i) = reduce::max_dim_with_indices(cb, 0);
                 Correspondences {
                     src: i.squeeze_dim(0),
                     tgt: Tensor::arange(0..n as i64, &device),

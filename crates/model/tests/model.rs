@@ -196,8 +196,10 @@ impl ModuleVisitor for AllGrads<'_> {
 }
 
 /// One training step's gradients on wgpu equal ndarray's (fused host kernels against the
-/// composed device path) for every parameter, on two pairs with padding: within 1e-3 of the
-/// parameter's largest gradient (f32 sums in another order, through the whole network), that
+/// composed device path) for every parameter, on two pairs with padding: within 2e-3 of the
+/// parameter's largest gradient (f32 sums in another order, through the whole network: the
+/// instance norms' means alone move one gradient of this model by 1.2e-3, on ndarray too,
+/// where summing the points in reverse order gives the same figure against the forward order), that
 /// scale floored at 1e-4 of the model's largest gradient (biases in front of a normalisation
 /// have a gradient of zero in exact arithmetic: f32 noise, ~1e-9, is all there is to compare).
 #[cfg(all(feature = "ndarray", feature = "wgpu"))]
@@ -237,7 +239,7 @@ fn wgpu_gradients_match_ndarray() {
         let rel = worst(g, c) / scale;
         worst_rel = worst_rel.max(rel);
         assert!(
-            rel < 1e-3,
+            rel < 2e-3,
             "parameter {name}: gradients differ by {rel} of their scale {scale}"
         );
     }
