@@ -96,6 +96,23 @@ pub struct StepRecord {
     pub successes: usize,
     pub pairs: usize,
     pub skipped: bool,
+    pub times: StepTimes,
+}
+
+/// Where a step's wall time went, in seconds, as the host sees it: on a GPU the queued work
+/// finishes at the read after the backward pass, so only `backward` (which waits for it) and
+/// the sum are device times there.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct StepTimes {
+    /// The batch's upload.
+    pub batch: f64,
+    pub forward: f64,
+    /// The three losses.
+    pub loss: f64,
+    /// The backward pass, the gradient norm and the read of the logged values.
+    pub backward: f64,
+    /// Clipping and the AdamW update.
+    pub optimizer: f64,
 }
 
 /// A model, its optimizer and where they stand.
@@ -263,6 +280,13 @@ impl Trainer {
             successes: results.iter().filter(|r| r.success).count(),
             pairs: results.len(),
             skipped: true,
+            times: StepTimes {
+                batch: t_batch,
+                forward: t_fwd - t_batch,
+                loss: t_loss - t_fwd,
+                backward: clock.elapsed().as_secs_f64() - t_loss,
+                optimizer: 0.0,
+            },
         };
         tracing::debug!(
             "step times (s): batch {t_batch:.3} forward {:.3} (backbone {:.3} transformer {:.3} head {:.3}) loss {:.3} backward {:.3}; source superpoints {:?}",
@@ -271,7 +295,7 @@ impl Trainer {
             st.transformer,
             st.head,
             t_loss - t_fwd,
-            clock.elapsed().as_secs_f64() - t_loss,
+            rec.times.backward,
             out.src.lengths
         );
         if rec.loss.is_finite() && rec.grad_norm.is_finite() {
@@ -279,8 +303,10 @@ impl Trainer {
             if clip > 0.0 && rec.grad_norm > clip {
                 scale_grads(&self.model, &mut grads, clip / rec.grad_norm);
             }
+            let before = clock.elapsed().as_secs_f64();
             self.model = self.optim.step(lr, self.model.clone(), grads);
             rec.skipped = false;
+            rec.times.optimizer = clock.elapsed().as_secs_f64() - before;
         }
         self.position.step += 1;
         if rec.skipped {

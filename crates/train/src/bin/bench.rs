@@ -1,8 +1,13 @@
-//! `bench CONFIG SRC TGT [--precision P] [--repeat N] [--json]` (or `--config CONFIG SRC
+//! `bench CONFIG SRC TGT [--precision P | --train-step] [--repeat N] [--json]` (or `--config CONFIG SRC
 //! TGT`, as in the other binaries): median time of each
 //! stage of one registration (preprocessing, backbone, transformer, head) and the peak memory. The model
 //! has the config's architecture with seeded random weights: speed does not depend on them.
 //! On a GPU backend it also reports the device memory's high-water mark.
+//!
+//! `bench --train-step CONFIG SRC TGT` times training steps instead: the trainer's own step
+//! (the batch's upload, forward, the three losses, backward, clipping and AdamW) on the pair
+//! taken as registered (the identity pose, as the PyTorch peer's `--train-step`), after the
+//! preprocessing of the pair and its overlap labels, which the data workers do in training.
 //!
 //! `bench --standin DIR` writes data to time with where no dataset can be downloaded (the GPU
 //! check, `scripts/gpu-check.sh`): the 3DMatch release layout of a synthetic room and a
@@ -17,14 +22,18 @@ use clap::Parser;
 use serde_json::json;
 use superreg_data::shapes::Shape;
 use superreg_data::standin;
+use superreg_data::{PairDataset, PairSample};
 use superreg_geometry::io::{Format, read_cloud, write_cloud};
+use superreg_geometry::transform::Rigid;
 use superreg_kernels::device_memory;
 use superreg_kernels::precision::Precision;
 use superreg_model::model::StageTimes;
 use superreg_model::{BACKEND, inference_device};
 use superreg_train::cli::{check_precision, count, flag_sets};
 use superreg_train::config::Config;
+use superreg_train::loader::prepare;
 use superreg_train::pipeline::{batch, pyramids};
+use superreg_train::trainer::Trainer;
 
 #[derive(Parser)]
 #[command(
@@ -62,6 +71,111 @@ struct Args {
     /// Print one JSON object instead of text.
     #[arg(long)]
     json: bool,
+    /// Time training steps (forward, losses, backward, AdamW) rather than inference.
+    #[arg(long, conflicts_with = "precision")]
+    train_step: bool,
+}
+
+/// One pair as a training set: the target taken as registered to the source.
+struct GivenPair {
+    src: Vec<[f32; 3]>,
+    tgt: Vec<[f32; 3]>,
+}
+
+impl PairDataset for GivenPair {
+    fn len(&self) -> usize {
+        1
+    }
+
+    fn get(&self, _: usize, _: u64) -> Result<PairSample, String> {
+        Ok(PairSample {
+            src: self.src.clone(),
+            tgt: self.tgt.clone(),
+            pose: Rigid::identity(),
+            src_overlap: None,
+            tgt_overlap: None,
+            raw: None,
+        })
+    }
+}
+
+/// The medians of `repeat` training steps after one warm-up step, each on a freshly prepared
+/// batch of the pair (overlap labels within the loss's positive radius).
+fn train_steps(cfg: &Config, pair: GivenPair, repeat: usize, json: bool) -> Result<()> {
+    let radius = cfg.loss_radii().positive as f32;
+    let mut trainer = Trainer::new(cfg.clone());
+    let lr = cfg.optimizer.lr;
+    let keys = [
+        "preprocess",
+        "batch",
+        "forward",
+        "loss",
+        "backward",
+        "optimizer",
+        "step",
+    ];
+    let mut rec: Vec<Vec<f64>> = vec![Vec::new(); keys.len()];
+    let mut superpoints = [0usize; 2];
+    for run in 0..=repeat {
+        let start = Instant::now();
+        let p = prepare(&pair, &[(0, cfg.seed)], &cfg.pyramid(), radius)?;
+        let prep = start.elapsed().as_secs_f64();
+        let r = trainer.step(&p, lr)?;
+        let step = start.elapsed().as_secs_f64() - prep;
+        superpoints = [p.src_labels[0].len(), p.tgt_labels[0].len()];
+        let t = r.times;
+        tracing::info!("run {run}: step {step:.3} s, loss {:.4}", r.loss);
+        if run > 0 {
+            for (v, x) in rec
+                .iter_mut()
+                .zip([prep, t.batch, t.forward, t.loss, t.backward, t.optimizer, step])
+            {
+                v.push(x);
+            }
+        }
+    }
+    let med: Vec<f64> = rec.into_iter().map(median).collect();
+    let peak = peak_rss_mb();
+    let device_peak = device_memory(&inference_device()).map(|m| m.peak as f64 / (1 << 20) as f64);
+    if json {
+        let train: serde_json::Map<String, serde_json::Value> = keys[1..]
+            .iter()
+            .zip(&med[1..])
+            .map(|(k, v)| (k.to_string(), json!(v)))
+            .collect();
+        let report = json!({
+            "mode": "train_step",
+            "stages": { "preprocess": med[0] },
+            "train": train,
+            "total": med[0] + med[6],
+            "peak_rss_mb": peak,
+            "device_peak_mb": device_peak,
+            "superpoints": superpoints,
+            "backend": BACKEND,
+            "points": [pair.src.len(), pair.tgt.len()],
+            "repeat": repeat,
+        });
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!(
+            "backend {BACKEND}, train step (forward + losses + backward + AdamW); {} and {} points -> {} and {} superpoints",
+            pair.src.len(),
+            pair.tgt.len(),
+            superpoints[0],
+            superpoints[1]
+        );
+        for (k, v) in keys.iter().zip(&med) {
+            println!("{k:12} {:8.1} ms", v * 1e3);
+        }
+        println!("(median of {repeat})");
+        if let Some(p) = peak {
+            println!("peak RSS     {p:8.0} MiB");
+        }
+        if let Some(p) = device_peak {
+            println!("device peak  {p:8.0} MiB");
+        }
+    }
+    Ok(())
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -129,6 +243,9 @@ fn run() -> Result<()> {
     let cfg = Config::load_with(config, &flag_sets(None, None, args.precision))?;
     let src = read_cloud(src_path, args.format)?.finite_only().points;
     let tgt = read_cloud(tgt_path, args.format)?.finite_only().points;
+    if args.train_step {
+        return train_steps(&cfg, GivenPair { src, tgt }, args.repeat, args.json);
+    }
     let model = cfg.model().init(&device);
     let pcfg = cfg.pyramid();
     let (mut pre, mut bb, mut tr, mut hd, mut total) = (vec![], vec![], vec![], vec![], vec![]);
