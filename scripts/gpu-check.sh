@@ -21,7 +21,8 @@ STEPS=${STEPS:-200}
 REPEAT=${REPEAT:-20}
 ROOM=${ROOM:-3}
 FRAGMENTS=${FRAGMENTS:-24}
-TRAIN_SET=${TRAIN_SET:-training.workers=1}
+# Default: the config's own batch of 2 pairs, set again so that the table says it.
+TRAIN_SET=${TRAIN_SET:-training.batch_size=2}
 for b in bench train; do
   [ -x "$BIN/$b" ] || { echo "gpu-check: no $BIN/$b (build it first, see the top of $0)" >&2; exit 2; }
 done
