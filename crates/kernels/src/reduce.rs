@@ -12,7 +12,7 @@
 //!
 //! On burn-ndarray every op is burn's own (the host path is unchanged to the bit), and the
 //! autodiff backward is burn's: the output gradient broadcast back over the axis (divided by
-//! its length for a mean).
+//! its length for a mean) and written out.
 
 // burn-ndarray is deprecated upstream, but it is our fastest CPU backend (see backend.rs).
 #![allow(deprecated)]
@@ -166,7 +166,9 @@ mod cube {
     }
 }
 
-/// The backward of a sum or mean: the gradient broadcast over the reduced axis.
+/// The backward of a sum or mean: the gradient broadcast over the reduced axis, written out
+/// in full as burn's own backward does (`ones * (1 / n) * grad`: the same values, and a
+/// contiguous gradient for the ops before, which burn-ndarray runs slowly on broadcast views).
 #[derive(Debug)]
 struct AxisBackward;
 
@@ -177,17 +179,18 @@ impl<B: Backend> Backward<B, 1> for AxisBackward {
     fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
         let (shape, count) = ops.state;
         unary::<B, _>(ops.parents, ops.node, grads, |grad| {
-            let grad = match count {
-                1 => grad,
-                n => B::float_mul_scalar(grad, (1.0 / n as f64).into()),
-            };
             // An all-mean's `[1]` gets the input's rank first; an axis reduction's output
             // already has it, with the axis at length 1.
             let grad = match grad.shape().num_dims() == shape.num_dims() {
                 true => grad,
                 false => B::float_reshape(grad, Shape::from(vec![1; shape.num_dims()])),
             };
-            B::float_expand(grad, shape)
+            let ones = B::float_ones(shape, &grad.device(), grad.dtype().into());
+            let scale = match count {
+                1 => ones,
+                n => B::float_mul_scalar(ones, (1.0 / n as f64).into()),
+            };
+            B::float_mul(scale, grad)
         });
     }
 }
