@@ -381,6 +381,14 @@ fn eval_and_register_agree(cfg: &superreg_train::config::Config, run_dir: &Path,
     let report: Value = serde_json::from_str(&std::fs::read_to_string(out_dir.join("report.json")).unwrap()).unwrap();
     let rate = report["summary"]["success_rate"].as_f64().unwrap();
     assert_eq!(rate, summary["trained"]["success_rate"].as_f64().unwrap());
+    // The demo ends with ICP (`[register] refine`): the network's own figures come too.
+    assert_eq!(cfg.register.refine, superreg_train::config::Refine::Icp);
+    assert_eq!(report["network_summary"]["pairs"], 3, "{report}");
+    assert_eq!(
+        report["network_summary"]["success_rate"],
+        summary["trained"]["network"]["success_rate"]
+    );
+    assert!(report["time_per_pair"]["refine"].as_f64().unwrap() > 0.0);
     assert!(
         report["protocol"]["chamfer_distance"].as_f64().unwrap() >= 0.0,
         "{report}"

@@ -13,15 +13,17 @@ use serde_json::{Value, json};
 use superreg_data::PairDataset;
 use superreg_geometry::io::atomic::write_atomic;
 use superreg_geometry::metrics::correspondence::{INLIER_DISTANCE, inlier_ratio};
+use superreg_geometry::transform::Rigid;
 use superreg_model::RegistrationModel;
 use superreg_model::model::StageTimes;
 
-use crate::config::Config;
+use crate::config::{Config, Refine};
 use crate::datasets::ReportInput;
 use crate::loader::{Prepared, prefetch, prepare};
 use crate::pictures;
 use crate::pipeline::batch;
-use crate::score::{PairRecord, PairResult, PairTimes, eval_seed, score, summarise};
+use crate::refine::{ICP_ITERATIONS, IcpPlan, refine};
+use crate::score::{PairRecord, PairTimes, Scores, eval_seed, score};
 
 /// Registers every pair of `dataset` with `model` (an inference model on `device`), in batches
 /// of the training batch size with the data prepared in the background, and scores it: what
@@ -33,9 +35,9 @@ pub fn evaluate(
     overlap_radius: f32,
     device: &Device,
     progress: impl FnMut(usize),
-) -> Result<Vec<PairResult>> {
+) -> Result<Scores> {
     let records = run_pairs(cfg, model, dataset, overlap_radius, device, progress)?;
-    Ok(records.iter().map(PairRecord::result).collect())
+    Ok(Scores::of(&records, cfg.register.refine != Refine::None))
 }
 
 /// Registers every pair of `dataset` and records it (in index order).
@@ -58,6 +60,11 @@ pub fn run_pairs(
         Ok((p, clock.elapsed().as_secs_f64()))
     };
     let inlier_radius = cfg.loss_radii().positive;
+    let plan = IcpPlan {
+        cell: cfg.preprocessing.grid(),
+        reach: None,
+        iterations: ICP_ITERATIONS,
+    };
     let mut out = Vec::with_capacity(dataset.len());
     prefetch(
         dataset.len().div_ceil(bs),
@@ -67,9 +74,25 @@ pub fn run_pairs(
         |_, (p, prep)| {
             let mut st = StageTimes::default();
             let o = model.forward_timed(&batch(&p.pyramids, device), Some(&mut st));
-            let est = o.head.host_poses();
+            let n = p.indices.len();
+            let clock = Instant::now();
+            let net = o.head.host_poses();
+            let est: Vec<Rigid> = net
+                .iter()
+                .copied()
+                .enumerate()
+                .map(|(b, pose)| match cfg.register.refine {
+                    Refine::None => pose,
+                    Refine::Icp => {
+                        let (s, t) = (&p.pyramids[b].levels[0].points, &p.pyramids[n + b].levels[0].points);
+                        refine(s, t, s, t, pose, plan).pose
+                    }
+                })
+                .collect();
+            let refine_seconds = clock.elapsed().as_secs_f64();
             let scored = score(&cfg.evaluation, &p.indices, &est, &p.poses);
-            let n = p.indices.len() as f64;
+            let net_scored = score(&cfg.evaluation, &p.indices, &net, &p.poses);
+            let n = n as f64;
             for (b, r) in scored.into_iter().enumerate() {
                 let m = &o.head.pairs[b].kept;
                 let (sp, tp) = (o.src.host_points(b), o.tgt.host_points(b));
@@ -98,6 +121,7 @@ pub fn run_pairs(
                     rre_deg: r.rre_deg,
                     rte: r.rte,
                     success: r.success,
+                    net: net_scored[b],
                     kept: s.len(),
                     mean_weight: w.iter().map(|&v| v as f64).sum::<f64>() / w.len().max(1) as f64,
                     inlier_ratio: inlier_ratio(&s, &t, &p.poses[b], INLIER_DISTANCE),
@@ -109,6 +133,7 @@ pub fn run_pairs(
                         transformer: st.transformer / n,
                         matching: st.matching / n,
                         solve: st.solve / n,
+                        refine: refine_seconds / n,
                     },
                 });
             }
@@ -153,6 +178,7 @@ fn mean_times(records: &[PairRecord]) -> PairTimes {
         transformer: sum(|t| t.transformer),
         matching: sum(|t| t.matching),
         solve: sum(|t| t.solve),
+        refine: sum(|t| t.refine),
     }
 }
 
@@ -166,11 +192,11 @@ pub struct EvalOutput {
 /// Per-pair CSV rows.
 pub fn pairs_csv(records: &[PairRecord]) -> String {
     let mut s = String::from(
-        "index,rre_deg,rte,success,kept,mean_weight,inlier_ratio,overlap,t_preprocess,t_backbone,t_transformer,t_matching,t_solve\n",
+        "index,rre_deg,rte,success,kept,mean_weight,inlier_ratio,overlap,t_preprocess,t_backbone,t_transformer,t_matching,t_solve,t_refine,net_rre_deg,net_rte,net_success\n",
     );
     for r in records {
         s += &format!(
-            "{},{:.6},{:.6},{},{},{:.6},{:.6},{:.4},{:.6},{:.6},{:.6},{:.6},{:.6}\n",
+            "{},{:.6},{:.6},{},{},{:.6},{:.6},{:.4},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{}\n",
             r.index,
             r.rre_deg,
             r.rte,
@@ -183,7 +209,11 @@ pub fn pairs_csv(records: &[PairRecord]) -> String {
             r.times.backbone,
             r.times.transformer,
             r.times.matching,
-            r.times.solve
+            r.times.solve,
+            r.times.refine,
+            r.net.rre_deg,
+            r.net.rte,
+            r.net.success
         );
     }
     s
@@ -210,8 +240,7 @@ pub fn assemble(
         test_split,
     };
     let (protocol, lines) = section.benchmark().report(&input)?;
-    let results: Vec<PairResult> = records.iter().map(PairRecord::result).collect();
-    let summary = summarise(&results);
+    let Scores { summary, network } = Scores::of(records, cfg.register.refine != Refine::None);
     let times = mean_times(records);
     let mut table = format!(
         "{} pairs: success {:.1} % (RRE < {} deg, RTE < {}), mean RRE {:.3} deg, mean RTE {:.4}\n",
@@ -222,14 +251,23 @@ pub fn assemble(
         summary.rre_mean,
         summary.rte_mean
     );
+    if let Some(network) = network {
+        table += &format!(
+            "the network's own estimates (before ICP): success {:.1} %, mean RRE {:.3} deg, mean RTE {:.4}\n",
+            100.0 * network.success_rate,
+            network.rre_mean,
+            network.rte_mean
+        );
+    }
     table += &lines;
     table += &format!(
-        "time per pair (s): preprocessing {:.4}, backbone {:.4}, transformer {:.4}, matching {:.4}, solve {:.4}\n",
-        times.preprocess, times.backbone, times.transformer, times.matching, times.solve
+        "time per pair (s): preprocessing {:.4}, backbone {:.4}, transformer {:.4}, matching {:.4}, solve {:.4}, refine {:.4}\n",
+        times.preprocess, times.backbone, times.transformer, times.matching, times.solve, times.refine
     );
     let json = json!({
         "dataset": cfg.dataset.as_ref().map(|d| d.name()),
         "summary": summary,
+        "network_summary": network,
         "protocol": protocol,
         "time_per_pair": times,
     });

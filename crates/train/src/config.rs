@@ -63,11 +63,14 @@ pub enum Refine {
     Icp,
 }
 
-/// What `register` does with a checkpoint of this config unless told otherwise.
+/// How a registration with this config ends: what `register` does with a checkpoint unless
+/// told otherwise, and what the pair loop of `eval`, validation and the `train` summary do
+/// (so a benchmark figure measures what `register` gives a user).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RegisterSection {
-    /// Refine the network's estimate: `none` or `icp` (point-to-plane, two stages).
+    /// Refine the network's estimate: `none` or `icp` (point-to-plane, two stages:
+    /// [`crate::refine::refine`]).
     pub refine: Refine,
 }
 

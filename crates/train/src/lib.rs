@@ -45,6 +45,7 @@ pub mod logging;
 pub mod pictures;
 pub mod pipeline;
 pub mod progress;
+pub mod refine;
 pub mod register;
 pub mod run;
 pub mod score;

@@ -10,7 +10,6 @@ use std::time::Instant;
 use anyhow::{Result, bail};
 use burn::tensor::Device;
 use serde::Serialize;
-use superreg_geometry::icp::{IcpConfig, estimate_normals, icp_point_to_plane};
 use superreg_geometry::neighbors::median_spacing;
 use superreg_geometry::scale::PairFrame;
 use superreg_geometry::transform::{Rigid, cube_rotations};
@@ -23,6 +22,7 @@ use crate::config::{Config, Refine};
 use crate::inspect::density_hint;
 use crate::loader::DataScale;
 use crate::pipeline::{batch, pyramids};
+use crate::refine::{ICP_ITERATIONS, IcpPlan, refine};
 
 /// How a pair is mapped into the model's units.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -80,7 +80,7 @@ pub struct RegisterOptions {
     /// Resample both clouds on this grid first, in input units (with the automatic grid: the
     /// size of one grid cell, instead of the clouds' own).
     pub voxel: Option<f64>,
-    /// Refine the estimate by ICP (see [`refine`]).
+    /// Refine the estimate by ICP (see [`crate::refine::refine`]).
     pub refine_icp: bool,
     /// ICP's first-stage correspondence distance in input units (the second stage takes a
     /// quarter of it); `None`: two grid cells.
@@ -109,7 +109,7 @@ impl RegisterOptions {
             voxel: None,
             refine_icp: ck.config.register.refine == Refine::Icp,
             icp_threshold: None,
-            icp_iterations: 60,
+            icp_iterations: ICP_ITERATIONS,
             init: None,
             max_superpoints: 5000,
             scale: ScaleRule::for_checkpoint(&ck.config, trained_on.as_ref().map(|t| &t.scale)),
@@ -291,48 +291,6 @@ fn frame(rule: ScaleRule, src: &[[f32; 3]], tgt: &[[f32; 3]], voxel: Option<f64>
         }
         ScaleRule::Extent => (extent_frame(src, tgt), src.to_vec(), tgt.to_vec()),
     })
-}
-
-/// ICP's settings in model units: the grid `cell`, the first stage's reach (`None`: two cells)
-/// and the iterations a stage.
-#[derive(Debug, Clone, Copy)]
-struct IcpPlan {
-    cell: f64,
-    reach: Option<f64>,
-    iterations: usize,
-}
-
-/// ICP from the network's estimate, in model units: point-to-plane on the registered clouds
-/// `s`, `t` (grid `cell`) within the plan's reach (two cells by default), then on the clouds at
-/// a third of the grid within a quarter of it, where the samples are fine enough for the
-/// precision ICP is asked for.
-fn refine(
-    src: &[[f32; 3]],
-    tgt: &[[f32; 3]],
-    s: &[[f32; 3]],
-    t: &[[f32; 3]],
-    init: Rigid,
-    plan: IcpPlan,
-) -> superreg_geometry::icp::IcpResult {
-    let IcpPlan {
-        cell,
-        reach,
-        iterations,
-    } = plan;
-    let stage = |a: &[[f32; 3]], b: &[[f32; 3]], init: Rigid, reach: f64| {
-        let normals = estimate_normals(b, 16);
-        let cfg = IcpConfig {
-            max_correspondence_distance: reach,
-            max_iterations: iterations,
-            ..IcpConfig::default()
-        };
-        icp_point_to_plane(a, b, &normals, init, &cfg)
-    };
-    let reach = reach.unwrap_or(2.0 * cell);
-    let coarse = stage(s, t, init, reach);
-    let fine = (cell / 3.0) as f32;
-    let (fs, ft) = (voxel_subsample(src, fine), voxel_subsample(tgt, fine));
-    stage(&fs, &ft, coarse.pose, 0.25 * reach)
 }
 
 fn sigmoid_mean(logits: Vec<f32>) -> f64 {
@@ -597,7 +555,7 @@ mod tests {
             voxel: None,
             refine_icp: false,
             icp_threshold: None,
-            icp_iterations: 60,
+            icp_iterations: ICP_ITERATIONS,
             init: None,
             max_superpoints: 10_000,
             scale,

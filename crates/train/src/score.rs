@@ -46,6 +46,27 @@ pub struct Summary {
     pub rte_mean: f64,
 }
 
+/// The summary of a split, and with `[register] refine` the network's own estimates' too.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Scores {
+    #[serde(flatten)]
+    pub summary: Summary,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub network: Option<Summary>,
+}
+
+impl Scores {
+    /// Of `records`; `refined` when a refinement followed the network.
+    pub fn of(records: &[PairRecord], refined: bool) -> Scores {
+        let results: Vec<PairResult> = records.iter().map(PairRecord::result).collect();
+        let network: Vec<PairResult> = records.iter().map(|r| r.net).collect();
+        Scores {
+            summary: summarise(&results),
+            network: refined.then(|| summarise(&network)),
+        }
+    }
+}
+
 pub fn summarise(results: &[PairResult]) -> Summary {
     let n = results.len().max(1) as f64;
     Summary {
@@ -83,6 +104,8 @@ pub struct PairTimes {
     pub matching: f64,
     /// The weighted Kabsch (or RANSAC) solve.
     pub solve: f64,
+    /// ICP from the network's estimate (`[register] refine = "icp"`), 0 without.
+    pub refine: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -93,6 +116,9 @@ pub struct PairRecord {
     pub rre_deg: f64,
     pub rte: f64,
     pub success: bool,
+    /// The network's own estimate scored before any refinement (the same as above without
+    /// `[register] refine`).
+    pub net: PairResult,
     /// Correspondences used for the pose, their mean weight and their inlier ratio at
     /// `INLIER_DISTANCE` under the ground truth.
     pub kept: usize,

@@ -103,6 +103,15 @@ pub fn train_run(req: &TrainRequest) -> Result<(PathBuf, Value)> {
     let path = paths.summary();
     superreg_geometry::io::atomic::write_atomic(&path, serde_json::to_string_pretty(&summary)?.as_bytes())
         .with_context(|| format!("{}: cannot write", path.display()))?;
+    if let Some(n) = trained.network {
+        tracing::info!(
+            "test split, the network's own estimates (before ICP): success {:.1} %, mean RRE {:.2} deg, mean RTE {:.4}",
+            100.0 * n.success_rate,
+            n.rre_mean,
+            n.rte_mean
+        );
+    }
+    let (trained, untrained) = (trained.summary, untrained.summary);
     tracing::info!(
         "test split ({} pairs): success {:.1} % (untrained {:.1} %), mean RRE {:.2} deg (untrained {:.2}), mean RTE {:.4} (untrained {:.4})",
         trained.pairs,

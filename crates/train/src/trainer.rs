@@ -28,7 +28,7 @@ use crate::loader::{Prepared, data_scale, prefetch, prepare};
 use crate::pipeline::batch;
 use crate::progress::Progress;
 use crate::run::RunPaths;
-use crate::score::{Summary, score, summarise};
+use crate::score::{Scores, score};
 
 /// The shuffled order of the train split in `epoch`.
 pub fn epoch_order(cfg: &Config, n: usize, epoch: usize) -> Vec<usize> {
@@ -389,13 +389,13 @@ pub fn validate(
     dataset: &dyn superreg_data::PairDataset,
     overlap_radius: f32,
     label: &str,
-) -> Result<Summary> {
+) -> Result<Scores> {
     let bar = Progress::new(dataset.len() as u64, label);
-    let results = evaluate(cfg, model, dataset, overlap_radius, &inference_device(), |n| {
+    let scores = evaluate(cfg, model, dataset, overlap_radius, &inference_device(), |n| {
         bar.inc(n as u64)
     })?;
     bar.finish_and_clear();
-    Ok(summarise(&results))
+    Ok(scores)
 }
 
 /// Validates the trainer's model, logs the figures and keeps `best.ckpt` when the success
@@ -414,16 +414,23 @@ fn validate_epoch(
         "validate",
     )?;
     let p = &mut trainer.position;
+    let network = v.network.map_or(String::new(), |n| {
+        format!(
+            " (the network's own: {:.1} %, RRE {:.2} deg)",
+            100.0 * n.success_rate,
+            n.rre_mean
+        )
+    });
     tracing::info!(
-        "epoch {}: validation success {:.1} %, RRE {:.2} deg, RTE {:.4}",
+        "epoch {}: validation success {:.1} %, RRE {:.2} deg, RTE {:.4}{network}",
         p.epoch,
-        100.0 * v.success_rate,
-        v.rre_mean,
-        v.rte_mean
+        100.0 * v.summary.success_rate,
+        v.summary.rre_mean,
+        v.summary.rte_mean
     );
     append(&paths.metrics(), json!({"step": p.step, "epoch": p.epoch, "val": v}))?;
-    if p.best_success.is_none_or(|b| v.success_rate > b) {
-        p.best_success = Some(v.success_rate);
+    if p.best_success.is_none_or(|b| v.summary.success_rate > b) {
+        p.best_success = Some(v.summary.success_rate);
         p.best_epoch = Some(p.epoch);
         trainer.save(&paths.best())?;
     }
