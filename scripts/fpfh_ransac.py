@@ -9,6 +9,7 @@ Set-up (not needed by the build or the tests):
     (Debian also needs `apt-get install libusb-1.0-0 libgomp1` for Open3D's wheel)
 
     ~/.venv-o3d/bin/python scripts/fpfh_ransac.py DIR --voxel 0.05 --ours REPORT_DIR/pairs.json
+    ~/.venv-o3d/bin/python scripts/fpfh_ransac.py DIR --voxel 0.08 --icp 0.16 --ours ...
 
 The parameters follow Open3D's global-registration tutorial, in multiples of `--voxel`: normals
 from 2 voxels (30 neighbours at most), FPFH from 5 (100 at most), a RANSAC inlier distance of
@@ -63,6 +64,22 @@ def register(src, tgt, voxel):
     return np.asarray(result.transformation)
 
 
+def icp(src, tgt, init, reach):
+    """Point-to-plane ICP from `init` on the clouds as exported, in two stages like superreg's
+    `[register] refine = "icp"`: within `reach`, then within a quarter of it (normals from the
+    target's 16 nearest neighbours, 60 iterations a stage)."""
+    reg = o3d.pipelines.registration
+    s = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src))
+    t = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tgt))
+    t.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(16))
+    pose = init
+    for d in (reach, 0.25 * reach):
+        pose = reg.registration_icp(
+            s, t, d, pose, reg.TransformationEstimationPointToPlane(), reg.ICPConvergenceCriteria(max_iteration=60)
+        ).transformation
+    return np.asarray(pose)
+
+
 def read_points(path):
     return np.asarray(o3d.io.read_point_cloud(path).points, dtype=np.float64)
 
@@ -76,6 +93,13 @@ def main():
     ap.add_argument("--ours", help="eval's pairs.json on the same split, for a side-by-side line")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", help="write the per-pair results here")
+    ap.add_argument(
+        "--icp",
+        type=float,
+        metavar="REACH",
+        help="refine every estimate by point-to-plane ICP within REACH, then REACH / 4 (superreg's "
+        "refinement: 2 grid cells, 0.16 on the demo); also scores ICP alone from the identity",
+    )
     args = ap.parse_args()
     o3d.utility.random.seed(args.seed)
     pairs = json.load(open(os.path.join(args.dir, "pairs.json")))
@@ -83,18 +107,30 @@ def main():
         (read_points(os.path.join(args.dir, p["src"])), read_points(os.path.join(args.dir, p["tgt"])))
         for p in pairs
     ]
+    def row(p, est):
+        gt = np.asarray(p["gt"])
+        rre = rre_deg(est[:3, :3], gt[:3, :3])
+        rte = float(np.linalg.norm(est[:3, 3] - gt[:3, 3]))
+        return {"index": p["index"], "rre_deg": rre, "rte": rte, "success": rre < args.rre and rte < args.rte}
+
     out = {}
+    if args.icp:
+        rows = [row(p, icp(src, tgt, np.eye(4), args.icp)) for p, (src, tgt) in zip(pairs, clouds)]
+        out["icp"] = rows
+        print(line(f"ICP alone from the identity (reach {args.icp})", rows))
     for voxel in args.voxel:
-        rows, clock = [], time.perf_counter()
+        rows, refined, clock = [], [], time.perf_counter()
         for p, (src, tgt) in zip(pairs, clouds):
-            gt = np.asarray(p["gt"])
             est = register(src, tgt, voxel)
-            rre = rre_deg(est[:3, :3], gt[:3, :3])
-            rte = float(np.linalg.norm(est[:3, 3] - gt[:3, 3]))
-            rows.append({"index": p["index"], "rre_deg": rre, "rte": rte, "success": rre < args.rre and rte < args.rte})
+            rows.append(row(p, est))
+            if args.icp:
+                refined.append(row(p, icp(src, tgt, est, args.icp)))
         seconds = (time.perf_counter() - clock) / max(1, len(rows))
         out[str(voxel)] = rows
         print(line(f"FPFH + RANSAC (voxel {voxel})", rows) + f", {seconds:.3f} s a pair")
+        if args.icp:
+            out[f"{voxel}+icp"] = refined
+            print(line(f"FPFH + RANSAC (voxel {voxel}) + ICP", refined))
     if args.ours:
         ours = json.load(open(args.ours))
         print(line("superreg (eval's pairs.json)", ours))
