@@ -1,8 +1,15 @@
 //! `gather_rows` against burn's `select` on a padded matrix, forward and gradient, on the
 //! test backend: burn-ndarray in the workspace's tests, the Cube backend with `--features
 //! wgpu` (CI runs it on Mesa's software Vulkan driver, `.ci/run`).
+//!
+//! The gradient of a source row is a sum over the slots that read it, and the two routines add
+//! in different orders, so they agree only to f32 rounding: both are checked against the sum in
+//! f64 within the bound of a sum of `k` terms, `k * eps * sum |terms|`. The inputs come from a
+//! fixed seed, so a failure repeats.
 
-use burn::tensor::{Distribution, Tensor};
+use burn::tensor::{Tensor, TensorData};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use superreg_kernels::gather::{RowGather, gather_rows};
 use superreg_kernels::host::{floats, index_tensor};
 
@@ -28,8 +35,11 @@ fn gather_rows_forward_and_backward_equal_burns_select() {
 fn compare(index: &[u32]) {
     let device = superreg_kernels::training_device();
     let c = 5;
-    let f = Tensor::<2>::random([S, c], Distribution::Normal(0.0, 1.0), &device);
-    let w = Tensor::<2>::random([index.len(), c], Distribution::Normal(0.0, 1.0), &device);
+    let mut rng = ChaCha8Rng::seed_from_u64(index.len() as u64);
+    let mut draw = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0f32..1.0) * 1.7).collect() };
+    let f = Tensor::<2>::from_floats(TensorData::new(draw(S * c), [S, c]), &device);
+    let w_host = draw(index.len() * c);
+    let w = Tensor::<2>::from_floats(TensorData::new(w_host.clone(), [index.len(), c]), &device);
     let g = RowGather::new(index, S, &device);
     let ours_in = f.clone().require_grad();
     let ours = gather_rows(ours_in.clone(), &g);
@@ -40,13 +50,28 @@ fn compare(index: &[u32]) {
     let (ga, gb) = ((ours * w.clone()).sum().backward(), (theirs * w).sum().backward());
     let da: Vec<f32> = floats(ours_in.grad(&ga).unwrap());
     let db: Vec<f32> = floats(theirs_in.grad(&gb).unwrap());
-    for (i, (a, b)) in da.iter().zip(&db).enumerate() {
-        assert!(
-            (a - b).abs() <= 1e-6 * b.abs().max(1.0),
-            "row {} channel {}: {a} against {b}",
-            i / c,
-            i % c
-        );
+    let (mut exact, mut magnitude, mut terms) = (vec![0f64; S * c], vec![0f64; S * c], [0usize; S]);
+    for (slot, &row) in index.iter().enumerate() {
+        let row = row as usize;
+        if row == S {
+            continue;
+        }
+        terms[row] += 1;
+        for j in 0..c {
+            exact[row * c + j] += w_host[slot * c + j] as f64;
+            magnitude[row * c + j] += (w_host[slot * c + j] as f64).abs();
+        }
+    }
+    for (i, want) in exact.iter().enumerate() {
+        let bound = terms[i / c].max(1) as f64 * f32::EPSILON as f64 * magnitude[i].max(1.0);
+        for (who, got) in [("gather_rows", da[i]), ("burn's select", db[i])] {
+            assert!(
+                (got as f64 - want).abs() <= bound,
+                "{who}: row {} channel {}: {got} against {want} (bound {bound:.1e})",
+                i / c,
+                i % c
+            );
+        }
     }
     assert!(
         da[4 * c..5 * c].iter().all(|v| *v == 0.0),
