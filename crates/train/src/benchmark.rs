@@ -37,7 +37,7 @@ pub fn evaluate(
     progress: impl FnMut(usize),
 ) -> Result<Scores> {
     let records = run_pairs(cfg, model, dataset, overlap_radius, device, progress)?;
-    Ok(Scores::of(&records, cfg.register.refine != Refine::None))
+    Ok(Scores::of(&records, cfg.register.refines()))
 }
 
 /// Registers every pair of `dataset` and records it (in index order).
@@ -240,7 +240,7 @@ pub fn assemble(
         test_split,
     };
     let (protocol, lines) = section.benchmark().report(&input)?;
-    let Scores { summary, network } = Scores::of(records, cfg.register.refine != Refine::None);
+    let Scores { summary, network } = Scores::of(records, cfg.register.refines());
     let times = mean_times(records);
     let mut table = format!(
         "{} pairs: success {:.1} % (RRE < {} deg, RTE < {}), mean RRE {:.3} deg, mean RTE {:.4}\n",

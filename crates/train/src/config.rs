@@ -74,6 +74,14 @@ pub struct RegisterSection {
     pub refine: Refine,
 }
 
+impl RegisterSection {
+    /// Whether a registration ends with a refinement, so that its records score the network's
+    /// own estimate beside the final one.
+    pub fn refines(&self) -> bool {
+        self.refine != Refine::None
+    }
+}
+
 /// The network (method-notes §1-§2): the backbone's keys, the transformer's, and the
 /// precision of the matmuls. Keys left out take the model crate's defaults (the paper's
 /// transformer).
