@@ -42,6 +42,7 @@ pub mod inspect;
 pub mod interrupt;
 pub mod loader;
 pub mod logging;
+pub mod orientation;
 pub mod pictures;
 pub mod pipeline;
 pub mod progress;

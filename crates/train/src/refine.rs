@@ -33,25 +33,46 @@ pub fn refine(
     init: Rigid,
     plan: IcpPlan,
 ) -> IcpResult {
-    let IcpPlan {
-        cell,
-        reach,
-        iterations,
-    } = plan;
-    let stage = |a: &[[f32; 3]], b: &[[f32; 3]], init: Rigid, reach: f64| {
-        let normals = estimate_normals(b, 16);
-        let cfg = IcpConfig {
-            max_correspondence_distance: reach,
-            max_iterations: iterations,
-            ..IcpConfig::default()
-        };
-        icp_point_to_plane(a, b, &normals, init, &cfg)
-    };
-    let reach = reach.unwrap_or(2.0 * cell);
-    let coarse = stage(s, t, init, reach);
-    let fine = (cell / 3.0) as f32;
+    let coarse = first_stage(s, t, &estimate_normals(t, 16), init, plan);
+    let fine = (plan.cell / 3.0) as f32;
     let (fs, ft) = (voxel_subsample(src, fine), voxel_subsample(tgt, fine));
-    stage(&fs, &ft, coarse.pose, 0.25 * reach)
+    stage(
+        &fs,
+        &ft,
+        &estimate_normals(&ft, 16),
+        coarse.pose,
+        0.25 * plan.reach(),
+        plan.iterations,
+    )
+}
+
+/// [`refine`]'s first stage alone, on the registered clouds with the target's normals
+/// (`estimate_normals(t, 16)`) given, so that one estimate serves many starts.
+pub fn first_stage(s: &[[f32; 3]], t: &[[f32; 3]], t_normals: &[[f32; 3]], init: Rigid, plan: IcpPlan) -> IcpResult {
+    stage(s, t, t_normals, init, plan.reach(), plan.iterations)
+}
+
+impl IcpPlan {
+    /// The first stage's correspondence distance: two cells unless told.
+    pub fn reach(&self) -> f64 {
+        self.reach.unwrap_or(2.0 * self.cell)
+    }
+}
+
+fn stage(
+    a: &[[f32; 3]],
+    b: &[[f32; 3]],
+    normals: &[[f32; 3]],
+    init: Rigid,
+    reach: f64,
+    iterations: usize,
+) -> IcpResult {
+    let cfg = IcpConfig {
+        max_correspondence_distance: reach,
+        max_iterations: iterations,
+        ..IcpConfig::default()
+    };
+    icp_point_to_plane(a, b, normals, init, &cfg)
 }
 
 #[cfg(test)]

@@ -21,6 +21,7 @@ use crate::confidence::{Evidence, LIKELY_WRONG, agreeing, confidence, surface_fi
 use crate::config::{Config, Refine};
 use crate::inspect::density_hint;
 use crate::loader::DataScale;
+use crate::orientation::{Hypothesis, best_of, verdicts};
 use crate::pipeline::{batch, pyramids};
 use crate::refine::{ICP_ITERATIONS, IcpPlan, refine};
 
@@ -390,7 +391,6 @@ pub fn register(
     let preprocess = clock.elapsed().as_secs_f64();
     let mut st = StageTimes::default();
     let out = model.forward_timed(&batch(&pyr, device), Some(&mut st));
-    // The hypothesis whose estimate the most correspondences agree with.
     let threshold = cfg.head.filters.ransac_threshold;
     let poses = out.head.host_poses();
     let support: Vec<usize> = (0..turns.len())
@@ -400,9 +400,36 @@ pub fn register(
             agreeing(&sp, &tp, &i, &j, &poses[k], threshold)
         })
         .collect();
-    let best = (0..turns.len())
-        .max_by_key(|&k| (support[k], std::cmp::Reverse(k)))
-        .unwrap_or(0);
+    let cell = voxel.unwrap_or(dl);
+    let plan = IcpPlan {
+        cell,
+        reach: opts.icp_threshold.map(|v| v / frame.unit),
+        iterations: opts.icp_iterations,
+    };
+    let clock = Instant::now();
+    let best = if opts.refine_icp && turns.len() > 1 {
+        let hypotheses: Vec<Hypothesis> = (0..turns.len())
+            .map(|k| {
+                let (sp, tp) = (out.src.host_points(k), out.tgt.host_points(k));
+                let kept = out.head.pairs[k].kept.host_indices();
+                Hypothesis {
+                    estimate: poses[k].compose(&turns[k]),
+                    turn: turns[k],
+                    sp,
+                    tp,
+                    kept,
+                }
+            })
+            .collect();
+        let verdicts = verdicts(&hypotheses, &s, &t, plan, threshold);
+        for (k, v) in verdicts.iter().enumerate() {
+            tracing::debug!("orientation {k}: support {}, verdict {v:.4}", support[k]);
+        }
+        best_of(&verdicts)
+    } else {
+        best_of(&support.iter().map(|&n| n as f64).collect::<Vec<_>>())
+    };
+    let verify_seconds = clock.elapsed().as_secs_f64();
     let net = poses[best].compose(&turns[best]);
     let kept = &out.head.pairs[best].kept;
     let w = superreg_kernels::host::floats(kept.weights.clone());
@@ -430,14 +457,7 @@ pub fn register(
         superreg_kernels::host::floats(sp.overlap_logits.clone().slice([best..best + 1, 0..n]))
     };
     let clock = Instant::now();
-    let cell = voxel.unwrap_or(dl);
     let (pose, fitness) = if opts.refine_icp {
-        let reach = opts.icp_threshold.map(|v| v / frame.unit);
-        let plan = IcpPlan {
-            cell,
-            reach,
-            iterations: opts.icp_iterations,
-        };
         let r = refine(&src, &tgt, &s, &t, net, plan);
         (r.pose, Some(r.fitness))
     } else {
@@ -498,7 +518,11 @@ pub fn register(
             transformer: st.transformer,
             matching: st.matching,
             solve: st.solve,
-            refine: if opts.refine_icp { refine_seconds } else { 0.0 },
+            refine: if opts.refine_icp {
+                verify_seconds + refine_seconds
+            } else {
+                0.0
+            },
         },
         kept_points,
         kept_targets,
