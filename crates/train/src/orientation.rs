@@ -90,11 +90,7 @@ mod tests {
     #[test]
     fn the_truth_beats_a_self_consistent_flip_and_an_unlearned_vote() {
         let data = DemoDataset::new(Split::Test, 12, 0, 0.7);
-        let plan = IcpPlan {
-            cell: 0.08,
-            reach: None,
-            iterations: crate::refine::ICP_ITERATIONS,
-        };
+        let plan = crate::refine::DEMO_PLAN;
         let mut truth_won = 0;
         for i in 0..data.len() {
             let p = data.get(i, 3 + i as u64).unwrap();

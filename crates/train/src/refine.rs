@@ -75,6 +75,14 @@ fn stage(
     icp_point_to_plane(a, b, normals, init, &cfg)
 }
 
+/// ICP on the pair loop's settings for the demo's pairs (grid 0.08), for the tests.
+#[cfg(test)]
+pub(crate) const DEMO_PLAN: IcpPlan = IcpPlan {
+    cell: 0.08,
+    reach: None,
+    iterations: ICP_ITERATIONS,
+};
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -89,11 +97,7 @@ mod tests {
     #[test]
     fn icp_corrects_near_misses_on_protocol_pairs() {
         let data = DemoDataset::new(Split::Test, 20, 0, 0.7);
-        let plan = IcpPlan {
-            cell: 0.08,
-            reach: None,
-            iterations: ICP_ITERATIONS,
-        };
+        let plan = DEMO_PLAN;
         let (mut before, mut after) = (Vec::new(), Vec::new());
         for i in 0..data.len() {
             let p = data.get(i, 7 + i as u64).unwrap();
