@@ -98,6 +98,9 @@ fn a_folder_of_real_scans_in_several_formats_trains_and_registers_in_its_own_uni
     let header = superreg_train::checkpoint::read_header(&ckpt).unwrap().0;
     let unit = header.trained_on.unwrap().scale.unit.unwrap();
     assert!(unit > 0.0 && unit.is_finite(), "{unit}");
+    // The network's own validation success, the weight of its vote in the orientation search.
+    let vote = header.position.best_network_success;
+    assert!(vote.is_some_and(|v| (0.0..=1.0).contains(&v)), "{vote:?}");
 
     // The fragment and its moved copy, in metres, millimetres and kilometres: the same
     // superpoints and rotation, the translation in each one's units.

@@ -88,6 +88,10 @@ pub struct Position {
     /// Best validation success so far and the epoch it was reached.
     pub best_success: Option<f64>,
     pub best_epoch: Option<usize>,
+    /// The network's own success (before ICP) at that epoch, where validation measured it:
+    /// how far `register`'s orientation search trusts the network's vote.
+    #[serde(default)]
+    pub best_network_success: Option<f64>,
     /// Wall time of the run so far, over all its sessions (a resume adds to it).
     #[serde(default)]
     pub seconds: f64,
@@ -313,6 +317,7 @@ mod tests {
             batch_in_epoch: step,
             nonfinite_run: 0,
             best_success: None,
+            best_network_success: None,
             best_epoch: None,
             seconds: 0.0,
         }

@@ -237,8 +237,11 @@ pub fn render_checkpoint(c: &CheckpointInspection) -> String {
     );
     match (p.best_success, p.best_epoch) {
         (Some(b), Some(e)) => {
+            let network = p.best_network_success.map_or(String::new(), |n| {
+                format!(" (the network's own {:.1} %: the weight of its vote)", 100.0 * n)
+            });
             s += &format!(
-                "  best        validation success {:.1} % at epoch {e}
+                "  best        validation success {:.1} % at epoch {e}{network}
 ",
                 100.0 * b
             )

@@ -7,6 +7,17 @@
 //! flipped floor. So an estimate is judged after ICP's first stage by the two together
 //! (BENCHMARKS.md, "The orientation search": the 24 object views 2 -> 6 registered, the
 //! rooms 29 -> 29 and, on pairs drawn anew, 24 -> 27 of 30).
+//!
+//! ICP starts twice a turn: from the network's estimate, and from the turn alone (the clouds'
+//! centroids together: the model frame centres each cloud). Where the network has not learned
+//! a shape its estimate can start ICP further from the truth than the bare turn does, and the
+//! better fit of the two, weighed by the same vote, is the turn's verdict.
+//!
+//! The vote counts as much as the network has earned: its agreement share enters raised to
+//! the checkpoint's own held-out success before ICP (`vote`, 0 to 1). A network that
+//! registers its rooms' views keeps the product; one that registers none of its objects'
+//! (BENCHMARKS.md, "Where the object figure comes from") leaves the verdict to the surface,
+//! which picks a right turn more often there.
 
 use rayon::prelude::*;
 use superreg_geometry::icp::estimate_normals;
@@ -28,21 +39,74 @@ pub struct Hypothesis {
     pub kept: (Vec<u32>, Vec<u32>),
 }
 
-/// Each hypothesis's verdict, 0 to 1: ICP's first stage from its estimate on the registered
-/// clouds `s`, `t`, then the share of `s` within a cell of `t` times the share of its kept
-/// correspondences within `threshold` of their partners under the refined pose.
-pub fn verdicts(hypotheses: &[Hypothesis], s: &[[f32; 3]], t: &[[f32; 3]], plan: IcpPlan, threshold: f64) -> Vec<f64> {
+/// Where a hypothesis's ICP started.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Start {
+    /// The network's estimate.
+    Network,
+    /// The turn alone, the clouds' centroids together.
+    Turn,
+}
+
+/// A hypothesis's verdict, 0 to 1, and the start that earned it.
+#[derive(Debug, Clone, Copy)]
+pub struct Verdict {
+    pub score: f64,
+    pub start: Start,
+    /// The start's pose, the unturned source into the target.
+    pub pose: Rigid,
+}
+
+/// Each hypothesis's verdict: the better of its two starts (the network's on a tie).
+pub fn verdicts(
+    hypotheses: &[Hypothesis],
+    s: &[[f32; 3]],
+    t: &[[f32; 3]],
+    plan: IcpPlan,
+    threshold: f64,
+    vote: f64,
+) -> Vec<Verdict> {
     let t_normals = estimate_normals(t, 16);
     hypotheses
         .par_iter()
         .map(|h| {
-            let refined = first_stage(s, t, &t_normals, h.estimate, plan).pose;
-            let (surface, _) = surface_fit(s, t, &refined, plan.cell);
-            let on_turned = refined.compose(&h.turn.inverse());
-            let agree = agreeing(&h.sp, &h.tp, &h.kept.0, &h.kept.1, &on_turned, threshold);
-            surface * agree as f64 / h.kept.0.len().max(1) as f64
+            let judge = |start: Start| {
+                let pose = match start {
+                    Start::Network => h.estimate,
+                    Start::Turn => h.turn,
+                };
+                Verdict {
+                    score: verdict(h, pose, s, t, &t_normals, plan, threshold, vote),
+                    start,
+                    pose,
+                }
+            };
+            let (net, turn) = (judge(Start::Network), judge(Start::Turn));
+            if turn.score > net.score { turn } else { net }
         })
         .collect()
+}
+
+/// ICP's first stage from `start` on the registered clouds `s`, `t`, then the share of `s`
+/// within a cell of `t` times the vote: the share of the hypothesis's kept correspondences
+/// within `threshold` of their partners under the refined pose, raised to `vote` (`0^0 = 1`:
+/// no vote is no veto).
+#[allow(clippy::too_many_arguments)]
+fn verdict(
+    h: &Hypothesis,
+    start: Rigid,
+    s: &[[f32; 3]],
+    t: &[[f32; 3]],
+    t_normals: &[[f32; 3]],
+    plan: IcpPlan,
+    threshold: f64,
+    vote: f64,
+) -> f64 {
+    let refined = first_stage(s, t, t_normals, start, plan).pose;
+    let (surface, _) = surface_fit(s, t, &refined, plan.cell);
+    let on_turned = refined.compose(&h.turn.inverse());
+    let agree = agreeing(&h.sp, &h.tp, &h.kept.0, &h.kept.1, &on_turned, threshold);
+    surface * (agree as f64 / h.kept.0.len().max(1) as f64).powf(vote)
 }
 
 /// The index of the largest score, the first on a tie (0 when there is none).
@@ -120,7 +184,9 @@ mod tests {
                 hypothesis(p.pose, agreeing_with(&p.pose, &sp, &tp)),
                 hypothesis(p.pose, scattered),
             ];
-            let still = verdicts(&hs[1..2], &p.src, &p.tgt, IcpPlan { iterations: 0, ..plan }, 0.16)[0];
+            let still_plan = IcpPlan { iterations: 0, ..plan };
+            let normals = estimate_normals(&p.tgt, 16);
+            let still = verdict(&hs[1], p.pose, &p.src, &p.tgt, &normals, still_plan, 0.16, 1.0);
             let (ki, kj) = &hs[1].kept;
             let agree = ki
                 .iter()
@@ -128,9 +194,25 @@ mod tests {
                 .filter(|&(&a, &b)| share_within(&[sp[a as usize]], &[tp[b as usize]], &p.pose, 0.16) > 0.0)
                 .count() as f64
                 / ki.len() as f64;
-            let want = share_within(&p.src, &p.tgt, &p.pose, 0.08) * agree;
+            let surface = share_within(&p.src, &p.tgt, &p.pose, 0.08);
+            let want = surface * agree;
             assert!((still - want).abs() < 1e-9, "pair {i}: verdict {still} against {want}");
-            let v = verdicts(&hs, &p.src, &p.tgt, plan, 0.16);
+            // A network that has earned no vote leaves the verdict to the surface; half a vote
+            // counts the square root.
+            let unvoted = verdict(&hs[2], p.pose, &p.src, &p.tgt, &normals, still_plan, 0.16, 0.0);
+            assert!(
+                (unvoted - surface).abs() < 1e-9,
+                "pair {i}: {unvoted} against {surface}"
+            );
+            let half = verdict(&hs[1], p.pose, &p.src, &p.tgt, &normals, still_plan, 0.16, 0.5);
+            assert!(
+                (half - surface * (want / surface).sqrt()).abs() < 1e-9,
+                "pair {i}: {half}"
+            );
+            let v: Vec<f64> = verdicts(&hs, &p.src, &p.tgt, plan, 0.16, 1.0)
+                .iter()
+                .map(|v| v.score)
+                .collect();
             eprintln!("pair {i}: verdicts (flip, truth, unlearned) {v:.3?}; the truth's without ICP {want:.3}");
             assert!(
                 v[2] < 0.5 * v[1],
@@ -149,6 +231,54 @@ mod tests {
             data.len() - truth_won,
             data.len()
         );
+    }
+
+    /// A network whose correspondences are right but whose estimate is a flip: the turn alone
+    /// (10 deg from the truth, the clouds' centroids together) starts ICP into the truth, and
+    /// the verdict keeps that start with the vote of the correspondences.
+    #[test]
+    fn the_bare_turn_starts_icp_where_the_network_estimate_is_wrong() {
+        let data = DemoDataset::new(Split::Test, 4, 0, 0.7);
+        let plan = crate::refine::DEMO_PLAN;
+        for i in 0..data.len() {
+            let p = data.get(i, 11 + i as u64).unwrap();
+            let n = p.src.len() as f64;
+            let c = p
+                .src
+                .iter()
+                .fold([0.0; 3], |a, q| [0, 1, 2].map(|k| a[k] + q[k] as f64 / n));
+            let src: Vec<[f32; 3]> = p
+                .src
+                .iter()
+                .map(|q| [0, 1, 2].map(|k| (q[k] as f64 - c[k]) as f32))
+                .collect();
+            let truth = Rigid::from_axis_angle([0.4, -0.7, 0.2], 2.0 + i as f64);
+            let tgt: Vec<[f32; 3]> = src.iter().map(|q| truth.apply_f32(q)).collect();
+            let (sp, tp) = (voxel_subsample(&src, 0.16), voxel_subsample(&tgt, 0.16));
+            let turn = truth.compose(&Rigid::from_axis_angle([1.0, 1.0, 0.0], 10f64.to_radians()));
+            let flip = Rigid::from_axis_angle([0.3, 0.2, 1.0], std::f64::consts::PI).compose(&truth);
+            let turned: Vec<[f32; 3]> = sp.iter().map(|q| turn.apply_f32(q)).collect();
+            let on_turned = truth.compose(&turn.inverse());
+            let h = Hypothesis {
+                estimate: flip,
+                turn,
+                kept: agreeing_with(&on_turned, &turned, &tp),
+                sp: turned,
+                tp,
+            };
+            let v = verdicts(std::slice::from_ref(&h), &src, &tgt, plan, 0.16, 1.0)[0];
+            let from_net = verdict(&h, flip, &src, &tgt, &estimate_normals(&tgt, 16), plan, 0.16, 1.0);
+            assert_eq!(
+                v.start,
+                Start::Turn,
+                "pair {i}: {v:?}, the network's start {from_net:.3}"
+            );
+            assert!(
+                v.score > 0.8 && v.score > 2.0 * from_net,
+                "pair {i}: {v:?} against {from_net:.3}"
+            );
+            assert_eq!(v.pose, turn);
+        }
     }
 
     #[test]

@@ -96,6 +96,10 @@ pub struct RegisterOptions {
     pub scale: ScaleRule,
     /// Try the source in the cube's 24 rotations (checkpoints trained with `rotation = "any"`).
     pub cube_search: bool,
+    /// How much the network's vote counts in the orientation search, 0 to 1 (see
+    /// [`crate::orientation::verdicts`]): the checkpoint's own held-out success before ICP
+    /// where it records one, else 1.
+    pub vote: f64,
     /// The median spacing of the training clouds in model units, when the checkpoint records
     /// it (density warnings compare with it).
     pub training_spacing: Option<f64>,
@@ -115,6 +119,7 @@ impl RegisterOptions {
             max_superpoints: 5000,
             scale: ScaleRule::for_checkpoint(&ck.config, trained_on.as_ref().map(|t| &t.scale)),
             cube_search: trained_on.is_some_and(|t| t.cube_search),
+            vote: ck.header.position.best_network_success.unwrap_or(1.0).clamp(0.0, 1.0),
             training_spacing: trained_on.map(|t| t.scale.spacing),
         }
     }
@@ -407,7 +412,8 @@ pub fn register(
         iterations: opts.icp_iterations,
     };
     let clock = Instant::now();
-    let best = if opts.refine_icp && turns.len() > 1 {
+    // The turn kept and the pose ICP starts from.
+    let (best, start) = if opts.refine_icp && turns.len() > 1 {
         let hypotheses: Vec<Hypothesis> = (0..turns.len())
             .map(|k| {
                 let (sp, tp) = (out.src.host_points(k), out.tgt.host_points(k));
@@ -421,13 +427,20 @@ pub fn register(
                 }
             })
             .collect();
-        let verdicts = verdicts(&hypotheses, &s, &t, plan, threshold);
+        let verdicts = verdicts(&hypotheses, &s, &t, plan, threshold, opts.vote);
         for (k, v) in verdicts.iter().enumerate() {
-            tracing::debug!("orientation {k}: support {}, verdict {v:.4}", support[k]);
+            tracing::debug!(
+                "orientation {k}: support {}, verdict {:.4} from {:?}",
+                support[k],
+                v.score,
+                v.start
+            );
         }
-        best_of(&verdicts)
+        let best = best_of(&verdicts.iter().map(|v| v.score).collect::<Vec<_>>());
+        (best, verdicts[best].pose)
     } else {
-        best_of(&support.iter().map(|&n| n as f64).collect::<Vec<_>>())
+        let best = best_of(&support.iter().map(|&n| n as f64).collect::<Vec<_>>());
+        (best, poses[best].compose(&turns[best]))
     };
     let verify_seconds = clock.elapsed().as_secs_f64();
     let net = poses[best].compose(&turns[best]);
@@ -458,7 +471,7 @@ pub fn register(
     };
     let clock = Instant::now();
     let (pose, fitness) = if opts.refine_icp {
-        let r = refine(&src, &tgt, &s, &t, net, plan);
+        let r = refine(&src, &tgt, &s, &t, start, plan);
         (r.pose, Some(r.fitness))
     } else {
         (net, None)
@@ -584,6 +597,7 @@ mod tests {
             max_superpoints: 10_000,
             scale,
             cube_search: false,
+            vote: 1.0,
             training_spacing: None,
         };
         for (scale, small, large) in [(ScaleRule::Extent, 1.0, 1e3), (spacing, 1e-3, 1e3)] {

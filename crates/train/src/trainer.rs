@@ -141,6 +141,7 @@ impl Trainer {
                 batch_in_epoch: 0,
                 nonfinite_run: 0,
                 best_success: None,
+                best_network_success: None,
                 best_epoch: None,
                 seconds: 0.0,
             },
@@ -431,6 +432,7 @@ fn validate_epoch(
     append(&paths.metrics(), json!({"step": p.step, "epoch": p.epoch, "val": v}))?;
     if p.best_success.is_none_or(|b| v.summary.success_rate > b) {
         p.best_success = Some(v.summary.success_rate);
+        p.best_network_success = v.network.map(|n| n.success_rate);
         p.best_epoch = Some(p.epoch);
         trainer.save(&paths.best())?;
     }
