@@ -4,6 +4,7 @@
 
 pub mod cloud;
 pub mod error;
+pub mod frames;
 pub mod horn;
 pub mod icp;
 pub mod io;

@@ -33,13 +33,27 @@ mod sites;
 
 pub use inference::{kp_aggregate_sites, kp_conv_sites};
 pub use sites::ConvSites;
+use superreg_geometry::frames::{Frame, SIGN_TURNS, to_frame};
 
 /// KPConv's linear influences `max(0, 1 - |s_j - q - k| / extent)` of the kernel points on
 /// the neighbours `nb` of query point `q`, as `h [nb.len(), K]`; empty slots (an index past
-/// `support`) get zero.
+/// `support`) get zero. With the query's local `frame` the offsets `s_j - q` are read in its
+/// axes (the kernel turns with the neighbourhood), and each influence is the mean over the
+/// frame's sign turns ([`SIGN_TURNS`]): the kernel made symmetric under them.
 #[inline]
-pub fn influence_row(q: &[f32; 3], support: &[[f32; 3]], nb: &[u32], kernel: &[[f32; 3]], extent: f32, h: &mut [f32]) {
+pub fn influence_row(
+    q: &[f32; 3],
+    support: &[[f32; 3]],
+    nb: &[u32],
+    (kernel, frame): (&[[f32; 3]], Option<&Frame>),
+    extent: f32,
+    h: &mut [f32],
+) {
     let k = kernel.len();
+    let influence = |rel: [f32; 3], kp: &[f32; 3]| {
+        let d = ((rel[0] - kp[0]).powi(2) + (rel[1] - kp[1]).powi(2) + (rel[2] - kp[2]).powi(2)).sqrt();
+        (1.0 - d / extent).max(0.0)
+    };
     for (li, &j) in nb.iter().enumerate() {
         let row = &mut h[li * k..(li + 1) * k];
         let Some(s) = support.get(j as usize) else {
@@ -47,9 +61,19 @@ pub fn influence_row(q: &[f32; 3], support: &[[f32; 3]], nb: &[u32], kernel: &[[
             continue;
         };
         let rel = [s[0] - q[0], s[1] - q[1], s[2] - q[2]];
-        for (o, kp) in row.iter_mut().zip(kernel) {
-            let d = ((rel[0] - kp[0]).powi(2) + (rel[1] - kp[1]).powi(2) + (rel[2] - kp[2]).powi(2)).sqrt();
-            *o = (1.0 - d / extent).max(0.0);
+        match frame {
+            None => {
+                for (o, kp) in row.iter_mut().zip(kernel) {
+                    *o = influence(rel, kp);
+                }
+            }
+            Some(f) => {
+                let local = to_frame(f, rel);
+                let turns = SIGN_TURNS.map(|t| [0, 1, 2].map(|a| t[a] * local[a]));
+                for (o, kp) in row.iter_mut().zip(kernel) {
+                    *o = turns.iter().map(|t| influence(*t, kp)).sum::<f32>() * 0.25;
+                }
+            }
         }
     }
 }

@@ -3,11 +3,13 @@
 //! channel rule of KPConv's encoder (`simple` outputs half the current width; each strided
 //! block doubles the width of the blocks after it).
 
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 
 use burn::module::Module;
 use burn::nn::Linear;
 use burn::tensor::{Device, Tensor, TensorData};
+
+use superreg_geometry::frames::Frame;
 
 use crate::kpconv::{KpConv, KpConvConfig, Neighbourhood, SHADOW_COORDINATE};
 use superreg_kernels::backend::uses_host_kernels;
@@ -44,6 +46,24 @@ pub struct BackboneConfig {
     pub first_feats_dim: usize,
     #[serde(default = "default_kernel_points")]
     pub num_kernel_points: usize,
+    /// The axes the convolutions read their neighbours' offsets in; not a key of its own
+    /// here: the training config's `model.frames` decides it (with the data, for `"auto"`).
+    #[serde(skip)]
+    pub frames: Frames,
+}
+
+/// The axes a convolution reads its neighbours' offsets in (`model.frames`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Frames {
+    /// The cloud's own (KPConv's): the features change when the cloud turns, so the network
+    /// learns the turns its training pairs show it.
+    #[default]
+    Global,
+    /// Each point's local reference frame ([`superreg_geometry::frames`]): the backbone's
+    /// features stay the same when the cloud turns, for views that can be turned any way
+    /// (objects); the model then leaves out the position encoding of absolute coordinates.
+    Local,
 }
 
 fn default_kernel_points() -> usize {
@@ -130,6 +150,7 @@ impl BackboneConfig {
         Backbone {
             blocks,
             precision: Precision::F32,
+            frames: self.frames,
         }
     }
 }
@@ -198,6 +219,10 @@ pub struct LevelInput {
     pub limit: usize,
     /// The geometry on the device, where the device path runs.
     pub on_device: Option<DeviceLevel>,
+    /// This level's local frames, made on the first convolution that reads them.
+    frames: OnceLock<Vec<Frame>>,
+    /// The same `[N, 3, 3]` on the device.
+    device_frames: OnceLock<Tensor<3>>,
 }
 
 /// A level's geometry on the device.
@@ -244,7 +269,30 @@ impl LevelInput {
             }),
             limit,
             on_device,
+            frames: OnceLock::new(),
+            device_frames: OnceLock::new(),
         }
+    }
+
+    /// This level's local frames, from its own neighbourhoods.
+    pub fn local_frames(&self) -> &[Frame] {
+        self.frames.get_or_init(|| {
+            superreg_geometry::frames::local_frames(
+                &self.host_points,
+                &self.host_points,
+                &self.host_neighbors,
+                self.limit,
+            )
+        })
+    }
+
+    fn device_frames(&self) -> Tensor<3> {
+        self.device_frames
+            .get_or_init(|| {
+                let v: Vec<f32> = self.local_frames().iter().flatten().copied().collect();
+                Tensor::from_data(TensorData::new(v, [self.len(), 3, 3]), &self.device)
+            })
+            .clone()
     }
 
     fn len(&self) -> usize {
@@ -252,15 +300,19 @@ impl LevelInput {
     }
 
     /// This level's own neighbourhoods (`query = None`) or the pooling ones from the next
-    /// level's points into this one.
-    fn site<'a>(&'a self, query: Option<&'a LevelInput>) -> Neighbourhood<'a> {
+    /// level's points into this one; with local frames, those of the query points (a strided
+    /// convolution's queries take the frames of their own level).
+    fn site<'a>(&'a self, query: Option<&'a LevelInput>, frames: Frames) -> Neighbourhood<'a> {
         let pool = || self.pool.as_ref().expect("a strided block needs pooling neighbours");
+        let local = frames == Frames::Local;
+        let queries = query.unwrap_or(self);
         match (&self.on_device, query) {
             (Some(d), None) => Neighbourhood::Device {
                 query: d.points.clone().slice([0..self.len(), 0..3]),
                 support: d.points.clone(),
                 neighbors: d.neighbors.clone(),
                 limit: self.limit,
+                frames: local.then(|| queries.device_frames()),
             },
             (Some(d), Some(next)) => Neighbourhood::Device {
                 query: next
@@ -273,18 +325,21 @@ impl LevelInput {
                 support: d.points.clone(),
                 neighbors: d.pool.clone().expect("a strided block needs pooling neighbours"),
                 limit: self.limit,
+                frames: local.then(|| queries.device_frames()),
             },
             (None, None) => Neighbourhood::Host {
                 query: &self.host_points,
                 support: &self.host_points,
                 neighbors: &self.host_neighbors,
                 limit: self.limit,
+                frames: local.then(|| queries.local_frames()),
             },
             (None, Some(next)) => Neighbourhood::Host {
                 query: &next.host_points,
                 support: &self.host_points,
                 neighbors: &pool().neighbors,
                 limit: self.limit,
+                frames: local.then(|| queries.local_frames()),
             },
         }
     }
@@ -322,11 +377,11 @@ pub enum Block {
 }
 
 impl Block {
-    fn forward(&self, x: Tensor<2>, levels: &[LevelInput], p: Precision) -> Tensor<2> {
+    fn forward(&self, x: Tensor<2>, levels: &[LevelInput], p: Precision, frames: Frames) -> Tensor<2> {
         match self {
-            Block::Simple(b) => b.forward(x, levels, p),
+            Block::Simple(b) => b.forward(x, levels, p, frames),
             Block::Unary(b) => b.forward(x, levels, p),
-            Block::Resnet(b) => b.forward(x, levels, p),
+            Block::Resnet(b) => b.forward(x, levels, p, frames),
         }
     }
 }
@@ -339,9 +394,9 @@ pub struct SimpleBlock {
 }
 
 impl SimpleBlock {
-    fn forward(&self, x: Tensor<2>, levels: &[LevelInput], p: Precision) -> Tensor<2> {
+    fn forward(&self, x: Tensor<2>, levels: &[LevelInput], p: Precision, frames: Frames) -> Tensor<2> {
         let lv = &levels[self.level];
-        norm_act(self.conv.forward(x, lv.site(None), p), &lv.lengths)
+        norm_act(self.conv.forward(x, lv.site(None, frames), p), &lv.lengths)
     }
 }
 
@@ -372,7 +427,7 @@ pub struct ResnetBlock {
 }
 
 impl ResnetBlock {
-    fn forward(&self, x: Tensor<2>, levels: &[LevelInput], p: Precision) -> Tensor<2> {
+    fn forward(&self, x: Tensor<2>, levels: &[LevelInput], p: Precision, frames: Frames) -> Tensor<2> {
         let lv = &levels[self.level];
         let y = match &self.unary1 {
             Some(u) => norm_act(linear(u, x.clone(), p), &lv.lengths),
@@ -381,12 +436,12 @@ impl ResnetBlock {
         let (y, lengths, sc) = if self.strided {
             let next = &levels[self.level + 1];
             (
-                self.conv.forward(y, lv.site(Some(next)), p),
+                self.conv.forward(y, lv.site(Some(next), frames), p),
                 &next.lengths,
                 lv.max_pool(x),
             )
         } else {
-            (self.conv.forward(y, lv.site(None), p), &lv.lengths, x)
+            (self.conv.forward(y, lv.site(None, frames), p), &lv.lengths, x)
         };
         let sc = match &self.shortcut {
             Some(s) => instance_norm(linear(s, sc, p), lengths, None, None),
@@ -407,6 +462,8 @@ pub struct Backbone {
     /// Of the convolutions' and the linear layers' matmuls.
     #[module(skip)]
     pub precision: Precision,
+    #[module(skip)]
+    pub frames: Frames,
 }
 
 impl Backbone {
@@ -414,7 +471,7 @@ impl Backbone {
     pub fn forward(&self, levels: &[LevelInput]) -> Tensor<2> {
         let mut x = Tensor::ones([levels[0].host_points.len(), 1], &levels[0].device);
         for b in &self.blocks {
-            x = b.forward(x, levels, self.precision);
+            x = b.forward(x, levels, self.precision, self.frames);
         }
         x
     }

@@ -19,6 +19,7 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
+use superreg_geometry::frames::{Frame, SIGN_TURNS};
 use superreg_geometry::kernel_points::kernel_points;
 
 use superreg_kernels::aggregate::{
@@ -92,6 +93,8 @@ pub enum Neighbourhood<'a> {
         support: &'a [[f32; 3]],
         neighbors: &'a [u32],
         limit: usize,
+        /// Each query's local frame ([`superreg_geometry::frames`]), or the cloud's axes.
+        frames: Option<&'a [Frame]>,
     },
     /// On the device, for the composed device path.
     Device {
@@ -102,6 +105,8 @@ pub enum Neighbourhood<'a> {
         /// `[queries * limit]` indices into the supports, with their inverse lists.
         neighbors: RowGather,
         limit: usize,
+        /// `[queries, 3, 3]`: each query's local frame, axes as rows, or the cloud's axes.
+        frames: Option<Tensor<3>>,
     },
 }
 
@@ -109,31 +114,42 @@ pub enum Neighbourhood<'a> {
 pub const SHADOW_COORDINATE: f32 = 1e6;
 
 /// [`influences`] on the device: `[Q, L, K]` from query points `[Q, 3]`, padded supports
-/// `[S + 1, 3]` (shadow last), neighbour indices `[Q * L]` and the kernel `[K, 3]`.
+/// `[S + 1, 3]` (shadow last), neighbour indices `[Q * L]`, the kernel `[K, 3]` and the
+/// queries' frames `[Q, 3, 3]` if any. (The shadow's offset read in a frame stays beyond reach.)
 pub fn device_influences(
-    query: Tensor<2>,
-    support: Tensor<2>,
+    (query, support): (Tensor<2>, Tensor<2>),
     neighbors: Tensor<1, Int>,
     limit: usize,
-    kernel: Tensor<2>,
+    (kernel, frames): (Tensor<2>, Option<Tensor<3>>),
     extent: f64,
 ) -> Tensor<3> {
     let q = query.dims()[0];
     let k = kernel.dims()[0];
     let rel = support.select(0, neighbors).reshape([q, limit, 3]) - query.reshape([q, 1, 3]);
-    let diff = rel.reshape([q, limit, 1, 3]) - kernel.reshape([1, 1, k, 3]);
-    let d = diff.powi_scalar(2).sum_dim(3).sqrt().reshape([q, limit, k]);
-    d.div_scalar(-extent).add_scalar(1.0).clamp_min(0.0)
+    let h = |rel: Tensor<3>| {
+        let diff = rel.reshape([q, limit, 1, 3]) - kernel.clone().reshape([1, 1, k, 3]);
+        let d = diff.powi_scalar(2).sum_dim(3).sqrt().reshape([q, limit, k]);
+        d.div_scalar(-extent).add_scalar(1.0).clamp_min(0.0)
+    };
+    let Some(f) = frames else { return h(rel) };
+    // In the frames: the mean over their sign turns, as on the host.
+    let local = rel.matmul(f.swap_dims(1, 2));
+    let device = local.device();
+    SIGN_TURNS
+        .iter()
+        .map(|t| h(local.clone() * Tensor::<1>::from_floats(*t, &device).reshape([1, 1, 3])))
+        .reduce(|a, b| a + b)
+        .expect("four turns")
+        .mul_scalar(0.25)
 }
 
 /// [`influence_row`] of every query: `[Q, L, K]` values; shadow slots (index
 /// `support.len()`) get zero.
 pub fn influences(
-    query: &[[f32; 3]],
-    support: &[[f32; 3]],
+    (query, support): (&[[f32; 3]], &[[f32; 3]]),
     neighbors: &[u32],
     limit: usize,
-    kernel: &[[f32; 3]],
+    (kernel, frames): (&[[f32; 3]], Option<&[Frame]>),
     extent: f32,
 ) -> Vec<f32> {
     let k = kernel.len();
@@ -146,7 +162,7 @@ pub fn influences(
                 q,
                 support,
                 &neighbors[qi * limit..(qi + 1) * limit],
-                kernel,
+                (kernel, frames.map(|f| &f[qi])),
                 extent,
                 row,
             )
@@ -172,6 +188,7 @@ impl KpConv {
                 support,
                 neighbors,
                 limit,
+                frames,
             } if !features.device().is_autodiff()
                 && superreg_kernels::backend::uses_host_kernels(&features.device()) =>
             {
@@ -183,6 +200,7 @@ impl KpConv {
                     limit,
                     kernel: self.host_kernel(),
                     extent: self.extent as f32,
+                    frames: frames.map(<[Frame]>::to_vec),
                 };
                 let weights = self.weights.val().reshape([k * c_in, c_out]);
                 // With a host arithmetic for `precision` the product consumes the aggregation
@@ -197,14 +215,14 @@ impl KpConv {
                 support,
                 neighbors,
                 limit,
+                frames,
             } => {
                 let geometry = ConvGeometry {
                     influence: influences(
-                        query,
-                        support,
+                        (query, support),
                         neighbors,
                         limit,
-                        &self.host_kernel(),
+                        (&self.host_kernel(), frames),
                         self.extent as f32,
                     ),
                     neighbors: neighbors.to_vec(),
@@ -220,9 +238,16 @@ impl KpConv {
                 support,
                 neighbors,
                 limit,
+                frames,
             } => {
                 let kernel = self.kernel_points.val().detach();
-                let influence = device_influences(query, support, neighbors.index.clone(), limit, kernel, self.extent);
+                let influence = device_influences(
+                    (query, support),
+                    neighbors.index.clone(),
+                    limit,
+                    (kernel, frames),
+                    self.extent,
+                );
                 device_aggregate(features, &DeviceConv { neighbors, influence })
             }
         };
@@ -277,12 +302,14 @@ mod tests {
         support: &'a [[f32; 3]],
         neighbors: &'a [u32],
         limit: usize,
+        frames: Option<&'a [Frame]>,
     ) -> Neighbourhood<'a> {
         Neighbourhood::Host {
             query,
             support,
             neighbors,
             limit,
+            frames,
         }
     }
 
@@ -292,6 +319,7 @@ mod tests {
         support: &[[f32; 3]],
         neighbors: &[u32],
         limit: usize,
+        frames: Option<&[Frame]>,
         device: &Device,
     ) -> Neighbourhood<'static> {
         let rows = |p: &[[f32; 3]], shadow: bool| {
@@ -307,6 +335,10 @@ mod tests {
             support: rows(support, true),
             neighbors: RowGather::new(neighbors, support.len(), device),
             limit,
+            frames: frames.map(|f| {
+                let v: Vec<f32> = f.iter().flatten().copied().collect();
+                Tensor::<3>::from_data(TensorData::new(v, [f.len(), 3, 3]), device)
+            }),
         }
     }
 
@@ -335,8 +367,9 @@ mod tests {
                 host(gw.reshape([15 * c_in, c_out])),
             )
         };
-        let a = run(host_site(&query, &support, &nb, l));
-        let b = run(device_site(&query, &support, &nb, l, &device));
+        let frames = superreg_geometry::frames::local_frames(&query, &support, &nb, l);
+        let a = run(host_site(&query, &support, &nb, l, Some(&frames)));
+        let b = run(device_site(&query, &support, &nb, l, Some(&frames), &device));
         let diff = |x: &[f64], y: &[f64]| x.iter().zip(y).map(|(p, q)| (p - q).abs()).fold(0.0, f64::max);
         assert!(a.0.iter().any(|&v| v != 0.0));
         for (what, x, y) in [
@@ -361,54 +394,80 @@ mod tests {
         let feats = Tensor::<2>::random([s, c_in], Distribution::Uniform(-0.5, 1.0), &device);
         let mut rng = ChaCha8Rng::seed_from_u64(2);
         let nb = random_neighbors(&mut rng, q * l, s, 5);
-        let host_path = host(conv.forward(feats.clone(), host_site(&query, &support, &nb, l), Precision::F32));
-        let device_path = host(conv.forward(
-            feats.clone(),
-            device_site(&query, &support, &nb, l, &device),
-            Precision::F32,
-        ));
-        let sp: Vec<f64> = support.iter().flatten().map(|&v| v as f64).collect();
-        let qp: Vec<f64> = query.iter().flatten().map(|&v| v as f64).collect();
-        let f = host(feats);
-        let kp = host(conv.kernel_points.val());
-        let w: Vec<f64> = superreg_kernels::host::floats_f64(conv.weights.val());
-        for qi in 0..q {
-            let mut acc = vec![0.0f64; c_out];
-            let mut count = 0;
-            for li in 0..l {
-                let j = nb[qi * l + li] as usize;
-                if j == s {
-                    continue; // shadow: zero features, far away
-                }
-                if (0..c_in).map(|c| f[j * c_in + c]).sum::<f64>() > 0.0 {
-                    count += 1;
-                }
-                for ki in 0..15 {
-                    let d = (0..3)
-                        .map(|a| (sp[j * 3 + a] - qp[qi * 3 + a] - kp[ki * 3 + a]).powi(2))
-                        .sum::<f64>()
-                        .sqrt();
-                    let h = (1.0 - d / 0.25).max(0.0);
-                    for (o, slot) in acc.iter_mut().enumerate() {
-                        for c in 0..c_in {
-                            *slot += h * f[j * c_in + c] * w[(ki * c_in + c) * c_out + o];
+        // The cloud's axes, then each query's local frame.
+        let local = superreg_geometry::frames::local_frames(&query, &support, &nb, l);
+        for frames in [None, Some(&local[..])] {
+            let host_path = host(conv.forward(
+                feats.clone(),
+                host_site(&query, &support, &nb, l, frames),
+                Precision::F32,
+            ));
+            let device_path = host(conv.forward(
+                feats.clone(),
+                device_site(&query, &support, &nb, l, frames, &device),
+                Precision::F32,
+            ));
+            let sp: Vec<f64> = support.iter().flatten().map(|&v| v as f64).collect();
+            let qp: Vec<f64> = query.iter().flatten().map(|&v| v as f64).collect();
+            let f = host(feats.clone());
+            let kp = host(conv.kernel_points.val());
+            let w: Vec<f64> = superreg_kernels::host::floats_f64(conv.weights.val());
+            for qi in 0..q {
+                let mut acc = vec![0.0f64; c_out];
+                let mut count = 0;
+                for li in 0..l {
+                    let j = nb[qi * l + li] as usize;
+                    if j == s {
+                        continue; // shadow: zero features, far away
+                    }
+                    if (0..c_in).map(|c| f[j * c_in + c]).sum::<f64>() > 0.0 {
+                        count += 1;
+                    }
+                    let rel: Vec<f64> = (0..3).map(|a| sp[j * 3 + a] - qp[qi * 3 + a]).collect();
+                    // In a frame: the mean over its four sign turns.
+                    let turns: Vec<Vec<f64>> = match frames {
+                        Some(f) => SIGN_TURNS
+                            .iter()
+                            .map(|t| {
+                                (0..3)
+                                    .map(|r| {
+                                        t[r] as f64 * (0..3).map(|a| f[qi][3 * r + a] as f64 * rel[a]).sum::<f64>()
+                                    })
+                                    .collect()
+                            })
+                            .collect(),
+                        None => vec![rel],
+                    };
+                    for ki in 0..15 {
+                        let h = turns
+                            .iter()
+                            .map(|t| {
+                                let d = (0..3).map(|a| (t[a] - kp[ki * 3 + a]).powi(2)).sum::<f64>().sqrt();
+                                (1.0 - d / 0.25).max(0.0)
+                            })
+                            .sum::<f64>()
+                            / turns.len() as f64;
+                        for (o, slot) in acc.iter_mut().enumerate() {
+                            for c in 0..c_in {
+                                *slot += h * f[j * c_in + c] * w[(ki * c_in + c) * c_out + o];
+                            }
                         }
                     }
                 }
-            }
-            for o in 0..c_out {
-                let want = acc[o] / count.max(1) as f64;
-                for (path, out) in [("host", &host_path), ("device", &device_path)] {
-                    assert!(
-                        (out[qi * c_out + o] - want).abs() < 1e-4,
-                        "{path} path, query {qi} channel {o}: {} vs {want}",
-                        out[qi * c_out + o]
-                    );
+                for o in 0..c_out {
+                    let want = acc[o] / count.max(1) as f64;
+                    for (path, out) in [("host", &host_path), ("device", &device_path)] {
+                        assert!(
+                            (out[qi * c_out + o] - want).abs() < 1e-4,
+                            "{path} path, query {qi} channel {o}: {} vs {want}",
+                            out[qi * c_out + o]
+                        );
+                    }
                 }
             }
         }
         // The kernel is the scaled disposition, centre first.
-        assert!(kp[..3].iter().all(|v| v.abs() < 1e-7));
+        assert!(host(conv.kernel_points.val())[..3].iter().all(|v| v.abs() < 1e-7));
     }
 
     #[test]

@@ -9,7 +9,7 @@ use burn::module::Module;
 use burn::nn::Linear;
 use burn::tensor::{Device, Tensor, TensorData};
 
-use crate::backbone::{Backbone, BackboneConfig, KernelGeometry, LevelInput};
+use crate::backbone::{Backbone, BackboneConfig, Frames, KernelGeometry, LevelInput};
 use crate::head::{HeadConfig, RegistrationHead};
 use crate::info_nce::InfoNce;
 use crate::output::{ModelOutput, Superpoints};
@@ -163,7 +163,14 @@ impl RegistrationModel {
                 .collect();
             (
                 Side {
-                    pos: sine_encoding(p.clone(), self.d_model),
+                    // Absolute coordinates turn with the cloud: invariant features go without.
+                    pos: match self.backbone.frames {
+                        Frames::Global => sine_encoding(p.clone(), self.d_model),
+                        Frames::Local => {
+                            let [bb, n, _] = p.dims();
+                            Tensor::zeros([bb, n, self.d_model], &p.device())
+                        }
+                    },
                     feats: f,
                     lengths: ln.to_vec(),
                 },

@@ -22,6 +22,7 @@ fn config() -> (BackboneConfig, PyramidConfig) {
         ],
         first_feats_dim: 16,
         num_kernel_points: 15,
+        frames: Default::default(),
     };
     let p = PyramidConfig {
         first_subsampling_dl: 0.1,
@@ -44,18 +45,21 @@ fn cloud(n: usize) -> Vec<[f32; 3]> {
         .collect()
 }
 
-fn features(points: &[[f32; 3]], shift: [f32; 3], b: &BackboneConfig, p: &PyramidConfig) -> (Vec<f32>, usize) {
+/// The backbone's features of `points`' pyramid with every level's points moved by `motion`
+/// (the neighbourhoods kept: the grids of a turned cloud would fall elsewhere).
+fn moved_features(
+    points: &[[f32; 3]],
+    motion: impl Fn([f32; 3]) -> [f32; 3],
+    b: &BackboneConfig,
+    p: &PyramidConfig,
+) -> (Vec<f32>, usize) {
     let device = inference_device();
     let pyr = build_pyramid(points, p).unwrap();
     let levels: Vec<LevelInput> = stack(&[&pyr])
         .iter()
         .enumerate()
         .map(|(l, s)| {
-            let pts: Vec<[f32; 3]> = s
-                .points
-                .iter()
-                .map(|q| [q[0] + shift[0], q[1] + shift[1], q[2] + shift[2]])
-                .collect();
+            let pts: Vec<[f32; 3]> = s.points.iter().map(|&q| motion(q)).collect();
             let pools = s
                 .pools
                 .as_deref()
@@ -76,6 +80,14 @@ fn features(points: &[[f32; 3]], shift: [f32; 3], b: &BackboneConfig, p: &Pyrami
     let [n, c] = out.dims();
     assert_eq!(c, b.out_dim());
     (out.into_data().convert::<f32>().try_into_vec::<f32>().unwrap(), n)
+}
+
+fn features(points: &[[f32; 3]], shift: [f32; 3], b: &BackboneConfig, p: &PyramidConfig) -> (Vec<f32>, usize) {
+    moved_features(points, |q| [q[0] + shift[0], q[1] + shift[1], q[2] + shift[2]], b, p)
+}
+
+fn max_diff(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
 }
 
 #[test]
@@ -115,4 +127,30 @@ fn features_are_invariant_to_translation_and_input_order() {
         .map(|(a, c)| (a - c).abs())
         .fold(0.0f32, f32::max);
     assert!(max_diff < 1e-3, "input order changed features by {max_diff}");
+}
+
+/// With local frames a turned cloud gives the same features; in the cloud's axes it does not.
+#[test]
+fn local_frames_make_the_features_invariant_to_a_turn() {
+    use superreg_model::backbone::Frames;
+    let (mut b, p) = config();
+    let pts = cloud(1500);
+    // 100 deg about an oblique axis, then a shift.
+    let axis = nalgebra::Unit::new_normalize(nalgebra::Vector3::new(0.3, -0.5, 0.8));
+    let r = nalgebra::Rotation3::from_axis_angle(&axis, 100f64.to_radians());
+    let turn = |q: [f32; 3]| {
+        let v = r * nalgebra::Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64);
+        [v[0] as f32 + 4.0, v[1] as f32, v[2] as f32 - 2.0]
+    };
+    let scale = |f: &[f32]| f.iter().map(|v| v.abs()).fold(0.0, f32::max);
+    let (base, _) = moved_features(&pts, |q| q, &b, &p);
+    let (turned, _) = moved_features(&pts, turn, &b, &p);
+    let global = max_diff(&base, &turned);
+    assert!(global > 0.05 * scale(&base), "the cloud's axes: off by only {global}");
+    b.frames = Frames::Local;
+    let (base, _) = moved_features(&pts, |q| q, &b, &p);
+    let (turned, _) = moved_features(&pts, turn, &b, &p);
+    let local = max_diff(&base, &turned);
+    assert!(base.iter().any(|v| *v != 0.0));
+    assert!(local < 1e-3 * scale(&base).max(1.0), "local frames: off by {local}");
 }

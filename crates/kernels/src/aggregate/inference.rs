@@ -66,7 +66,9 @@ impl<'a> Conv<'a> {
             c,
             positive: positive_rows(f, c),
             level: match level {
-                Level::Avx512 if !super::avx512::fits(sites.kernel.len()) => Level::Portable,
+                // The AVX-512 query reads the offsets in the cloud's axes only.
+                Level::Avx512 if sites.frames.is_some() && crate::gemm::avx2::available() => Level::Avx2,
+                Level::Avx512 if !super::avx512::fits(sites.kernel.len()) || sites.frames.is_some() => Level::Portable,
                 level => level,
             },
         }
@@ -163,7 +165,15 @@ fn query_body(conv: &Conv, q: usize, row: &mut [f32], h: &mut [f32]) {
     let nb = &s.neighbors[q * s.limit..(q + 1) * s.limit];
     row.fill(0.0);
     let k = s.kernel.len();
-    influence_row(&s.query[q], &s.support, nb, &s.kernel, s.extent, &mut h[..nb.len() * k]);
+    let frame = s.frames.as_ref().map(|f| &f[q]);
+    influence_row(
+        &s.query[q],
+        &s.support,
+        nb,
+        (&s.kernel, frame),
+        s.extent,
+        &mut h[..nb.len() * k],
+    );
     let mut count = 0usize;
     for (li, &j) in nb.iter().enumerate() {
         let j = j as usize;
@@ -192,7 +202,8 @@ mod tests {
 
     use super::*;
 
-    /// Each level the machine has against an f64 evaluation of the definition, on channel
+    /// Each level the machine has against an f64 evaluation of the definition, in the cloud's
+    /// axes and in local frames (where AVX-512 hands over to AVX2), on channel
     /// counts with vector tails (1, 7, 16, 33), queries whose neighbours include empty slots,
     /// supports beyond every kernel point's reach, and a query with no neighbour at all.
     #[test]
@@ -212,13 +223,19 @@ mod tests {
             .iter()
             .map(|p| [p[0] as f32 * 0.3, p[1] as f32 * 0.3, p[2] as f32 * 0.3])
             .collect();
-        let sites = ConvSites {
+        let axes = ConvSites {
             query,
             support,
             neighbors,
             limit: l,
             kernel,
             extent: 0.25,
+            frames: None,
+        };
+        // The cloud's axes, then each query's own turn (a random orthonormal frame).
+        let framed = ConvSites {
+            frames: Some((0..q).map(|_| random_frame(&mut rng)).collect()),
+            ..axes.clone()
         };
         let mut levels = vec![Level::Portable];
         if crate::gemm::avx2::available() {
@@ -227,11 +244,14 @@ mod tests {
         if super::super::avx512::available() {
             levels.push(Level::Avx512);
         }
-        for c in [1usize, 7, 16, 33] {
+        for (sites, c) in [&axes, &framed]
+            .into_iter()
+            .flat_map(|x| [1usize, 7, 16, 33].map(|c| (x, c)))
+        {
             let f: Vec<f32> = (0..s * c).map(|_| rng.random_range(-0.5f32..1.0)).collect();
-            let want = reference(&f, c, &sites);
+            let want = reference(&f, c, sites);
             for &level in &levels {
-                let got = aggregate(&f, &sites, level);
+                let got = aggregate(&f, sites, level);
                 assert_eq!(got.len(), want.len());
                 let err = got
                     .iter()
@@ -275,6 +295,7 @@ mod tests {
                 .map(|p| [p[0] as f32 * 0.3, p[1] as f32 * 0.3, p[2] as f32 * 0.3])
                 .collect(),
             extent: 0.25,
+            frames: None,
         };
         let f: Vec<f32> = (0..s * c).map(|_| rng.random_range(-0.5f32..1.0)).collect();
         let w: Vec<f32> = (0..15 * c * c_out).map(|_| rng.random_range(-0.3f32..0.3)).collect();
@@ -298,6 +319,31 @@ mod tests {
         }
     }
 
+    /// An orthonormal, right-handed frame from the Gram-Schmidt of two random vectors.
+    fn random_frame(rng: &mut ChaCha8Rng) -> superreg_geometry::frames::Frame {
+        let mut v = || [0; 3].map(|_: i32| rng.random_range(-1.0f64..1.0));
+        let unit = |a: [f64; 3]| {
+            let n = a.iter().map(|x| x * x).sum::<f64>().sqrt();
+            a.map(|x| x / n)
+        };
+        let x = unit(v());
+        let w = v();
+        let dot: f64 = (0..3).map(|i| x[i] * w[i]).sum();
+        let y = unit([0, 1, 2].map(|i| w[i] - dot * x[i]));
+        let z = [
+            x[1] * y[2] - x[2] * y[1],
+            x[2] * y[0] - x[0] * y[2],
+            x[0] * y[1] - x[1] * y[0],
+        ];
+        let mut f = [0.0f32; 9];
+        for (r, axis) in [x, y, z].iter().enumerate() {
+            for a in 0..3 {
+                f[3 * r + a] = axis[a] as f32;
+            }
+        }
+        f
+    }
+
     fn reference(f: &[f32], c: usize, s: &ConvSites) -> Vec<f64> {
         let k = s.kernel.len();
         let mut out = vec![0.0f64; s.query.len() * k * c];
@@ -310,12 +356,27 @@ mod tests {
                 }
                 let fj: Vec<f64> = f[j * c..(j + 1) * c].iter().map(|&v| v as f64).collect();
                 count += (fj.iter().sum::<f64>() > 0.0) as usize;
+                let rel: Vec<f64> = (0..3).map(|a| s.support[j][a] as f64 - q[a] as f64).collect();
+                // In the frame: the mean over its four sign turns.
+                let turns: Vec<[f64; 3]> = match &s.frames {
+                    Some(fr) => superreg_geometry::frames::SIGN_TURNS
+                        .iter()
+                        .map(|t| {
+                            [0, 1, 2]
+                                .map(|r| t[r] as f64 * (0..3).map(|a| fr[qi][3 * r + a] as f64 * rel[a]).sum::<f64>())
+                        })
+                        .collect(),
+                    None => vec![[rel[0], rel[1], rel[2]]],
+                };
                 for (ki, kp) in s.kernel.iter().enumerate() {
-                    let d = (0..3)
-                        .map(|a| (s.support[j][a] as f64 - q[a] as f64 - kp[a] as f64).powi(2))
+                    let h = turns
+                        .iter()
+                        .map(|t| {
+                            let d = (0..3).map(|a| (t[a] - kp[a] as f64).powi(2)).sum::<f64>().sqrt();
+                            (1.0 - d / s.extent as f64).max(0.0)
+                        })
                         .sum::<f64>()
-                        .sqrt();
-                    let h = (1.0 - d / s.extent as f64).max(0.0);
+                        / turns.len() as f64;
                     for ch in 0..c {
                         out[(qi * k + ki) * c + ch] += h * fj[ch];
                     }

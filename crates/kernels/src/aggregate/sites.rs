@@ -13,6 +13,9 @@ pub struct ConvSites {
     pub limit: usize,
     pub kernel: Vec<[f32; 3]>,
     pub extent: f32,
+    /// Each query's local frame, in which its neighbours' offsets are read; `None`: the
+    /// cloud's own axes.
+    pub frames: Option<Vec<superreg_geometry::frames::Frame>>,
 }
 
 /// One convolution's inputs as the per-query kernels read them.

@@ -18,6 +18,7 @@ pub fn configs() -> (ModelConfig, PyramidConfig) {
         architecture: vec![Simple, ResnetB, ResnetBStrided, ResnetB],
         first_feats_dim: 16,
         num_kernel_points: 15,
+        frames: Default::default(),
     };
     let kernels = KernelGeometry {
         first_subsampling_dl: 0.08,
