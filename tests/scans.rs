@@ -101,6 +101,11 @@ fn a_folder_of_real_scans_in_several_formats_trains_and_registers_in_its_own_uni
     // The network's own validation success, the weight of its vote in the orientation search.
     let vote = header.position.best_network_success;
     assert!(vote.is_some_and(|v| (0.0..=1.0).contains(&v)), "{vote:?}");
+    // The scans share no flat axis: the views turn any way, so `model.frames = "auto"` gave
+    // the convolutions local frames, and the checkpoint says so.
+    let config = superreg_train::checkpoint::read_header(&ckpt).unwrap().1;
+    assert_eq!(config.model.frames, superreg_train::config::FramesKey::Local);
+    assert!(err.contains("model.frames = \"auto\""), "{err}");
 
     // The fragment and its moved copy, in metres, millimetres and kilometres: the same
     // superpoints and rotation, the translation in each one's units.

@@ -136,6 +136,11 @@ impl Checkpoint {
         let cfg = &mut self.config;
         let model_differs = crate::config::ModelSection {
             precision: cfg.model.precision,
+            // "auto" is what training resolved it to.
+            frames: match given.model.frames {
+                crate::config::FramesKey::Auto => cfg.model.frames,
+                f => f,
+            },
             ..given.model.clone()
         } != cfg.model;
         if model_differs || given.preprocessing != cfg.preprocessing {

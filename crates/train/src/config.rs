@@ -16,7 +16,7 @@ use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Deserializer, Serialize};
 use superreg_data::pyramid::PyramidConfig;
 use superreg_kernels::precision::Precision;
-use superreg_model::backbone::{BackboneConfig, KernelGeometry};
+use superreg_model::backbone::{BackboneConfig, Frames, KernelGeometry};
 use superreg_model::loss::{LossConfig, Radii};
 use superreg_model::transformer::TransformerConfig;
 use superreg_model::{HeadConfig, ModelConfig};
@@ -96,6 +96,23 @@ pub struct ModelSection {
     /// `bf16` where the CPU has AVX-512 BF16 (fast with AMX). An inference choice: `eval`,
     /// `register` and `bench` take `--precision`.
     pub precision: Precision,
+    /// The axes the convolutions read their neighbours' offsets in.
+    pub frames: FramesKey,
+}
+
+/// `model.frames`: `"global"` (KPConv's: the cloud's own axes), `"local"` (each point's local
+/// reference frame: features that do not change when a view turns, and no position
+/// encoding), or `"auto"` (the default): training picks `"local"` where its views turn any
+/// way (a scans folder that resolves to `rotation = "any"`), else `"global"`, and the run's
+/// config and checkpoints record what it picked. An `"auto"` left unresolved (a config read
+/// outside training, a checkpoint older than the key) reads the cloud's axes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FramesKey {
+    #[default]
+    Auto,
+    Global,
+    Local,
 }
 
 impl<'de> Deserialize<'de> for ModelSection {
@@ -105,6 +122,7 @@ impl<'de> Deserialize<'de> for ModelSection {
             backbone: s.part()?,
             transformer: s.part()?,
             precision: s.value("precision")?,
+            frames: s.value("frames")?,
         };
         s.finish()?;
         Ok(section)
@@ -188,6 +206,23 @@ impl Config {
             },
             auto_points: p.auto_points(),
         }
+    }
+
+    /// `model.frames = "auto"` decided by the training views: local frames where they turn
+    /// any way (`cube_search`), else the cloud's axes; says which.
+    pub fn with_frames_for(&self, cube_search: bool) -> Config {
+        let mut cfg = self.clone();
+        if cfg.model.frames == FramesKey::Auto {
+            cfg.model.frames = if cube_search {
+                tracing::info!(
+                    "model.frames = \"auto\": the views turn any way, so the convolutions read each point's local frame (set model.frames = \"global\" to change)"
+                );
+                FramesKey::Local
+            } else {
+                FramesKey::Global
+            };
+        }
+        cfg
     }
 
     /// The config's splits (a `[dataset]` section is needed).
@@ -290,7 +325,13 @@ impl Config {
     pub fn model(&self) -> ModelConfig {
         let (p, m) = (&self.preprocessing, &self.model);
         ModelConfig {
-            backbone: m.backbone.clone(),
+            backbone: BackboneConfig {
+                frames: match m.frames {
+                    FramesKey::Local => Frames::Local,
+                    FramesKey::Global | FramesKey::Auto => Frames::Global,
+                },
+                ..m.backbone.clone()
+            },
             kernels: KernelGeometry {
                 first_subsampling_dl: p.grid(),
                 conv_radius: p.conv_radius,
@@ -361,6 +402,28 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("cosin"), "{e}");
+    }
+
+    /// `model.frames`: "auto" by default, resolved by the training views (local frames only
+    /// where they turn any way); an unresolved "auto" reads the cloud's axes; the resolved
+    /// value survives the run's config file; a wrong value is named.
+    #[test]
+    fn frames_follow_the_views_when_auto() {
+        let base = Config::parse(OK).unwrap();
+        assert_eq!(base.model.frames, FramesKey::Auto);
+        assert_eq!(base.model().backbone.frames, Frames::Global);
+        assert_eq!(base.with_frames_for(true).model().backbone.frames, Frames::Local);
+        assert_eq!(base.with_frames_for(false).model().backbone.frames, Frames::Global);
+        let global = Config::parse(&format!("{OK}frames = \"global\"\n")).unwrap();
+        assert_eq!(global.with_frames_for(true).model().backbone.frames, Frames::Global);
+        let local = Config::parse(&format!("{OK}frames = \"local\"\n")).unwrap();
+        assert_eq!(local.with_frames_for(false).model().backbone.frames, Frames::Local);
+        let again = Config::parse(&base.with_frames_for(true).to_toml()).unwrap();
+        assert_eq!(again.model.frames, FramesKey::Local);
+        let e = Config::parse(&format!("{OK}frames = \"locale\"\n"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("locale") && e.contains("frames"), "{e}");
     }
 
     /// Half precision on a backend without it is refused by name; an unknown precision too.

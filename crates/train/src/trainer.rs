@@ -474,6 +474,7 @@ pub fn train(cfg: &Config, run_dir: &Path, resume: Option<&Path>) -> Result<Trai
         cube_search,
         ..
     } = cfg.splits()?;
+    let cfg = &cfg.with_frames_for(cube_search);
     let mut trainer = match resume {
         Some(p) => Trainer::resume(cfg.clone(), p)?,
         None => Trainer::start(cfg.clone())?,
