@@ -3,7 +3,7 @@
 `scripts/own_scans_data.py` (the "your own scans" benchmark of BENCHMARKS.md), side by side.
 
 For each pair of DIR/pairs.json: superreg (`register SRC TGT --checkpoint CKPT --json`, with
-`--refine icp` unless --no-icp) and FPFH + RANSAC (Open3D's global-registration tutorial: normals
+`--refine icp`, or `--refine none` with --no-icp) and FPFH + RANSAC (Open3D's global-registration tutorial: normals
 from 2 voxels, FPFH from 5, RANSAC at 1.5 voxels with the edge-length and distance checkers,
 100,000 iterations) refined by point-to-plane ICP at 1.5 voxels, at every voxel size of --voxel
 (a fraction of the target's bounding-box diagonal with --relative). Success: RRE and RTE under
@@ -92,8 +92,7 @@ def main():
         diag = float(np.linalg.norm(tgt.max(0) - tgt.min(0)))
         rte_max = rte_of(diag)
         cmd = [args.register, sp, tp, "--checkpoint", args.checkpoint, "--json"] + args.extra
-        if not args.no_icp:
-            cmd += ["--refine", "icp"]
+        cmd += ["--refine", "none" if args.no_icp else "icp"]
         clock = time.time()
         out = subprocess.run(cmd, capture_output=True, text=True)
         ours_s = time.time() - clock
