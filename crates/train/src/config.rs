@@ -209,10 +209,11 @@ impl Config {
     }
 
     /// `model.frames = "auto"` decided by the training views: local frames where they turn
-    /// any way (`cube_search`), else the cloud's axes; says which.
+    /// any way (`cube_search`), else the cloud's axes; says which. With `training.init` it is
+    /// left to the checkpoint's frames (`Trainer::start`), which its weights fit.
     pub fn with_frames_for(&self, cube_search: bool) -> Config {
         let mut cfg = self.clone();
-        if cfg.model.frames == FramesKey::Auto {
+        if cfg.model.frames == FramesKey::Auto && cfg.training.init.is_none() {
             cfg.model.frames = if cube_search {
                 tracing::info!(
                     "model.frames = \"auto\": the views turn any way, so the convolutions read each point's local frame (set model.frames = \"global\" to change)"
@@ -420,6 +421,9 @@ mod tests {
         assert_eq!(local.with_frames_for(false).model().backbone.frames, Frames::Local);
         let again = Config::parse(&base.with_frames_for(true).to_toml()).unwrap();
         assert_eq!(again.model.frames, FramesKey::Local);
+        // A run started from a checkpoint takes that checkpoint's frames (`Trainer::start`).
+        let init = Config::parse_with(OK, &["training.init=\"x.ckpt\"".into()]).unwrap();
+        assert_eq!(init.with_frames_for(true).model.frames, FramesKey::Auto);
         let e = Config::parse(&format!("{OK}frames = \"locale\"\n"))
             .unwrap_err()
             .to_string();

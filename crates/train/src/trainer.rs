@@ -21,7 +21,7 @@ use superreg_model::{RegistrationModel, inference_device, training_device};
 
 use crate::benchmark::evaluate;
 use crate::checkpoint::{self, Position, TrainedOn};
-use crate::config::Config;
+use crate::config::{Config, FramesKey};
 use crate::datasets::Splits;
 use crate::interrupt::{self, Interrupted};
 use crate::loader::{Prepared, data_scale, prefetch, prepare};
@@ -161,6 +161,14 @@ impl Trainer {
             return Ok(trainer);
         };
         let ck = checkpoint::load(&path, &trainer.device).with_context(|| "training.init".to_string())?;
+        if trainer.cfg.model.frames == FramesKey::Auto {
+            // The frames the checkpoint's weights were trained in (one older than the key: the
+            // cloud's axes).
+            trainer.cfg.model.frames = match ck.config.model.frames {
+                FramesKey::Auto => FramesKey::Global,
+                f => f,
+            };
+        }
         let mut diffs = trainer.cfg.trajectory_mismatches(&ck.config);
         diffs.retain(|d| d.starts_with("model.") && !d.starts_with("model.precision "));
         if !diffs.is_empty() {
@@ -480,7 +488,7 @@ pub fn train(cfg: &Config, run_dir: &Path, resume: Option<&Path>) -> Result<Trai
         None => Trainer::start(cfg.clone())?,
     };
     std::fs::create_dir_all(run_dir).with_context(|| format!("{}: cannot create the run folder", run_dir.display()))?;
-    superreg_geometry::io::atomic::write_atomic(&paths.config(), cfg.to_toml().as_bytes())
+    superreg_geometry::io::atomic::write_atomic(&paths.config(), trainer.cfg.to_toml().as_bytes())
         .with_context(|| format!("{}: cannot write", paths.config().display()))?;
     let t = &cfg.training;
     let bs = t.batch_size;
