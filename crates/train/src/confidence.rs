@@ -41,10 +41,12 @@ pub fn agreeing(sp: &[[f32; 3]], tp: &[[f32; 3]], i: &[u32], j: &[u32], pose: &R
         .count()
 }
 
-/// Share of `src` that `pose` puts within `threshold` of `tgt`, and the RMS distance of those.
+/// Share of `src` that `pose` puts within `threshold` of `tgt`, and the RMS distance of those;
+/// with none of them, the distance is the threshold (no point fits better than that), never 0,
+/// which would read as a perfect fit.
 pub fn surface_fit(src: &[[f32; 3]], tgt: &[[f32; 3]], pose: &Rigid, threshold: f64) -> (f64, f64) {
     if src.is_empty() || tgt.is_empty() {
-        return (0.0, 0.0);
+        return (0.0, threshold);
     }
     let index = KdIndex::new(tgt);
     let moved: Vec<[f32; 3]> = src.iter().map(|p| pose.apply_f32(p)).collect();
@@ -55,7 +57,7 @@ pub fn surface_fit(src: &[[f32; 3]], tgt: &[[f32; 3]], pose: &Rigid, threshold: 
             sum += d2;
         }
     }
-    let rms = if n > 0 { (sum / n as f64).sqrt() } else { 0.0 };
+    let rms = if n > 0 { (sum / n as f64).sqrt() } else { threshold };
     (n as f64 / src.len() as f64, rms)
 }
 
@@ -181,5 +183,19 @@ mod tests {
         let (ratio, rms) = surface_fit(&src, &tgt, &truth, 0.02);
         assert!(ratio == 1.0 && rms < 1e-5, "{ratio} {rms}");
         assert!(surface_fit(&src, &tgt, &wrong, 0.02).0 < 0.3);
+        // A pose that puts the source nowhere near the target has no evidence, and reads so
+        // (it once read as a perfect residual of 0, and a confidence of 0.54).
+        let away = Rigid::from_translation([10.0, 0.0, 0.0]).compose(&truth);
+        let (ratio, rms) = surface_fit(&src, &tgt, &away, 0.02);
+        assert!(ratio == 0.0 && rms == 0.02, "{ratio} {rms}");
+        let none = Evidence {
+            agreement: 0.0,
+            agreeing: 0,
+            all_agreement: 0.0,
+            inlier_ratio: ratio,
+            residual: rms,
+            cell: 0.02,
+        };
+        assert!(confidence(&none) < 0.01, "{}", confidence(&none));
     }
 }
