@@ -1,6 +1,6 @@
 //! Training on the embedded demo with a tiny config: an interrupted and resumed run retraces
 //! the uninterrupted one exactly, checkpoints from another config are refused by name, a run
-//! starts from another run's weights by `training.init`, and
+//! starts from another run's weights by `training.init` (and is scored against them), and
 //! non-finite steps are skipped and then stop the run.
 
 mod common;
@@ -179,4 +179,39 @@ fn the_demo_model_overfits_one_pair() {
     }
     eprintln!("overfit: RRE {start:.2} -> {best:.3} deg in {steps} steps");
     assert!(best < 2.0, "RRE {best:.2} deg after 400 steps (from {start:.2})");
+}
+
+/// A run started from `training.init` scores, as its "untrained" figures, the network it
+/// started from (the init checkpoint's), not a fresh initialisation; the summary names it.
+#[test]
+fn a_run_from_training_init_is_scored_against_its_start() {
+    use superreg_train::session::{TrainRequest, train_run};
+    let dir = common::temp_dir("init-summary");
+    let first = dir.join("first");
+    train(&Config::parse(&tiny()).unwrap(), &first, None).unwrap();
+    let config = dir.join("tiny.toml");
+    std::fs::write(&config, tiny()).unwrap();
+    let init = first.join("best.ckpt");
+    let (_, summary) = train_run(&TrainRequest {
+        config: Some(config),
+        sets: vec![
+            format!("training.init={}", init.display()),
+            "training.max_steps=2".into(),
+        ],
+        out: Some(dir.join("second")),
+        ..TrainRequest::default()
+    })
+    .unwrap();
+    assert_eq!(summary["init"], init.display().to_string());
+    let cfg = Config::parse(&tiny()).unwrap();
+    let device = superreg_model::inference_device();
+    let splits = cfg.splits().unwrap();
+    let score = |model| {
+        let s =
+            superreg_train::trainer::validate(&cfg, &model, splits.test.as_ref(), splits.overlap_radius, "t").unwrap();
+        serde_json::to_value(s).unwrap()
+    };
+    let start = score(superreg_train::checkpoint::load(&init, &device).unwrap().model);
+    assert_eq!(summary["untrained"], start);
+    assert_ne!(summary["untrained"], score(cfg.model().init(&device)));
 }

@@ -33,7 +33,8 @@ pub struct TrainRequest {
     pub resume: Option<PathBuf>,
 }
 
-/// Trains, scores the untrained initialisation and the best checkpoint on the test split, and
+/// Trains, scores the network training started from (the seed's initialisation, or
+/// `training.init`'s network) and the best checkpoint on the test split, and
 /// writes `summary.json`; returns its path and contents. A Ctrl-C (see [`interrupt`]) ends it
 /// with [`Interrupted`] after saving `last.ckpt`.
 pub fn train_run(req: &TrainRequest) -> Result<(PathBuf, Value)> {
@@ -69,17 +70,21 @@ pub fn train_run(req: &TrainRequest) -> Result<(PathBuf, Value)> {
     let paths = RunPaths::new(&run_dir);
     let trained_seconds = trainer.seconds();
     let steps = trainer.position.step;
+    // The config as the run resolved it (`model.frames = "auto"` decided by the data or the
+    // init checkpoint): the starting network is built as the trained one was.
+    let cfg = trainer.cfg.clone();
     drop(trainer);
     let scoring = Instant::now();
     let s = cfg.splits()?;
     let device = inference_device();
-    let untrained = validate(
-        &cfg,
-        &cfg.model().init(&device),
-        s.test.as_ref(),
-        s.overlap_radius,
-        "untrained",
-    )?;
+    let start_net = match &cfg.training.init {
+        Some(path) => checkpoint::load(path, &device)
+            .with_context(|| "training.init".to_string())?
+            .model
+            .with_precision(cfg.model.precision),
+        None => cfg.model().init(&device),
+    };
+    let untrained = validate(&cfg, &start_net, s.test.as_ref(), s.overlap_radius, "untrained")?;
     let best = checkpoint::load(&paths.best(), &device)?;
     let trained = validate(&cfg, &best.model, s.test.as_ref(), s.overlap_radius, "test")?;
     if interrupt::requested() {
@@ -91,7 +96,10 @@ pub fn train_run(req: &TrainRequest) -> Result<(PathBuf, Value)> {
         .context("training had finished; the test scoring was interrupted (a resume scores it)");
     }
     let summary = json!({
+        // "untrained": the network before this run's first step, which is training.init's
+        // network when the config names one (then also under "init").
         "untrained": untrained,
+        "init": cfg.training.init.as_ref().map(|p| p.display().to_string()),
         "trained": trained,
         // The whole run's time, over every session of it, and this session's final scoring.
         "seconds": trained_seconds + scoring.elapsed().as_secs_f64(),
@@ -113,9 +121,14 @@ pub fn train_run(req: &TrainRequest) -> Result<(PathBuf, Value)> {
     }
     let (trained, untrained) = (trained.summary, untrained.summary);
     tracing::info!(
-        "test split ({} pairs): success {:.1} % (untrained {:.1} %), mean RRE {:.2} deg (untrained {:.2}), mean RTE {:.4} (untrained {:.4})",
+        "test split ({} pairs): success {:.1} % ({} {:.1} %), mean RRE {:.2} deg (before {:.2}), mean RTE {:.4} (before {:.4})",
         trained.pairs,
         100.0 * trained.success_rate,
+        if cfg.training.init.is_some() {
+            "from training.init"
+        } else {
+            "untrained"
+        },
         100.0 * untrained.success_rate,
         trained.rre_mean,
         untrained.rre_mean,

@@ -1,7 +1,7 @@
 //! `train [CONFIG] [--out RUN_DIR] [--overwrite] [--resume RUN_DIR] [--set key=value ...]`:
-//! trains the config's model, then scores the untrained initialisation and the best
-//! checkpoint on the test split and writes `summary.json` in the run folder (its path is the
-//! last line printed). A run folder is never written over unless `--overwrite` says so;
+//! trains the config's model, then scores the network it started from (the untrained
+//! initialisation, or `training.init`'s) and the best checkpoint on the test split and writes
+//! `summary.json` in the run folder (its path is the last line printed). A run folder is never written over unless `--overwrite` says so;
 //! `--resume` continues a run from its own config; Ctrl-C saves the step reached.
 
 use std::path::PathBuf;
