@@ -53,8 +53,7 @@ pub struct BackboneConfig {
 }
 
 /// The axes a convolution reads its neighbours' offsets in (`model.frames`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Frames {
     /// The cloud's own (KPConv's): the features change when the cloud turns, so the network
     /// learns the turns its training pairs show it.
