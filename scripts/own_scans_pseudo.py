@@ -24,30 +24,14 @@ import argparse
 import glob
 import itertools
 import json
-import math
 import os
 import subprocess
 
 import numpy as np
 import open3d as o3d
 
-
-def uniform_rotation(rng):
-    q = rng.normal(size=4)
-    q /= np.linalg.norm(q)
-    w, x, y, z = q
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def errors(a, b):
-    c = (np.trace(a[:3, :3].T @ b[:3, :3]) - 1.0) / 2.0
-    return math.degrees(math.acos(max(-1.0, min(1.0, c)))), float(np.linalg.norm(a[:3, 3] - b[:3, 3]))
+from own_scans_data import random_rotation
+from own_scans_eval import errors
 
 
 def mesh(path):
@@ -77,7 +61,7 @@ def main():
     motions, moved = [], []
     for path, c, d in zip(scans, clouds, diag):
         m = np.eye(4)
-        m[:3, :3] = uniform_rotation(rng)
+        m[:3, :3] = random_rotation(rng, "any")
         m[:3, 3] = rng.normal(size=3) * d
         out = os.path.join(work, os.path.basename(path))
         o3d.io.write_point_cloud(out, o3d.geometry.PointCloud(o3d.utility.Vector3dVector(c @ m[:3, :3].T + m[:3, 3])))
