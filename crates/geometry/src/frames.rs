@@ -119,12 +119,17 @@ mod tests {
             .collect()
     }
 
+    /// `n` points uniform in the cube [-1, 1]^3.
+    fn cube_cloud(rng: &mut ChaCha8Rng, n: usize) -> Vec<[f32; 3]> {
+        (0..n)
+            .map(|_| [0; 3].map(|_: i32| rng.random_range(-1.0..1.0)))
+            .collect()
+    }
+
     #[test]
     fn frames_are_orthonormal_and_right_handed() {
         let mut rng = ChaCha8Rng::seed_from_u64(1);
-        let pts: Vec<[f32; 3]> = (0..60)
-            .map(|_| [0; 3].map(|_: i32| rng.random_range(-1.0..1.0)))
-            .collect();
+        let pts = cube_cloud(&mut rng, 60);
         for f in local_frames(&pts, &pts, &knn(&pts, 12), 12) {
             let m = Matrix3::from_row_slice(&f.map(|v| v as f64));
             assert!((m * m.transpose() - Matrix3::identity()).abs().max() < 1e-5);
@@ -137,9 +142,7 @@ mod tests {
     #[test]
     fn offsets_in_the_frames_do_not_change_with_a_turn() {
         let mut rng = ChaCha8Rng::seed_from_u64(2);
-        let pts: Vec<[f32; 3]> = (0..80)
-            .map(|_| [0; 3].map(|_: i32| rng.random_range(-1.0..1.0)))
-            .collect();
+        let pts = cube_cloud(&mut rng, 80);
         let r = rotation(&mut rng);
         let moved: Vec<[f32; 3]> = pts
             .iter()
