@@ -1,8 +1,9 @@
 //! `train [CONFIG] [--out RUN_DIR] [--overwrite] [--resume RUN_DIR] [--set key=value ...]`:
 //! trains the config's model, then scores the network it started from (the untrained
 //! initialisation, or `training.init`'s) and the best checkpoint on the test split and writes
-//! `summary.json` in the run folder (its path is the last line printed). A run folder is never written over unless `--overwrite` says so;
-//! `--resume` continues a run from its own config; Ctrl-C saves the step reached.
+//! `summary.json` in the run folder (its path is the last line printed). A run folder is never
+//! written over unless `--overwrite` says so; `--resume` continues a run from its own config;
+//! Ctrl-C saves the step reached.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
