@@ -183,6 +183,7 @@ fn the_demo_model_overfits_one_pair() {
 
 /// A run started from `training.init` scores, as its "untrained" figures, the network it
 /// started from (the init checkpoint's), not a fresh initialisation; the summary names it.
+/// Without the init checkpoint any more, a resume still scores the run.
 #[test]
 fn a_run_from_training_init_is_scored_against_its_start() {
     use superreg_train::session::{TrainRequest, train_run};
@@ -214,4 +215,14 @@ fn a_run_from_training_init_is_scored_against_its_start() {
     let start = score(superreg_train::checkpoint::load(&init, &device).unwrap().model);
     assert_eq!(summary["untrained"], start);
     assert_ne!(summary["untrained"], score(cfg.model().init(&device)));
+    // Resumed once its init checkpoint is gone, the run still ends with its summary, without
+    // the start's figures.
+    std::fs::remove_file(&init).unwrap();
+    let (_, resumed) = train_run(&TrainRequest {
+        resume: Some(dir.join("second")),
+        ..TrainRequest::default()
+    })
+    .unwrap();
+    assert!(resumed["untrained"].is_null(), "{resumed}");
+    assert_eq!(resumed["trained"], summary["trained"]);
 }

@@ -77,14 +77,23 @@ pub fn train_run(req: &TrainRequest) -> Result<(PathBuf, Value)> {
     let scoring = Instant::now();
     let s = cfg.splits()?;
     let device = inference_device();
+    // A resumed run may outlive its init checkpoint: then its figures are left out, not the run.
     let start_net = match &cfg.training.init {
-        Some(path) => checkpoint::load(path, &device)
-            .with_context(|| "training.init".to_string())?
-            .model
-            .with_precision(cfg.model.precision),
-        None => cfg.model().init(&device),
+        Some(path) => match checkpoint::load(path, &device) {
+            Ok(ck) => Some(ck.model.with_precision(cfg.model.precision)),
+            Err(e) => {
+                tracing::warn!(
+                    "training.init: {e:#}; the summary leaves out the figures of the network the run started from"
+                );
+                None
+            }
+        },
+        None => Some(cfg.model().init(&device)),
     };
-    let untrained = validate(&cfg, &start_net, s.test.as_ref(), s.overlap_radius, "untrained")?;
+    let untrained = match &start_net {
+        Some(net) => Some(validate(&cfg, net, s.test.as_ref(), s.overlap_radius, "untrained")?),
+        None => None,
+    };
     let best = checkpoint::load(&paths.best(), &device)?;
     let trained = validate(&cfg, &best.model, s.test.as_ref(), s.overlap_radius, "test")?;
     if interrupt::requested() {
@@ -119,21 +128,27 @@ pub fn train_run(req: &TrainRequest) -> Result<(PathBuf, Value)> {
             n.rte_mean
         );
     }
-    let (trained, untrained) = (trained.summary, untrained.summary);
-    tracing::info!(
-        "test split ({} pairs): success {:.1} % ({} {:.1} %), mean RRE {:.2} deg (before {:.2}), mean RTE {:.4} (before {:.4})",
-        trained.pairs,
-        100.0 * trained.success_rate,
-        if cfg.training.init.is_some() {
+    let trained = trained.summary;
+    let before = untrained.map_or(String::new(), |u| {
+        let u = u.summary;
+        let from = if cfg.training.init.is_some() {
             "from training.init"
         } else {
             "untrained"
-        },
-        100.0 * untrained.success_rate,
+        };
+        format!(
+            " ({from}: success {:.1} %, mean RRE {:.2} deg, mean RTE {:.4})",
+            100.0 * u.success_rate,
+            u.rre_mean,
+            u.rte_mean
+        )
+    });
+    tracing::info!(
+        "test split ({} pairs): success {:.1} %, mean RRE {:.2} deg, mean RTE {:.4}{before}",
+        trained.pairs,
+        100.0 * trained.success_rate,
         trained.rre_mean,
-        untrained.rre_mean,
-        trained.rte_mean,
-        untrained.rte_mean
+        trained.rte_mean
     );
     Ok((path, summary))
 }
