@@ -18,11 +18,17 @@ sees:
   objects/scans   views of the eight ModelNet meshes, in each mesh's own units: points sampled
                   on the surface, the part visible from a virtual camera kept (Open3D's hidden
                   point removal), three cameras a mesh. Pairs: every two views of a mesh, the
-                  source moved by a random rotation and translation.
+                  source moved by a random rotation and translation, and low-overlap crops of
+                  them (the two sides of a random slab, sharing 15-40 %), moved.
+
+  stanford/scans  with --stanford DIR: real range scans of one object (the PLY files of DIR,
+                  e.g. the Stanford bunny's), in their scanners' frames. Pairs: every two scans
+                  whose ground truth multi-start ICP finds unambiguously, the source moved by a
+                  random rotation, and low-overlap crops of them, moved.
 
 Moved or cropped sources are written under <kind>/pairs/, never into the scans folder.
 
-    ~/.venv-o3d/bin/python scripts/own_scans_data.py OUT_DIR [--data ../shared/data]
+    ~/.venv-o3d/bin/python scripts/own_scans_data.py OUT_DIR [--data ../shared/data] [--stanford DIR]
 
 Needs Open3D and numpy (set-up in scripts/fpfh_ransac.py).
 """
@@ -203,6 +209,7 @@ def kitti(data, out, rng):
 def objects(data, out, rng):
     root = os.path.join(out, "objects")
     pairs = Pairs(root, "objects", 0.0)
+    meshes = []
     for f in sorted(glob.glob(os.path.join(data, "modelnet", "**", "*.off"), recursive=True)):
         name = os.path.splitext(os.path.basename(f))[0]
         mesh = o3d.io.read_triangle_mesh(f)
@@ -224,7 +231,109 @@ def objects(data, out, rng):
         for a in range(3):
             for b in range(a + 1, 3):
                 pairs.moved(f"{name}_{a}-{b}", views[a][1], views[b][0], views[b][1], np.eye(4), rng, "any", 0.5 * size, "views")
+        meshes.append((name, size, views))
+    # Low overlap, drawn after every view so the scans and the pairs above do not depend on it:
+    # of every two views of a mesh, the source keeps one side of a random plane, the target the
+    # other side of a parallel one (as the rooms' column crops do), sharing 15-40 %.
+    for name, size, views in meshes:
+        pairs.radius = 0.02 * size
+        for a in range(3):
+            for b in range(a + 1, 3):
+                src, tgt = low_overlap_crop(views[a][1], views[b][1], pairs.radius, rng)
+                tp = os.path.join(root, "pairs", f"{name}_{a}-{b}_low_tgt.ply")
+                write_ply(tp, tgt)
+                pairs.moved(f"{name}_{a}-{b}_low", src, tp, tgt, np.eye(4), rng, "any", 0.5 * size, "low")
     pairs.save()
+
+
+def low_overlap_crop(src, tgt, radius, rng, least=0.25):
+    """Half-space crops of two views in one frame: the source keeps the points below a plane,
+    the target those above a parallel one, the slab between them as wide as makes the overlap
+    a target drawn in 15-40 % (by bisection on its width; the first direction that reaches
+    it within 2 % and leaves each view at least `least` of its points)."""
+    for _ in range(100):
+        n = rng.normal(size=3)
+        n /= np.linalg.norm(n)
+        goal = rng.uniform(0.15, 0.4)
+        us, ut = src @ n, tgt @ n
+        u = np.concatenate([us, ut])
+        lo_share, hi_share = 0.0, 1.0
+        for _ in range(10):
+            share = 0.5 * (lo_share + hi_share)
+            hi, lo = np.quantile(u, 1 / (2 - share)), np.quantile(u, 1 - 1 / (2 - share))
+            s, t = src[us < hi], tgt[ut > lo]
+            if len(s) < least * len(src) or len(t) < least * len(tgt):
+                break
+            o = overlap_ratio(s, t, np.eye(4), radius)
+            if abs(o - goal) < 0.02:
+                return s, t
+            lo_share, hi_share = (share, hi_share) if o < goal else (lo_share, share)
+    raise RuntimeError("no plane leaves the two views a low overlap and a quarter of their points")
+
+
+def range_scans(folder, out, rng):
+    """Real range scans of one object (e.g. the Stanford 3D Scanning Repository's bunny), each
+    in its scanner's frame. Ground truth between two scans: point-to-plane ICP from 120 starts
+    (24 turns about y, the turntable's axis, by five tilts), kept only when the best fit is
+    unique: at least twice the surface share of the best start that ends over 10 deg away."""
+    root = os.path.join(out, "stanford")
+    scans = []
+    for f in sorted(glob.glob(os.path.join(folder, "*.ply"))):
+        p = np.asarray(o3d.io.read_point_cloud(f).points, dtype=np.float64)
+        dst = os.path.join(root, "scans", os.path.basename(f))
+        write_ply(dst, p)
+        scans.append((os.path.splitext(os.path.basename(f))[0], dst, p))
+    size = max(np.linalg.norm(p.max(0) - p.min(0)) for _, _, p in scans)
+    spacing = 0.004 * size
+    pairs = Pairs(root, "objects", 0.02 * size)
+    for a in range(len(scans)):
+        for b in range(a + 1, len(scans)):
+            (na, _, pa), (nb, path_b, pb) = scans[a], scans[b]
+            gt, fit, second = icp_truth(pa, pb, spacing)
+            verdict = "kept" if fit >= 2 * second else "left out (not unique)"
+            print(f"{na}-{nb}: surface share {fit:.3f}, next best {second:.3f}: {verdict}")
+            if fit < 2 * second:
+                continue
+            for k in range(4):
+                pairs.moved(f"{na}-{nb}_moved{k}", pa, path_b, pb, gt, rng, "any", 0.5 * size, "moved")
+            for k in range(4):
+                src, tgt = low_overlap_crop(apply(gt, pa), pb, pairs.radius, rng)
+                tp = os.path.join(root, "pairs", f"{na}-{nb}_low{k}_tgt.ply")
+                write_ply(tp, tgt)
+                pairs.moved(f"{na}-{nb}_low{k}", src, tp, tgt, np.eye(4), rng, "any", 0.5 * size, "low")
+    pairs.save()
+
+
+def icp_truth(src, tgt, spacing):
+    """The best of 120 ICP runs (src into tgt), its surface share within two point spacings,
+    and the share of the best run ending over 10 deg from it."""
+    reg = o3d.pipelines.registration
+
+    def cloud(p):
+        c = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p)).voxel_down_sample(2 * spacing)
+        c.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=8 * spacing, max_nn=30))
+        return c
+
+    s, t = cloud(src), cloud(tgt)
+    cs, ct = np.asarray(s.points).mean(0), np.asarray(t.points).mean(0)
+    runs = []
+    for yaw in range(0, 360, 15):
+        for tilt in (-90, -45, 0, 45, 90):
+            r = rotation_about([0, 1, 0], math.radians(yaw)) @ rotation_about([1, 0, 0], math.radians(tilt))
+            m = rigid(r, ct - r @ cs)
+            for d in (20, 8, 3):
+                m = reg.registration_icp(s, t, d * spacing, m, reg.TransformationEstimationPointToPlane(),
+                                         reg.ICPConvergenceCriteria(max_iteration=60)).transformation
+            runs.append((reg.evaluate_registration(s, t, 2 * spacing, m).fitness, m))
+    runs.sort(key=lambda x: -x[0])
+    best = runs[0][1]
+
+    def apart(m):
+        c = (np.trace(m[:3, :3].T @ best[:3, :3]) - 1) / 2
+        return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+    second = next((f for f, m in runs if apart(m) > 10), 0.0)
+    return np.asarray(best), runs[0][0], second
 
 
 def main():
@@ -232,11 +341,14 @@ def main():
     ap.add_argument("out")
     ap.add_argument("--data", default=os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data"))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--stanford", help="a folder of range scans of one object (PLY), for stanford/")
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
     rgbd(args.data, args.out, rng)
     kitti(args.data, args.out, rng)
     objects(args.data, args.out, rng)
+    if args.stanford:
+        range_scans(args.stanford, args.out, rng)
 
 
 if __name__ == "__main__":
