@@ -90,10 +90,10 @@ pub fn train_run(req: &TrainRequest) -> Result<(PathBuf, Value)> {
         },
         None => Some(cfg.model().init(&device)),
     };
-    let untrained = match &start_net {
-        Some(net) => Some(validate(&cfg, net, s.test.as_ref(), s.overlap_radius, "untrained")?),
-        None => None,
-    };
+    let untrained = start_net
+        .as_ref()
+        .map(|net| validate(&cfg, net, s.test.as_ref(), s.overlap_radius, "untrained"))
+        .transpose()?;
     let best = checkpoint::load(&paths.best(), &device)?;
     let trained = validate(&cfg, &best.model, s.test.as_ref(), s.overlap_radius, "test")?;
     if interrupt::requested() {
