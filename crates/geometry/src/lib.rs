@@ -5,6 +5,7 @@
 pub mod cloud;
 pub mod error;
 pub mod frames;
+pub mod fuzz;
 pub mod horn;
 pub mod icp;
 pub mod io;

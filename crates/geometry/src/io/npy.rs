@@ -47,7 +47,7 @@ impl Dtype {
 
 /// Parses a numpy type string such as `<f8`; returns the type and whether it is big-endian.
 pub fn parse_descr(descr: &str) -> Option<(Dtype, bool)> {
-    let (order, ty) = descr.split_at(descr.len().checked_sub(2)?);
+    let (order, ty) = descr.split_at_checked(descr.len().checked_sub(2)?)?;
     let big = match order {
         "<" | "|" | "=" | "" => false,
         ">" => true,

@@ -78,7 +78,7 @@ pub fn parse(bytes: &[u8]) -> Result<Mesh, ParseError> {
             .ok_or_else(|| ParseError::line(text.lines().count(), format!("the file ends after {k} of {nf} faces")))?;
         let t: Vec<&str> = line.split_whitespace().collect();
         let n = count(t.first().copied().unwrap_or(""), l, "face size")?;
-        if n < 3 || t.len() < n + 1 {
+        if n < 3 || t.len() <= n {
             return Err(ParseError::line(
                 l,
                 format!("a face of {n} vertices needs {n} indices (at least 3)"),
@@ -169,5 +169,14 @@ mod tests {
         assert!(parse(b"OFF\n99999999 1 0\n").is_err());
         assert!(parse(b"PLY\n").is_err());
         assert!(parse(b"OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n2 0 1\n").is_err());
+    }
+
+    /// A face size at the integer limit (`n + 1` wrapped and indexed past the line) is refused
+    /// by its line.
+    #[test]
+    fn a_face_size_at_the_integer_limit_is_refused() {
+        let e = parse(b"OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n18446744073709551615 0 1 2\n").unwrap_err();
+        assert!(e.message.contains("needs 18446744073709551615 indices"), "{e}");
+        assert!(e.to_string().contains("line 6"), "{e}");
     }
 }

@@ -161,6 +161,12 @@ fn fields_of(st: &Statements, line: usize) -> Result<Vec<Field>, ParseError> {
             ),
         ));
     }
+    if let Some(i) = counts.iter().position(|&c| c == 0) {
+        return Err(ParseError::field(
+            "COUNT",
+            format!("COUNT 0 for field `{}`: every field holds at least one value", names[i]),
+        ));
+    }
     (0..names.len())
         .map(|i| {
             Ok(Field {
@@ -284,12 +290,60 @@ impl Sink {
     }
 }
 
+/// Values and bytes a point holds by the header's `COUNT` and `SIZE`, refused when they overflow
+/// or when one point (of `points` > 0) would not fit in the `remaining` bytes of data (a lying `COUNT` must not
+/// make the reader allocate what the file cannot hold). An ascii value takes at least two bytes.
+fn point_size(fields: &[Field], data: Data, remaining: usize, points: usize) -> Result<(usize, usize), ParseError> {
+    let mut values = 0usize;
+    let mut bytes = 0usize;
+    for f in fields {
+        values = values.checked_add(f.count).ok_or_else(|| too_big(f))?;
+        bytes = f
+            .count
+            .checked_mul(f.ty.size())
+            .and_then(|b| b.checked_add(bytes))
+            .ok_or_else(|| too_big(f))?;
+    }
+    let least = match data {
+        Data::Ascii => values.saturating_mul(2).saturating_sub(1),
+        // A compressed block is bounded by its own ratio check; its values still need a buffer.
+        Data::Binary | Data::Compressed => bytes,
+    };
+    if points > 0
+        && least
+            > remaining
+                .max(1)
+                .saturating_mul(if data == Data::Compressed { 300 } else { 1 })
+    {
+        let widest = fields.iter().max_by_key(|f| f.count).expect("a point has fields");
+        return Err(ParseError::field(
+            "COUNT",
+            format!(
+                "{} values a point ({} of `{}`) cannot fit in the {remaining} bytes of data",
+                values, widest.count, widest.name
+            ),
+        ));
+    }
+    Ok((values, bytes))
+}
+
+fn too_big(f: &Field) -> ParseError {
+    ParseError::field(
+        "COUNT",
+        format!("COUNT {} of `{}` overflows a point's size", f.count, f.name),
+    )
+}
+
 /// Parses a PCD file (positions, plus normals, intensity and colours when present).
 pub fn parse(bytes: &[u8]) -> Result<PointCloud, ParseError> {
     let mut cur = Cursor::new(bytes);
     let mut h = parse_header(&mut cur)?;
-    let record: usize = h.fields.iter().map(|f| f.ty.size() * f.count).sum();
+    let (values, record) = point_size(&h.fields, h.data, cur.remaining(), h.points)?;
     let mut sink = Sink::new(&mut h.fields, capacity(h.points, cur.remaining(), record.max(1)))?;
+    debug_assert_eq!(sink.per_point, values);
+    if h.points == 0 {
+        return Ok(sink.cloud);
+    }
     match h.data {
         Data::Ascii => read_ascii(&bytes[cur.pos..], &h, &mut sink)?,
         Data::Binary => read_binary(&mut cur, &h, record, &mut sink)?,
@@ -484,6 +538,33 @@ pub(crate) mod tests {
             .into_bytes();
         assert!(parse(&lie).unwrap_err().message.contains("disagrees"));
         assert!(parse(b"VERSION 0.7\nFIELDS a b\nSIZE 4 4\nTYPE F F\nPOINTS 1\nDATA ascii\n1 2\n").is_err());
+    }
+
+    /// A `COUNT` the data cannot hold, at the integer limit (the size wrapped) or just huge (the
+    /// reader asked for 800 GB before reading a point), is refused by name; an empty cloud with
+    /// a wide field still reads.
+    #[test]
+    fn counts_the_data_cannot_hold_are_refused_before_allocating() {
+        let head = |count: &str, data: &str| {
+            format!(
+                "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 {count}\nWIDTH 200\nHEIGHT 1\nPOINTS 200\nDATA {data}\n"
+            )
+        };
+        let mut binary = head("18446744073709551615", "binary").into_bytes();
+        binary.extend(std::iter::repeat_n(0u8, 200 * 12));
+        let e = parse(&binary).unwrap_err();
+        assert!(
+            e.to_string().contains("COUNT") && e.message.contains("overflows"),
+            "{e}"
+        );
+        let ascii = head("99999999999", "ascii") + &"1 2 3\n".repeat(200);
+        let e = parse(ascii.as_bytes()).unwrap_err();
+        assert!(
+            e.to_string().contains("COUNT") && e.message.contains("cannot fit in the 1200 bytes"),
+            "{e}"
+        );
+        let empty = head("1000", "binary").replace("200", "0");
+        assert!(parse(empty.as_bytes()).unwrap().is_empty());
     }
 
     #[test]
