@@ -58,10 +58,32 @@ pub struct Folder {
     pub skipped: Vec<String>,
     /// Files whose extension is not a cloud format (not read).
     pub ignored: usize,
+    /// Folders and files reached a second time through a link, left out.
+    pub repeats: usize,
 }
 
-/// Every file under `dir`, recursively, sorted, hidden ones left out.
-pub fn files_under(dir: &Path, out: &mut Vec<PathBuf>) -> Result<(), String> {
+/// Every file under `dir`, recursively, sorted, hidden ones left out, each folder and each file
+/// once however many links reach it: a link back up the tree would otherwise be walked forever,
+/// and two links to one scan would make it two scans (one of them perhaps the validation copy
+/// of a training scan). Returns how many repeated entries were left out, for a note.
+pub fn files_under(dir: &Path, out: &mut Vec<PathBuf>) -> Result<usize, String> {
+    let mut seen = std::collections::HashSet::new();
+    let mut repeats = 0;
+    walk(dir, out, &mut seen, &mut repeats)?;
+    Ok(repeats)
+}
+
+fn walk(
+    dir: &Path,
+    out: &mut Vec<PathBuf>,
+    seen: &mut std::collections::HashSet<PathBuf>,
+    repeats: &mut usize,
+) -> Result<(), String> {
+    let real = std::fs::canonicalize(dir).map_err(|e| format!("{}: cannot list the folder: {e}", dir.display()))?;
+    if !seen.insert(real) {
+        *repeats += 1;
+        return Ok(());
+    }
     let entries = std::fs::read_dir(dir).map_err(|e| format!("{}: cannot list the folder: {e}", dir.display()))?;
     let mut paths: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).collect();
     paths.sort();
@@ -74,9 +96,12 @@ pub fn files_under(dir: &Path, out: &mut Vec<PathBuf>) -> Result<(), String> {
             continue;
         }
         if p.is_dir() {
-            files_under(&p, out)?;
-        } else {
+            walk(&p, out, seen, repeats)?;
+        } else if seen.insert(std::fs::canonicalize(&p).unwrap_or_else(|_| p.clone())) {
+            // A dangling link keeps its own name: its reader then says it cannot be read.
             out.push(p);
+        } else {
+            *repeats += 1;
         }
     }
     Ok(())
@@ -128,7 +153,7 @@ pub fn read_folder(root: &Path, target: usize, seed: u64) -> Result<Folder, Stri
         return Err(format!("{}: not a folder", root.display()));
     }
     let mut files = Vec::new();
-    files_under(root, &mut files)?;
+    let repeats = files_under(root, &mut files)?;
     let clouds: Vec<(usize, PathBuf, Format)> = files
         .iter()
         .filter_map(|p| Format::from_path(p).map(|f| (p.clone(), f)))
@@ -143,6 +168,7 @@ pub fn read_folder(root: &Path, target: usize, seed: u64) -> Result<Folder, Stri
         .collect();
     let mut folder = Folder {
         ignored,
+        repeats,
         ..Folder::default()
     };
     for r in read {
@@ -522,5 +548,28 @@ mod tests {
         assert_eq!(h.len(), 2);
         assert_eq!(h, held_out(6, 2, 3));
         assert!(h.iter().all(|&i| i < 6));
+    }
+
+    /// A link back up the tree is walked once, not forever, and a file reached by two names is
+    /// one file: two scans and a cycle list as two files, with the repeats counted.
+    #[cfg(unix)]
+    #[test]
+    fn a_folder_with_a_link_cycle_lists_each_file_once() {
+        let dir = std::env::temp_dir().join(format!("superreg-cycle-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(dir.join("a")).unwrap();
+        std::fs::write(dir.join("a/one.xyz"), "0 0 0\n").unwrap();
+        std::fs::write(dir.join("two.xyz"), "1 1 1\n").unwrap();
+        std::os::unix::fs::symlink(&dir, dir.join("a/up")).unwrap();
+        std::os::unix::fs::symlink(dir.join("two.xyz"), dir.join("a/also-two.xyz")).unwrap();
+        let mut files = Vec::new();
+        let repeats = files_under(&dir, &mut files).unwrap();
+        let names: Vec<String> = files
+            .iter()
+            .map(|p| p.strip_prefix(&dir).unwrap().display().to_string())
+            .collect();
+        assert_eq!(names, ["a/also-two.xyz", "a/one.xyz"]);
+        assert_eq!(repeats, 2, "the link up and the second name of two.xyz");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

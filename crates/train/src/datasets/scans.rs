@@ -181,6 +181,13 @@ impl Benchmark for ScansSection {
         for s in &folder.skipped {
             tracing::warn!("skipped: {s}");
         }
+        if folder.repeats > 0 {
+            tracing::info!(
+                "{}: {} folders or files reached again through links, read once",
+                self.root.display(),
+                folder.repeats
+            );
+        }
         let n = folder.scans.len();
         let val = held_out(n, self.val_scans, ctx.seed);
         let train: Vec<usize> = (0..n).filter(|i| !val.contains(i)).collect();
