@@ -117,6 +117,39 @@ pub struct Header {
     pub commit: String,
 }
 
+impl Position {
+    /// A run's start: no step taken, no validation yet.
+    pub fn start() -> Position {
+        Position {
+            step: 0,
+            epoch: 0,
+            batch_in_epoch: 0,
+            nonfinite_run: 0,
+            best_success: None,
+            best_network_success: None,
+            best_epoch: None,
+            seconds: 0.0,
+        }
+    }
+}
+
+impl Header {
+    /// The header this build writes for a model trained with `cfg`, at `position`.
+    fn new(cfg: &Config, position: Position, trained_on: Option<TrainedOn>) -> Header {
+        Header {
+            format_version: FORMAT_VERSION,
+            config: cfg.to_toml(),
+            position,
+            dataset: cfg.dataset.as_ref().map_or("none", |d| d.name()).to_string(),
+            training_voxel: cfg.preprocessing.grid(),
+            trained_on,
+            backend: superreg_model::BACKEND.to_string(),
+            package_version: env!("CARGO_PKG_VERSION").to_string(),
+            commit: env!("SUPERREG_COMMIT").to_string(),
+        }
+    }
+}
+
 /// A loaded checkpoint.
 pub struct Checkpoint {
     pub header: Header,
@@ -181,17 +214,7 @@ pub fn save(
     position: Position,
     trained_on: Option<TrainedOn>,
 ) -> Result<()> {
-    let header = Header {
-        format_version: FORMAT_VERSION,
-        config: cfg.to_toml(),
-        position,
-        dataset: cfg.dataset.as_ref().map_or("none", |d| d.name()).to_string(),
-        training_voxel: cfg.preprocessing.grid(),
-        trained_on,
-        backend: superreg_model::BACKEND.to_string(),
-        package_version: env!("CARGO_PKG_VERSION").to_string(),
-        commit: env!("SUPERREG_COMMIT").to_string(),
-    };
+    let header = Header::new(cfg, position, trained_on);
     let model_bytes = model
         .clone()
         .into_record()
@@ -204,13 +227,27 @@ pub fn save(
             .to_vec(),
         None => Vec::new(),
     };
-    let mut out = Vec::with_capacity(model_bytes.len() + optim_bytes.len() + 4096);
+    write_atomic(path, &assemble(&header, &model_bytes, &optim_bytes))
+        .with_context(|| format!("{}: cannot write the checkpoint", path.display()))
+}
+
+/// The bytes of a checkpoint: magic, version, then the header, model and optimizer blocks.
+fn assemble(header: &Header, model: &[u8], optimizer: &[u8]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(model.len() + optimizer.len() + 4096);
     out.extend_from_slice(MAGIC);
     out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
-    block(&mut out, &serde_json::to_vec_pretty(&header)?);
-    block(&mut out, &model_bytes);
-    block(&mut out, &optim_bytes);
-    write_atomic(path, &out).with_context(|| format!("{}: cannot write the checkpoint", path.display()))
+    block(
+        &mut out,
+        &serde_json::to_vec_pretty(header).expect("a header serialises"),
+    );
+    block(&mut out, model);
+    block(&mut out, optimizer);
+    out
+}
+
+/// A checkpoint container of `cfg` around the given record bytes, at step 0 (the fuzz seeds).
+pub fn container(cfg: &Config, model: &[u8], optimizer: &[u8]) -> Vec<u8> {
+    assemble(&Header::new(cfg, Position::start(), None), model, optimizer)
 }
 
 struct Reader<'a> {
@@ -239,14 +276,20 @@ impl<'a> Reader<'a> {
     }
 }
 
-/// Reads the header and config only (cheap; for messages and compatibility checks).
-pub fn read_header(path: &Path) -> Result<(Header, Config, Vec<u8>)> {
-    let bytes = std::fs::read(path).with_context(|| format!("{}: cannot read the checkpoint", path.display()))?;
-    let mut r = Reader {
-        bytes: &bytes,
-        at: 0,
-        path,
-    };
+/// A checkpoint's parts as they lie in its bytes, every length checked against the file.
+pub struct Parts<'a> {
+    pub header: Header,
+    pub config: Config,
+    pub model: &'a [u8],
+    /// Empty in an inference checkpoint.
+    pub optimizer: &'a [u8],
+}
+
+/// Splits a checkpoint's bytes into its header (with the config it stores) and its two record
+/// blocks; a truncated file, a lying block length or an unreadable header is an error naming
+/// `path` and the part. The records themselves are not decoded (see [`load`]).
+pub fn parse_parts<'a>(bytes: &'a [u8], path: &'a Path) -> Result<Parts<'a>> {
+    let mut r = Reader { bytes, at: 0, path };
     if r.take(MAGIC.len(), "the magic").ok() != Some(MAGIC) {
         bail!("{}: not a superreg checkpoint (bad magic)", path.display());
     }
@@ -267,21 +310,41 @@ pub fn read_header(path: &Path) -> Result<(Header, Config, Vec<u8>)> {
         .with_context(|| format!("{}: the checkpoint header is not valid JSON", path.display()))?;
     let config = Config::parse(&header.config)
         .with_context(|| format!("{}: the config stored in the checkpoint", path.display()))?;
-    let at = r.at;
-    Ok((header, config, bytes[at..].to_vec()))
+    let model = r.block("the model record")?;
+    let optimizer = r.block("the optimizer record")?;
+    if r.at != bytes.len() {
+        bail!(
+            "{}: {} bytes after the optimizer record; the file is not one checkpoint",
+            path.display(),
+            bytes.len() - r.at
+        );
+    }
+    Ok(Parts {
+        header,
+        config,
+        model,
+        optimizer,
+    })
+}
+
+/// Reads a checkpoint's header and config, checking that its blocks are whole (for messages,
+/// compatibility checks and `inspect`); returns whether it holds an optimizer state.
+pub fn read_header(path: &Path) -> Result<(Header, Config, bool)> {
+    let bytes = std::fs::read(path).with_context(|| format!("{}: cannot read the checkpoint", path.display()))?;
+    let parts = parse_parts(&bytes, path)?;
+    Ok((parts.header, parts.config, !parts.optimizer.is_empty()))
 }
 
 /// Loads a checkpoint with its model on `device`.
 pub fn load(path: &Path, device: &Device) -> Result<Checkpoint> {
-    let (header, config, rest) = read_header(path)?;
-    let mut r = Reader {
-        bytes: &rest,
-        at: 0,
-        path,
-    };
+    let bytes = std::fs::read(path).with_context(|| format!("{}: cannot read the checkpoint", path.display()))?;
+    let Parts {
+        header,
+        config,
+        model: model_bytes,
+        optimizer: optim_bytes,
+    } = parse_parts(&bytes, path)?;
     let version = header.format_version;
-    let model_bytes = r.block("the model record")?;
-    let optim_bytes = r.block("the optimizer record")?;
     let unreadable =
         |what: &str, e: &dyn std::fmt::Debug| anyhow!("{}: the {what} record is unreadable: {e:?}", path.display());
     let model_bytes = upgrade_record(model_bytes, version).map_err(|e| unreadable("model", &e))?;
@@ -320,11 +383,7 @@ mod tests {
             step,
             epoch,
             batch_in_epoch: step,
-            nonfinite_run: 0,
-            best_success: None,
-            best_network_success: None,
-            best_epoch: None,
-            seconds: 0.0,
+            ..Position::start()
         }
     }
 
@@ -361,6 +420,35 @@ mod tests {
             e.contains("version 1") && e.contains(&format!("reads {FORMAT_VERSION}")),
             "{e}"
         );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// A checkpoint cut anywhere after its header, or with bytes glued on, is refused by the
+    /// header read `inspect` and `--resume` use, as by `load`, naming the part that is short.
+    #[test]
+    fn truncated_or_padded_checkpoints_are_refused_by_the_header_read() {
+        let cfg = Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/demo.toml")).unwrap();
+        let device = superreg_model::inference_device();
+        let model = cfg.model().init(&device);
+        let dir = std::env::temp_dir().join(format!("superreg-ckpt-cut-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("a.ckpt");
+        save(&path, &cfg, &model, None, at_step(3, 1), None).unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        assert!(read_header(&path).is_ok());
+        for (cut, part) in [
+            (bytes.len() / 2, "the model record"),
+            (bytes.len() - 3, "the optimizer record"),
+        ] {
+            std::fs::write(&path, &bytes[..cut]).unwrap();
+            let e = format!("{:#}", read_header(&path).err().unwrap());
+            assert!(e.contains("truncated checkpoint") && e.contains(part), "{e}");
+        }
+        let mut padded = bytes.clone();
+        padded.extend_from_slice(b"junk");
+        std::fs::write(&path, &padded).unwrap();
+        let e = format!("{:#}", read_header(&path).err().unwrap());
+        assert!(e.contains("4 bytes after the optimizer record"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -141,7 +141,13 @@ pub fn expand(paths: &[std::path::PathBuf]) -> Result<Vec<std::path::PathBuf>, S
     for p in paths {
         if p.is_dir() {
             let mut under = Vec::new();
-            superreg_data::scans::files_under(p, &mut under)?;
+            let repeats = superreg_data::scans::files_under(p, &mut under)?;
+            if repeats > 0 {
+                eprintln!(
+                    "note: {}: {repeats} folders or files reached again through links, listed once",
+                    p.display()
+                );
+            }
             let before = out.len();
             out.extend(
                 under
@@ -179,15 +185,7 @@ pub struct CheckpointInspection {
 }
 
 pub fn inspect_checkpoint(path: &Path) -> anyhow::Result<CheckpointInspection> {
-    let (header, _, rest) = crate::checkpoint::read_header(path)?;
-    // The model block, then the optimizer block (empty in an inference checkpoint).
-    let len_at = |at: usize| {
-        rest.get(at..at + 8)
-            .map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")) as usize)
-    };
-    let has_optimizer = len_at(0)
-        .and_then(|m| len_at(8usize.saturating_add(m)))
-        .is_some_and(|o| o > 0);
+    let (header, _, has_optimizer) = crate::checkpoint::read_header(path)?;
     let metrics = path.with_file_name("metrics.jsonl");
     let last_validation = std::fs::read_to_string(&metrics).ok().and_then(|t| {
         t.lines()

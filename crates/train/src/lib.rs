@@ -38,6 +38,7 @@ pub mod cli;
 pub mod confidence;
 pub mod config;
 pub mod datasets;
+pub mod fuzz;
 pub mod inspect;
 pub mod interrupt;
 pub mod loader;

@@ -135,16 +135,7 @@ impl Trainer {
         Trainer {
             model: cfg.model().init(&device),
             optim: cfg.optimizer.adamw().init(),
-            position: Position {
-                step: 0,
-                epoch: 0,
-                batch_in_epoch: 0,
-                nonfinite_run: 0,
-                best_success: None,
-                best_network_success: None,
-                best_epoch: None,
-                seconds: 0.0,
-            },
+            position: Position::start(),
             trained_on: None,
             cfg,
             device,
