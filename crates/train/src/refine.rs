@@ -9,6 +9,8 @@ use superreg_geometry::icp::{IcpConfig, IcpResult, estimate_normals, icp_point_t
 use superreg_geometry::transform::Rigid;
 use superreg_geometry::voxel::voxel_subsample;
 
+use crate::confidence::surface_fit;
+
 /// ICP's settings in model units: the grid `cell`, the first stage's reach (`None`: two cells)
 /// and the iterations a stage.
 #[derive(Debug, Clone, Copy)]
@@ -21,10 +23,27 @@ pub struct IcpPlan {
 /// The iterations a stage unless told otherwise.
 pub const ICP_ITERATIONS: usize = 60;
 
+/// What [`refine`] gives: ICP's result, or its start when ICP made the fit worse.
+#[derive(Debug, Clone, Copy)]
+pub struct Refined {
+    pub pose: Rigid,
+    /// ICP's fitness at `pose` (the share of the source within its last correspondence distance).
+    pub fitness: f64,
+    /// ICP ran away: it left clearly fewer source points on the target surface (within a cell)
+    /// than its start did ([`RUNAWAY`]), so the start is kept.
+    pub kept_start: bool,
+    /// The share of `s` within a cell of `t` at the start and at ICP's own result.
+    pub surface: [f64; 2],
+}
+
 /// ICP from `init`: point-to-plane on the registered clouds `s`, `t` (grid `plan.cell`) within
 /// the plan's reach (two cells by default), then on `src`, `tgt` at a third of the grid within
 /// a quarter of it, where the samples are fine enough for the precision ICP is asked for.
-/// Normals come from the target's 16 nearest neighbours.
+/// Normals come from the target's 16 nearest neighbours. ICP minimises distances to whatever it
+/// pairs within its reach, so from a poor start it can slide a scan along a corridor or off the
+/// target (on a lidar pair, 159 m from a start 3.85 m off); its result is kept unless it puts
+/// clearly less of the source on the target surface than its start ([`keep_better`]), the
+/// share the confidence reads.
 pub fn refine(
     src: &[[f32; 3]],
     tgt: &[[f32; 3]],
@@ -32,18 +51,45 @@ pub fn refine(
     t: &[[f32; 3]],
     init: Rigid,
     plan: IcpPlan,
-) -> IcpResult {
+) -> Refined {
     let coarse = first_stage(s, t, &estimate_normals(t, 16), init, plan);
     let fine = (plan.cell / 3.0) as f32;
     let (fs, ft) = (voxel_subsample(src, fine), voxel_subsample(tgt, fine));
-    stage(
+    let r = stage(
         &fs,
         &ft,
         &estimate_normals(&ft, 16),
         coarse.pose,
         0.25 * plan.reach(),
         plan.iterations,
-    )
+    );
+    keep_better(s, t, plan.cell, init, &r)
+}
+
+/// The share of the start's fit (points of the source on the target surface) below which ICP's
+/// result counts as worse. Not 1: the share within a cell moves by sampling noise, so the true
+/// pose of a demo pair can hold a few tenths of a percent fewer points than a pose 0.03 off.
+pub const RUNAWAY: f64 = 0.9;
+
+/// ICP's result `r` from `start`, unless it puts fewer points of `s` within `cell` of `t` than
+/// [`RUNAWAY`] of the start's, or is not finite: then the start.
+pub fn keep_better(s: &[[f32; 3]], t: &[[f32; 3]], cell: f64, start: Rigid, r: &IcpResult) -> Refined {
+    let share = |pose: &Rigid| surface_fit(s, t, pose, cell).0;
+    let surface = [share(&start), if r.pose.is_finite() { share(&r.pose) } else { 0.0 }];
+    if surface[1] < RUNAWAY * surface[0] || !r.pose.is_finite() {
+        return Refined {
+            pose: start,
+            fitness: surface[0],
+            kept_start: true,
+            surface,
+        };
+    }
+    Refined {
+        pose: r.pose,
+        fitness: r.fitness,
+        kept_start: false,
+        surface,
+    }
 }
 
 /// [`refine`]'s first stage alone, on the registered clouds with the target's normals
@@ -124,5 +170,50 @@ mod tests {
         assert!(mean(&rre) < 1.5, "mean RRE after ICP {:.3} deg", mean(&rre));
         assert!(mean(&rte) < 0.012, "mean RTE after ICP {:.4}", mean(&rte));
         assert!(rre.iter().filter(|&&e| e < 3.0).count() >= 18, "{rre:.2?}");
+    }
+
+    /// ICP that runs away (on a real lidar pair it moved the source 159 m from a start 3.85 m
+    /// off) or breaks down (a NaN pose) does not replace its start; ICP that improves the fit
+    /// does, even to a pose whose share is within noise of the start's; from far-off starts
+    /// `refine` never returns a clearly worse fit than its start.
+    #[test]
+    fn refinement_keeps_its_start_when_icp_makes_the_fit_worse() {
+        let data = DemoDataset::new(Split::Test, 12, 0, 0.7);
+        let p = data.get(0, 3).unwrap();
+        let icp = |pose: Rigid| IcpResult {
+            pose,
+            fitness: 0.0,
+            inlier_rmse: 0.0,
+            iterations: 60,
+            converged: false,
+        };
+        let near = p.pose.compose(&Rigid::from_translation([0.03, 0.0, 0.0]));
+        let away = Rigid::from_translation([159.0, 0.0, 0.0]).compose(&near);
+        let kept = keep_better(&p.src, &p.tgt, DEMO_PLAN.cell, near, &icp(away));
+        assert!(
+            kept.kept_start && kept.pose == near && kept.surface[1] == 0.0,
+            "{kept:?}"
+        );
+        let mut nan = away;
+        nan.translation.x = f64::NAN;
+        assert!(keep_better(&p.src, &p.tgt, DEMO_PLAN.cell, near, &icp(nan)).kept_start);
+        let better = keep_better(&p.src, &p.tgt, DEMO_PLAN.cell, near, &icp(p.pose));
+        assert!(!better.kept_start && better.pose == p.pose, "{better:?}");
+        let plan = IcpPlan {
+            reach: Some(0.6),
+            ..DEMO_PLAN
+        };
+        for i in 0..data.len() {
+            let p = data.get(i, 3 + i as u64).unwrap();
+            let angle = (40.0 + 80.0 * (i as f64 / data.len() as f64)).to_radians();
+            let off = Rigid::from_axis_angle([(i as f64).cos(), (i as f64).sin(), 0.3], angle)
+                .compose(&Rigid::from_translation([0.3, -0.4, 0.2]));
+            let start = p.pose.compose(&off);
+            let r = refine(&p.src, &p.tgt, &p.src, &p.tgt, start, plan);
+            assert!(
+                r.surface[1] >= RUNAWAY * r.surface[0] || r.kept_start,
+                "pair {i}: {r:?}"
+            );
+        }
     }
 }

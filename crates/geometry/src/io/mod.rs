@@ -160,10 +160,11 @@ fn encoder_for(path: &Path) -> Result<fn(&PointCloud) -> Vec<u8>, Error> {
     })
 }
 
-/// Whether [`write_cloud`] can write to this name: lets a command refuse a bad output name
-/// before hours of work, with the same message.
+/// Whether [`write_cloud`] can write to this name and place: lets a command refuse a bad
+/// output before hours of work, with the message the write would give.
 pub fn check_writable(path: &Path) -> Result<(), Error> {
-    encoder_for(path).map(|_| ())
+    encoder_for(path)?;
+    atomic::check_can_write(path)
 }
 
 /// Writes a point cloud in the format its extension names ([`WRITABLE_EXTENSIONS`]), with its
