@@ -484,7 +484,86 @@ fn eval_and_register_agree(cfg: &superreg_train::config::Config, run_dir: &Path,
     );
     assert!(String::from_utf8_lossy(&bad.stderr).contains("nope.ckpt"));
     register_outputs_and_options(&ckpt, &src, &tgt, run_dir);
+    register_refuses_what_it_cannot_compute(&ckpt, &src, &tgt, run_dir);
     inspect_folders_checkpoints_and_colours(run_dir);
+}
+
+/// What a user's files bring that no computation can hold is refused before the work, by name:
+/// coordinates past f32's range (the transform came back NaN, "not likely wrong"), a cloud of 3
+/// points (confidence 1.00), an output that cannot be written (found after the work, and the
+/// transform lost); `--init` reads `#` comments and `register --json`'s own output.
+fn register_refuses_what_it_cannot_compute(ckpt: &Path, src: &Path, tgt: &Path, dir: &Path) {
+    use superreg_geometry::PointCloud;
+    use superreg_geometry::io::{read_cloud, write_cloud};
+    let register = |a: &Path, b: &Path, extra: &[&str]| {
+        let mut args = vec![s(a), s(b), "--checkpoint", s(ckpt)];
+        args.extend(extra);
+        run("register", &args)
+    };
+    let plain = read_cloud(src, None).unwrap();
+    let huge = dir.join("huge.xyz");
+    write_cloud(
+        &huge,
+        &PointCloud::from_points(plain.points.iter().map(|p| p.map(|v| v * 1e30)).collect()),
+    )
+    .unwrap();
+    let out = register(&huge, tgt, &["--json"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && out.stdout.is_empty(), "{err}");
+    assert!(
+        err.contains("source") && err.contains("e30") && err.contains("f32"),
+        "{err}"
+    );
+    let three = dir.join("three.xyz");
+    std::fs::write(&three, "0 0 0\n0.5 0 0\n0 0.5 0\n").unwrap();
+    for (a, b) in [(three.as_path(), tgt), (tgt, three.as_path())] {
+        let out = register(a, b, &["--json"]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        if out.status.success() {
+            let j: Value = serde_json::from_slice(&out.stdout).unwrap();
+            assert!(
+                j["likely_wrong"].as_bool().unwrap() && j["confidence"].as_f64().unwrap() < 0.5,
+                "{j}"
+            );
+        } else {
+            assert!(err.contains("too few to determine a pose"), "{err}");
+        }
+    }
+    // An output in a "folder" that is a file: refused before the work, nothing printed.
+    let blocker = dir.join("a-file");
+    std::fs::write(&blocker, "").unwrap();
+    for flag in ["--out", "--colored-ply", "--picture"] {
+        let name = if flag == "--picture" { "x.png" } else { "x.ply" };
+        let target = blocker.join(name);
+        let out = register(src, tgt, &[flag, s(&target)]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && out.stdout.is_empty(), "{flag}: {err}");
+        assert!(err.contains(flag) && err.contains("is not a folder"), "{flag}: {err}");
+    }
+    // --init: a commented matrix, and the JSON `register --json` printed, give one transform.
+    let json = register(src, tgt, &["--json"]);
+    let printed = dir.join("printed.json");
+    std::fs::write(&printed, &json.stdout).unwrap();
+    let commented = dir.join("commented.txt");
+    std::fs::write(&commented, "# a guess\n1 0 0 0 # row 1\n0 1 0 0\n0 0 1 0\n0 0 0 1\n").unwrap();
+    let plain_json: Value = serde_json::from_slice(&json.stdout).unwrap();
+    for init in [&commented, &printed] {
+        let out = register(src, tgt, &["--json", "--init", s(init)]);
+        assert!(
+            out.status.success(),
+            "{}: {}",
+            init.display(),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let j: Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert!(j["transform"].is_array(), "{j}");
+        if init == &commented {
+            assert_eq!(
+                j["transform"], plain_json["transform"],
+                "the identity guess changes nothing"
+            );
+        }
+    }
 }
 
 /// `register`'s confidence, its outputs in the format their names say (normals and colours

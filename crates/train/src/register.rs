@@ -299,6 +299,28 @@ fn frame(rule: ScaleRule, src: &[[f32; 3]], tgt: &[[f32; 3]], voxel: Option<f64>
     })
 }
 
+/// Kept correspondences below which their agreement with the pose checks nothing: twice the
+/// three that determine it.
+pub const MIN_EVIDENCE: usize = 6;
+
+/// Superpoints a cloud needs: the three correspondences a pose rests on.
+pub const MIN_SUPERPOINTS: usize = 3;
+
+/// Coordinates beyond which f32 arithmetic fails: squared distances overflow past 1.8e19, and
+/// differences of coordinates double them.
+pub const MAX_COORDINATE: f64 = 1e18;
+
+/// Refuses a cloud whose coordinates the computation cannot hold, naming it and the largest.
+fn check_extent(name: &str, points: &[[f32; 3]]) -> Result<()> {
+    let largest = points.iter().flatten().fold(0.0f64, |m, &v| m.max((v as f64).abs()));
+    if largest > MAX_COORDINATE {
+        bail!(
+            "{name}: a coordinate reaches {largest:.3e}, beyond the {MAX_COORDINATE:.0e} that f32 arithmetic holds (squared distances overflow); give the cloud in other units, or moved near the origin"
+        );
+    }
+    Ok(())
+}
+
 fn sigmoid_mean(logits: Vec<f32>) -> f64 {
     logits.iter().map(|&z| 1.0 / (1.0 + (-z as f64).exp())).sum::<f64>() / logits.len().max(1) as f64
 }
@@ -320,6 +342,8 @@ pub fn register(
             tgt.len()
         );
     }
+    check_extent("source", src)?;
+    check_extent("target", tgt)?;
     let clock = Instant::now();
     let init = opts.init.unwrap_or_else(Rigid::identity);
     let moved: Vec<[f32; 3]>;
@@ -385,6 +409,14 @@ pub fn register(
             counts[0],
             counts[1],
             opts.max_superpoints
+        );
+    }
+    if counts.iter().any(|&c| c < MIN_SUPERPOINTS) {
+        bail!(
+            "{} and {} superpoints: too few to determine a pose (at least {MIN_SUPERPOINTS} a cloud); the clouds are tiny for this checkpoint's grid ({:.3}): give denser clouds, or a finer --voxel",
+            counts[0],
+            counts[1],
+            cfg.preprocessing.grid_at(cfg.preprocessing.num_levels - 1) * frame.unit
         );
     }
     if counts.iter().any(|&c| c < 8) {
@@ -472,6 +504,13 @@ pub fn register(
     let clock = Instant::now();
     let (pose, fitness) = if opts.refine_icp {
         let r = refine(&src, &tgt, &s, &t, start, plan);
+        if r.kept_start {
+            warnings.push(format!(
+                "ICP made the fit worse ({:.0} % of the source on the target at its start, {:.0} % after it): the start is kept",
+                100.0 * r.surface[0],
+                100.0 * r.surface[1]
+            ));
+        }
         (r.pose, Some(r.fitness))
     } else {
         (net, None)
@@ -483,8 +522,21 @@ pub fn register(
     let (ai, aj) = out.head.pairs[best].all.host_indices();
     let (ratio, rms) = surface_fit(&s, &t, &pose, cell);
     let agreeing_kept = agreeing(&sp, &tp, &ki, &kj, &on_turned, threshold);
+    // Kabsch fits any three correspondences exactly: agreement among fewer than
+    // `MIN_EVIDENCE` checks nothing, and a pose resting on them is no evidence of itself.
+    let checked = ki.len() >= MIN_EVIDENCE;
+    if !checked {
+        warnings.push(format!(
+            "only {} correspondences kept (at least {MIN_EVIDENCE} check a pose): the result cannot be verified",
+            ki.len()
+        ));
+    }
     let evidence = Evidence {
-        agreement: agreeing_kept as f64 / ki.len().max(1) as f64,
+        agreement: if checked {
+            agreeing_kept as f64 / ki.len() as f64
+        } else {
+            0.0
+        },
         agreeing: agreeing_kept,
         all_agreement: agreeing(&sp, &tp, &ai, &aj, &on_turned, threshold) as f64 / ai.len().max(1) as f64,
         inlier_ratio: ratio,
@@ -498,13 +550,20 @@ pub fn register(
         ));
     }
     let confidence = confidence(&evidence);
-    if confidence < LIKELY_WRONG {
+    // A NaN confidence is no evidence either way: likely wrong.
+    let likely_wrong = confidence.is_nan() || confidence < LIKELY_WRONG;
+    if likely_wrong {
         warnings.push(format!(
             "confidence {confidence:.2}: the result is likely wrong (only {:.0} % of the strongest matches agree with it)",
             100.0 * evidence.agreement
         ));
     }
     let back = |p: &Rigid| frame.to_input(p).compose(&init).to_rows4();
+    if !pose.is_finite() || !frame.to_input(&pose).is_finite() {
+        bail!(
+            "the registration gave a non-finite transform (the clouds' coordinates or their spacing are beyond what f32 arithmetic holds)"
+        );
+    }
     Ok(Registration {
         transform: back(&pose),
         network_transform: back(&net),
@@ -515,7 +574,7 @@ pub fn register(
         mean_weight: w.iter().map(|&v| v as f64).sum::<f64>() / w.len().max(1) as f64,
         predicted_overlap: [sigmoid_mean(logits(&out.src)), sigmoid_mean(logits(&out.tgt))],
         confidence,
-        likely_wrong: confidence < LIKELY_WRONG,
+        likely_wrong,
         evidence,
         icp_fitness: fitness,
         frame: FrameReport {

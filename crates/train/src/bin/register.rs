@@ -10,7 +10,7 @@ use std::process::ExitCode;
 
 use anyhow::{Context, Result, bail};
 use clap::Parser;
-use superreg_geometry::io::atomic::write_atomic;
+use superreg_geometry::io::atomic::{check_can_write, write_atomic};
 use superreg_geometry::io::{Format, check_writable, read_cloud, write_cloud};
 use superreg_geometry::transform::Rigid;
 use superreg_kernels::precision::Precision;
@@ -106,17 +106,42 @@ enum ScaleChoice {
     Spacing,
 }
 
-/// A 4x4 rigid transform from a text file: 16 numbers, row by row, the last row 0 0 0 1.
+/// A 4x4 rigid transform from a text file: 16 numbers, row by row, the last row 0 0 0 1
+/// (`#` starts a comment), or the JSON `register --json` prints (its `transform`).
 fn read_init(path: &Path) -> Result<Rigid> {
     let text = std::fs::read_to_string(path).with_context(|| format!("--init {}: cannot read", path.display()))?;
-    let v: Vec<f64> = text
-        .split(|c: char| c.is_whitespace() || c == ',')
-        .filter(|t| !t.is_empty())
-        .map(|t| {
-            t.parse::<f64>()
-                .map_err(|_| anyhow::anyhow!("--init {}: `{t}` is not a number", path.display()))
-        })
-        .collect::<Result<_>>()?;
+    let v: Vec<f64> = if text.trim_start().starts_with('{') {
+        let json: serde_json::Value = serde_json::from_str(&text)
+            .with_context(|| format!("--init {}: starts like JSON but is not valid JSON", path.display()))?;
+        json.get("transform")
+            .and_then(|t| t.as_array())
+            .map(|rows| {
+                rows.iter()
+                    .flat_map(|r| r.as_array().cloned().unwrap_or_default())
+                    .map(|x| x.as_f64().unwrap_or(f64::NAN))
+                    .collect()
+            })
+            .ok_or_else(|| {
+                anyhow::anyhow!(
+                    "--init {}: a JSON file needs a `transform` of 4 rows (as `register --json` writes)",
+                    path.display()
+                )
+            })?
+    } else {
+        text.lines()
+            .flat_map(|l| {
+                l.split('#')
+                    .next()
+                    .unwrap_or("")
+                    .split(|c: char| c.is_whitespace() || c == ',')
+            })
+            .filter(|t| !t.is_empty())
+            .map(|t| {
+                t.parse::<f64>()
+                    .map_err(|_| anyhow::anyhow!("--init {}: `{t}` is not a number", path.display()))
+            })
+            .collect::<Result<_>>()?
+    };
     if v.len() != 16 || v.iter().any(|x| !x.is_finite()) {
         bail!(
             "--init {}: expected a 4x4 matrix (16 finite numbers, row by row), found {} numbers",
@@ -134,6 +159,19 @@ fn read_init(path: &Path) -> Result<Rigid> {
         );
     }
     Ok(Rigid::from_rows4(&rows))
+}
+
+/// The cloud's finite points, with a warning naming the file when some were not.
+fn finite(cloud: superreg_geometry::PointCloud, path: &Path) -> superreg_geometry::PointCloud {
+    let bad = cloud.non_finite();
+    if bad > 0 {
+        tracing::warn!(
+            "{}: {bad} of {} points have a NaN or infinite coordinate and are left out",
+            path.display(),
+            cloud.len()
+        );
+    }
+    cloud.finite_only()
 }
 
 /// Refuses an output whose name promises what is not written, before any work is done.
@@ -157,9 +195,11 @@ fn run() -> Result<()> {
     let args = Args::parse();
     if let Some(p) = &args.picture {
         check_extension(p, "--picture", &["png"])?;
+        check_can_write(p).context("--picture")?;
     }
     if let Some(p) = &args.colored_ply {
         check_extension(p, "--colored-ply", &["ply"])?;
+        check_can_write(p).context("--colored-ply")?;
     }
     if let Some(p) = &args.out {
         check_writable(p).context("--out")?;
@@ -174,8 +214,8 @@ fn run() -> Result<()> {
         let given = Config::parse_with(&ck.config.to_toml(), &sets).context("invalid --set value")?;
         ck.apply_settings(&given)?;
     }
-    let src = read_cloud(&args.src, args.format)?.finite_only();
-    let tgt = read_cloud(&args.tgt, args.format)?.finite_only();
+    let src = finite(read_cloud(&args.src, args.format)?, &args.src);
+    let tgt = finite(read_cloud(&args.tgt, args.format)?, &args.tgt);
     let trained_on = ck.header.trained_on;
     let own = ScaleRule::for_checkpoint(&ck.config, trained_on.as_ref().map(|t| &t.scale));
     let scale = match (args.scale, own) {
@@ -218,40 +258,65 @@ fn run() -> Result<()> {
     }
     let pose = Rigid::from_rows4(&r.transform);
     let aligned = src.transformed(&pose);
-    if let Some(path) = &args.out {
-        write_cloud(path, &aligned)?;
-    }
-    if let Some(path) = &args.colored_ply {
-        write_cloud(
-            path,
-            &colored_pair(&[(&aligned.points, SOURCE_RGB), (&tgt.points, TARGET_RGB)]),
-        )?;
-    }
     let e = &r.evidence;
-    let figures = format!(
-        "confidence {:.2}: {:.0} % of {} matches agree, {:.0} % of the source on the target",
-        r.confidence,
-        100.0 * e.agreement,
-        r.correspondences,
-        100.0 * e.inlier_ratio
-    );
-    if let Some(path) = &args.picture {
-        let marks: Vec<([f32; 3], f32)> = r.kept_points.iter().map(|(p, w)| (pose.apply_f32(p), *w)).collect();
-        let png = pair_picture(
-            &src.points,
-            &aligned.points,
-            &tgt.points,
-            &marks,
-            &figures,
-            r.likely_wrong,
-        )
-        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-        write_atomic(path, &png)?;
-    }
+    // The result first: a file that cannot be written must not cost the user the transform.
     if args.json {
         println!("{}", serde_json::to_string_pretty(&r)?);
-        return Ok(());
+    } else {
+        print_text(&r);
     }
+    let mut failed = Vec::new();
+    let mut written = Vec::new();
+    let mut write = |path: &Path, what: &dyn Fn() -> Result<()>| match what() {
+        Ok(()) => written.push(path.display().to_string()),
+        Err(e) => failed.push(format!("{e:#}")),
+    };
+    if let Some(path) = &args.out {
+        write(path, &|| Ok(write_cloud(path, &aligned)?));
+    }
+    if let Some(path) = &args.colored_ply {
+        write(path, &|| {
+            Ok(write_cloud(
+                path,
+                &colored_pair(&[(&aligned.points, SOURCE_RGB), (&tgt.points, TARGET_RGB)]),
+            )?)
+        });
+    }
+    if let Some(path) = &args.picture {
+        let figures = format!(
+            "confidence {:.2}: {:.0} % of {} matches agree, {:.0} % of the source on the target",
+            r.confidence,
+            100.0 * e.agreement,
+            r.correspondences,
+            100.0 * e.inlier_ratio
+        );
+        let marks: Vec<([f32; 3], f32)> = r.kept_points.iter().map(|(p, w)| (pose.apply_f32(p), *w)).collect();
+        write(path, &|| {
+            let png = pair_picture(
+                &src.points,
+                &aligned.points,
+                &tgt.points,
+                &marks,
+                &figures,
+                r.likely_wrong,
+            )
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            Ok(write_atomic(path, &png)?)
+        });
+    }
+    if !args.json {
+        for path in &written {
+            println!("{path}");
+        }
+    }
+    if !failed.is_empty() {
+        bail!("the result above was printed, but {}", failed.join("; "));
+    }
+    Ok(())
+}
+
+fn print_text(r: &superreg_train::register::Registration) {
+    let e = &r.evidence;
     println!("transform (source into target):");
     for row in &r.transform {
         println!("  {:>12.6} {:>12.6} {:>12.6} {:>12.6}", row[0], row[1], row[2], row[3]);
@@ -282,8 +347,4 @@ fn run() -> Result<()> {
         "time (s): preprocessing {:.3}, backbone {:.3}, transformer {:.3}, matching {:.3}, solve {:.3}, refine {:.3}",
         t.preprocess, t.backbone, t.transformer, t.matching, t.solve, t.refine
     );
-    for path in [&args.out, &args.colored_ply, &args.picture].into_iter().flatten() {
-        println!("{}", path.display());
-    }
-    Ok(())
 }
