@@ -49,13 +49,20 @@ fn to_py(e: anyhow::Error) -> PyErr {
 }
 
 /// An `(N, 3)` array-like as points, refused with a `ValueError` naming `what` when it is not
-/// `(N, 3)`, is empty, or has fewer than 3 finite points. Non-finite rows are dropped.
-fn points(what: &str, a: &PyArrayLikeDyn<'_, f64, AllowTypeChange>) -> PyResult<Vec<[f32; 3]>> {
+/// `(N, 3)`, has a finite value past f32's range, or fewer than 3 finite points. Rows with a
+/// NaN or an infinity are dropped, with a `UserWarning` that counts them.
+fn points(py: Python<'_>, what: &str, a: &PyArrayLikeDyn<'_, f64, AllowTypeChange>) -> PyResult<Vec<[f32; 3]>> {
     let v = a.as_array();
     let shape = v.shape();
     if shape.len() != 2 || shape[1] != 3 {
         return Err(PyValueError::new_err(format!(
             "{what}: expected an (N, 3) array of points, got shape {shape:?}"
+        )));
+    }
+    if let Some(x) = v.iter().find(|x| x.is_finite() && x.abs() > f32::MAX as f64) {
+        return Err(PyValueError::new_err(format!(
+            "{what}: the value {x:e} is past f32's range ({:e}); give the points in other units",
+            f32::MAX
         )));
     }
     let pts: Vec<[f32; 3]> = v
@@ -64,6 +71,19 @@ fn points(what: &str, a: &PyArrayLikeDyn<'_, f64, AllowTypeChange>) -> PyResult<
         .map(|r| [r[0] as f32, r[1] as f32, r[2] as f32])
         .filter(|p| p.iter().all(|c| c.is_finite()))
         .collect();
+    if pts.len() < shape[0] {
+        let msg = format!(
+            "{what}: {} of {} rows have a NaN or an infinity and are left out",
+            shape[0] - pts.len(),
+            shape[0]
+        );
+        PyErr::warn(
+            py,
+            &py.get_type::<pyo3::exceptions::PyUserWarning>(),
+            &std::ffi::CString::new(msg).expect("no NUL"),
+            1,
+        )?;
+    }
     if pts.len() < 3 {
         return Err(PyValueError::new_err(format!(
             "{what}: {} finite points of {} rows; at least 3 are needed",
@@ -238,7 +258,7 @@ impl Model {
         refine: Option<&str>,
         voxel: Option<f64>,
     ) -> PyResult<Registration> {
-        let (s, t) = (points("src", &src)?, points("tgt", &tgt)?);
+        let (s, t) = (points(py, "src", &src)?, points(py, "tgt", &tgt)?);
         let mut opts = RegisterOptions::for_checkpoint(&self.ck);
         match refine {
             None => {}

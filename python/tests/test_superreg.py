@@ -131,6 +131,18 @@ def test_bad_input_raises_python_exceptions(run, tmp_path):
             model.register(bad, good)
     with pytest.raises(ValueError):
         model.register([["a", "b", "c"]] * 4, good)
+    # Numbers the computation cannot hold: past f32's range, or squares that overflow it.
+    for scale in [1e39, 1e30]:
+        with pytest.raises(ValueError, match="f32"):
+            model.register(good * scale, good)
+    with pytest.raises((TypeError, ValueError)):
+        model.register(good.astype(np.complex128), good)
+    # Dropped rows are said, never silent; integer and boolean dtypes are numbers like any.
+    holes = good.copy()
+    holes[::10] = np.inf
+    with pytest.warns(UserWarning, match="10 of 100 rows"):
+        model.register(holes, good)
+    assert model.register((good * 1000).astype(np.int64), (good * 1000).astype(np.int32)).transform.shape == (4, 4)
     with pytest.raises(ValueError, match="refine"):
         model.register(good, good, refine="bogus")
     with pytest.raises(ValueError, match="voxel"):
