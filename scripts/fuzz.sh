@@ -1,14 +1,15 @@
 #!/usr/bin/env bash
 # Coverage-guided fuzzing of superreg's readers with libFuzzer (libfuzzer-sys and LLVM's
 # sanitizer coverage, on the stable toolchain: no nightly, no cargo-fuzz). Each target runs
-# under `ulimit -v` 2 GiB with libFuzzer's limits: 1 s an input, no single allocation over
-# 256 MiB beyond the input (inputs are at most 64 KiB; longer seeds are read truncated). A crash, a hang or an allocation past the
-# limit is written to fuzz/regressions/<target>/, which the stable replay test
-# (crates/geometry/tests/fuzz_replay.rs) reads on every `cargo test`.
+# under `ulimit -v` 2 GiB, 1 s an input, and no more than 256 MiB allocated beyond the input
+# (the binary's LimitedAlloc; inputs are at most 64 KiB, longer seeds are read truncated). A
+# crash, a hang or an allocation past the limit is written to fuzz/regressions/<target>/, which
+# the stable replay test (crates/geometry/tests/fuzz_replay.rs) reads on every `cargo test`.
 #
 #   scripts/fuzz.sh                 every reader, 1,000,000 inputs each
 #   scripts/fuzz.sh --runs 20000 ply pcd
-#   scripts/fuzz.sh --seconds 10    a time budget a target instead (CI's short run)
+#   scripts/fuzz.sh --seconds 600   a time budget a target instead
+#   scripts/fuzz.sh --seed 7        another random seed (default 1: a run repeats itself)
 #   scripts/fuzz.sh --all           the train crate's checkpoint and config parsers too
 #                                   (builds burn instrumented: many minutes)
 set -euo pipefail
@@ -16,14 +17,16 @@ cd "$(dirname "$0")/.."
 
 runs=1000000
 seconds=""
+seed=1
 features=()
 targets=()
 while [ $# -gt 0 ]; do
   case "$1" in
     --runs) runs="$2"; shift 2 ;;
     --seconds) seconds="$2"; shift 2 ;;
+    --seed) seed="$2"; shift 2 ;;
     --all) features=(--features train); shift ;;
-    -h|--help) sed -n '2,14p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,15p' "$0"; exit 0 ;;
     -*) echo "fuzz.sh: unknown option $1" >&2; exit 2 ;;
     *) targets+=("$1"); shift ;;
   esac
@@ -62,8 +65,8 @@ for t in "${targets[@]}"; do
   before=$(ls "fuzz/regressions/$t" | wc -l)
   log="$work/$t.log"
   # New corpus entries go to the first folder (kept between runs under target/, not committed).
-  if ! (ulimit -v 2097152; SUPERREG_FUZZ_TARGET="$t" "$bin" "${budget[@]}" -timeout=1 -rss_limit_mb=2048 \
-      -malloc_limit_mb=257 -max_len=65536 -len_control=50 -print_final_stats=1 \
+  if ! (ulimit -v 2097152; SUPERREG_FUZZ_TARGET="$t" "$bin" "${budget[@]}" -seed="$seed" -timeout=1 -rss_limit_mb=2048 \
+      -max_len=65536 -len_control=50 -print_final_stats=1 \
       -artifact_prefix="fuzz/regressions/$t/" "$work/corpus/$t" "$work/seeds/$t" "fuzz/regressions/$t") \
       >"$log" 2>&1; then
     status=1

@@ -10,7 +10,7 @@ use std::time::Duration;
 
 use numpy::ndarray::{Array1, Array2};
 use numpy::{AllowTypeChange, IntoPyArray, PyArray1, PyArray2, PyArrayLikeDyn};
-use pyo3::exceptions::{PyFileNotFoundError, PyKeyboardInterrupt, PyOSError, PyValueError};
+use pyo3::exceptions::{PyFileNotFoundError, PyKeyboardInterrupt, PyOSError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use superreg_geometry::io::read_cloud as read_file;
@@ -51,7 +51,16 @@ fn to_py(e: anyhow::Error) -> PyErr {
 /// An `(N, 3)` array-like as points, refused with a `ValueError` naming `what` when it is not
 /// `(N, 3)`, has a finite value past f32's range, or fewer than 3 finite points. Rows with a
 /// NaN or an infinity are dropped, with a `UserWarning` that counts them.
-fn points(py: Python<'_>, what: &str, a: &PyArrayLikeDyn<'_, f64, AllowTypeChange>) -> PyResult<Vec<[f32; 3]>> {
+fn points(py: Python<'_>, what: &str, obj: &Bound<'_, PyAny>) -> PyResult<Vec<[f32; 3]>> {
+    // numpy casts complex to float by dropping the imaginary part, with only a warning.
+    if let Ok(kind) = obj.getattr("dtype").and_then(|d| d.getattr("kind")) {
+        if kind.extract::<String>().is_ok_and(|k| k == "c") {
+            return Err(PyTypeError::new_err(format!(
+                "{what}: complex values are not coordinates"
+            )));
+        }
+    }
+    let a: PyArrayLikeDyn<'_, f64, AllowTypeChange> = obj.extract()?;
     let v = a.as_array();
     let shape = v.shape();
     if shape.len() != 2 || shape[1] != 3 {
@@ -253,12 +262,12 @@ impl Model {
     fn register(
         &self,
         py: Python<'_>,
-        src: PyArrayLikeDyn<'_, f64, AllowTypeChange>,
-        tgt: PyArrayLikeDyn<'_, f64, AllowTypeChange>,
+        src: &Bound<'_, PyAny>,
+        tgt: &Bound<'_, PyAny>,
         refine: Option<&str>,
         voxel: Option<f64>,
     ) -> PyResult<Registration> {
-        let (s, t) = (points(py, "src", &src)?, points(py, "tgt", &tgt)?);
+        let (s, t) = (points(py, "src", src)?, points(py, "tgt", tgt)?);
         let mut opts = RegisterOptions::for_checkpoint(&self.ck);
         match refine {
             None => {}
