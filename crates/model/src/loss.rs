@@ -25,6 +25,21 @@ pub enum TransformL1 {
     Release,
 }
 
+/// Which similarity InfoNCE trains.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FeatureLogits {
+    /// The paper: `f_x^T W f_y` with its own learned `W` ([`InfoNce`]). The matcher scores
+    /// `f_x . f_y` instead, so its weights learn only from the transformation loss through
+    /// the correspondences the filter keeps.
+    #[default]
+    Bilinear,
+    /// The matcher's own scores (`f_x . f_y` times the matcher's scale): InfoNCE is then the
+    /// cross-entropy of the global softmax's row at the true partner, so the weight that ranks
+    /// a correspondence for the top-k filter is itself trained to single out the inliers.
+    Matcher,
+}
+
 /// The losses' weights and InfoNCE radii: the `[loss]` section of a config as it is. Keys left
 /// out take the paper's values (weights 1 / 0.1 / 1); radii left out are 2 and 4 superpoint
 /// grid cells ([`LossConfig::radii`], the ModelNet and 3DMatch values).
@@ -42,6 +57,8 @@ pub struct LossConfig {
     pub positive_radius: Option<f64>,
     /// Other targets within this radius of the anchor are neither positive nor negative.
     pub negative_radius: Option<f64>,
+    /// The similarity InfoNCE trains: `bilinear` (the paper's) or `matcher`.
+    pub feature_logits: FeatureLogits,
 }
 
 impl Default for LossConfig {
@@ -53,6 +70,7 @@ impl Default for LossConfig {
             overlap_weight: 1.0,
             positive_radius: None,
             negative_radius: None,
+            feature_logits: FeatureLogits::Bilinear,
         }
     }
 }
@@ -180,12 +198,23 @@ pub fn overlap_loss(sp: &Superpoints, labels: &[Vec<f32>]) -> Tensor<1> {
     reduce::mean(Tensor::cat(parts, 0))
 }
 
+/// The similarity [`feature_loss`] trains: the paper's learned bilinear form, or the matcher's
+/// scores at its scale.
+#[derive(Clone, Copy)]
+pub enum Similarity<'a> {
+    Bilinear(&'a InfoNce),
+    Scaled(f64),
+}
+
 /// InfoNCE from source anchors to target superpoints under the ground-truth pose, averaged
 /// over anchors then over pairs (pairs without a valid anchor are skipped).
-pub fn feature_loss(nce: &InfoNce, out: &ModelOutput, poses: &[Rigid], radii: Radii) -> Tensor<1> {
+pub fn feature_loss(similarity: Similarity, out: &ModelOutput, poses: &[Rigid], radii: Radii) -> Tensor<1> {
     let device = out.src.feats.device();
-    let w = nce.w();
-    let d = w.dims()[0];
+    let d = out.src.feats.dims()[2];
+    let w = match similarity {
+        Similarity::Bilinear(nce) => Some(nce.w()),
+        Similarity::Scaled(_) => None,
+    };
     let mut parts = Vec::new();
     for (b, pose) in poses.iter().enumerate() {
         let (m, n) = (out.src.lengths[b], out.tgt.lengths[b]);
@@ -228,7 +257,11 @@ pub fn feature_loss(nce: &InfoNce, out: &ModelOutput, poses: &[Rigid], radii: Ra
             &RowGather::new(&rows, m, &device),
         );
         let ft: Tensor<2> = out.tgt.feats.clone().slice([b..b + 1, 0..n, 0..d]).squeeze_dim(0);
-        let logits = fs.matmul(w.clone()).matmul(ft.transpose()); // [A, N]
+        let logits = match (&w, similarity) {
+            (Some(w), _) => fs.matmul(w.clone()).matmul(ft.transpose()),
+            (None, Similarity::Scaled(scale)) => (fs * scale).matmul(ft.transpose()),
+            (None, Similarity::Bilinear(_)) => unreachable!("the bilinear form was taken above"),
+        }; // [A, N]
         let pos_idx = idx(positives).reshape([a, 1]);
         let pos = logits.clone().gather(1, pos_idx);
         let mask = Tensor::<2, Bool>::from_bool(TensorData::new(excluded, [a, n]), &device);
@@ -242,11 +275,22 @@ pub fn feature_loss(nce: &InfoNce, out: &ModelOutput, poses: &[Rigid], radii: Ra
     Tensor::cat(parts, 0).mean()
 }
 
-/// All losses and their weighted total.
-/// The weighted losses of a batch, InfoNCE at `radii` (see [`LossConfig::radii`]).
-pub fn losses(nce: &InfoNce, out: &ModelOutput, targets: &Targets, cfg: &LossConfig, radii: Radii) -> Losses {
+/// The weighted losses of a batch, InfoNCE at `radii` (see [`LossConfig::radii`]) on the
+/// similarity `cfg.feature_logits` names (`matcher_scale`: the matcher's score scale).
+pub fn losses(
+    nce: &InfoNce,
+    out: &ModelOutput,
+    targets: &Targets,
+    cfg: &LossConfig,
+    radii: Radii,
+    matcher_scale: f64,
+) -> Losses {
     let transform = transform_loss(out, &targets.poses, cfg.transform_l1);
-    let feature = feature_loss(nce, out, &targets.poses, radii);
+    let similarity = match cfg.feature_logits {
+        FeatureLogits::Bilinear => Similarity::Bilinear(nce),
+        FeatureLogits::Matcher => Similarity::Scaled(matcher_scale),
+    };
+    let feature = feature_loss(similarity, out, &targets.poses, radii);
     let overlap_src = overlap_loss(&out.src, &targets.src_overlap);
     let overlap_tgt = overlap_loss(&out.tgt, &targets.tgt_overlap);
     let total = transform.clone() * cfg.transform_weight

@@ -55,6 +55,11 @@ impl Default for MatcherConfig {
 }
 
 impl MatcherConfig {
+    /// The factor on `f_x . f_y` for features of width `d`: the configured scale, or 1 / sqrt(d).
+    pub fn scale_for(&self, d: usize) -> f64 {
+        self.scale.unwrap_or(1.0 / (d as f64).sqrt())
+    }
+
     /// The checks of the matcher's keys; the error names the key (`matcher.<key>`).
     pub fn validate(&self) -> Result<(), String> {
         if self.scale.is_some_and(|s| !(s.is_finite() && s > 0.0)) {
@@ -89,8 +94,7 @@ pub fn valid_mask(lengths: &[usize], len: usize, device: &Device) -> Tensor<2, B
 /// The scaled similarities `F_x F_y^T s` `[B, M, N]` before normalisation, the product in
 /// `precision`.
 pub fn scores(fx: Tensor<3>, fy: Tensor<3>, cfg: &MatcherConfig, precision: Precision) -> Tensor<3> {
-    let d = fx.dims()[2];
-    let scale = cfg.scale.unwrap_or(1.0 / (d as f64).sqrt());
+    let scale = cfg.scale_for(fx.dims()[2]);
     // Scaling the smaller operand first: M x D values, not M x N.
     matmul_abt(fx * scale, fy, precision)
 }
@@ -132,8 +136,7 @@ pub fn global_softmax_from_features(
     let Some(arith) = arith else {
         return global_softmax_correspondences(&scores(fx, fy, cfg, precision), lengths_x, lengths_y);
     };
-    let d = fx.dims()[2];
-    let scale = cfg.scale.unwrap_or(1.0 / (d as f64).sqrt());
+    let scale = cfg.scale_for(fx.dims()[2]);
     let fx = fx * scale;
     (0..lengths_x.len())
         .map(|b| {

@@ -105,6 +105,59 @@ fn the_transformation_loss_is_the_papers_l1_norm() {
     );
 }
 
+/// InfoNCE on the matcher's own similarity (`loss.feature_logits = "matcher"`) is, anchor by
+/// anchor, `-log` of the global softmax's row at the partner over the targets not excluded:
+/// checked against an f64 computation from the features, with radii that exclude nothing but
+/// the partner's neighbours beyond reach.
+#[test]
+fn infonce_on_the_matcher_scores_is_the_softmax_cross_entropy_at_the_partner() {
+    use superreg_geometry::neighbors::KdIndex;
+    use superreg_model::loss::{Radii, Similarity, feature_loss};
+    let device = superreg_model::inference_device();
+    let (cfg, pcfg) = configs();
+    let (pyr, poses) = two_pairs(&pcfg);
+    let out = cfg
+        .init(&device)
+        .forward(&to_batch(&pyr.iter().collect::<Vec<_>>(), 2, &device));
+    let radii = Radii {
+        positive: 0.3,
+        negative: 1e-6,
+    };
+    let d = out.src.feats.dims()[2];
+    let scale = 1.0 / (d as f64).sqrt();
+    let feats = |f: &Tensor<3>, b: usize, n: usize| -> Vec<Vec<f64>> {
+        let v = superreg_kernels::host::floats(f.clone().slice([b..b + 1, 0..n, 0..d]).flatten::<1>(0, 2));
+        v.chunks(d).map(|r| r.iter().map(|&x| x as f64).collect()).collect()
+    };
+    let mut per_pair = Vec::new();
+    for (b, pose) in poses.iter().enumerate() {
+        let (m, n) = (out.src.lengths[b], out.tgt.lengths[b]);
+        let (fs, ft) = (feats(&out.src.feats, b, m), feats(&out.tgt.feats, b, n));
+        let index = KdIndex::new(&out.tgt.host_points(b));
+        let mut terms = Vec::new();
+        for (i, p) in out.src.host_points(b).iter().enumerate() {
+            let Some((j, d2)) = index.nearest_one(&pose.apply_f32(p)) else {
+                continue;
+            };
+            if (d2 as f64) >= radii.positive.powi(2) {
+                continue;
+            }
+            let s: Vec<f64> = ft
+                .iter()
+                .map(|t| scale * fs[i].iter().zip(t).map(|(a, b)| a * b).sum::<f64>())
+                .collect();
+            let top = s.iter().cloned().fold(f64::MIN, f64::max);
+            let lse = top + s.iter().map(|v| (v - top).exp()).sum::<f64>().ln();
+            terms.push(lse - s[j as usize]);
+        }
+        assert!(!terms.is_empty(), "pair {b} has anchors");
+        per_pair.push(terms.iter().sum::<f64>() / terms.len() as f64);
+    }
+    let want = per_pair.iter().sum::<f64>() / per_pair.len() as f64;
+    let got = superreg_kernels::host::floats(feature_loss(Similarity::Scaled(scale), &out, &poses, radii))[0] as f64;
+    assert!((got - want).abs() < 1e-4 * want.abs().max(1.0), "{got} against {want}");
+}
+
 /// The fused inference paths (no autodiff: one-op instance norms, KPConv with its influences
 /// inside and its product fed block by block, the max pool without winners, LayerNorm in one
 /// pass, the GEMM epilogues) against the training device's ops with a backward on the same

@@ -249,6 +249,7 @@ impl Trainer {
             &targets,
             &self.cfg.loss,
             self.cfg.loss_radii(),
+            self.model.head.config.matcher.scale_for(out.src.feats.dims()[2]),
         );
         // What the step logs, gathered on the device and read once after the backward pass
         // (on a GPU every read is a synchronisation): the loss terms, the poses, the norm.

@@ -133,5 +133,6 @@ pub fn loss_of(model: &RegistrationModel, out: &ModelOutput, poses: &[Rigid]) ->
         &targets(out, poses),
         &LossConfig::default(),
         radii,
+        model.head.config.matcher.scale_for(out.src.feats.dims()[2]),
     )
 }
