@@ -142,17 +142,19 @@ impl RegistrationHead {
         sync: bool,
     ) -> HeadOutput {
         let cfg = &self.config;
-        let filter = if fx.device().is_autodiff() {
+        let training = fx.device().is_autodiff();
+        let filter = if training {
             cfg.filters.train_filter
         } else {
             cfg.filters.filter
         };
+        let matcher = cfg.matcher.in_use(training);
         let clock = std::time::Instant::now();
-        let from_scores = cfg.matcher.kind == MatcherKind::GlobalSoftmax
-            && !fx.device().is_autodiff()
+        let from_scores = matcher.kind == MatcherKind::GlobalSoftmax
+            && !training
             && superreg_kernels::backend::uses_host_kernels(&fx.device());
         let (c, all) = if from_scores {
-            let all = global_softmax_from_features(fx, fy, &cfg.matcher, self.precision, lengths_x, lengths_y);
+            let all = global_softmax_from_features(fx, fy, &matcher, self.precision, lengths_x, lengths_y);
             (None, all)
         } else {
             let c = correlation(
@@ -160,7 +162,7 @@ impl RegistrationHead {
                 fy,
                 lengths_x,
                 lengths_y,
-                &cfg.matcher,
+                &matcher,
                 self.sinkhorn.as_ref(),
                 self.precision,
             );

@@ -35,6 +35,10 @@ pub enum MatcherKind {
 #[serde(default)]
 pub struct MatcherConfig {
     pub kind: MatcherKind,
+    /// The normalisation in training; left out, `kind`. A network trained with the global
+    /// softmax infers best with the dual softmax, which also weighs each match by how much
+    /// its target prefers it back (BENCHMARKS.md, "The network alone on the demo").
+    pub train_kind: Option<MatcherKind>,
     /// Multiplies `F_x F_y^T`; `None` means `1 / sqrt(d)`.
     pub scale: Option<f64>,
     pub sinkhorn_iterations: usize,
@@ -47,6 +51,7 @@ impl Default for MatcherConfig {
     fn default() -> Self {
         Self {
             kind: MatcherKind::GlobalSoftmax,
+            train_kind: None,
             scale: None,
             sinkhorn_iterations: 3,
             sinkhorn_released_sign: false,
@@ -60,8 +65,25 @@ impl MatcherConfig {
         self.scale.unwrap_or(1.0 / (d as f64).sqrt())
     }
 
+    /// The matcher a forward pass runs: `train_kind` when `training`, else `kind`.
+    pub fn in_use(&self, training: bool) -> MatcherConfig {
+        MatcherConfig {
+            kind: match (training, self.train_kind) {
+                (true, Some(k)) => k,
+                _ => self.kind,
+            },
+            ..*self
+        }
+    }
+
     /// The checks of the matcher's keys; the error names the key (`matcher.<key>`).
     pub fn validate(&self) -> Result<(), String> {
+        let sinkhorn = |k: MatcherKind| k == MatcherKind::Sinkhorn;
+        if self.train_kind.is_some_and(|t| sinkhorn(t) != sinkhorn(self.kind)) {
+            return Err(
+                "matcher.train_kind: Sinkhorn has learned parameters, so a network trained with it infers with it and the other way round".into(),
+            );
+        }
         if self.scale.is_some_and(|s| !(s.is_finite() && s > 0.0)) {
             return Err("matcher.scale: must be a positive number".into());
         }

@@ -311,6 +311,48 @@ fn training_and_inference_have_their_own_filter() {
     }
 }
 
+/// Training and inference normalise separately: the autodiff device takes `train_kind` (here
+/// the global softmax, whose kept weights are its row maxima), inference `kind` (the dual
+/// softmax, whose weights are smaller: a product of two softmaxes). Sinkhorn's learned
+/// parameters tie both to it alike.
+#[test]
+fn training_and_inference_have_their_own_matcher() {
+    let matcher = |kind, train_kind| HeadConfig {
+        matcher: MatcherConfig {
+            kind,
+            train_kind,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let split = matcher(MatcherKind::DualSoftmax, Some(MatcherKind::GlobalSoftmax));
+    let weights = |cfg: &HeadConfig, device: &Device| {
+        let (fx, fy, px, py, _) = outlier_problem(device);
+        let out = cfg.init(0, device).forward(fx, fy, &px, &py, [&[100], &[100]], false);
+        let mut w = values(out.pairs[0].all.weights.clone());
+        w.sort_by(f32::total_cmp);
+        w
+    };
+    for device in [inference_device(), training_device()] {
+        let kind = if device.is_autodiff() {
+            MatcherKind::GlobalSoftmax
+        } else {
+            MatcherKind::DualSoftmax
+        };
+        let (got, want) = (weights(&split, &device), weights(&matcher(kind, None), &device));
+        assert!(
+            got.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-5),
+            "autodiff: {}",
+            device.is_autodiff()
+        );
+    }
+    let e = matcher(MatcherKind::Sinkhorn, Some(MatcherKind::GlobalSoftmax))
+        .matcher
+        .validate()
+        .unwrap_err();
+    assert!(e.contains("matcher.train_kind"), "{e}");
+}
+
 #[test]
 fn the_pose_is_differentiable_in_the_features() {
     let device = training_device();
