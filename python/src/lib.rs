@@ -53,12 +53,12 @@ fn to_py(e: anyhow::Error) -> PyErr {
 /// NaN or an infinity are dropped, with a `UserWarning` that counts them.
 fn points(py: Python<'_>, what: &str, obj: &Bound<'_, PyAny>) -> PyResult<Vec<[f32; 3]>> {
     // numpy casts complex to float by dropping the imaginary part, with only a warning.
-    if let Ok(kind) = obj.getattr("dtype").and_then(|d| d.getattr("kind")) {
-        if kind.extract::<String>().is_ok_and(|k| k == "c") {
-            return Err(PyTypeError::new_err(format!(
-                "{what}: complex values are not coordinates"
-            )));
-        }
+    if let Ok(kind) = obj.getattr("dtype").and_then(|d| d.getattr("kind"))
+        && kind.extract::<String>().is_ok_and(|k| k == "c")
+    {
+        return Err(PyTypeError::new_err(format!(
+            "{what}: complex values are not coordinates"
+        )));
     }
     let a: PyArrayLikeDyn<'_, f64, AllowTypeChange> = obj.extract()?;
     let v = a.as_array();
