@@ -17,7 +17,9 @@ import superreg
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 DEMO = ROOT / "configs" / "demo.toml"
-REGISTER = ROOT / "target" / "release" / "register"
+# The CLI the tests compare with, from the build `cargo test --release` left (CARGO_TARGET_DIR
+# when the build was put elsewhere, as scripts/ci-clean-clone.sh does).
+REGISTER = pathlib.Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / "release" / "register"
 TINY = {
     "dataset.train_shapes": 6,
     "dataset.val_shapes": 2,
