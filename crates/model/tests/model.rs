@@ -70,18 +70,27 @@ fn forward_shapes_losses_and_gradients_reach_every_parameter() {
     assert!(v.missing.is_empty(), "parameters without gradient: {:?}", v.missing);
 }
 
-/// The transformation loss is the paper's: per pair the L1 norm of `T_gt x_i - T_pred x_i`
-/// (summed over x, y, z) averaged over the source superpoints, summed over the pairs; the
-/// released code's reduction (a mean over the coordinates too) is a third of it.
-#[test]
-fn the_transformation_loss_is_the_papers_l1_norm() {
-    use superreg_model::loss::{TransformL1, transform_loss};
+/// The untrained network's output on the two test pairs (inference device), with their poses.
+fn untrained_forward() -> (
+    superreg_model::output::ModelOutput,
+    Vec<superreg_geometry::transform::Rigid>,
+) {
     let device = superreg_model::inference_device();
     let (cfg, pcfg) = configs();
     let (pyr, poses) = two_pairs(&pcfg);
     let out = cfg
         .init(&device)
         .forward(&to_batch(&pyr.iter().collect::<Vec<_>>(), 2, &device));
+    (out, poses)
+}
+
+/// The transformation loss is the paper's: per pair the L1 norm of `T_gt x_i - T_pred x_i`
+/// (summed over x, y, z) averaged over the source superpoints, summed over the pairs; the
+/// released code's reduction (a mean over the coordinates too) is a third of it.
+#[test]
+fn the_transformation_loss_is_the_papers_l1_norm() {
+    use superreg_model::loss::{TransformL1, transform_loss};
+    let (out, poses) = untrained_forward();
     let est = out.head.host_poses();
     let want: f64 = (0..2)
         .map(|b| {
@@ -113,12 +122,7 @@ fn the_transformation_loss_is_the_papers_l1_norm() {
 fn infonce_on_the_matcher_scores_is_the_softmax_cross_entropy_at_the_partner() {
     use superreg_geometry::neighbors::KdIndex;
     use superreg_model::loss::{Radii, Similarity, feature_loss};
-    let device = superreg_model::inference_device();
-    let (cfg, pcfg) = configs();
-    let (pyr, poses) = two_pairs(&pcfg);
-    let out = cfg
-        .init(&device)
-        .forward(&to_batch(&pyr.iter().collect::<Vec<_>>(), 2, &device));
+    let (out, poses) = untrained_forward();
     let radii = Radii {
         positive: 0.3,
         negative: 1e-6,
