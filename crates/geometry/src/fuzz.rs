@@ -13,7 +13,7 @@ use crate::cloud::PointCloud;
 use crate::io::{self, Format};
 
 /// The targets by name: the folder of their corpus under `fuzz/corpus`.
-pub const TARGETS: [&str; 12] = [
+pub const TARGETS: [&str; 13] = [
     "ply",
     "pcd",
     "text",
@@ -26,6 +26,7 @@ pub const TARGETS: [&str; 12] = [
     "info",
     "overlap",
     "lzf",
+    "depth",
 ];
 
 /// Runs the target `name` on `data`; panics on an unknown name or on a broken promise.
@@ -51,6 +52,7 @@ pub fn run(name: &str, data: &[u8]) {
             let _ = io::threedmatch::parse_overlap(data);
         }
         "lzf" => lzf(data),
+        "depth" => depth(data),
         other => panic!("no fuzz target `{other}`; the targets are {TARGETS:?}"),
     }
 }
@@ -91,6 +93,25 @@ fn off(data: &[u8]) {
         if let Ok(c) = crate::mesh::sample_surface(&mesh, 64, 0) {
             check_cloud(&c);
         }
+    }
+}
+
+/// A PNG decoded as depth readings, one a pixel, and back-projected through a camera of its size.
+fn depth(data: &[u8]) {
+    if let Ok((d, width, height)) = io::depth::decode(data) {
+        assert_eq!(d.len(), width as usize * height as usize, "one reading a pixel");
+        let camera = io::depth::Camera {
+            width,
+            height,
+            fx: 500.0,
+            fy: 500.0,
+            cx: width as f64 / 2.0,
+            cy: height as f64 / 2.0,
+            depth_scale: 1000.0,
+            depth_max: None,
+        };
+        let c = io::depth::parse(data, &camera).expect("a decodable image back-projects");
+        assert!(c.points.len() <= d.len());
     }
 }
 
@@ -281,6 +302,13 @@ pub fn seeds(name: &str) -> Vec<Vec<u8>> {
             backref.extend_from_slice(&[2, b'x', b'y', b'z', 7 << 5, 0, 2]);
             vec![seed, backref]
         }
+        "depth" => {
+            let ramp: Vec<u16> = (0..48).map(|i| 400 + 97 * i).collect();
+            vec![
+                io::depth::encode(&ramp, 8, 6),
+                io::depth::encode(&[0, 1000, 65535, 0], 2, 2),
+            ]
+        }
         other => panic!("no fuzz target `{other}`; the targets are {TARGETS:?}"),
     }
 }
@@ -415,6 +443,7 @@ mod tests {
                         let expected = u32::from_le_bytes(seed[..4].try_into().unwrap()) as usize;
                         io::lzf::decompress(&seed[4..], expected, 0).is_ok()
                     }
+                    "depth" => io::depth::decode(seed).is_ok(),
                     _ => unreachable!(),
                 };
                 assert!(ok, "seed {k} of `{name}` does not parse");

@@ -7,6 +7,7 @@ pub mod atomic;
 mod bytes;
 mod color;
 mod columns;
+pub mod depth;
 pub mod kitti;
 pub mod lzf;
 pub mod npy;
@@ -42,10 +43,13 @@ pub enum Format {
     /// face normals (fixed seed, so always the same points); a mesh without faces is its
     /// vertices.
     Off,
+    /// 16-bit grayscale PNG of depth readings, back-projected through the camera file beside
+    /// it ([`depth::Camera::for_frame`]).
+    Depth,
 }
 
 impl Format {
-    pub const ALL: [Format; 7] = [
+    pub const ALL: [Format; 8] = [
         Format::Ply,
         Format::Pcd,
         Format::Text,
@@ -53,6 +57,7 @@ impl Format {
         Format::Npy,
         Format::Pth,
         Format::Off,
+        Format::Depth,
     ];
 
     pub fn name(self) -> &'static str {
@@ -64,6 +69,7 @@ impl Format {
             Format::Npy => "npy",
             Format::Pth => "pth",
             Format::Off => "off",
+            Format::Depth => "png",
         }
     }
 
@@ -78,6 +84,7 @@ impl Format {
             "npy" => Format::Npy,
             "pth" | "pt" => Format::Pth,
             "off" => Format::Off,
+            "png" => Format::Depth,
             _ => return None,
         })
     }
@@ -100,6 +107,7 @@ impl FromStr for Format {
                 "csv" | "txt" | "text" => Some(Format::Text),
                 "kitti" => Some(Format::KittiBin),
                 "torch" => Some(Format::Pth),
+                "depth" => Some(Format::Depth),
                 _ => None,
             })
             .ok_or_else(|| {
@@ -124,6 +132,9 @@ pub fn parse_cloud(bytes: &[u8], format: Format) -> Result<PointCloud, ParseErro
         Format::Npy => npy::parse_cloud(bytes),
         Format::Pth => torch::parse_cloud(bytes),
         Format::Off => off::parse_cloud(bytes),
+        Format::Depth => Err(ParseError::whole(
+            "a depth image is read from a file, beside its camera file (depth::parse with a Camera in memory)",
+        )),
     }
 }
 
@@ -131,6 +142,10 @@ pub fn parse_cloud(bytes: &[u8], format: Format) -> Result<PointCloud, ParseErro
 pub fn read_cloud(path: &Path, format: Option<Format>) -> Result<PointCloud, Error> {
     let format = resolve_format(path, format)?;
     let bytes = read_bytes(path)?;
+    if format == Format::Depth {
+        let (camera, _) = depth::Camera::for_frame(path)?;
+        return depth::parse(&bytes, &camera).map_err(|e| e.in_file(path));
+    }
     parse_cloud(&bytes, format).map_err(|e| e.in_file(path))
 }
 
@@ -179,7 +194,7 @@ pub fn write_cloud(path: &Path, cloud: &PointCloud) -> Result<(), Error> {
 pub fn resolve_format(path: &Path, format: Option<Format>) -> Result<Format, Error> {
     format.or_else(|| Format::from_path(path)).ok_or_else(|| {
         ParseError::whole(
-            "cannot tell the format from the extension; pass --format (ply, pcd, xyz, bin, npy, pth, off)",
+            "cannot tell the format from the extension; pass --format (ply, pcd, xyz, bin, npy, pth, off, png)",
         )
         .in_file(path)
     })
