@@ -15,6 +15,7 @@ pub mod mesh;
 pub mod metrics;
 pub mod neighbors;
 pub mod overlap;
+pub mod pose_graph;
 pub mod ransac;
 pub mod scale;
 pub mod transform;
