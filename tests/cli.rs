@@ -15,6 +15,7 @@ fn run(bin: &str, args: &[&str]) -> Output {
         "bench" => env!("CARGO_BIN_EXE_bench"),
         "train" => env!("CARGO_BIN_EXE_train"),
         "register" => env!("CARGO_BIN_EXE_register"),
+        "map" => env!("CARGO_BIN_EXE_map"),
         other => panic!("unknown binary {other}"),
     };
     Command::new(exe).args(args).output().unwrap()
@@ -486,6 +487,109 @@ fn eval_and_register_agree(cfg: &superreg_train::config::Config, run_dir: &Path,
     register_outputs_and_options(&ckpt, &src, &tgt, run_dir);
     register_refuses_what_it_cannot_compute(&ckpt, &src, &tgt, run_dir);
     inspect_folders_checkpoints_and_colours(run_dir);
+    map_writes_every_output_and_refuses_bad_folders(&ckpt, &src, &tgt, run_dir);
+}
+
+/// `map` on a folder of three scans (the test pair and the target moved, one of them a depth
+/// image) writes every output with a pose for each scan and a fate for each pair; a folder of
+/// one readable scan, an output inside the scans' folder and a missing folder are refused by
+/// name, an unreadable file is named and left out.
+fn map_writes_every_output_and_refuses_bad_folders(ckpt: &Path, src: &Path, tgt: &Path, dir: &Path) {
+    use superreg_geometry::io::{depth, read_cloud, write_cloud};
+    let scans = dir.join("map-scans");
+    std::fs::create_dir_all(&scans).unwrap();
+    std::fs::copy(src, scans.join("a.ply")).unwrap();
+    let t = read_cloud(tgt, None).unwrap();
+    write_cloud(&scans.join("b.pcd"), &t).unwrap();
+    // A 4 x 3 depth frame beside its camera: 12 points on a plane 1 m away.
+    std::fs::write(scans.join("c.png"), depth::encode(&[1000; 12], 4, 3)).unwrap();
+    std::fs::write(
+        scans.join("intrinsic.json"),
+        r#"{"width": 4, "height": 3, "intrinsic_matrix": [2, 0, 0, 0, 2, 0, 1.5, 1, 1], "depth_scale": 1000}"#,
+    )
+    .unwrap();
+    std::fs::write(scans.join("broken.ply"), "ply\nnonsense").unwrap();
+    let out_dir = dir.join("map-out");
+    let out = run("map", &[s(&scans), "--checkpoint", s(ckpt), "--out", s(&out_dir)]);
+    let text = ok(&out);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("broken.ply") && err.contains("left out"), "{err}");
+    assert!(text.contains("3 scans, 3 pairs"), "{text}");
+    let poses: Value = serde_json::from_str(&std::fs::read_to_string(out_dir.join("poses.json")).unwrap()).unwrap();
+    let files: Vec<&str> = poses["scans"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["file"].as_str().unwrap())
+        .collect();
+    assert_eq!(files, ["a.ply", "b.pcd", "c.png"]);
+    let edges = poses["edges"].as_array().unwrap();
+    assert_eq!(edges.len(), 3);
+    for e in edges {
+        let status = e["status"].as_str().unwrap();
+        assert!(["kept", "pruned", "likely_wrong", "failed"].contains(&status), "{e}");
+    }
+    assert_eq!(
+        poses["scans"][0]["pose"][0][0].as_f64(),
+        Some(1.0),
+        "the first scan is the map frame"
+    );
+    let groups = poses["groups"].as_u64().unwrap() as usize;
+    let in_first = poses["scans"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|s| s["group"] == 0)
+        .count();
+    let log = std::fs::read_to_string(out_dir.join("trajectory.log")).unwrap();
+    assert_eq!(log.lines().count(), 5 * in_first, "{log}");
+    assert_eq!(
+        std::fs::read_to_string(out_dir.join("edges.csv"))
+            .unwrap()
+            .lines()
+            .count(),
+        4
+    );
+    for group in 0..groups {
+        let suffix = if group == 0 {
+            String::new()
+        } else {
+            format!("-group-{group}")
+        };
+        assert!(
+            read_cloud(&out_dir.join(format!("map{suffix}.ply")), None)
+                .unwrap()
+                .len()
+                > 0
+        );
+        assert!(out_dir.join(format!("map{suffix}.png")).is_file());
+    }
+    // Refusals, each naming what is wrong.
+    let lone = dir.join("map-lone");
+    std::fs::create_dir_all(&lone).unwrap();
+    std::fs::copy(src, lone.join("only.ply")).unwrap();
+    for (args, expected) in [
+        (
+            vec![s(&lone), "--checkpoint", s(ckpt)],
+            "at least two readable scans, found 1",
+        ),
+        (
+            vec![s(&scans), "--checkpoint", s(ckpt), "--out", s(&scans.join("out"))],
+            "inside the scans' folder",
+        ),
+        (
+            vec!["/nonexistent/scans", "--checkpoint", s(ckpt)],
+            "/nonexistent/scans",
+        ),
+    ] {
+        let out = run("map", &args);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains(expected), "{args:?}: {err}");
+    }
+    assert!(
+        !lone.with_file_name("map-lone-map").exists(),
+        "nothing written for a refused folder"
+    );
 }
 
 /// What a user's files bring that no computation can hold is refused before the work, by name:
@@ -833,7 +937,7 @@ fn train_never_loses_a_run_and_resumes_after_ctrl_c() {
 /// flag's name, a user error as one line with each cause once and no backtrace.
 #[test]
 fn every_binary_has_one_command_line_shape() {
-    for bin in ["train", "eval", "register", "inspect", "bench"] {
+    for bin in ["train", "eval", "register", "inspect", "bench", "map"] {
         let v = ok(&run(bin, &["--version"]));
         assert!(v.starts_with(&format!("{bin} 0.")), "{v}");
         let help = ok(&run(bin, &["-h"]));

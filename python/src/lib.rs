@@ -19,6 +19,8 @@ use superreg_model::inference_device;
 use superreg_train::checkpoint::{self, Checkpoint};
 use superreg_train::cli::{check_precision, message};
 use superreg_train::interrupt::{self, Interrupted};
+use superreg_train::map::outputs::{OutputOptions, check_output_folder, write_outputs};
+use superreg_train::map::{Candidates, MapOptions, MapResult, build_map, read_scans};
 use superreg_train::register::{RegisterOptions, Registration as Result_, register};
 use superreg_train::session::{EvalRequest, Split, TrainRequest, eval_run, train_run};
 
@@ -220,6 +222,33 @@ struct Model {
     path: PathBuf,
 }
 
+impl Model {
+    /// The checkpoint's registration options with `refine` ("icp", "none", None: the
+    /// checkpoint's) and `voxel` applied, each checked.
+    fn options(&self, refine: Option<&str>, voxel: Option<f64>) -> PyResult<RegisterOptions> {
+        let mut opts = RegisterOptions::for_checkpoint(&self.ck);
+        match refine {
+            None => {}
+            Some("icp") => opts.refine_icp = true,
+            Some("none") => opts.refine_icp = false,
+            Some(other) => {
+                return Err(PyValueError::new_err(format!(
+                    "refine: expected None, \"icp\" or \"none\", got {other:?}"
+                )));
+            }
+        }
+        if let Some(v) = voxel {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(PyValueError::new_err(format!(
+                    "voxel: must be a finite number above 0, got {v}"
+                )));
+            }
+            opts.voxel = Some(v);
+        }
+        Ok(opts)
+    }
+}
+
 #[pymethods]
 impl Model {
     #[new]
@@ -268,30 +297,74 @@ impl Model {
         voxel: Option<f64>,
     ) -> PyResult<Registration> {
         let (s, t) = (points(py, "src", src)?, points(py, "tgt", tgt)?);
-        let mut opts = RegisterOptions::for_checkpoint(&self.ck);
-        match refine {
-            None => {}
-            Some("icp") => opts.refine_icp = true,
-            Some("none") => opts.refine_icp = false,
-            Some(other) => {
-                return Err(PyValueError::new_err(format!(
-                    "refine: expected None, \"icp\" or \"none\", got {other:?}"
-                )));
-            }
-        }
-        if let Some(v) = voxel {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(PyValueError::new_err(format!(
-                    "voxel: must be a finite number above 0, got {v}"
-                )));
-            }
-            opts.voxel = Some(v);
-        }
+        let opts = self.options(refine, voxel)?;
         let ck = &self.ck;
         let inner = py
             .detach(|| register(&ck.config, &ck.model, &inference_device(), &s, &t, &opts))
             .map_err(to_py)?;
         Ok(Registration { inner })
+    }
+
+    /// Maps a folder of scans into one cloud as the `map` binary does and returns its result
+    /// (`poses.json`'s content: each scan's `file`, `pose` (4x4, scan into map) and `group`,
+    /// each pair's fate) as a dict; with `out`, also writes the binary's outputs there.
+    /// `sequential` treats the file order as a sequence (neighbours are odometry edges);
+    /// `refine` as in `register`.
+    #[pyo3(signature = (folder, out = None, sequential = false, window = 5, all_pairs_up_to = 40, prune_distance = None, refine = None))]
+    #[allow(clippy::too_many_arguments)]
+    fn map(
+        &self,
+        py: Python<'_>,
+        folder: PathBuf,
+        out: Option<PathBuf>,
+        sequential: bool,
+        window: usize,
+        all_pairs_up_to: usize,
+        prune_distance: Option<f64>,
+        refine: Option<&str>,
+    ) -> PyResult<Py<PyAny>> {
+        if let Some(d) = prune_distance.filter(|d| !(d.is_finite() && *d > 0.0)) {
+            return Err(PyValueError::new_err(format!(
+                "prune_distance: must be a finite number above 0, got {d}"
+            )));
+        }
+        let opts = MapOptions {
+            register: self.options(refine, None)?,
+            candidates: Candidates {
+                sequential,
+                all_pairs_up_to,
+                window,
+            },
+            prune_distance,
+        };
+        let ck = &self.ck;
+        let result = py
+            .detach(|| -> anyhow::Result<(MapResult, Vec<String>)> {
+                if let Some(o) = &out {
+                    check_output_folder(&folder, o)?;
+                }
+                let (scans, warnings) = read_scans(&folder)?;
+                let named: Vec<(&str, &[[f32; 3]])> = scans.iter().map(|(n, c)| (n.as_str(), &c.points[..])).collect();
+                let map = build_map(&ck.config, &ck.model, &inference_device(), &named, &opts)?;
+                if let Some(o) = &out {
+                    let clouds: Vec<&superreg_geometry::PointCloud> = scans.iter().map(|(_, c)| c).collect();
+                    let written = OutputOptions {
+                        voxel: None,
+                        colors: false,
+                    };
+                    write_outputs(o, &map, &clouds, &written)?;
+                }
+                Ok((map, warnings))
+            })
+            .map_err(to_py)?;
+        let (result, warnings) = result;
+        let failed = result.edges.iter().filter_map(|e| e.error.clone());
+        for w in warnings.into_iter().chain(failed) {
+            let text = std::ffi::CString::new(w).unwrap_or_default();
+            PyErr::warn(py, &py.get_type::<pyo3::exceptions::PyUserWarning>(), &text, 1)?;
+        }
+        let v = serde_json::to_value(&result).map_err(|e| PyValueError::new_err(e.to_string()))?;
+        from_json(py, &v)
     }
 
     fn __repr__(&self) -> String {

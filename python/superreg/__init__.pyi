@@ -75,6 +75,28 @@ class Model:
         checkpoint's [register] refine); voxel resamples both first, in their units. The GIL is
         released meanwhile. ValueError for arrays of the wrong shape, empty or without 3 finite
         points."""
+    def map(
+        self,
+        folder: _Path,
+        out: Optional[_Path] = None,
+        sequential: bool = False,
+        window: int = 5,
+        all_pairs_up_to: int = 40,
+        prune_distance: Optional[float] = None,
+        refine: Optional[str] = None,
+    ) -> Dict[str, Any]:
+        """Maps the scans of `folder` into one cloud as the `map` binary does and returns
+        poses.json's content (each scan's file, 4x4 pose into the map and group; each pair's
+        status, confidence and residuals); with `out`, writes the binary's outputs there.
+        ValueError for a folder without two readable scans or an `out` inside it."""
+
+def map(
+    folder: _Path,
+    checkpoint: _Path,
+    out: Optional[_Path] = None,
+    **options: Any,
+) -> Dict[str, Any]:
+    """`Model(checkpoint).map(folder, out, **options)`."""
 
 def train(
     config: Optional[_Path] = None,

@@ -97,6 +97,40 @@ def test_register_equals_the_cli_on_real_files(run, tmp_path):
         assert r.source_points.shape == (k, 3) and r.target_points.shape == (k, 3) and r.weights.shape == (k,)
 
 
+MAP = REGISTER.with_name("map")
+
+
+def test_map_equals_the_cli(run, tmp_path):
+    """`superreg.map` on a folder of three scans gives the `map` binary's poses and edges; a
+    folder of one scan and an output inside the folder raise ValueError."""
+    data = shared_data()
+    out, _ = run
+    ckpt = out / "best.ckpt"
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    desk = superreg.read_cloud(str(data / "modelnet/ModelNet40/desk/test/desk_0201.off"))[::40]
+    turn = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    for k, pts in enumerate([desk, desk @ turn.T, desk + 0.1]):
+        np.savetxt(scans / f"scan_{k}.xyz", pts)
+    got = superreg.map(str(scans), str(ckpt), out=str(tmp_path / "py-map"))
+    subprocess.run([str(MAP), str(scans), "--checkpoint", str(ckpt), "--out", str(tmp_path / "cli-map")],
+                   check=True, capture_output=True)
+    want = json.loads((tmp_path / "cli-map" / "poses.json").read_text())
+    assert [s["file"] for s in got["scans"]] == ["scan_0.xyz", "scan_1.xyz", "scan_2.xyz"]
+    for a, b in zip(got["scans"], want["scans"]):
+        np.testing.assert_allclose(np.array(a["pose"]), np.array(b["pose"]), atol=1e-9)
+        assert a["group"] == b["group"]
+    assert [e["status"] for e in got["edges"]] == [e["status"] for e in want["edges"]]
+    assert (tmp_path / "py-map" / "trajectory.log").is_file()
+    lone = tmp_path / "lone"
+    lone.mkdir()
+    np.savetxt(lone / "only.xyz", desk)
+    with pytest.raises(ValueError, match="at least two readable scans"):
+        superreg.map(str(lone), str(ckpt))
+    with pytest.raises(ValueError, match="inside the scans' folder"):
+        superreg.map(str(scans), str(ckpt), out=str(scans / "out"))
+
+
 def test_every_array_layout_gives_the_same_result(run):
     data = shared_data()
     out, _ = run

@@ -43,6 +43,7 @@ pub mod inspect;
 pub mod interrupt;
 pub mod loader;
 pub mod logging;
+pub mod map;
 pub mod orientation;
 pub mod pictures;
 pub mod pipeline;
