@@ -82,6 +82,15 @@ fn a_folder_of_real_scans_in_several_formats_trains_and_registers_in_its_own_uni
     let turn = Rigid::from_translation([0.3, -0.2, 1.0]).compose(&Rigid::from_euler_xyz(0.2, -0.1, 0.9));
     write_xyz(&root.join("more/fragment_moved.xyz"), &moved(&frag, &turn, 1.0));
     std::fs::write(root.join("README.md"), "not a cloud").unwrap();
+    // A real depth frame as the camera wrote it, beside its camera file a folder up.
+    std::fs::create_dir_all(root.join("rgbd/depth")).unwrap();
+    let frame = root.join("rgbd/depth/00000.png");
+    std::fs::copy(data.join("rgbd/depth/00000.png"), &frame).unwrap();
+    std::fs::write(
+        root.join("rgbd/camera_intrinsic.json"),
+        r#"{"width": 640, "height": 480, "intrinsic_matrix": [525, 0, 0, 0, 525, 0, 319.5, 239.5, 1]}"#,
+    )
+    .unwrap();
     // A truncated PLY among good files: skipped, and named.
     std::fs::write(root.join("broken.ply"), "ply\nformat ascii 1.0\nelement vertex 9\nproperty float x\nproperty float y\nproperty float z\nend_header\n1 2 3\n").unwrap();
 
@@ -91,7 +100,7 @@ fn a_folder_of_real_scans_in_several_formats_trains_and_registers_in_its_own_uni
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{err}");
     assert!(err.contains("broken.ply") && err.contains("skipped"), "{err}");
-    assert!(err.contains("4 under"), "four scans are read: {err}");
+    assert!(err.contains("5 under"), "five scans are read: {err}");
     let summary: Value = serde_json::from_str(&std::fs::read_to_string(run_dir.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["trained"]["pairs"], 2);
     let ckpt = run_dir.join("best.ckpt");
@@ -106,6 +115,10 @@ fn a_folder_of_real_scans_in_several_formats_trains_and_registers_in_its_own_uni
     let config = superreg_train::checkpoint::read_header(&ckpt).unwrap().1;
     assert_eq!(config.model.frames, superreg_train::config::FramesKey::Local);
     assert!(err.contains("model.frames = \"auto\""), "{err}");
+
+    // register reads the depth frame as train did.
+    let r = register_json(&frame, &frame, &ckpt);
+    assert!(r["superpoints"][0].as_u64().unwrap() > 10, "{r}");
 
     // The fragment and its moved copy, in metres, millimetres and kilometres: the same
     // superpoints and rotation, the translation in each one's units.
