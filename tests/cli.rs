@@ -557,10 +557,9 @@ fn map_writes_every_output_and_refuses_bad_folders(ckpt: &Path, src: &Path, tgt:
             format!("-group-{group}")
         };
         assert!(
-            read_cloud(&out_dir.join(format!("map{suffix}.ply")), None)
+            !read_cloud(&out_dir.join(format!("map{suffix}.ply")), None)
                 .unwrap()
-                .len()
-                > 0
+                .is_empty()
         );
         assert!(out_dir.join(format!("map{suffix}.png")).is_file());
     }

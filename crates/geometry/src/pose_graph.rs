@@ -112,16 +112,16 @@ fn groups(n: usize, edges: &[Edge]) -> Vec<usize> {
     }
     let mut label = vec![usize::MAX; n];
     let mut next = 0;
-    let mut out = vec![0; n];
-    for i in 0..n {
-        let r = root(&mut parent, i);
-        if label[r] == usize::MAX {
-            label[r] = next;
-            next += 1;
-        }
-        out[i] = label[r];
-    }
-    out
+    (0..n)
+        .map(|i| {
+            let r = root(&mut parent, i);
+            if label[r] == usize::MAX {
+                label[r] = next;
+                next += 1;
+            }
+            label[r]
+        })
+        .collect()
 }
 
 /// First poses: a maximum-weight spanning tree from each group's first scan, odometry edges

@@ -320,10 +320,13 @@ pub fn build_map(
     })
 }
 
+/// A scan and its name (its path relative to the folder).
+pub type NamedScan = (String, PointCloud);
+
 /// The scans of a folder for a map: every cloud file under it (depth PNGs beside their camera
 /// file included), named by their path relative to it. Unreadable files are skipped, each
 /// named in the returned warnings.
-pub fn read_scans(dir: &Path) -> Result<(Vec<(String, PointCloud)>, Vec<String>)> {
+pub fn read_scans(dir: &Path) -> Result<(Vec<NamedScan>, Vec<String>)> {
     if !dir.is_dir() {
         bail!("{}: not a folder", dir.display());
     }
