@@ -40,6 +40,8 @@ import time
 import numpy as np
 import open3d as o3d
 
+from own_scans_data import icp_truth
+
 FX = FY = 525.0
 CX, CY = 319.5, 239.5
 CAMERA = {"width": 640, "height": 480, "intrinsic_matrix": [FX, 0, 0, 0, FY, 0, CX, CY, 1], "depth_scale": 1000.0}
@@ -106,35 +108,6 @@ def prepare_rgbd(data, out, rng):
     save_truth(root, names, moved)
 
 
-def icp_truth(src, tgt, spacing):
-    """Multi-start point-to-plane ICP (src into tgt): the best fit, its surface share, and the
-    share of the best start ending over 10 deg from it."""
-
-    def cloud(p):
-        c = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p)).voxel_down_sample(2 * spacing)
-        c.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=8 * spacing, max_nn=30))
-        return c
-
-    s, t = cloud(src), cloud(tgt)
-    cs, ct = np.asarray(s.points).mean(0), np.asarray(t.points).mean(0)
-    runs = []
-    for yaw in range(0, 360, 30):
-        for tilt in (-60, 0, 60):
-            r = o3d.geometry.get_rotation_matrix_from_axis_angle([0, math.radians(yaw), 0]) @ \
-                o3d.geometry.get_rotation_matrix_from_axis_angle([math.radians(tilt), 0, 0])
-            m = np.eye(4)
-            m[:3, :3] = r
-            m[:3, 3] = ct - r @ cs
-            for d in (20, 8, 3):
-                m = reg.registration_icp(s, t, d * spacing, m, reg.TransformationEstimationPointToPlane(),
-                                         reg.ICPConvergenceCriteria(max_iteration=60)).transformation
-            runs.append((reg.evaluate_registration(s, t, 2 * spacing, m).fitness, np.asarray(m)))
-    runs.sort(key=lambda x: -x[0])
-    best = runs[0][1]
-    second = next((f for f, m in runs if angle(m[:3, :3].T @ best[:3, :3]) > 10), 0.0)
-    return best, runs[0][0], second
-
-
 def prepare_stanford(folder, out):
     root = os.path.join(out, "stanford")
     names, clouds = [], []
@@ -156,7 +129,7 @@ def prepare_stanford(folder, out):
     edges = []
     for a in range(len(clouds)):
         for b in range(a + 1, len(clouds)):
-            m, fit, second = icp_truth(clouds[a], clouds[b], spacing)
+            m, fit, second = icp_truth(clouds[a], clouds[b], spacing, range(0, 360, 30), (-60, 0, 60))
             unique = fit >= 2 * second
             print(f"{names[a]}-{names[b]}: surface share {fit:.3f}, next best {second:.3f}: {'unique' if unique else 'ambiguous'}")
             if unique:

@@ -304,9 +304,10 @@ def range_scans(folder, out, rng):
     pairs.save()
 
 
-def icp_truth(src, tgt, spacing):
-    """The best of 120 ICP runs (src into tgt), its surface share within two point spacings,
-    and the share of the best run ending over 10 deg from it."""
+def icp_truth(src, tgt, spacing, yaws=range(0, 360, 15), tilts=(-90, -45, 0, 45, 90)):
+    """The best of the ICP runs (src into tgt) from every yaw about the turntable's axis by
+    every tilt (120 by default), its surface share within two point spacings, and the share of
+    the best run ending over 10 deg from it."""
     reg = o3d.pipelines.registration
 
     def cloud(p):
@@ -317,8 +318,8 @@ def icp_truth(src, tgt, spacing):
     s, t = cloud(src), cloud(tgt)
     cs, ct = np.asarray(s.points).mean(0), np.asarray(t.points).mean(0)
     runs = []
-    for yaw in range(0, 360, 15):
-        for tilt in (-90, -45, 0, 45, 90):
+    for yaw in yaws:
+        for tilt in tilts:
             r = rotation_about([0, 1, 0], math.radians(yaw)) @ rotation_about([1, 0, 0], math.radians(tilt))
             m = rigid(r, ct - r @ cs)
             for d in (20, 8, 3):

@@ -527,7 +527,7 @@ fn map_writes_every_output_and_refuses_bad_folders(ckpt: &Path, src: &Path, tgt:
     assert_eq!(edges.len(), 3);
     for e in edges {
         let status = e["status"].as_str().unwrap();
-        assert!(["kept", "pruned", "likely_wrong", "failed"].contains(&status), "{e}");
+        assert!(["kept", "pruned", "failed"].contains(&status), "{e}");
     }
     assert_eq!(
         poses["scans"][0]["pose"][0][0].as_f64(),

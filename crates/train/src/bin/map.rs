@@ -109,12 +109,11 @@ fn print_table(map: &MapResult) {
     }
     let count = |s: EdgeStatus| map.edges.iter().filter(|e| e.status == s).count();
     println!(
-        "{} scans, {} pairs: {} kept, {} pruned as wrong loop closures, {} likely wrong, {} failed; {} group{} ({:.1} s)",
+        "{} scans, {} pairs: {} kept, {} pruned as disagreeing with the map, {} failed; {} group{} ({:.1} s)",
         map.scans.len(),
         map.edges.len(),
         count(EdgeStatus::Kept),
         count(EdgeStatus::Pruned),
-        count(EdgeStatus::LikelyWrong),
         count(EdgeStatus::Failed),
         map.groups,
         if map.groups == 1 { "" } else { "s" },
@@ -159,7 +158,7 @@ fn run() -> Result<()> {
     }
     if !map.isolated.is_empty() {
         tracing::warn!(
-            "{} scan(s) join no other by a confident registration, each mapped on its own: {}",
+            "{} scan(s) join no other by a kept registration, each mapped on its own: {}",
             map.isolated.len(),
             map.isolated.join(", ")
         );

@@ -1,8 +1,13 @@
 //! `map`: one aligned cloud from a folder of scans. Each candidate pair is registered as
 //! `register` registers it (the checkpoint's frame, the orientation search, ICP, the
-//! confidence); pairs the confidence calls likely wrong are left out; the rest go into a pose
-//! graph ([`superreg_geometry::pose_graph`]) weighted by their confidence, whose robust
-//! kernel prunes the confident mistakes. A folder that falls apart is mapped group by group.
+//! confidence), and every registered pair goes into a pose graph
+//! ([`superreg_geometry::pose_graph`]) weighted by its confidence, whose robust kernel prunes
+//! the pairs the others disagree with. Pairs are not dropped by the confidence's "likely
+//! wrong" flag: its threshold is one for every checkpoint, while its ranking holds within a
+//! folder (on the bunny's seven range scans every right registration had a higher confidence
+//! than every wrong one, yet 8 of the 10 right ones were flagged), so the weight keeps the
+//! ranking and the graph's consistency decides. A folder that falls apart is mapped group by
+//! group.
 //!
 //! Candidates: every pair while the folder is small (`all_pairs_up_to` scans); with
 //! `sequential` (an ordered sequence) the neighbours are odometry edges, trusted, and beyond
@@ -55,8 +60,6 @@ pub enum EdgeStatus {
     Kept,
     /// In the pose graph, pruned as disagreeing with the map.
     Pruned,
-    /// Left out: its confidence says the registration is likely wrong.
-    LikelyWrong,
     /// The registration failed (see `error`).
     Failed,
 }
@@ -71,6 +74,9 @@ pub struct EdgeReport {
     /// The registration, row-major 4x4 (absent when it failed).
     pub transform: Option<[[f64; 4]; 4]>,
     pub confidence: Option<f64>,
+    /// The confidence is below `register`'s "likely wrong" threshold (the pair still counts,
+    /// at its confidence's weight).
+    pub likely_wrong: Option<bool>,
     /// The line process at the final kernel, 0 to 1 (graph edges only).
     pub line: Option<f64>,
     /// The disagreement with the map's poses: degrees, input units (graph edges only).
@@ -167,11 +173,8 @@ fn register_edges(
                     from: i,
                     to: j,
                     odometry,
-                    status: if r.likely_wrong {
-                        EdgeStatus::LikelyWrong
-                    } else {
-                        EdgeStatus::Kept
-                    },
+                    status: EdgeStatus::Kept,
+                    likely_wrong: Some(r.likely_wrong),
                     transform: Some(r.transform),
                     confidence: Some(r.confidence),
                     line: None,
@@ -186,13 +189,14 @@ fn register_edges(
                     status: EdgeStatus::Failed,
                     transform: None,
                     confidence: None,
+                    likely_wrong: None,
                     line: None,
                     residual_deg: None,
                     residual_translation: None,
                     error: Some(format!("{} -> {}: {e:#}", scans[i].0, scans[j].0)),
                 },
             };
-            kept += (report.status == EdgeStatus::Kept) as usize;
+            kept += (report.likely_wrong == Some(false)) as usize;
             progress.set_message(format!("{kept} confident"));
             report
         })
@@ -399,13 +403,10 @@ mod tests {
             from,
             to,
             odometry: false,
-            status: if confidence < crate::confidence::LIKELY_WRONG {
-                EdgeStatus::LikelyWrong
-            } else {
-                EdgeStatus::Kept
-            },
+            status: EdgeStatus::Kept,
             transform: Some(measured.to_rows4()),
             confidence: Some(confidence),
+            likely_wrong: Some(confidence < crate::confidence::LIKELY_WRONG),
             line: None,
             residual_deg: None,
             residual_translation: None,
@@ -414,9 +415,9 @@ mod tests {
     }
 
     /// Six scans at known poses, every pair registered with a little noise, one confident
-    /// loop closure wrong by 60 deg, one pair likely wrong, one scan joined only by a pair
-    /// that failed: the map comes back within 0.5 deg, the bad closure pruned, the lone scan
-    /// a group of its own.
+    /// loop closure wrong by 60 deg, another wrong one of low confidence, one scan joined only
+    /// by a pair that failed: the map comes back within 0.5 deg, both bad closures pruned, the
+    /// lone scan a group of its own.
     #[test]
     fn a_synthetic_folder_with_a_wrong_loop_closure_maps_within_half_a_degree() {
         let truth: Vec<Rigid> = (0..6)
@@ -443,6 +444,7 @@ mod tests {
             status: EdgeStatus::Failed,
             transform: None,
             confidence: None,
+            likely_wrong: None,
             error: Some("failed".into()),
             ..report(4, 5, Rigid::identity(), 0.9)
         });
@@ -453,7 +455,7 @@ mod tests {
         };
         let s = optimize(6, &mut edges, &graph);
         assert_eq!(edges[wrong].status, EdgeStatus::Pruned);
-        assert_eq!(edges[doubtful].status, EdgeStatus::LikelyWrong);
+        assert_eq!(edges[doubtful].status, EdgeStatus::Pruned);
         assert_eq!(edges.iter().filter(|e| e.status == EdgeStatus::Kept).count(), 8);
         assert!(edges[wrong].residual_deg.unwrap() > 55.0);
         for i in 0..5 {

@@ -72,7 +72,7 @@ pub fn edges_csv(map: &MapResult) -> String {
     for e in &map.edges {
         let status = serde_json::to_value(e.status).expect("a unit enum");
         out.push_str(&format!(
-            "{},{},{},{},{},{},{},{},{},{},\"{}\"\n",
+            "{},{},{},{},{},{},{},{},{},{},{},\"{}\"\n",
             e.from,
             e.to,
             map.scans[e.from].file,
@@ -80,6 +80,7 @@ pub fn edges_csv(map: &MapResult) -> String {
             e.odometry,
             status.as_str().unwrap_or(""),
             num(e.confidence),
+            e.likely_wrong.map_or(String::new(), |w| w.to_string()),
             num(e.line),
             num(e.residual_deg),
             num(e.residual_translation),
@@ -151,11 +152,10 @@ pub fn top_view(map: &MapResult, clouds: &[&PointCloud], group: usize) -> Result
     };
     let notes: Notes = vec![(
         format!(
-            "{} of {} pairs kept, {} pruned, {} likely wrong, {} failed",
+            "{} of {} pairs kept, {} pruned, {} failed",
             count(EdgeStatus::Kept),
             map.edges.len(),
             count(EdgeStatus::Pruned),
-            count(EdgeStatus::LikelyWrong),
             count(EdgeStatus::Failed)
         ),
         [40, 40, 40],
