@@ -909,9 +909,12 @@ fn train_never_loses_a_run_and_resumes_after_ctrl_c() {
     let missing = dir.join("missing");
     assert!(!run("train", &["--resume", s(&missing)]).status.success());
     assert!(!missing.exists());
-    // The resume, from the run's own config with settings that do not change training.
-    let keep = ["training.workers=1".to_string(), "dataset.test_shapes=4".to_string()];
-    ok(&run("train", &with_sets(vec!["--resume", s(&int)], &keep)));
+    // The resume as documented, from the config the run was started with (its `model.frames =
+    // "auto"` against the checkpoint's resolved value), with settings that do not change
+    // training.
+    let mut keep = sets.clone();
+    keep.extend(["training.workers=1".to_string(), "dataset.test_shapes=4".to_string()]);
+    ok(&run("train", &with_sets(vec![cfg, "--resume", s(&int)], &keep)));
     assert_eq!(
         runs::metrics(&int),
         runs::metrics(&full),

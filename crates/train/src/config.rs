@@ -226,6 +226,17 @@ impl Config {
         cfg
     }
 
+    /// This config with its run-time choices (`model.frames = "auto"`) taken as `run` resolved
+    /// them: a run's checkpoint holds the resolved values, the config it was started from the
+    /// unresolved ones, and the two must compare equal. A value given explicitly stays.
+    pub fn resolved_as(&self, run: &Config) -> Config {
+        let mut cfg = self.clone();
+        if cfg.model.frames == FramesKey::Auto {
+            cfg.model.frames = run.model.frames;
+        }
+        cfg
+    }
+
     /// The config's splits (a `[dataset]` section is needed).
     pub fn splits(&self) -> Result<crate::datasets::Splits> {
         match &self.dataset {
@@ -421,6 +432,10 @@ mod tests {
         assert_eq!(local.with_frames_for(false).model().backbone.frames, Frames::Local);
         let again = Config::parse(&base.with_frames_for(true).to_toml()).unwrap();
         assert_eq!(again.model.frames, FramesKey::Local);
+        // The config a run started from compares equal to the run's resolved one; an explicit
+        // other value still differs.
+        assert!(base.resolved_as(&again).trajectory_mismatches(&again).is_empty());
+        assert_eq!(global.resolved_as(&again).trajectory_mismatches(&again).len(), 1);
         // A run started from a checkpoint takes that checkpoint's frames (`Trainer::start`).
         let init = Config::parse_with(OK, &["training.init=\"x.ckpt\"".into()]).unwrap();
         assert_eq!(init.with_frames_for(true).model.frames, FramesKey::Auto);

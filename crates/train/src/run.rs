@@ -103,6 +103,9 @@ pub fn resume_config(dir: &Path, given: Option<&Path>, sets: &[String]) -> Resul
         None => Config::load_with(&paths.config(), sets)?,
     };
     let (_, theirs, _) = checkpoint::read_header(&paths.last())?;
+    // "auto" values compared as the run resolved them, so the config a run was started with
+    // resumes it.
+    let cfg = cfg.resolved_as(&theirs);
     let diffs = cfg.trajectory_mismatches(&theirs);
     if !diffs.is_empty() {
         bail!(
