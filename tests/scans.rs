@@ -18,6 +18,7 @@ fn run(bin: &str, args: &[&str]) -> Output {
     let exe = match bin {
         "train" => env!("CARGO_BIN_EXE_train"),
         "register" => env!("CARGO_BIN_EXE_register"),
+        "bench" => env!("CARGO_BIN_EXE_bench"),
         other => panic!("unknown binary {other}"),
     };
     Command::new(exe).args(args).env_remove("RUST_LOG").output().unwrap()
@@ -135,6 +136,22 @@ fn a_folder_of_real_scans_in_several_formats_trains_and_registers_in_its_own_uni
     }
     let (_, base) = &results[0];
     assert_eq!(base["frame"]["rule"], "auto");
+    // bench times the pair on the grid register runs it on: the same superpoints (not a grid
+    // of one input unit, a metre here).
+    let out = run(
+        "bench",
+        &[
+            s(&run_dir.join("config.toml")),
+            s(&dir.join("a1.ply")),
+            s(&dir.join("b1.ply")),
+            "--repeat",
+            "1",
+            "--json",
+        ],
+    );
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let timed: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(timed["superpoints"], base["superpoints"]);
     for (scale, r) in &results[1..] {
         assert_eq!(r["superpoints"], base["superpoints"], "scale {scale}");
         for i in 0..3 {

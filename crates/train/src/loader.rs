@@ -13,9 +13,9 @@ use superreg_data::{PairDataset, PairSample};
 use superreg_geometry::cloud::is_finite;
 use superreg_geometry::neighbors::median_spacing;
 use superreg_geometry::overlap::overlap_masks;
-use superreg_geometry::scale::PairFrame;
 use superreg_geometry::transform::Rigid;
-use superreg_geometry::voxel::voxel_subsample;
+
+use crate::pipeline::{beyond_first_grid, first_grid};
 
 /// One batch ready for the model (all sources first, then all targets).
 #[derive(Debug, Clone)]
@@ -51,25 +51,18 @@ fn finite(points: Vec<[f32; 3]>, labels: Option<Vec<bool>>) -> (Vec<[f32; 3]>, O
 /// then recomputed geometrically on the voxel centres), otherwise as given or computed at
 /// `overlap_radius`.
 fn level0(mut s: PairSample, cfg: &PyramidConfig, overlap_radius: f32) -> Result<Level0> {
-    let (mut src, so) = finite(std::mem::take(&mut s.src), s.src_overlap.take());
-    let (mut tgt, to) = finite(std::mem::take(&mut s.tgt), s.tgt_overlap.take());
-    let mut unit = None;
-    if let Some(n) = cfg.auto_points {
-        let frame = PairFrame::auto(&src, &tgt, n).map_err(|e| anyhow!(e))?;
-        (src, tgt) = (frame.src(&src), frame.tgt(&tgt));
-        s.pose = frame.to_model(&s.pose);
-        unit = Some(frame.unit);
-    }
-    let (src, tgt, masks) = if cfg.voxelize_input {
-        (
-            voxel_subsample(&src, cfg.first_subsampling_dl),
-            voxel_subsample(&tgt, cfg.first_subsampling_dl),
-            None,
-        )
-    } else {
-        let masks = so.zip(to).filter(|(a, b)| a.len() == src.len() && b.len() == tgt.len());
-        (src, tgt, masks)
-    };
+    let (src, so) = finite(std::mem::take(&mut s.src), s.src_overlap.take());
+    let (tgt, to) = finite(std::mem::take(&mut s.tgt), s.tgt_overlap.take());
+    let (frame, src, tgt) = first_grid(cfg, &src, &tgt)?;
+    let unit = frame.map(|f| {
+        s.pose = f.to_model(&s.pose);
+        f.unit
+    });
+    // The dataset's own labels hold while the points are the given ones (framing moves them
+    // all alike); voxel centres get geometric labels.
+    let masks = so
+        .zip(to)
+        .filter(|(a, b)| !cfg.voxelize_input && a.len() == src.len() && b.len() == tgt.len());
     let (so, to) = masks.unwrap_or_else(|| overlap_masks(&src, &tgt, &s.pose, overlap_radius));
     let f = |m: &[bool]| m.iter().map(|&b| b as u8 as f32).collect::<Vec<f32>>();
     let (sl, tl) = (f(&so), f(&to));
@@ -142,10 +135,7 @@ pub fn prepare(
     cfg: &PyramidConfig,
     overlap_radius: f32,
 ) -> Result<Prepared> {
-    let level_cfg = PyramidConfig {
-        voxelize_input: false,
-        ..cfg.clone()
-    };
+    let level_cfg = beyond_first_grid(cfg);
     let mut out = Prepared {
         indices: Vec::new(),
         pyramids: Vec::new(),

@@ -5,11 +5,49 @@ use anyhow::{Result, anyhow};
 use burn::tensor::Device;
 use rayon::prelude::*;
 use superreg_data::pyramid::{Pyramid, PyramidConfig, build_pyramid, stack};
+use superreg_geometry::scale::PairFrame;
+use superreg_geometry::voxel::voxel_subsample;
 use superreg_model::Batch;
 use superreg_model::backbone::LevelInput;
 
 /// A source and a target cloud.
 pub type CloudPair<'a> = (&'a [[f32; 3]], &'a [[f32; 3]]);
+
+/// A pair on its first grid: the frame it was put in (`None`: as given) and both clouds.
+pub type FirstGrid = (Option<PairFrame>, Vec<[f32; 3]>, Vec<[f32; 3]>);
+
+/// The pair's first grid, the one rule for the loader and `bench`: with the automatic grid
+/// (`auto_points`) each cloud is first put in the pair's own frame ([`PairFrame::auto`]), in
+/// which a grid cell is one unit; then both are voxelized at `first_subsampling_dl` where
+/// the config asks (`voxelize_input`). The pyramids above it are built with
+/// [`beyond_first_grid`]. (`register` frames by its checkpoint's scale rule and voxelizes each
+/// turned source on the same grid.)
+pub fn first_grid(cfg: &PyramidConfig, src: &[[f32; 3]], tgt: &[[f32; 3]]) -> Result<FirstGrid> {
+    let frame = cfg
+        .auto_points
+        .map(|n| PairFrame::auto(src, tgt, n).map_err(|e| anyhow!(e)))
+        .transpose()?;
+    let (src, tgt) = match &frame {
+        Some(f) => (f.src(src), f.tgt(tgt)),
+        None => (src.to_vec(), tgt.to_vec()),
+    };
+    Ok(if cfg.voxelize_input {
+        let dl = cfg.first_subsampling_dl;
+        (frame, voxel_subsample(&src, dl), voxel_subsample(&tgt, dl))
+    } else {
+        (frame, src, tgt)
+    })
+}
+
+/// The pyramid settings above a first grid [`first_grid`] has made: no framing or
+/// voxelization again.
+pub fn beyond_first_grid(cfg: &PyramidConfig) -> PyramidConfig {
+    PyramidConfig {
+        voxelize_input: false,
+        auto_points: None,
+        ..cfg.clone()
+    }
+}
 
 /// Pyramids of the sources then the targets of `pairs`, in that order.
 pub fn pyramids(pairs: &[CloudPair<'_>], cfg: &PyramidConfig) -> Result<Vec<Pyramid>> {

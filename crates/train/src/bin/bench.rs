@@ -1,6 +1,9 @@
 //! `bench CONFIG SRC TGT [--precision P | --train-step] [--repeat N] [--json]` (or `--config CONFIG SRC
 //! TGT`, as in the other binaries): median time of each
-//! stage of one registration (preprocessing, backbone, transformer, head) and the peak memory. The model
+//! stage of one registration (preprocessing, backbone, transformer, head) and the peak memory.
+//! The pair is put on its first grid as training puts it (`pipeline::first_grid`: with the
+//! automatic grid, in the pair's own frame, a grid cell one unit), so it is timed at the size
+//! `register` runs it at. The model
 //! has the config's architecture with seeded random weights: speed does not depend on them.
 //! On a GPU backend it also reports the device memory's high-water mark.
 //!
@@ -32,7 +35,7 @@ use superreg_model::{BACKEND, inference_device};
 use superreg_train::cli::{check_precision, count, flag_sets};
 use superreg_train::config::Config;
 use superreg_train::loader::prepare;
-use superreg_train::pipeline::{batch, pyramids};
+use superreg_train::pipeline::{batch, beyond_first_grid, first_grid, pyramids};
 use superreg_train::trainer::Trainer;
 
 #[derive(Parser)]
@@ -248,12 +251,14 @@ fn run() -> Result<()> {
     }
     let model = cfg.model().init(&device);
     let pcfg = cfg.pyramid();
+    let levels = beyond_first_grid(&pcfg);
     let (mut pre, mut bb, mut tr, mut hd, mut total) = (vec![], vec![], vec![], vec![], vec![]);
     let mut hm = vec![];
     let mut superpoints = [0usize; 2];
     for run in 0..=args.repeat {
         let start = Instant::now();
-        let pyr = pyramids(&[(&src, &tgt)], &pcfg)?;
+        let (_, s, t) = first_grid(&pcfg, &src, &tgt)?;
+        let pyr = pyramids(&[(&s, &t)], &levels)?;
         let b = batch(&pyr, &device);
         let prep = start.elapsed().as_secs_f64();
         let mut st = StageTimes::default();
