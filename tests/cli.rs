@@ -390,6 +390,29 @@ fn eval_and_register_agree(cfg: &superreg_train::config::Config, run_dir: &Path,
         summary["trained"]["network"]["success_rate"]
     );
     assert!(report["time_per_pair"]["refine"].as_f64().unwrap() > 0.0);
+    // The network alone, computed beside the pipeline (top-k on the host, in f64), equals the
+    // network run with the paper's inference itself (the model's own top-k Kabsch).
+    let paper: Value = serde_json::from_str(&ok(&run(
+        "eval",
+        &[
+            s(&cfg_file),
+            "--checkpoint",
+            s(&ckpt),
+            "--filter",
+            "top_k",
+            "--set",
+            "register.refine=\"none\"",
+            "--json",
+        ],
+    )))
+    .unwrap();
+    let (alone, itself) = (&report["network_top_k"], &paper["summary"]);
+    assert_eq!(alone["success_rate"], itself["success_rate"], "{alone} {itself}");
+    for key in ["rre_mean", "rte_mean"] {
+        let (a, b) = (alone[key].as_f64().unwrap(), itself[key].as_f64().unwrap());
+        assert!((a - b).abs() < 1e-3 * b.max(1.0), "{key}: {a} vs {b}");
+    }
+    assert_eq!(summary["trained"]["network_top_k"]["pairs"], 3);
     assert!(
         report["protocol"]["chamfer_distance"].as_f64().unwrap() >= 0.0,
         "{report}"

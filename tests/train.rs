@@ -226,3 +226,37 @@ fn a_run_from_training_init_is_scored_against_its_start() {
     assert!(resumed["untrained"].is_null(), "{resumed}");
     assert_eq!(resumed["trained"], summary["trained"]);
 }
+
+/// The guard on the network's own registering: the demo recipe, two of its eight epochs,
+/// validated on its 256 pairs. The network alone with the paper's inference (the top-15 %
+/// weighted Kabsch, no RANSAC, no ICP) registered 37.1 % of them (seed 0) and 33.2 % (seed
+/// 1) on an AMD EPYC Zen 5, where the untrained network registers 0-0.5 %; the floor of 25 %
+/// leaves room for other CPUs' rounding, not for a change that stops the network learning to
+/// register on its own. An accuracy test: nothing in it is timed.
+#[test]
+fn the_demo_network_registers_on_its_own_after_two_epochs() {
+    let dir = common::temp_dir("demo-guard");
+    let req = superreg_train::session::TrainRequest {
+        config: Some(Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/demo.toml")),
+        sets: vec!["training.epochs=2".into(), "training.validate_every=2".into()],
+        out: Some(dir.join("run")),
+        overwrite: false,
+        resume: None,
+    };
+    let (_, summary) = superreg_train::session::train_run(&req).unwrap();
+    let metrics = runs::metrics(&dir.join("run"));
+    let val = metrics
+        .iter()
+        .rev()
+        .find_map(|m| m.get("val"))
+        .expect("a validation line");
+    let alone = val["network_top_k"]["success_rate"].as_f64().unwrap();
+    assert_eq!(val["network_top_k"]["pairs"], 256);
+    assert!(
+        alone >= 0.25,
+        "the network alone registers {:.1} % of the validation pairs",
+        100.0 * alone
+    );
+    let untrained = summary["untrained"]["network_top_k"]["success_rate"].as_f64().unwrap();
+    assert!(untrained < 0.05, "{untrained}");
+}

@@ -40,6 +40,39 @@ pub fn evaluate(
     Ok(Scores::of(&records, cfg.register.refines()))
 }
 
+/// Pair `b`'s pose by the paper's inference from the network's correspondences: the top
+/// `matcher.top_k_fraction` by weight (at least `min_keep`) into the weighted Kabsch (f64),
+/// whatever filter the config infers with. A degenerate set gives the identity.
+fn paper_pose(cfg: &Config, o: &superreg_model::output::ModelOutput, b: usize) -> Rigid {
+    let all = &o.head.pairs[b].all;
+    let (src, tgt) = all.host_indices();
+    let weights = superreg_kernels::host::floats(all.weights.clone());
+    let f = &cfg.head.filters;
+    let count = superreg_model::filter::top_k_count(weights.len(), f.top_k_fraction, f.min_keep);
+    let mut order: Vec<usize> = (0..weights.len()).collect();
+    order.sort_by(|&a, &c| weights[c].total_cmp(&weights[a]));
+    order.truncate(count);
+    let (sp, tp) = (o.src.host_points(b), o.tgt.host_points(b));
+    let point = |p: [f32; 3]| p.map(|v| v as f64);
+    let a: Vec<[f64; 3]> = order.iter().map(|&k| point(sp[src[k] as usize])).collect();
+    let c: Vec<[f64; 3]> = order.iter().map(|&k| point(tp[tgt[k] as usize])).collect();
+    let w: Vec<f64> = order.iter().map(|&k| weights[k] as f64).collect();
+    superreg_geometry::weighted_kabsch(&a, &c, &w).unwrap_or_else(|_| Rigid::identity())
+}
+
+/// The config's inference in words: the filter, then the refinement.
+fn pipeline_name(cfg: &Config) -> String {
+    let filter = match cfg.head.filters.filter {
+        superreg_model::filter::Filter::TopK => "top-k weighted Kabsch",
+        superreg_model::filter::Filter::None => "weighted Kabsch on every correspondence",
+        superreg_model::filter::Filter::Ransac => "RANSAC on the correspondences",
+    };
+    match cfg.register.refine {
+        Refine::Icp => format!("{filter}, then ICP"),
+        Refine::None => filter.to_string(),
+    }
+}
+
 /// Registers every pair of `dataset` and records it (in index order).
 pub fn run_pairs(
     cfg: &Config,
@@ -90,8 +123,10 @@ pub fn run_pairs(
                 })
                 .collect();
             let refine_seconds = clock.elapsed().as_secs_f64();
+            let top_k: Vec<Rigid> = (0..n).map(|b| paper_pose(cfg, &o, b)).collect();
             let scored = score(&cfg.evaluation, &p.indices, &est, &p.poses);
             let net_scored = score(&cfg.evaluation, &p.indices, &net, &p.poses);
+            let top_k_scored = score(&cfg.evaluation, &p.indices, &top_k, &p.poses);
             let n = n as f64;
             for (b, r) in scored.into_iter().enumerate() {
                 let m = &o.head.pairs[b].kept;
@@ -122,6 +157,7 @@ pub fn run_pairs(
                     rte: r.rte,
                     success: r.success,
                     net: net_scored[b],
+                    top_k: top_k_scored[b],
                     kept: s.len(),
                     mean_weight: w.iter().map(|&v| v as f64).sum::<f64>() / w.len().max(1) as f64,
                     inlier_ratio: inlier_ratio(&s, &t, &p.poses[b], INLIER_DISTANCE),
@@ -240,14 +276,23 @@ pub fn assemble(
         test_split,
     };
     let (protocol, lines) = section.benchmark().report(&input)?;
-    let Scores { summary, network } = Scores::of(records, cfg.register.refines());
+    let Scores {
+        summary,
+        network,
+        network_top_k,
+    } = Scores::of(records, cfg.register.refines());
     let times = mean_times(records);
     let mut table = format!(
-        "{} pairs: success {:.1} % (RRE < {} deg, RTE < {}), mean RRE {:.3} deg, mean RTE {:.4}\n",
+        "{} pairs, success at RRE < {} deg and RTE < {}:\nthe network alone (the paper's top-{:.0} % weighted Kabsch): success {:.1} %, mean RRE {:.3} deg, mean RTE {:.4}\nthe pipeline ({}): success {:.1} %, mean RRE {:.3} deg, mean RTE {:.4}\n",
         summary.pairs,
-        100.0 * summary.success_rate,
         cfg.evaluation.success_rre_deg,
         cfg.evaluation.success_rte,
+        100.0 * cfg.head.filters.top_k_fraction,
+        100.0 * network_top_k.success_rate,
+        network_top_k.rre_mean,
+        network_top_k.rte_mean,
+        pipeline_name(cfg),
+        100.0 * summary.success_rate,
         summary.rre_mean,
         summary.rte_mean
     );
@@ -266,6 +311,7 @@ pub fn assemble(
     );
     let json = json!({
         "dataset": cfg.dataset.as_ref().map(|d| d.name()),
+        "network_top_k": network_top_k,
         "summary": summary,
         "network_summary": network,
         "protocol": protocol,

@@ -46,9 +46,13 @@ pub struct Summary {
     pub rte_mean: f64,
 }
 
-/// The summary of a split, and with `[register] refine` the network's own estimates' too.
+/// The summary of a split (the config's whole pipeline), with `[register] refine` the
+/// network's own estimates' too, and always the network alone with the paper's inference.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Scores {
+    /// The network alone as the paper infers: the top `matcher.top_k_fraction` of its
+    /// correspondences by weight into the weighted Kabsch, nothing after it.
+    pub network_top_k: Summary,
     #[serde(flatten)]
     pub summary: Summary,
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -60,10 +64,29 @@ impl Scores {
     pub fn of(records: &[PairRecord], refined: bool) -> Scores {
         let results: Vec<PairResult> = records.iter().map(PairRecord::result).collect();
         let network: Vec<PairResult> = records.iter().map(|r| r.net).collect();
+        let top_k: Vec<PairResult> = records.iter().map(|r| r.top_k).collect();
         Scores {
             summary: summarise(&results),
             network: refined.then(|| summarise(&network)),
+            network_top_k: summarise(&top_k),
         }
+    }
+
+    /// One line leading with the network alone, the pipeline beside it.
+    pub fn line(&self) -> String {
+        let t = &self.network_top_k;
+        let mut out = format!(
+            "the network alone (top-k weighted Kabsch) {:.1} % (RRE {:.2} deg); the pipeline {:.1} % (RRE {:.2} deg, RTE {:.4})",
+            100.0 * t.success_rate,
+            t.rre_mean,
+            100.0 * self.summary.success_rate,
+            self.summary.rre_mean,
+            self.summary.rte_mean
+        );
+        if let Some(n) = self.network {
+            out += &format!(", its network's estimate before ICP {:.1} %", 100.0 * n.success_rate);
+        }
+        out
     }
 }
 
@@ -119,6 +142,8 @@ pub struct PairRecord {
     /// The network's own estimate scored before any refinement (the same as above without
     /// `[register] refine`).
     pub net: PairResult,
+    /// The network alone with the paper's inference (see [`Scores::network_top_k`]).
+    pub top_k: PairResult,
     /// Correspondences used for the pose, their mean weight and their inlier ratio at
     /// `INLIER_DISTANCE` under the ground truth.
     pub kept: usize,

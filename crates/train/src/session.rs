@@ -120,35 +120,22 @@ pub fn train_run(req: &TrainRequest) -> Result<(PathBuf, Value)> {
     let path = paths.summary();
     superreg_geometry::io::atomic::write_atomic(&path, serde_json::to_string_pretty(&summary)?.as_bytes())
         .with_context(|| format!("{}: cannot write", path.display()))?;
-    if let Some(n) = trained.network {
-        tracing::info!(
-            "test split, the network's own estimates (before ICP): success {:.1} %, mean RRE {:.2} deg, mean RTE {:.4}",
-            100.0 * n.success_rate,
-            n.rre_mean,
-            n.rte_mean
-        );
-    }
-    let trained = trained.summary;
     let before = untrained.map_or(String::new(), |u| {
-        let u = u.summary;
         let from = if cfg.training.init.is_some() {
             "from training.init"
         } else {
             "untrained"
         };
         format!(
-            " ({from}: success {:.1} %, mean RRE {:.2} deg, mean RTE {:.4})",
-            100.0 * u.success_rate,
-            u.rre_mean,
-            u.rte_mean
+            "; {from}: the network alone {:.1} %, the pipeline {:.1} %",
+            100.0 * u.network_top_k.success_rate,
+            100.0 * u.summary.success_rate
         )
     });
     tracing::info!(
-        "test split ({} pairs): success {:.1} %, mean RRE {:.2} deg, mean RTE {:.4}{before}",
-        trained.pairs,
-        100.0 * trained.success_rate,
-        trained.rre_mean,
-        trained.rte_mean
+        "test split ({} pairs): {}{before}",
+        trained.summary.pairs,
+        trained.line()
     );
     Ok((path, summary))
 }

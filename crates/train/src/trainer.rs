@@ -415,20 +415,7 @@ fn validate_epoch(
         "validate",
     )?;
     let p = &mut trainer.position;
-    let network = v.network.map_or(String::new(), |n| {
-        format!(
-            " (the network's own: {:.1} %, RRE {:.2} deg)",
-            100.0 * n.success_rate,
-            n.rre_mean
-        )
-    });
-    tracing::info!(
-        "epoch {}: validation success {:.1} %, RRE {:.2} deg, RTE {:.4}{network}",
-        p.epoch,
-        100.0 * v.summary.success_rate,
-        v.summary.rre_mean,
-        v.summary.rte_mean
-    );
+    tracing::info!("epoch {}: validation: {}", p.epoch, v.line());
     append(&paths.metrics(), json!({"step": p.step, "epoch": p.epoch, "val": v}))?;
     if p.best_success.is_none_or(|b| v.summary.success_rate > b) {
         p.best_success = Some(v.summary.success_rate);
