@@ -229,10 +229,10 @@ fn a_run_from_training_init_is_scored_against_its_start() {
 
 /// The guard on the network's own registering: the demo recipe, two of its eight epochs,
 /// validated on its 256 pairs. The network alone with the paper's inference (the top-15 %
-/// weighted Kabsch, no RANSAC, no ICP) registered 37.1 % of them (seed 0) and 33.2 % (seed
-/// 1) on an AMD EPYC Zen 5, where the untrained network registers 0-0.5 %; the floor of 25 %
-/// leaves room for other CPUs' rounding, not for a change that stops the network learning to
-/// register on its own. An accuracy test: nothing in it is timed.
+/// weighted Kabsch, no RANSAC, no ICP) registered 37.1 % of them with seed 0 and 33.2 % with
+/// seed 1 on an AMD EPYC Zen 5, where the untrained network registers 0-0.5 %; the floor of
+/// 25 % leaves room for other CPUs' rounding, not for a change that stops the network
+/// learning to register on its own. An accuracy test: nothing in it is timed.
 #[test]
 fn the_demo_network_registers_on_its_own_after_two_epochs() {
     let dir = common::temp_dir("demo-guard");
