@@ -232,7 +232,8 @@ fn a_run_from_training_init_is_scored_against_its_start() {
 /// weighted Kabsch, no RANSAC, no ICP) registered 37.1 % of them with seed 0 and 33.2 % with
 /// seed 1 on an AMD EPYC Zen 5, where the untrained network registers 0-0.5 %; the floor of
 /// 25 % leaves room for other CPUs' rounding, not for a change that stops the network
-/// learning to register on its own. An accuracy test: nothing in it is timed.
+/// learning to register on its own. The run's confidence fit is judged on the test pairs too
+/// (AUROC, Brier score, reliability). An accuracy test: nothing in it is timed.
 #[test]
 fn the_demo_network_registers_on_its_own_after_two_epochs() {
     let dir = common::temp_dir("demo-guard");
@@ -259,4 +260,23 @@ fn the_demo_network_registers_on_its_own_after_two_epochs() {
     );
     let untrained = summary["untrained"]["network_top_k"]["success_rate"].as_f64().unwrap();
     assert!(untrained < 0.05, "{untrained}");
+    // The run's own confidence: fit on its 256 validation pairs (registered as `register`
+    // does), stored in best.ckpt, judged on the 200 test pairs no fit has seen.
+    let confidence = &summary["confidence"];
+    assert_eq!(confidence["fit"]["pairs"], 256, "{confidence}");
+    let test = &confidence["test"];
+    assert_eq!(test["pairs"], 200);
+    assert!(test["auroc"].as_f64().unwrap() >= 0.9, "{test}");
+    assert!(test["brier"].as_f64().unwrap() <= 0.1, "{test}");
+    for bin in test["reliability"].as_array().unwrap() {
+        if bin["pairs"].as_u64().unwrap() >= 20 {
+            let gap = (bin["confidence"].as_f64().unwrap() - bin["observed"].as_f64().unwrap()).abs();
+            assert!(gap <= 0.1, "{bin}");
+        }
+    }
+    let header = superreg_train::checkpoint::read_header(&dir.join("run/best.ckpt"))
+        .unwrap()
+        .0;
+    let stored = header.calibration.expect("best.ckpt holds the fit");
+    assert_eq!(serde_json::to_value(&stored).unwrap(), confidence["fit"]);
 }

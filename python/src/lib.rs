@@ -263,6 +263,7 @@ impl Model {
                 let device = inference_device();
                 check_precision(Some(p), &device)?;
                 let mut ck = checkpoint::load(&checkpoint, &device)?;
+                checkpoint::warn_without_calibration(&ck, &checkpoint);
                 ck.model = ck.model.with_precision(p);
                 ck.config.model.precision = p;
                 Ok(ck)

@@ -18,6 +18,7 @@ use serde::{Deserialize, Serialize};
 use superreg_geometry::io::atomic::write_atomic;
 use superreg_model::RegistrationModel;
 
+use crate::calibration::Calibration;
 use crate::config::Config;
 use crate::loader::DataScale;
 
@@ -115,6 +116,10 @@ pub struct Header {
     /// The git commit the writing binary was built from (`unknown` outside a checkout).
     #[serde(default)]
     pub commit: String,
+    /// The confidence's own fit, made by `train` on the run's validation pairs (absent: the
+    /// global fit).
+    #[serde(default)]
+    pub calibration: Option<Calibration>,
 }
 
 impl Position {
@@ -146,6 +151,7 @@ impl Header {
             backend: superreg_model::BACKEND.to_string(),
             package_version: env!("CARGO_PKG_VERSION").to_string(),
             commit: env!("SUPERREG_COMMIT").to_string(),
+            calibration: None,
         }
     }
 }
@@ -243,6 +249,35 @@ fn assemble(header: &Header, model: &[u8], optimizer: &[u8]) -> Vec<u8> {
     block(&mut out, model);
     block(&mut out, optimizer);
     out
+}
+
+/// Says, for a checkpoint a user registers with, when it has no confidence fit of its own.
+pub fn warn_without_calibration(ck: &Checkpoint, path: &Path) {
+    if ck.header.calibration.is_none() {
+        tracing::warn!(
+            "{}: no confidence fit of its own (written before train made one): its confidences come from the global fit, shared by every checkpoint",
+            path.display()
+        );
+    }
+}
+
+/// Stores `calibration` in the checkpoint at `path` (atomically; the records untouched).
+pub fn set_calibration(path: &Path, calibration: &Calibration) -> Result<()> {
+    let bytes = std::fs::read(path).with_context(|| format!("{}: cannot read the checkpoint", path.display()))?;
+    let parts = parse_parts(&bytes, path)?;
+    if parts.header.format_version != FORMAT_VERSION {
+        bail!(
+            "{}: a version {} checkpoint; only this build's own ({FORMAT_VERSION}) take a calibration",
+            path.display(),
+            parts.header.format_version
+        );
+    }
+    let header = Header {
+        calibration: Some(calibration.clone()),
+        ..parts.header
+    };
+    write_atomic(path, &assemble(&header, parts.model, parts.optimizer))
+        .with_context(|| format!("{}: cannot write the checkpoint", path.display()))
 }
 
 /// A checkpoint container of `cfg` around the given record bytes, at step 0 (the fuzz seeds).

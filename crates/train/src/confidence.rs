@@ -5,7 +5,8 @@
 //! *consistent with the evidence the network gave*: the share of its strongest matches that the
 //! estimate maps onto their partners (a wrong pose agrees with few of them), and the share of the
 //! source that lands on the target surface within one grid cell, scale-relative. The figures and
-//! the calibration are in BENCHMARKS.md ("Issue 24: confidence").
+//! the calibration are in BENCHMARKS.md ("Issue 24: confidence"); each checkpoint's own fit of
+//! the logistic model is [`crate::calibration`]'s.
 
 use serde::Serialize;
 use superreg_geometry::neighbors::KdIndex;
@@ -61,23 +62,13 @@ pub fn surface_fit(src: &[[f32; 3]], tgt: &[[f32; 3]], pose: &Rigid, threshold: 
     (n as f64 / src.len() as f64, rms)
 }
 
-/// The logistic model's weights on (agreement, inlier ratio, residual in grid cells) and its
-/// bias: `scripts/confidence.py fit` on 256 demo validation pairs (the demo checkpoint) and the
-/// 24 object views, 30 room pairs and 12 sweep pairs of the own-scans benchmark (their
-/// checkpoints), each set weighted equally (BENCHMARKS.md, "Issue 24: confidence").
-const WEIGHTS: [f64; 3] = [23.95, 1.07, -6.49];
-const BIAS: f64 = 0.18;
-
-/// The probability that the result is right, from 0 to 1: a logistic model of the evidence,
-/// scale-free (shares, and the residual over the grid cell) so that one calibration serves
-/// every checkpoint.
+/// The probability that the result is right under the global fit, from 0 to 1 (a checkpoint's
+/// own fit: [`crate::calibration`]).
 pub fn confidence(e: &Evidence) -> f64 {
-    let residual = if e.cell > 0.0 { e.residual / e.cell } else { 1.0 };
-    let z = WEIGHTS[0] * e.agreement + WEIGHTS[1] * e.inlier_ratio + WEIGHTS[2] * residual + BIAS;
-    1.0 / (1.0 + (-z).exp())
+    crate::calibration::Calibration::global().probability(e)
 }
 
-/// Below this confidence a result is reported as likely wrong.
+/// Below this confidence the global fit reports a result as likely wrong.
 pub const LIKELY_WRONG: f64 = 0.5;
 
 /// Area under the ROC curve of `scores` for telling `positives` apart (the probability that a

@@ -249,6 +249,13 @@ pub fn render_checkpoint(c: &CheckpointInspection) -> String {
 "
         }
     }
+    s += &match &h.calibration {
+        Some(cal) => format!(
+            "  confidence  its own fit on {}: weights {:.2} (agreement), {:.2} (surface share), {:.2} (residual in cells), bias {:.2}; likely wrong below {:.3}\n",
+            cal.fit_on, cal.weights[0], cal.weights[1], cal.weights[2], cal.bias, cal.likely_wrong_below
+        ),
+        None => "  confidence  the global fit (no fit of its own)\n".to_string(),
+    };
     if let Some(v) = c.last_validation.as_ref().and_then(|l| l.get("val")) {
         let f = |k: &str| v.get(k).and_then(|x| x.as_f64()).unwrap_or(f64::NAN);
         s += &format!(

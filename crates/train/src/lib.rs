@@ -33,11 +33,13 @@ fn keep_freed_mimalloc_memory() {
 }
 
 pub mod benchmark;
+pub mod calibration;
 pub mod checkpoint;
 pub mod cli;
 pub mod confidence;
 pub mod config;
 pub mod datasets;
+pub mod fit_confidence;
 pub mod fuzz;
 pub mod inspect;
 pub mod interrupt;

@@ -17,7 +17,8 @@ use superreg_geometry::voxel::voxel_subsample;
 use superreg_model::RegistrationModel;
 use superreg_model::model::StageTimes;
 
-use crate::confidence::{Evidence, LIKELY_WRONG, agreeing, confidence, surface_fit};
+use crate::calibration::Calibration;
+use crate::confidence::{Evidence, agreeing, surface_fit};
 use crate::config::{Config, Refine};
 use crate::inspect::density_hint;
 use crate::loader::DataScale;
@@ -103,6 +104,8 @@ pub struct RegisterOptions {
     /// The median spacing of the training clouds in model units, when the checkpoint records
     /// it (density warnings compare with it).
     pub training_spacing: Option<f64>,
+    /// The confidence's fit: the checkpoint's own, else the global one.
+    pub calibration: Calibration,
 }
 
 impl RegisterOptions {
@@ -121,6 +124,7 @@ impl RegisterOptions {
             cube_search: trained_on.is_some_and(|t| t.cube_search),
             vote: ck.header.position.best_network_success.unwrap_or(1.0).clamp(0.0, 1.0),
             training_spacing: trained_on.map(|t| t.scale.spacing),
+            calibration: ck.header.calibration.clone().unwrap_or_else(Calibration::global),
         }
     }
 }
@@ -163,7 +167,7 @@ pub struct Registration {
     pub predicted_overlap: [f64; 2],
     /// How far the result can be trusted, 0 to 1 ([`crate::confidence`]).
     pub confidence: f64,
-    /// The confidence is below [`LIKELY_WRONG`].
+    /// The confidence is below the calibration's `likely_wrong_below`.
     pub likely_wrong: bool,
     /// The figures behind the confidence, for the final transform.
     pub evidence: Evidence,
@@ -549,9 +553,9 @@ pub fn register(
             ki.len()
         ));
     }
-    let confidence = confidence(&evidence);
+    let confidence = opts.calibration.probability(&evidence);
     // A NaN confidence is no evidence either way: likely wrong.
-    let likely_wrong = confidence.is_nan() || confidence < LIKELY_WRONG;
+    let likely_wrong = confidence.is_nan() || confidence < opts.calibration.likely_wrong_below;
     if likely_wrong {
         warnings.push(format!(
             "confidence {confidence:.2}: the result is likely wrong (only {:.0} % of the strongest matches agree with it)",
@@ -662,6 +666,7 @@ mod tests {
             cube_search: false,
             vote: 1.0,
             training_spacing: None,
+            calibration: Calibration::global(),
         };
         for (scale, small, large) in [(ScaleRule::Extent, 1.0, 1e3), (spacing, 1e-3, 1e3)] {
             let opts = opts(scale);

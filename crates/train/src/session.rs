@@ -14,6 +14,7 @@ use crate::benchmark::{assemble, export_pairs, run_pairs, write_outputs};
 use crate::checkpoint;
 use crate::cli::check_precision;
 use crate::config::Config;
+use crate::fit_confidence::fit_and_judge;
 use crate::interrupt::{self, Interrupted};
 use crate::progress::Progress;
 use crate::run::{RunPaths, claim_new, resume_config};
@@ -96,6 +97,21 @@ pub fn train_run(req: &TrainRequest) -> Result<(PathBuf, Value)> {
         .transpose()?;
     let best = checkpoint::load(&paths.best(), &device)?;
     let trained = validate(&cfg, &best.model, s.test.as_ref(), s.overlap_radius, "test")?;
+    let confidence = fit_and_judge(&paths.best(), s.val.as_ref(), s.test.as_ref(), &device)?;
+    let t = &confidence.test;
+    tracing::info!(
+        "confidence on the test split ({} of {} right): AUROC {}, Brier {:.3}; {} flagged likely wrong, {} of them wrong ({})",
+        t.right,
+        t.pairs,
+        t.auroc.map_or("-".into(), |a| format!("{a:.3}")),
+        t.brier,
+        t.flagged,
+        t.flag_precision.map_or("-".into(), |p| format!("{:.0} %", 100.0 * p)),
+        confidence
+            .fit
+            .as_ref()
+            .map_or("the global fit".into(), |c| c.fit_on.clone())
+    );
     if interrupt::requested() {
         return Err(Interrupted {
             run_dir: run_dir.clone(),
@@ -110,6 +126,7 @@ pub fn train_run(req: &TrainRequest) -> Result<(PathBuf, Value)> {
         "untrained": untrained,
         "init": cfg.training.init.as_ref().map(|p| p.display().to_string()),
         "trained": trained,
+        "confidence": confidence,
         // The whole run's time, over every session of it, and this session's final scoring.
         "seconds": trained_seconds + scoring.elapsed().as_secs_f64(),
         "session_seconds": start.elapsed().as_secs_f64(),

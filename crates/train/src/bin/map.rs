@@ -134,6 +134,7 @@ fn run() -> Result<()> {
     }
     let device = inference_device();
     let mut ck = checkpoint::load(&args.checkpoint, &device)?;
+    checkpoint::warn_without_calibration(&ck, &args.checkpoint);
     if !args.sets.is_empty() {
         let given = Config::parse_with(&ck.config.to_toml(), &args.sets).context("invalid --set value")?;
         ck.apply_settings(&given)?;

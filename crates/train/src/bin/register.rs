@@ -208,6 +208,7 @@ fn run() -> Result<()> {
     let device = inference_device();
     check_precision(args.precision, &device)?;
     let mut ck = checkpoint::load(&args.checkpoint, &device)?;
+    checkpoint::warn_without_calibration(&ck, &args.checkpoint);
     let mut sets = flag_sets(args.matcher.as_deref(), args.filter.as_deref(), args.precision);
     sets.extend(args.sets.iter().cloned());
     if !sets.is_empty() {

@@ -1,0 +1,105 @@
+//! The end of a training run: its checkpoint's own confidence. The run's validation pairs are
+//! registered as `register` registers a user's pair (the checkpoint's scale rule, orientation
+//! search and ICP), the logistic model of their evidence is fit on them
+//! ([`crate::calibration::fit`]) and stored in `best.ckpt`; the test pairs, which neither the
+//! fit nor the checkpoint's choice has seen, are registered the same way to judge it.
+
+use std::path::Path;
+
+use anyhow::Result;
+use burn::tensor::Device;
+use serde::Serialize;
+use superreg_data::PairDataset;
+use superreg_geometry::transform::Rigid;
+
+use crate::calibration::{Calibration, Judged, fit, judge};
+use crate::checkpoint::{self, Checkpoint};
+use crate::confidence::Evidence;
+use crate::progress::Progress;
+use crate::register::{RegisterOptions, register};
+use crate::score::{eval_seed, score};
+
+/// The fit a run ended with and how it did on the test split.
+#[derive(Debug, Clone, Serialize)]
+pub struct ConfidenceReport {
+    /// The checkpoint's own fit; `None`: the validation pairs left nothing to fit (all right
+    /// or all wrong), and the global fit stays.
+    pub fit: Option<Calibration>,
+    /// The confidences of the test pairs under the fit in use.
+    pub test: Judged,
+}
+
+/// Each pair of `dataset` registered by `register` with `opts`: its evidence and whether the
+/// result was right (the config's success criterion). A pair `register` refuses counts as
+/// wrong with no evidence.
+fn registered(
+    ck: &Checkpoint,
+    opts: &RegisterOptions,
+    dataset: &dyn PairDataset,
+    device: &Device,
+    label: &str,
+) -> Result<Vec<(Evidence, bool)>> {
+    let cfg = &ck.config;
+    let progress = Progress::new(dataset.len() as u64, label);
+    let mut rows = Vec::with_capacity(dataset.len());
+    for i in 0..dataset.len() {
+        let pair = dataset.get(i, eval_seed(cfg.seed, i)).map_err(anyhow::Error::msg)?;
+        let row = match register(cfg, &ck.model, device, &pair.src, &pair.tgt, opts) {
+            Ok(r) => {
+                let est = Rigid::from_rows4(&r.transform);
+                (
+                    r.evidence,
+                    score(&cfg.evaluation, &[i], &[est], &[pair.pose])[0].success,
+                )
+            }
+            Err(e) => {
+                tracing::debug!("{label} pair {i}: {e:#}");
+                (Evidence::default(), false)
+            }
+        };
+        rows.push(row);
+        progress.inc(1);
+    }
+    progress.finish_and_clear();
+    Ok(rows)
+}
+
+/// Fits the confidence of the checkpoint at `path` on `val`, stores it there, and judges it on
+/// `test`.
+pub fn fit_and_judge(
+    path: &Path,
+    val: &dyn PairDataset,
+    test: &dyn PairDataset,
+    device: &Device,
+) -> Result<ConfidenceReport> {
+    let ck = checkpoint::load(path, device)?;
+    let opts = RegisterOptions {
+        calibration: Calibration::global(),
+        ..RegisterOptions::for_checkpoint(&ck)
+    };
+    let rows = registered(&ck, &opts, val, device, "confidence")?;
+    let right = rows.iter().filter(|r| r.1).count();
+    let fitted = fit(
+        &rows,
+        format!("{} validation pairs of the run ({right} right)", rows.len()),
+    );
+    match &fitted {
+        Some(cal) => checkpoint::set_calibration(path, cal)?,
+        None => tracing::warn!(
+            "confidence: {right} of the {} validation pairs registered right, too one-sided to fit on; the checkpoint keeps the global fit",
+            rows.len()
+        ),
+    }
+    let cal = fitted.clone().unwrap_or_else(Calibration::global);
+    let opts = RegisterOptions {
+        calibration: cal.clone(),
+        ..opts
+    };
+    let test_rows = registered(&ck, &opts, test, device, "test")?;
+    let p: Vec<f64> = test_rows.iter().map(|(e, _)| cal.probability(e)).collect();
+    let right: Vec<bool> = test_rows.iter().map(|r| r.1).collect();
+    Ok(ConfidenceReport {
+        fit: fitted,
+        test: judge(&p, &right, cal.likely_wrong_below),
+    })
+}
