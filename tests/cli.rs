@@ -835,8 +835,8 @@ fn inspect_folders_checkpoints_and_colours(run_dir: &Path) {
     assert!(ck["has_optimizer"].as_bool().unwrap());
     let text = ok(&run("inspect", &[s(&folder.join("best.ckpt"))]));
     assert!(text.contains("step 2") && text.contains("[model]"), "{text}");
-    // Two validation pairs leave nothing to fit a confidence on: the global fit, said so.
-    assert!(text.contains("confidence  the global fit"), "{text}");
+    // The run's own confidence fit, on its two validation pairs.
+    assert!(text.contains("confidence  its own fit on 2 validation pairs"), "{text}");
 }
 
 /// The tiny demo run of these tests, `steps` pairs for two epochs of batch 2.

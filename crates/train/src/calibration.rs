@@ -3,8 +3,10 @@
 //! given agreement means depends on the model: one logistic fit shared by every checkpoint
 //! flagged every right result of a short scans run as likely wrong. So `train` ends by
 //! registering its own validation pairs as `register` does and fitting the logistic model on
-//! them (Newton's method, a small ridge so that separable evidence keeps finite weights); the
-//! fit, what it was fit on and the flag's threshold go into the checkpoint. The figures that
+//! them, with the global fit as its prior (Newton's method on the likelihood plus a Gaussian
+//! pull towards the global weights, which keeps separable evidence finite and lets a run whose
+//! validation pairs were all right move the fit only as far as they tell); the fit, what it was
+//! fit on and the flag's threshold go into the checkpoint. The figures that
 //! judge it (AUROC, the Brier score, a reliability table) are taken on pairs no fit has seen.
 
 use nalgebra::{Matrix4, Vector4};
@@ -15,9 +17,6 @@ use crate::confidence::{Evidence, auroc};
 /// The precision the "likely wrong" flag is set for: of the results it flags on the fit's
 /// pairs, at least this share was wrong.
 pub const FLAG_PRECISION: f64 = 0.9;
-
-/// Fewest right and fewest wrong results a fit needs (else the global fit stays).
-pub const MIN_CLASS: usize = 5;
 
 /// A logistic model of the evidence.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -63,18 +62,21 @@ pub fn features(e: &Evidence) -> [f64; 3] {
     [e.agreement, e.inlier_ratio, residual]
 }
 
-/// The ridge on the weights (not the bias), in units of the log-likelihood's sum.
-const RIDGE: f64 = 0.1;
+/// The prior's weight: a Gaussian on each parameter about the global fit's, in units of the
+/// log-likelihood's sum (a tenth of one pair's evidence a parameter).
+const PRIOR: f64 = 0.1;
 
-/// Fits the logistic model on `(evidence, right)` rows by Newton's method; `None` with fewer
-/// than [`MIN_CLASS`] right or wrong rows (nothing to tell apart). The flag's threshold is the
-/// highest at which the fit's flagged rows are wrong at [`FLAG_PRECISION`] or more (0.5 when
-/// none is).
+/// Fits the logistic model on `(evidence, right)` rows by Newton's method, the global fit as
+/// its prior; `None` without rows. The flag's threshold is the highest at which the fit's
+/// flagged rows are wrong at [`FLAG_PRECISION`] or more (0.5 when none is: a run whose
+/// validation pairs were all right).
 pub fn fit(rows: &[(Evidence, bool)], fit_on: String) -> Option<Calibration> {
-    let right = rows.iter().filter(|r| r.1).count();
-    if right < MIN_CLASS || rows.len() - right < MIN_CLASS {
+    if rows.is_empty() {
         return None;
     }
+    let right = rows.iter().filter(|r| r.1).count();
+    let g = Calibration::global();
+    let prior = Vector4::new(g.weights[0], g.weights[1], g.weights[2], g.bias);
     let x: Vec<Vector4<f64>> = rows
         .iter()
         .map(|(e, _)| {
@@ -83,7 +85,7 @@ pub fn fit(rows: &[(Evidence, bool)], fit_on: String) -> Option<Calibration> {
         })
         .collect();
     let y: Vec<f64> = rows.iter().map(|r| r.1 as u8 as f64).collect();
-    let ridge = Vector4::new(RIDGE, RIDGE, RIDGE, 0.0);
+    let ridge = Vector4::repeat(PRIOR);
     let objective = |b: &Vector4<f64>| -> f64 {
         let nll: f64 = x
             .iter()
@@ -94,11 +96,11 @@ pub fn fit(rows: &[(Evidence, bool)], fit_on: String) -> Option<Calibration> {
                 z.max(0.0) + (-z.abs()).exp().ln_1p() - yi * z
             })
             .sum();
-        nll + 0.5 * (0..4).map(|k| ridge[k] * b[k] * b[k]).sum::<f64>()
+        nll + 0.5 * (0..4).map(|k| ridge[k] * (b[k] - prior[k]).powi(2)).sum::<f64>()
     };
-    let mut beta = Vector4::zeros();
+    let mut beta = prior;
     for _ in 0..100 {
-        let mut g = ridge.component_mul(&beta);
+        let mut g = ridge.component_mul(&(beta - prior));
         let mut h = Matrix4::from_diagonal(&ridge);
         for (xi, yi) in x.iter().zip(&y) {
             let p = 1.0 / (1.0 + (-beta.dot(xi)).exp());
@@ -270,14 +272,24 @@ mod tests {
         assert!(!below.is_empty() && wrong / below.len() as f64 >= FLAG_PRECISION);
     }
 
+    /// Separable evidence keeps finite weights; pairs that were all right raise the
+    /// confidence of every result above the global fit's, by as much as they tell, and leave
+    /// the flag at 0.5; no rows, no fit.
     #[test]
-    fn separable_evidence_keeps_finite_weights_and_one_class_is_no_fit() {
+    fn separable_or_one_sided_evidence_moves_the_prior_only_so_far() {
         let rows: Vec<(Evidence, bool)> = (0..20).map(|k| (evidence(k as f64 / 20.0), k >= 10)).collect();
         let cal = fit(&rows, "separable".into()).unwrap();
         assert!(cal.weights.iter().all(|w| w.is_finite()) && cal.bias.is_finite());
         assert!(cal.probability(&evidence(0.9)) > 0.9 && cal.probability(&evidence(0.1)) < 0.1);
-        let all_right: Vec<(Evidence, bool)> = rows.iter().map(|(e, _)| (*e, true)).collect();
-        assert_eq!(fit(&all_right, "one class".into()), None);
+        let all_right: Vec<(Evidence, bool)> = (0..100).map(|k| (evidence(0.05 + k as f64 / 250.0), true)).collect();
+        let cal = fit(&all_right, "one class".into()).unwrap();
+        let global = Calibration::global();
+        for (e, _) in &all_right {
+            assert!(cal.probability(e) > global.probability(e));
+        }
+        assert!(cal.weights.iter().chain([&cal.bias]).all(|w| w.is_finite() && w.abs() < 100.0), "{cal:?}");
+        assert_eq!(cal.likely_wrong_below, 0.5);
+        assert_eq!(fit(&[], "nothing".into()), None);
     }
 
     #[test]

@@ -22,8 +22,7 @@ use crate::score::{eval_seed, score};
 /// The fit a run ended with and how it did on the test split.
 #[derive(Debug, Clone, Serialize)]
 pub struct ConfidenceReport {
-    /// The checkpoint's own fit; `None`: the validation pairs left nothing to fit (all right
-    /// or all wrong), and the global fit stays.
+    /// The checkpoint's own fit; `None`: no validation pairs, and the global fit stays.
     pub fit: Option<Calibration>,
     /// The confidences of the test pairs under the fit in use.
     pub test: Judged,
