@@ -287,7 +287,13 @@ mod tests {
         for (e, _) in &all_right {
             assert!(cal.probability(e) > global.probability(e));
         }
-        assert!(cal.weights.iter().chain([&cal.bias]).all(|w| w.is_finite() && w.abs() < 100.0), "{cal:?}");
+        assert!(
+            cal.weights
+                .iter()
+                .chain([&cal.bias])
+                .all(|w| w.is_finite() && w.abs() < 100.0),
+            "{cal:?}"
+        );
         assert_eq!(cal.likely_wrong_below, 0.5);
         assert_eq!(fit(&[], "nothing".into()), None);
     }
@@ -307,6 +313,52 @@ mod tests {
         let j = judge(&p, &y, 0.1);
         assert_eq!((j.flagged, j.flag_precision), (1, Some(1.0)));
         assert_eq!(j.auroc, Some(1.0));
+    }
+
+    #[test]
+    fn the_confidence_rises_with_the_evidence() {
+        let good = Evidence {
+            agreement: 0.6,
+            agreeing: 60,
+            all_agreement: 0.5,
+            inlier_ratio: 0.7,
+            residual: 0.03,
+            cell: 0.1,
+        };
+        let bad = Evidence {
+            agreement: 0.05,
+            inlier_ratio: 0.3,
+            residual: 0.06,
+            ..good
+        };
+        assert!(
+            Calibration::global().probability(&good) > 0.99
+                && Calibration::global().probability(&bad) < Calibration::global().likely_wrong_below
+        );
+        let loose = Evidence { residual: 0.09, ..good };
+        assert!(Calibration::global().probability(&loose) < Calibration::global().probability(&good));
+        // Scale-free: the same pair in millimetres.
+        let mm = Evidence {
+            residual: 30.0,
+            cell: 100.0,
+            ..good
+        };
+        assert!((Calibration::global().probability(&mm) - Calibration::global().probability(&good)).abs() < 1e-12);
+    }
+
+    /// A pose that puts the source nowhere near the target has no evidence, and reads so (it
+    /// once read as a perfect residual of 0, and a confidence of 0.54).
+    #[test]
+    fn no_evidence_is_no_confidence() {
+        let none = Evidence {
+            agreement: 0.0,
+            agreeing: 0,
+            all_agreement: 0.0,
+            inlier_ratio: 0.0,
+            residual: 0.02,
+            cell: 0.02,
+        };
+        assert!(Calibration::global().probability(&none) < 0.01);
     }
 
     #[test]

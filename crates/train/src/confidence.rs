@@ -4,9 +4,9 @@
 //! which on a room is 0.97 for a pair 122 deg off. What does tell is whether the estimate is
 //! *consistent with the evidence the network gave*: the share of its strongest matches that the
 //! estimate maps onto their partners (a wrong pose agrees with few of them), and the share of the
-//! source that lands on the target surface within one grid cell, scale-relative. The figures and
-//! the calibration are in BENCHMARKS.md ("Issue 24: confidence"); each checkpoint's own fit of
-//! the logistic model is [`crate::calibration`]'s.
+//! source that lands on the target surface within one grid cell, scale-relative. The figures are
+//! in BENCHMARKS.md ("Issue 24: confidence"); the logistic model of this evidence, fit for each
+//! checkpoint, is the `calibration` module's.
 
 use serde::Serialize;
 use superreg_geometry::neighbors::KdIndex;
@@ -61,15 +61,6 @@ pub fn surface_fit(src: &[[f32; 3]], tgt: &[[f32; 3]], pose: &Rigid, threshold: 
     let rms = if n > 0 { (sum / n as f64).sqrt() } else { threshold };
     (n as f64 / src.len() as f64, rms)
 }
-
-/// The probability that the result is right under the global fit, from 0 to 1 (a checkpoint's
-/// own fit: [`crate::calibration`]).
-pub fn confidence(e: &Evidence) -> f64 {
-    crate::calibration::Calibration::global().probability(e)
-}
-
-/// Below this confidence the global fit reports a result as likely wrong.
-pub const LIKELY_WRONG: f64 = 0.5;
 
 /// Area under the ROC curve of `scores` for telling `positives` apart (the probability that a
 /// random positive scores above a random negative, ties counting half); `None` without both.
@@ -127,34 +118,6 @@ mod tests {
     }
 
     #[test]
-    fn the_confidence_rises_with_the_evidence() {
-        let good = Evidence {
-            agreement: 0.6,
-            agreeing: 60,
-            all_agreement: 0.5,
-            inlier_ratio: 0.7,
-            residual: 0.03,
-            cell: 0.1,
-        };
-        let bad = Evidence {
-            agreement: 0.05,
-            inlier_ratio: 0.3,
-            residual: 0.06,
-            ..good
-        };
-        assert!(confidence(&good) > 0.99 && confidence(&bad) < LIKELY_WRONG);
-        let loose = Evidence { residual: 0.09, ..good };
-        assert!(confidence(&loose) < confidence(&good));
-        // Scale-free: the same pair in millimetres.
-        let mm = Evidence {
-            residual: 30.0,
-            cell: 100.0,
-            ..good
-        };
-        assert!((confidence(&mm) - confidence(&good)).abs() < 1e-12);
-    }
-
-    #[test]
     fn a_wrong_pose_agrees_with_few_matches_and_fits_little_surface() {
         let src: Vec<[f32; 3]> = (0..400)
             .map(|i| {
@@ -179,14 +142,5 @@ mod tests {
         let away = Rigid::from_translation([10.0, 0.0, 0.0]).compose(&truth);
         let (ratio, rms) = surface_fit(&src, &tgt, &away, 0.02);
         assert!(ratio == 0.0 && rms == 0.02, "{ratio} {rms}");
-        let none = Evidence {
-            agreement: 0.0,
-            agreeing: 0,
-            all_agreement: 0.0,
-            inlier_ratio: ratio,
-            residual: rms,
-            cell: 0.02,
-        };
-        assert!(confidence(&none) < 0.01, "{}", confidence(&none));
     }
 }

@@ -406,7 +406,7 @@ mod tests {
             status: EdgeStatus::Kept,
             transform: Some(measured.to_rows4()),
             confidence: Some(confidence),
-            likely_wrong: Some(confidence < crate::confidence::LIKELY_WRONG),
+            likely_wrong: Some(confidence < 0.5),
             line: None,
             residual_deg: None,
             residual_translation: None,
