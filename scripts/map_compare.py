@@ -16,8 +16,8 @@ side by side in one run (BENCHMARKS.md, "One map from a folder of scans").
   compare DIR --checkpoint CKPT [--voxel V] [--map BIN] [--rre DEG --rte DIST]
       Runs Open3D's multiway registration (FPFH + RANSAC + two-stage point-to-plane ICP for
       every pair, odometry edges between neighbours, loop closures between the others, the
-      pose graph with the line process, the tutorial's parameters at voxel V) and `map` on
-      DIR/scans, each timed, and scores both against DIR/truth.json: the scan pairs whose
+      pose graph with the line process, the tutorial's parameters at voxel V; one run for each
+      of --seeds, Open3D's RANSAC being random) and `map` on DIR/scans, each timed, and scores both against DIR/truth.json: the scan pairs whose
       relative pose is within the thresholds, the mean RRE and RTE over all pairs, the
       absolute trajectory error (RMS of the scan positions after the best rigid alignment).
 
@@ -244,9 +244,12 @@ def compare(args):
     names = [s["file"] for s in truth_doc["scans"]]
     truth = [np.array(s["pose"]) for s in truth_doc["scans"]]
     scans = os.path.join(args.dir, "scans")
-    clock = time.time()
-    o3d_poses = open3d_multiway(scans, names, args.voxel)
-    o3d_seconds = time.time() - clock
+    o3d_runs = []
+    for seed in args.seeds:
+        # Open3D's RANSAC draws from its own generator: seeded, a run repeats itself.
+        o3d.utility.random.seed(seed)
+        clock = time.time()
+        o3d_runs.append((seed, open3d_multiway(scans, names, args.voxel), time.time() - clock))
     out = os.path.join(args.dir, "map-out")
     clock = time.time()
     subprocess.run([args.map, scans, "--checkpoint", args.checkpoint, "--out", out, "--json"] + args.extra,
@@ -260,10 +263,10 @@ def compare(args):
     print(f"{args.dir}: {len(names)} scans, thresholds RRE < {args.rre} deg, RTE < {args.rte}")
     print("| method | pairs registered | mean RRE (deg) | mean RTE | ATE | time (s) |")
     print("|---|---|---|---|---|---|")
-    for label, poses, groups, seconds in [
-        (f"Open3D multiway (FPFH + RANSAC + ICP, voxel {args.voxel})", o3d_poses, [0] * len(names), o3d_seconds),
-        (f"superreg `map` ({kept} of {len(ours['edges'])} edges kept, {ours['groups']} group(s))", our_poses, our_groups, ours_seconds),
-    ]:
+    rows = [(f"Open3D multiway (FPFH + RANSAC + ICP, voxel {args.voxel}, seed {seed})", poses, [0] * len(names), seconds)
+            for seed, poses, seconds in o3d_runs]
+    rows.append((f"superreg `map` ({kept} of {len(ours['edges'])} edges kept, {ours['groups']} group(s))", our_poses, our_groups, ours_seconds))
+    for label, poses, groups, seconds in rows:
         s = score(truth, poses, groups, args.rre, args.rte)
         print(f"| {label} | {s['registered']} / {s['pairs']} | {s['rre_mean']:.3f} | {s['rte_mean']:.4f} | {s['ate']:.4f} | {seconds:.1f} |")
 
@@ -283,6 +286,7 @@ def main():
     c.add_argument("--map", default=os.path.join(os.environ.get("CARGO_TARGET_DIR", "target"), "release", "map"))
     c.add_argument("--rre", type=float, default=10.0)
     c.add_argument("--rte", type=float, default=0.1)
+    c.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="Open3D's RANSAC seeds, a row each")
     c.add_argument("extra", nargs="*", help="further arguments for map (after --)")
     args = ap.parse_args()
     if args.cmd == "prepare":
