@@ -315,16 +315,19 @@ mod tests {
         assert_eq!(j.auroc, Some(1.0));
     }
 
+    /// The evidence of a right result: most strong matches agree, most of the source fits.
+    const GOOD: Evidence = Evidence {
+        agreement: 0.6,
+        agreeing: 60,
+        all_agreement: 0.5,
+        inlier_ratio: 0.7,
+        residual: 0.03,
+        cell: 0.1,
+    };
+
     #[test]
     fn the_confidence_rises_with_the_evidence() {
-        let good = Evidence {
-            agreement: 0.6,
-            agreeing: 60,
-            all_agreement: 0.5,
-            inlier_ratio: 0.7,
-            residual: 0.03,
-            cell: 0.1,
-        };
+        let good = GOOD;
         let bad = Evidence {
             agreement: 0.05,
             inlier_ratio: 0.3,
@@ -363,14 +366,7 @@ mod tests {
 
     #[test]
     fn the_global_fit_is_the_one_register_used() {
-        let e = Evidence {
-            agreement: 0.6,
-            agreeing: 60,
-            all_agreement: 0.5,
-            inlier_ratio: 0.7,
-            residual: 0.03,
-            cell: 0.1,
-        };
+        let e = GOOD;
         let z: f64 = 23.95 * 0.6 + 1.07 * 0.7 - 6.49 * 0.3 + 0.18;
         assert!((Calibration::global().probability(&e) - 1.0 / (1.0 + (-z).exp())).abs() < 1e-12);
     }
