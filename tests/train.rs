@@ -268,6 +268,13 @@ fn the_demo_network_registers_on_its_own_after_two_epochs() {
     assert_eq!(test["pairs"], 200);
     assert!(test["auroc"].as_f64().unwrap() >= 0.9, "{test}");
     assert!(test["brier"].as_f64().unwrap() <= 0.1, "{test}");
+    // The test pairs through `register` too: the user's pipeline, beside the pair loop's.
+    let via = &confidence["register"];
+    assert_eq!(via["pairs"], 200);
+    assert_eq!(
+        via["success_rate"].as_f64().unwrap(),
+        test["right"].as_f64().unwrap() / 200.0
+    );
     for bin in test["reliability"].as_array().unwrap() {
         if bin["pairs"].as_u64().unwrap() >= 20 {
             let gap = (bin["confidence"].as_f64().unwrap() - bin["observed"].as_f64().unwrap()).abs();

@@ -17,7 +17,7 @@ use crate::checkpoint::{self, Checkpoint};
 use crate::confidence::Evidence;
 use crate::progress::Progress;
 use crate::register::{RegisterOptions, register};
-use crate::score::{eval_seed, score};
+use crate::score::{PairResult, Summary, eval_seed, score, summarise};
 
 /// The fit a run ended with and how it did on the test split.
 #[derive(Debug, Clone, Serialize)]
@@ -26,37 +26,34 @@ pub struct ConfidenceReport {
     pub fit: Option<Calibration>,
     /// The confidences of the test pairs under the fit in use.
     pub test: Judged,
+    /// The test pairs as `register` registers a user's pair (its scale rule, orientation
+    /// search and ICP), which the training's own pair loop does not all do.
+    pub register: Summary,
 }
 
-/// Each pair of `dataset` registered by `register` with `opts`: its evidence and whether the
-/// result was right (the config's success criterion). A pair `register` refuses counts as
-/// wrong with no evidence.
+/// Each pair of `dataset` registered by `register` with `opts`: its evidence and its result
+/// (the config's success criterion). A pair `register` refuses is scored at the identity, with
+/// no evidence.
 fn registered(
     ck: &Checkpoint,
     opts: &RegisterOptions,
     dataset: &dyn PairDataset,
     device: &Device,
     label: &str,
-) -> Result<Vec<(Evidence, bool)>> {
+) -> Result<Vec<(Evidence, PairResult)>> {
     let cfg = &ck.config;
     let progress = Progress::new(dataset.len() as u64, label);
     let mut rows = Vec::with_capacity(dataset.len());
     for i in 0..dataset.len() {
         let pair = dataset.get(i, eval_seed(cfg.seed, i)).map_err(anyhow::Error::msg)?;
-        let row = match register(cfg, &ck.model, device, &pair.src, &pair.tgt, opts) {
-            Ok(r) => {
-                let est = Rigid::from_rows4(&r.transform);
-                (
-                    r.evidence,
-                    score(&cfg.evaluation, &[i], &[est], &[pair.pose])[0].success,
-                )
-            }
+        let (evidence, est) = match register(cfg, &ck.model, device, &pair.src, &pair.tgt, opts) {
+            Ok(r) => (r.evidence, Rigid::from_rows4(&r.transform)),
             Err(e) => {
                 tracing::debug!("{label} pair {i}: {e:#}");
-                (Evidence::default(), false)
+                (Evidence::default(), Rigid::identity())
             }
         };
-        rows.push(row);
+        rows.push((evidence, score(&cfg.evaluation, &[i], &[est], &[pair.pose])[0]));
         progress.inc(1);
     }
     progress.finish_and_clear();
@@ -76,7 +73,10 @@ pub fn fit_and_judge(
         calibration: Calibration::global(),
         ..RegisterOptions::for_checkpoint(&ck)
     };
-    let rows = registered(&ck, &opts, val, device, "confidence")?;
+    let rows: Vec<(Evidence, bool)> = registered(&ck, &opts, val, device, "confidence")?
+        .into_iter()
+        .map(|(e, r)| (e, r.success))
+        .collect();
     let right = rows.iter().filter(|r| r.1).count();
     let fitted = fit(
         &rows,
@@ -96,9 +96,11 @@ pub fn fit_and_judge(
     };
     let test_rows = registered(&ck, &opts, test, device, "test")?;
     let p: Vec<f64> = test_rows.iter().map(|(e, _)| cal.probability(e)).collect();
-    let right: Vec<bool> = test_rows.iter().map(|r| r.1).collect();
+    let right: Vec<bool> = test_rows.iter().map(|r| r.1.success).collect();
+    let results: Vec<PairResult> = test_rows.iter().map(|r| r.1).collect();
     Ok(ConfidenceReport {
         fit: fitted,
         test: judge(&p, &right, cal.likely_wrong_below),
+        register: summarise(&results),
     })
 }

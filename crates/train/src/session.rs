@@ -99,6 +99,13 @@ pub fn train_run(req: &TrainRequest) -> Result<(PathBuf, Value)> {
     let trained = validate(&cfg, &best.model, s.test.as_ref(), s.overlap_radius, "test")?;
     let confidence = fit_and_judge(&paths.best(), s.val.as_ref(), s.test.as_ref(), &device)?;
     let t = &confidence.test;
+    let via = &confidence.register;
+    tracing::info!(
+        "test split through register (its scale rule, orientation search and ICP): success {:.1} %, mean RRE {:.2} deg, mean RTE {:.4}",
+        100.0 * via.success_rate,
+        via.rre_mean,
+        via.rte_mean
+    );
     tracing::info!(
         "confidence on the test split ({} of {} right): AUROC {}, Brier {:.3}; {} flagged likely wrong, {} of them wrong ({})",
         t.right,
