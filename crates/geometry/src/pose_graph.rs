@@ -36,6 +36,18 @@ pub struct Edge {
     pub odometry: bool,
 }
 
+impl Edge {
+    /// How far the measurement is from `poses` (scan -> map): the angle of the error in
+    /// degrees and the length of its translation.
+    pub fn disagreement(&self, poses: &[Rigid]) -> (f64, f64) {
+        let err = self
+            .measured
+            .inverse()
+            .compose(&poses[self.to].inverse().compose(&poses[self.from]));
+        (err.rotation_angle().to_degrees(), err.translation.norm())
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GraphOptions {
     /// The scene's radius `L`: a rotation's residual is its angle times `L`.
@@ -325,16 +337,7 @@ pub fn solve(n: usize, edges: &[Edge], opts: &GraphOptions) -> Solution {
     let kept: Vec<bool> = line.iter().map(|&l| l >= 0.25).collect();
     let factor: Vec<f64> = kept.iter().map(|&k| k as u8 as f64).collect();
     least_squares(edges, &factor, &mut poses, &unknowns, opts);
-    let (residual_deg, residual_translation) = edges
-        .iter()
-        .map(|e| {
-            let err = e
-                .measured
-                .inverse()
-                .compose(&poses[e.to].inverse().compose(&poses[e.from]));
-            (err.rotation_angle().to_degrees(), err.translation.norm())
-        })
-        .unzip();
+    let (residual_deg, residual_translation) = edges.iter().map(|e| e.disagreement(&poses)).unzip();
     Solution {
         poses,
         group,

@@ -225,7 +225,8 @@ fn optimize(n: usize, edges: &mut [EdgeReport], graph: &GraphOptions) -> Solutio
             })
             .collect()
     };
-    let first = solve(n, &as_edges(&in_graph, edges), graph);
+    let graph_edges = as_edges(&in_graph, edges);
+    let first = solve(n, &graph_edges, graph);
     let kept: Vec<usize> = in_graph
         .iter()
         .zip(&first.kept)
@@ -248,15 +249,9 @@ fn optimize(n: usize, edges: &mut [EdgeReport], graph: &GraphOptions) -> Solutio
         if !first.kept[slot] {
             e.status = EdgeStatus::Pruned;
         }
-        let err = Rigid::from_rows4(&e.transform.expect("a registered edge"))
-            .inverse()
-            .compose(
-                &final_solution.poses[e.to]
-                    .inverse()
-                    .compose(&final_solution.poses[e.from]),
-            );
-        e.residual_deg = Some(err.rotation_angle().to_degrees());
-        e.residual_translation = Some(err.translation.norm());
+        let (deg, distance) = graph_edges[slot].disagreement(&final_solution.poses);
+        e.residual_deg = Some(deg);
+        e.residual_translation = Some(distance);
     }
     final_solution
 }
