@@ -380,18 +380,18 @@ fn eval_and_register_agree(cfg: &superreg_train::config::Config, run_dir: &Path,
         "{out}"
     );
     let report: Value = serde_json::from_str(&std::fs::read_to_string(out_dir.join("report.json")).unwrap()).unwrap();
-    let rate = report["summary"]["success_rate"].as_f64().unwrap();
-    assert_eq!(rate, summary["trained"]["success_rate"].as_f64().unwrap());
+    // The pipeline's figures are register's, as the end of training scored the test pairs
+    // through register; the pair loop's are the summary's own.
+    for key in ["success_rate", "rre_mean", "rte_mean"] {
+        assert_eq!(report["summary"][key], summary["confidence"]["register"][key], "{key}");
+        assert_eq!(report["pair_loop"][key], summary["trained"][key], "{key}");
+    }
     // The demo ends with ICP (`[register] refine`): the network's own figures come too.
     assert_eq!(cfg.register.refine, superreg_train::config::Refine::Icp);
     assert_eq!(report["network_summary"]["pairs"], 3, "{report}");
-    assert_eq!(
-        report["network_summary"]["success_rate"],
-        summary["trained"]["network"]["success_rate"]
-    );
     assert!(report["time_per_pair"]["refine"].as_f64().unwrap() > 0.0);
     // The network alone, computed beside the pipeline (top-k on the host, in f64), equals the
-    // network run with the paper's inference itself (the model's own top-k Kabsch).
+    // pair loop run with the paper's inference itself (the model's own top-k Kabsch).
     let paper: Value = serde_json::from_str(&ok(&run(
         "eval",
         &[
@@ -406,7 +406,7 @@ fn eval_and_register_agree(cfg: &superreg_train::config::Config, run_dir: &Path,
         ],
     )))
     .unwrap();
-    let (alone, itself) = (&report["network_top_k"], &paper["summary"]);
+    let (alone, itself) = (&report["network_top_k"], &paper["pair_loop"]);
     assert_eq!(alone["success_rate"], itself["success_rate"], "{alone} {itself}");
     for key in ["rre_mean", "rte_mean"] {
         let (a, b) = (alone[key].as_f64().unwrap(), itself[key].as_f64().unwrap());
@@ -458,9 +458,6 @@ fn eval_and_register_agree(cfg: &superreg_train::config::Config, run_dir: &Path,
         s(&picture),
         "--colored-ply",
         s(&colored),
-        // eval registers the clouds as given: so does register here, to compare.
-        "--scale",
-        "none",
     ];
     let r: Value = serde_json::from_str(&ok(&run("register", &args))).unwrap();
     let png = png::Decoder::new(std::io::Cursor::new(std::fs::read(&picture).unwrap()))

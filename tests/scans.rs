@@ -19,6 +19,7 @@ fn run(bin: &str, args: &[&str]) -> Output {
         "train" => env!("CARGO_BIN_EXE_train"),
         "register" => env!("CARGO_BIN_EXE_register"),
         "bench" => env!("CARGO_BIN_EXE_bench"),
+        "eval" => env!("CARGO_BIN_EXE_eval"),
         other => panic!("unknown binary {other}"),
     };
     Command::new(exe).args(args).env_remove("RUST_LOG").output().unwrap()
@@ -116,6 +117,49 @@ fn a_folder_of_real_scans_in_several_formats_trains_and_registers_in_its_own_uni
     let config = superreg_train::checkpoint::read_header(&ckpt).unwrap().1;
     assert_eq!(config.model.frames, superreg_train::config::FramesKey::Local);
     assert!(err.contains("model.frames = \"auto\""), "{err}");
+
+    // eval scores its pipeline by register itself: each test pair, written out by eval and
+    // registered by the command line, comes back with the transform eval reported for it.
+    let (exported, eval_out) = (dir.join("exported"), dir.join("eval"));
+    let out = run(
+        "eval",
+        &[
+            s(&run_dir.join("config.toml")),
+            "--checkpoint",
+            s(&ckpt),
+            "--out",
+            s(&eval_out),
+            "--export-pairs",
+            s(&exported),
+        ],
+    );
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let table = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        table.contains("register: scale rule auto, the 24 cube turns"),
+        "{table}"
+    );
+    let listed: Value = serde_json::from_str(&std::fs::read_to_string(exported.join("pairs.json")).unwrap()).unwrap();
+    let scored: Value = serde_json::from_str(&std::fs::read_to_string(eval_out.join("pairs.json")).unwrap()).unwrap();
+    assert_eq!(listed.as_array().unwrap().len(), 2);
+    for (pair, record) in listed.as_array().unwrap().iter().zip(scored.as_array().unwrap()) {
+        let file = |k: &str| exported.join(pair[k].as_str().unwrap());
+        let r = register_json(&file("src"), &file("tgt"), &ckpt);
+        for i in 0..4 {
+            for k in 0..4 {
+                let (a, b) = (
+                    r["transform"][i][k].as_f64().unwrap(),
+                    record["est"][i][k].as_f64().unwrap(),
+                );
+                assert!(
+                    (a - b).abs() < 1e-6,
+                    "pair {}: register {a} vs eval {b} at ({i}, {k})",
+                    pair["index"]
+                );
+            }
+        }
+        assert_eq!(record["gt"], pair["gt"]);
+    }
 
     // register reads the depth frame as train did.
     let r = register_json(&frame, &frame, &ckpt);

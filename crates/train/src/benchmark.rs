@@ -23,7 +23,7 @@ use crate::loader::{Prepared, prefetch, prepare};
 use crate::pictures;
 use crate::pipeline::batch;
 use crate::refine::{ICP_ITERATIONS, IcpPlan, refine};
-use crate::score::{PairRecord, PairTimes, Scores, eval_seed, score};
+use crate::score::{PairRecord, PairTimes, Scores, eval_seed, score, summarise};
 
 /// Registers every pair of `dataset` with `model` (an inference model on `device`), in batches
 /// of the training batch size with the data prepared in the background, and scores it: what
@@ -61,7 +61,7 @@ fn paper_pose(cfg: &Config, o: &superreg_model::output::ModelOutput, b: usize) -
 }
 
 /// The config's inference in words: the filter, then the refinement.
-fn pipeline_name(cfg: &Config) -> String {
+pub fn pipeline_name(cfg: &Config) -> String {
     let filter = match cfg.head.filters.filter {
         superreg_model::filter::Filter::TopK => "top-k weighted Kabsch",
         superreg_model::filter::Filter::None => "weighted Kabsch on every correspondence",
@@ -150,6 +150,7 @@ pub fn run_pairs(
                     .collect();
                 let labels = &p.src_labels[b];
                 out.push(PairRecord {
+                    pair_loop: r,
                     index: r.index,
                     est: est[b].to_rows4(),
                     gt: p.poses[b].to_rows4(),
@@ -257,13 +258,15 @@ pub fn pairs_csv(records: &[PairRecord]) -> String {
 
 /// Puts the report of `records` of `dataset` together: the dataset's protocol figures, the
 /// config's success summary and the mean stage times; `test_split` when they are the config's
-/// test split (the 3DMatch benchmark protocol runs on its own pair list only).
+/// test split (the 3DMatch benchmark protocol runs on its own pair list only). `pipeline`
+/// names where the records' estimates come from (`eval`: `register`'s pipeline).
 pub fn assemble(
     cfg: &Config,
     dataset: &dyn PairDataset,
     records: &[PairRecord],
     out: &Path,
     test_split: bool,
+    pipeline: &str,
 ) -> Result<EvalOutput> {
     let Some(section) = &cfg.dataset else {
         anyhow::bail!("dataset: eval needs a [dataset] section in the config");
@@ -291,7 +294,7 @@ pub fn assemble(
         100.0 * network_top_k.success_rate,
         network_top_k.rre_mean,
         network_top_k.rte_mean,
-        pipeline_name(cfg),
+        pipeline,
         100.0 * summary.success_rate,
         summary.rre_mean,
         summary.rte_mean
@@ -304,6 +307,14 @@ pub fn assemble(
             network.rte_mean
         );
     }
+    let pair_loop = summarise(&records.iter().map(|r| r.pair_loop).collect::<Vec<_>>());
+    table += &format!(
+        "validation's pair loop (the pairs as the loader gives them, {}): success {:.1} %, mean RRE {:.3} deg, mean RTE {:.4}\n",
+        pipeline_name(cfg),
+        100.0 * pair_loop.success_rate,
+        pair_loop.rre_mean,
+        pair_loop.rte_mean
+    );
     table += &lines;
     table += &format!(
         "time per pair (s): preprocessing {:.4}, backbone {:.4}, transformer {:.4}, matching {:.4}, solve {:.4}, refine {:.4}\n",
@@ -314,6 +325,7 @@ pub fn assemble(
         "network_top_k": network_top_k,
         "summary": summary,
         "network_summary": network,
+        "pair_loop": pair_loop,
         "protocol": protocol,
         "time_per_pair": times,
     });

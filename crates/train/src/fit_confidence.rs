@@ -10,14 +10,13 @@ use anyhow::Result;
 use burn::tensor::Device;
 use serde::Serialize;
 use superreg_data::PairDataset;
-use superreg_geometry::transform::Rigid;
 
 use crate::calibration::{Calibration, Judged, fit, judge};
-use crate::checkpoint::{self, Checkpoint};
+use crate::checkpoint;
 use crate::confidence::Evidence;
-use crate::progress::Progress;
-use crate::register::{RegisterOptions, register};
-use crate::score::{PairResult, Summary, eval_seed, score, summarise};
+use crate::register::RegisterOptions;
+use crate::score::{PairResult, Summary, summarise};
+use crate::through_register::register_split;
 
 /// The fit a run ended with and how it did on the test split.
 #[derive(Debug, Clone, Serialize)]
@@ -29,35 +28,6 @@ pub struct ConfidenceReport {
     /// The test pairs as `register` registers a user's pair (its scale rule, orientation
     /// search and ICP), which the training's own pair loop does not all do.
     pub register: Summary,
-}
-
-/// Each pair of `dataset` registered by `register` with `opts`: its evidence and its result
-/// (the config's success criterion). A pair `register` refuses is scored at the identity, with
-/// no evidence.
-fn registered(
-    ck: &Checkpoint,
-    opts: &RegisterOptions,
-    dataset: &dyn PairDataset,
-    device: &Device,
-    label: &str,
-) -> Result<Vec<(Evidence, PairResult)>> {
-    let cfg = &ck.config;
-    let progress = Progress::new(dataset.len() as u64, label);
-    let mut rows = Vec::with_capacity(dataset.len());
-    for i in 0..dataset.len() {
-        let pair = dataset.get(i, eval_seed(cfg.seed, i)).map_err(anyhow::Error::msg)?;
-        let (evidence, est) = match register(cfg, &ck.model, device, &pair.src, &pair.tgt, opts) {
-            Ok(r) => (r.evidence, Rigid::from_rows4(&r.transform)),
-            Err(e) => {
-                tracing::debug!("{label} pair {i}: {e:#}");
-                (Evidence::default(), Rigid::identity())
-            }
-        };
-        rows.push((evidence, score(&cfg.evaluation, &[i], &[est], &[pair.pose])[0]));
-        progress.inc(1);
-    }
-    progress.finish_and_clear();
-    Ok(rows)
 }
 
 /// Fits the confidence of the checkpoint at `path` on `val`, stores it there, and judges it on
@@ -73,9 +43,9 @@ pub fn fit_and_judge(
         calibration: Calibration::global(),
         ..RegisterOptions::for_checkpoint(&ck)
     };
-    let rows: Vec<(Evidence, bool)> = registered(&ck, &opts, val, device, "confidence")?
+    let rows: Vec<(Evidence, bool)> = register_split(&ck.config, &ck.model, &opts, val, device, "confidence")?
         .into_iter()
-        .map(|(e, r)| (e, r.success))
+        .map(|r| (r.evidence, r.result.success))
         .collect();
     let right = rows.iter().filter(|r| r.1).count();
     let fitted = fit(
@@ -94,10 +64,10 @@ pub fn fit_and_judge(
         calibration: cal.clone(),
         ..opts
     };
-    let test_rows = registered(&ck, &opts, test, device, "test")?;
-    let p: Vec<f64> = test_rows.iter().map(|(e, _)| cal.probability(e)).collect();
-    let right: Vec<bool> = test_rows.iter().map(|r| r.1.success).collect();
-    let results: Vec<PairResult> = test_rows.iter().map(|r| r.1).collect();
+    let test_rows = register_split(&ck.config, &ck.model, &opts, test, device, "test")?;
+    let p: Vec<f64> = test_rows.iter().map(|r| cal.probability(&r.evidence)).collect();
+    let right: Vec<bool> = test_rows.iter().map(|r| r.result.success).collect();
+    let results: Vec<PairResult> = test_rows.iter().map(|r| r.result).collect();
     Ok(ConfidenceReport {
         fit: fitted,
         test: judge(&p, &right, cal.likely_wrong_below),

@@ -56,4 +56,5 @@ pub mod run;
 pub mod score;
 pub mod session;
 pub mod threedmatch_protocol;
+pub mod through_register;
 pub mod trainer;

@@ -23,10 +23,7 @@ pub type FirstGrid = (Option<PairFrame>, Vec<[f32; 3]>, Vec<[f32; 3]>);
 /// [`beyond_first_grid`]. (`register` frames by its checkpoint's scale rule and voxelizes each
 /// turned source on the same grid.)
 pub fn first_grid(cfg: &PyramidConfig, src: &[[f32; 3]], tgt: &[[f32; 3]]) -> Result<FirstGrid> {
-    let frame = cfg
-        .auto_points
-        .map(|n| PairFrame::auto(src, tgt, n).map_err(|e| anyhow!(e)))
-        .transpose()?;
+    let frame = model_frame(cfg, src, tgt)?;
     let (src, tgt) = match &frame {
         Some(f) => (f.src(src), f.tgt(tgt)),
         None => (src.to_vec(), tgt.to_vec()),
@@ -37,6 +34,15 @@ pub fn first_grid(cfg: &PyramidConfig, src: &[[f32; 3]], tgt: &[[f32; 3]]) -> Re
     } else {
         (frame, src, tgt)
     })
+}
+
+/// The frame a pair's model units are in: with the automatic grid (`auto_points`) the pair's
+/// own ([`PairFrame::auto`]), else the clouds as given (`None`). Training's lengths and
+/// `[evaluation]`'s thresholds are in these units, so every pipeline scores in them.
+pub fn model_frame(cfg: &PyramidConfig, src: &[[f32; 3]], tgt: &[[f32; 3]]) -> Result<Option<PairFrame>> {
+    cfg.auto_points
+        .map(|n| PairFrame::auto(src, tgt, n).map_err(|e| anyhow!(e)))
+        .transpose()
 }
 
 /// The pyramid settings above a first grid [`first_grid`] has made: no framing or

@@ -144,6 +144,9 @@ pub struct PairRecord {
     pub net: PairResult,
     /// The network alone with the paper's inference (see [`Scores::network_top_k`]).
     pub top_k: PairResult,
+    /// The pair loop's own pipeline (the pair as the loader gives it, no orientation search):
+    /// the same as above unless `eval` took the pipeline's result from `register`.
+    pub pair_loop: PairResult,
     /// Correspondences used for the pose, their mean weight and their inlier ratio at
     /// `INLIER_DISTANCE` under the ground truth.
     pub kept: usize,
@@ -159,6 +162,18 @@ pub struct PairRecord {
 }
 
 impl PairRecord {
+    /// Takes the pipeline's estimate from `register` (the dataset's units, scored in model
+    /// units), keeping the pair loop's result in `pair_loop`.
+    pub fn through_register(&mut self, r: &crate::through_register::Registered) {
+        self.pair_loop = self.result();
+        self.est = r.est.to_rows4();
+        self.gt = r.gt.to_rows4();
+        self.rre_deg = r.result.rre_deg;
+        self.rte = r.result.rte;
+        self.success = r.result.success;
+        self.net = r.net;
+    }
+
     pub fn result(&self) -> PairResult {
         PairResult {
             index: self.index,

@@ -10,14 +10,16 @@ use serde_json::{Value, json};
 use superreg_kernels::precision::Precision;
 use superreg_model::inference_device;
 
-use crate::benchmark::{assemble, export_pairs, run_pairs, write_outputs};
+use crate::benchmark::{assemble, export_pairs, pipeline_name, run_pairs, write_outputs};
 use crate::checkpoint;
 use crate::cli::check_precision;
 use crate::config::Config;
 use crate::fit_confidence::fit_and_judge;
 use crate::interrupt::{self, Interrupted};
 use crate::progress::Progress;
+use crate::register::RegisterOptions;
 use crate::run::{RunPaths, claim_new, resume_config};
+use crate::through_register::register_split;
 use crate::trainer::{train, validate};
 
 /// What to train: a config (with `--set` overrides) into a new run folder, or a run to resume.
@@ -228,11 +230,32 @@ pub fn eval_run(req: &EvalRequest) -> Result<Evaluation> {
         tracing::info!("wrote the {} {label} pairs and {}", dataset.len(), list.display());
     }
     let progress = Progress::new(dataset.len() as u64, label);
-    let records = run_pairs(&cfg, &ck.model, dataset, s.overlap_radius, &device, |n| {
+    let mut records = run_pairs(&cfg, &ck.model, dataset, s.overlap_radius, &device, |n| {
         progress.inc(n as u64)
     })?;
     progress.finish_and_clear();
-    let report = assemble(&cfg, dataset, &records, &out, req.split == Split::Test)?;
+    // The pipeline's figures are what `register` gives the user for each pair: its scale
+    // rule, orientation search and ICP; the network alone stays the pair loop's (the paper's
+    // inference on the pairs as given).
+    let opts = RegisterOptions::for_checkpoint(&ck);
+    let via = register_split(
+        &cfg,
+        &ck.model,
+        &opts,
+        dataset,
+        &device,
+        &format!("{label} through register"),
+    )?;
+    for (r, v) in records.iter_mut().zip(&via) {
+        r.through_register(v);
+    }
+    let pipeline = format!(
+        "register: scale rule {}, {}{}",
+        opts.scale.name(),
+        if opts.cube_search { "the 24 cube turns, " } else { "" },
+        pipeline_name(&cfg)
+    );
+    let report = assemble(&cfg, dataset, &records, &out, req.split == Split::Test, &pipeline)?;
     let files = write_outputs(&out, &report, &records, &format!("{name} {label}"))?;
     let text = std::fs::read_to_string(&files[0]).with_context(|| format!("{}: cannot read", files[0].display()))?;
     Ok(Evaluation {
