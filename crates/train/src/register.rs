@@ -18,6 +18,7 @@ use superreg_model::RegistrationModel;
 use superreg_model::model::StageTimes;
 
 use crate::calibration::Calibration;
+use crate::checkpoint::TrainedOn;
 use crate::confidence::{Evidence, agreeing, surface_fit};
 use crate::config::{Config, Refine};
 use crate::inspect::density_hint;
@@ -112,19 +113,32 @@ impl RegisterOptions {
     /// What `register` does with a checkpoint unless told otherwise: its own scale rule, its
     /// config's `[register] refine`, the cube search it was trained for, ICP's defaults.
     pub fn for_checkpoint(ck: &crate::checkpoint::Checkpoint) -> RegisterOptions {
-        let trained_on = ck.header.trained_on;
+        RegisterOptions {
+            calibration: ck.header.calibration.clone().unwrap_or_else(Calibration::global),
+            ..RegisterOptions::for_model(
+                &ck.config,
+                ck.header.trained_on.as_ref(),
+                ck.header.position.best_network_success,
+            )
+        }
+    }
+
+    /// The same for a model still in training: `cfg` and what it is `trained_on`, `vote` its
+    /// network's own held-out success before ICP (`None`: the vote counts fully); the global
+    /// confidence fit.
+    pub fn for_model(cfg: &Config, trained_on: Option<&TrainedOn>, vote: Option<f64>) -> RegisterOptions {
         RegisterOptions {
             voxel: None,
-            refine_icp: ck.config.register.refine == Refine::Icp,
+            refine_icp: cfg.register.refine == Refine::Icp,
             icp_threshold: None,
             icp_iterations: ICP_ITERATIONS,
             init: None,
             max_superpoints: 5000,
-            scale: ScaleRule::for_checkpoint(&ck.config, trained_on.as_ref().map(|t| &t.scale)),
+            scale: ScaleRule::for_checkpoint(cfg, trained_on.map(|t| &t.scale)),
             cube_search: trained_on.is_some_and(|t| t.cube_search),
-            vote: ck.header.position.best_network_success.unwrap_or(1.0).clamp(0.0, 1.0),
+            vote: vote.unwrap_or(1.0).clamp(0.0, 1.0),
             training_spacing: trained_on.map(|t| t.scale.spacing),
-            calibration: ck.header.calibration.clone().unwrap_or_else(Calibration::global),
+            calibration: Calibration::global(),
         }
     }
 }

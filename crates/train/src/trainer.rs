@@ -27,8 +27,11 @@ use crate::interrupt::{self, Interrupted};
 use crate::loader::{Prepared, data_scale, prefetch, prepare};
 use crate::pipeline::batch;
 use crate::progress::Progress;
+use crate::register::RegisterOptions;
 use crate::run::RunPaths;
+use crate::score::summarise;
 use crate::score::{Scores, score};
+use crate::through_register::register_split;
 
 /// The shuffled order of the train split in `epoch`.
 pub fn epoch_order(cfg: &Config, n: usize, epoch: usize) -> Vec<usize> {
@@ -407,19 +410,41 @@ fn validate_epoch(
     overlap_radius: f32,
     paths: &RunPaths,
 ) -> Result<()> {
-    let v = validate(
-        &trainer.cfg,
-        &trainer.inference_model(),
-        val,
-        overlap_radius,
-        "validate",
-    )?;
+    let model = trainer.inference_model();
+    let mut v = validate(&trainer.cfg, &model, val, overlap_radius, "validate")?;
+    let vote = v.network.map(|n| n.success_rate);
+    // A model whose views turn any way is registered with the orientation search, which the
+    // pair loop leaves out: its pipeline's figures, and so the choice of best.ckpt, are then
+    // register's (with the vote this epoch's checkpoint would record).
+    let opts = RegisterOptions::for_model(&trainer.cfg, trainer.trained_on.as_ref(), vote);
+    let pair_loop = v.summary;
+    if opts.cube_search {
+        let via = register_split(
+            &trainer.cfg,
+            &model,
+            &opts,
+            val,
+            &inference_device(),
+            "validate through register",
+        )?;
+        v.summary = summarise(&via.iter().map(|r| r.result).collect::<Vec<_>>());
+    }
     let p = &mut trainer.position;
     tracing::info!("epoch {}: validation: {}", p.epoch, v.line());
-    append(&paths.metrics(), json!({"step": p.step, "epoch": p.epoch, "val": v}))?;
+    if opts.cube_search {
+        tracing::info!(
+            "epoch {}: validation's pair loop (no orientation search): {:.1} %",
+            p.epoch,
+            100.0 * pair_loop.success_rate
+        );
+    }
+    append(
+        &paths.metrics(),
+        json!({"step": p.step, "epoch": p.epoch, "val": v, "val_pair_loop": pair_loop}),
+    )?;
     if p.best_success.is_none_or(|b| v.summary.success_rate > b) {
         p.best_success = Some(v.summary.success_rate);
-        p.best_network_success = v.network.map(|n| n.success_rate);
+        p.best_network_success = vote;
         p.best_epoch = Some(p.epoch);
         trainer.save(&paths.best())?;
     }
