@@ -28,7 +28,14 @@ sees:
 
 Moved or cropped sources are written under <kind>/pairs/, never into the scans folder.
 
+With --held-out NAME..., the scans of those names (file stems: frame_0, bun045, ...) are written
+to <kind>/held-out/ instead of <kind>/scans/, so a model trained on scans/ has never seen them.
+Each pair then has a "split": "held-out" (both scans held out: the scored set, each scan pair
+with --variants moved and --variants low-overlap pairs), or "dev" (both training scans: the
+development set, transductive); pairs joining the two are not written.
+
     ~/.venv-o3d/bin/python scripts/own_scans_data.py OUT_DIR [--data ../shared/data] [--stanford DIR]
+        [--kinds rgbd stanford] [--held-out frame_0 frame_4 bun045 bun315 top3] [--variants 6]
 
 Needs Open3D and numpy (set-up in scripts/fpfh_ransac.py).
 """
@@ -103,9 +110,31 @@ def overlap_ratio(src, tgt, gt, radius):
     return float(max(na / len(a.points), nb / len(b.points)))
 
 
+HELD_OUT = set()  # scan names written to held-out/ (--held-out)
+VARIANTS = 1  # moved and low-overlap pairs of each held-out scan pair (--variants)
+
+
+def scan_path(root, name, ext=".ply"):
+    """Where scan `name` goes: held-out/ when it is held out, else scans/."""
+    return os.path.join(root, "held-out" if name in HELD_OUT else "scans", name + ext)
+
+
+def split_of(a, b):
+    """The split of a pair of scans `a`, `b`: "held-out", "dev", or None (one of each)."""
+    held = (a in HELD_OUT) + (b in HELD_OUT)
+    return "held-out" if held == 2 else "dev" if held == 0 else None
+
+
+def variants(a, b):
+    """Moved and low-overlap pairs to write for scans `a`, `b` (0: the pair is not written)."""
+    split = split_of(a, b)
+    return 0 if split is None else VARIANTS if split == "held-out" else 1
+
+
 class Pairs:
     def __init__(self, root, kind, radius):
         self.root, self.kind, self.radius, self.list = root, kind, radius, []
+        self.split = "all"
 
     def add(self, name, src_path, src, tgt_path, tgt, gt, family):
         self.list.append(
@@ -116,6 +145,7 @@ class Pairs:
                 "gt": gt.tolist(),
                 "overlap": overlap_ratio(src, tgt, gt, self.radius),
                 "family": family,
+                "split": self.split,
             }
         )
 
@@ -143,26 +173,34 @@ def rgbd(data, out, rng):
         v, u = np.nonzero(d > 0)
         z = d[v, u] / 1000.0
         p = np.stack([(u - CX) * z / FX, (v - CY) * z / FY, z], 1)
-        write_ply(os.path.join(root, "scans", f"frame_{i}.ply"), p)
+        write_ply(scan_path(root, f"frame_{i}"), p)
         frames.append(p)
         cols.append(u)
     pairs = Pairs(root, "rgbd", 0.05)
     up = [0.0, -1.0, 0.0]  # camera y points down
     for i in range(5):
         for j in range(i + 1, 5):
+            n = variants(f"frame_{i}", f"frame_{j}")
+            if n == 0:
+                continue
+            pairs.split = split_of(f"frame_{i}", f"frame_{j}") if HELD_OUT else "all"
             gt = np.linalg.inv(poses[j]) @ poses[i]
-            si, sj = os.path.join(root, "scans", f"frame_{i}.ply"), os.path.join(root, "scans", f"frame_{j}.ply")
+            si, sj = scan_path(root, f"frame_{i}"), scan_path(root, f"frame_{j}")
             pairs.add(f"{i}-{j}", si, frames[i], sj, frames[j], gt, "consecutive")
-            pairs.moved(f"{i}-{j}_moved", frames[i], sj, frames[j], gt, rng, up, 1.0, "moved")
-            # Low overlap: the source keeps columns u < a, the target u > b (b < a).
-            share = rng.uniform(0.15, 0.4)
-            a = 640 / (2 - share)  # columns b..a shared: (a - b) / a = share
-            b = 640 - a
-            src = frames[i][cols[i] < a]
-            tgt = frames[j][cols[j] > b]
-            tp = os.path.join(root, "pairs", f"{i}-{j}_low_tgt.ply")
-            write_ply(tp, tgt)
-            pairs.moved(f"{i}-{j}_low", src, tp, tgt, gt, rng, up, 1.0, "low")
+            for k in range(n):
+                tag = "" if n == 1 else str(k)
+                pairs.moved(f"{i}-{j}_moved{tag}", frames[i], sj, frames[j], gt, rng, up, 1.0, "moved")
+            for k in range(n):
+                tag = "" if n == 1 else str(k)
+                # Low overlap: the source keeps columns u < a, the target u > b (b < a).
+                share = rng.uniform(0.15, 0.4)
+                a = 640 / (2 - share)  # columns b..a shared: (a - b) / a = share
+                b = 640 - a
+                src = frames[i][cols[i] < a]
+                tgt = frames[j][cols[j] > b]
+                tp = os.path.join(root, "pairs", f"{i}-{j}_low{tag}_tgt.ply")
+                write_ply(tp, tgt)
+                pairs.moved(f"{i}-{j}_low{tag}", src, tp, tgt, gt, rng, up, 1.0, "low")
     pairs.save()
 
 
@@ -280,23 +318,28 @@ def range_scans(folder, out, rng):
     scans = []
     for f in sorted(glob.glob(os.path.join(folder, "*.ply"))):
         p = np.asarray(o3d.io.read_point_cloud(f).points, dtype=np.float64)
-        dst = os.path.join(root, "scans", os.path.basename(f))
+        name = os.path.splitext(os.path.basename(f))[0]
+        dst = scan_path(root, name)
         write_ply(dst, p)
-        scans.append((os.path.splitext(os.path.basename(f))[0], dst, p))
+        scans.append((name, dst, p))
     size = max(np.linalg.norm(p.max(0) - p.min(0)) for _, _, p in scans)
     spacing = 0.004 * size
     pairs = Pairs(root, "objects", 0.02 * size)
     for a in range(len(scans)):
         for b in range(a + 1, len(scans)):
             (na, _, pa), (nb, path_b, pb) = scans[a], scans[b]
+            n = 4 * variants(na, nb)
+            if n == 0:
+                continue
+            pairs.split = split_of(na, nb) if HELD_OUT else "all"
             gt, fit, second = icp_truth(pa, pb, spacing)
             verdict = "kept" if fit >= 2 * second else "left out (not unique)"
             print(f"{na}-{nb}: surface share {fit:.3f}, next best {second:.3f}: {verdict}")
             if fit < 2 * second:
                 continue
-            for k in range(4):
+            for k in range(n):
                 pairs.moved(f"{na}-{nb}_moved{k}", pa, path_b, pb, gt, rng, "any", 0.5 * size, "moved")
-            for k in range(4):
+            for k in range(n):
                 src, tgt = low_overlap_crop(apply(gt, pa), pb, pairs.radius, rng)
                 tp = os.path.join(root, "pairs", f"{na}-{nb}_low{k}_tgt.ply")
                 write_ply(tp, tgt)
@@ -343,12 +386,24 @@ def main():
     ap.add_argument("--data", default=os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data"))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--stanford", help="a folder of range scans of one object (PLY), for stanford/")
+    ap.add_argument("--kinds", nargs="+", default=["rgbd", "kitti", "objects", "stanford"],
+                    help="the folders to make (stanford needs --stanford)")
+    ap.add_argument("--held-out", nargs="*", default=[], metavar="NAME",
+                    help="scans (file stems) written to held-out/ instead of scans/")
+    ap.add_argument("--variants", type=int, default=6,
+                    help="moved and low-overlap pairs of each held-out scan pair (times 4 for stanford)")
     args = ap.parse_args()
+    global VARIANTS
+    HELD_OUT.update(args.held_out)
+    VARIANTS = args.variants if args.held_out else 1
     rng = np.random.default_rng(args.seed)
-    rgbd(args.data, args.out, rng)
-    kitti(args.data, args.out, rng)
-    objects(args.data, args.out, rng)
-    if args.stanford:
+    if "rgbd" in args.kinds:
+        rgbd(args.data, args.out, rng)
+    if "kitti" in args.kinds:
+        kitti(args.data, args.out, rng)
+    if "objects" in args.kinds:
+        objects(args.data, args.out, rng)
+    if args.stanford and "stanford" in args.kinds:
         range_scans(args.stanford, args.out, rng)
 
 
