@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """`map` against Open3D's multiway registration on real folders of scans with ground truth,
-side by side in one run (BENCHMARKS.md, "One map from a folder of scans").
+side by side in one run (BENCHMARKS.md, "Maps from a folder of scans").
 
   prepare OUT [--data ../shared/data] [--stanford DIR] [--seed S]
       Writes the folders with their truth (`truth.json`: each scan's pose into the world):

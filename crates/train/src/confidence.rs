@@ -5,7 +5,7 @@
 //! *consistent with the evidence the network gave*: the share of its strongest matches that the
 //! estimate maps onto their partners (a wrong pose agrees with few of them), and the share of the
 //! source that lands on the target surface within one grid cell, scale-relative. The figures are
-//! in BENCHMARKS.md ("Issue 24: confidence"); the logistic model of this evidence, fit for each
+//! in BENCHMARKS.md ("The confidence of each checkpoint"); the logistic model of this evidence, fit for each
 //! checkpoint, is the `calibration` module's.
 
 use serde::Serialize;

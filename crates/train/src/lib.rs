@@ -5,7 +5,7 @@
 /// gathered neighbourhoods) are freed and allocated again on every layer. glibc returns them to
 /// the system and maps fresh zero pages for the next one; the first write to such a page is a
 /// copy-on-write fault with a TLB shoot-down on every core, which was a third of a 3DMatch
-/// pair's time (`BENCHMARKS.md`, "Issue 16"). mimalloc keeps and reuses the memory.
+/// pair's time (`BENCHMARKS.md`, "Whole network forward, one pair"). mimalloc keeps and reuses the memory.
 #[cfg(feature = "mimalloc")]
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;

@@ -5,8 +5,7 @@
 //! network's own vote, and a network that has not learned a shape's parts agrees with a flip
 //! of a symmetric part as readily as with the truth. The surface fit alone picks a room's
 //! flipped floor. So an estimate is judged after ICP's first stage by the two together
-//! (BENCHMARKS.md, "The orientation search": the 24 object views 2 -> 6 registered, the
-//! rooms 29 -> 29 and, on pairs drawn anew, 24 -> 27 of 30).
+//! (BENCHMARKS.md, "The orientation search": the rules compared on development pairs).
 //!
 //! ICP starts twice a turn: from the network's estimate, and from the turn alone (the clouds'
 //! centroids together: the model frame centres each cloud). Where the network has not learned
@@ -15,9 +14,8 @@
 //!
 //! The vote counts as much as the network has earned: its agreement share enters raised to
 //! the checkpoint's own held-out success before ICP (`vote`, 0 to 1). A network that
-//! registers its rooms' views keeps the product; one that registers none of its objects'
-//! (BENCHMARKS.md, "Where the object figure comes from") leaves the verdict to the surface,
-//! which picks a right turn more often there.
+//! registers its rooms' views keeps the product; one that registers none of its objects' views
+//! on its own leaves the verdict to the surface, which picks a right turn more often there.
 
 use rayon::prelude::*;
 use superreg_geometry::icp::estimate_normals;
