@@ -93,6 +93,10 @@ pub struct Position {
     /// how far `register`'s orientation search trusts the network's vote.
     #[serde(default)]
     pub best_network_success: Option<f64>,
+    /// The network alone (the paper's top-k inference) at that epoch: among epochs whose
+    /// pipeline succeeds as often, the one whose network registers more on its own is kept.
+    #[serde(default)]
+    pub best_network_top_k: Option<f64>,
     /// Wall time of the run so far, over all its sessions (a resume adds to it).
     #[serde(default)]
     pub seconds: f64,
@@ -132,6 +136,7 @@ impl Position {
             nonfinite_run: 0,
             best_success: None,
             best_network_success: None,
+            best_network_top_k: None,
             best_epoch: None,
             seconds: 0.0,
         }

@@ -402,6 +402,16 @@ pub fn validate(
     Ok(scores)
 }
 
+/// Whether a validation with the pipeline's success `pipeline` and the network alone's `alone`
+/// beats the best so far: the pipeline's success decides; a tie (a pipeline that registers
+/// every validation pair from early on) goes to the network that registers more on its own.
+fn improves(best: &Position, pipeline: f64, alone: f64) -> bool {
+    match best.best_success {
+        None => true,
+        Some(b) => pipeline > b || (pipeline == b && best.best_network_top_k.is_some_and(|t| alone > t)),
+    }
+}
+
 /// Validates the trainer's model, logs the figures and keeps `best.ckpt` when the success
 /// rate improves.
 fn validate_epoch(
@@ -442,8 +452,11 @@ fn validate_epoch(
         &paths.metrics(),
         json!({"step": p.step, "epoch": p.epoch, "val": v, "val_pair_loop": pair_loop}),
     )?;
-    if p.best_success.is_none_or(|b| v.summary.success_rate > b) {
+    let alone = v.network_top_k.success_rate;
+    let better = improves(p, v.summary.success_rate, alone);
+    if better {
         p.best_success = Some(v.summary.success_rate);
+        p.best_network_top_k = Some(alone);
         p.best_network_success = vote;
         p.best_epoch = Some(p.epoch);
         trainer.save(&paths.best())?;
@@ -631,4 +644,25 @@ pub fn train(cfg: &Config, run_dir: &Path, resume: Option<&Path>) -> Result<Trai
     }
     trainer.save(&paths.last())?;
     Ok(trainer)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_tie_of_the_pipeline_goes_to_the_network_that_registers_more_alone() {
+        let mut best = Position::start();
+        assert!(improves(&best, 0.0, 0.0), "the first validation is the best so far");
+        best.best_success = Some(1.0);
+        best.best_network_top_k = Some(0.67);
+        assert!(improves(&best, 1.0, 0.91));
+        assert!(!improves(&best, 1.0, 0.67), "an equal network keeps the earlier epoch");
+        assert!(!improves(&best, 0.99, 1.0), "the pipeline's success comes first");
+        best.best_success = Some(0.5);
+        assert!(improves(&best, 0.6, 0.0));
+        // A checkpoint from before the network alone was recorded: ties keep it.
+        best.best_network_top_k = None;
+        assert!(!improves(&best, 0.5, 1.0));
+    }
 }
