@@ -116,7 +116,7 @@ fn threedmatch_trains_on_the_release_layout() {
     let ck = checkpoint::load(&dir.join("run/best.ckpt"), &device).unwrap();
     let records = run_pairs(&cfg, &ck.model, s.test.as_ref(), s.overlap_radius, &device, |_| {}).unwrap();
     let out = dir.join("eval");
-    let report = assemble(&cfg, s.test.as_ref(), &records, &out, true).unwrap();
+    let report = assemble(&cfg, s.test.as_ref(), &records, &out, true, "the pair loop").unwrap();
     let log = read_log(&out.join("est/7-scenes-redkitchen/est.log")).unwrap();
     assert_eq!(log.len(), 5);
     for (e, r) in log.iter().zip(&records) {
@@ -131,7 +131,7 @@ fn threedmatch_trains_on_the_release_layout() {
     // once scored validation pairs as the benchmark's pairs of the same index).
     let val = run_pairs(&cfg, &ck.model, s.val.as_ref(), s.overlap_radius, &device, |_| {}).unwrap();
     let val_out = dir.join("eval-val");
-    let val_report = assemble(&cfg, s.val.as_ref(), &val, &val_out, false).unwrap();
+    let val_report = assemble(&cfg, s.val.as_ref(), &val, &val_out, false, "the pair loop").unwrap();
     assert!(
         !val_out.join("est").exists(),
         "validation pairs written as benchmark estimates"

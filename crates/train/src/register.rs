@@ -16,6 +16,7 @@ use superreg_geometry::transform::{Rigid, cube_rotations};
 use superreg_geometry::voxel::voxel_subsample;
 use superreg_model::RegistrationModel;
 use superreg_model::model::StageTimes;
+use superreg_model::output::ModelOutput;
 
 use crate::calibration::Calibration;
 use crate::checkpoint::TrainedOn;
@@ -256,8 +257,9 @@ fn extent_frame(src: &[[f32; 3]], tgt: &[[f32; 3]]) -> PairFrame {
 type Cloud = Vec<[f32; 3]>;
 
 /// The spacing ratios (the pair's to the training clouds') that [`ScaleRule::Spacing`] takes
-/// as the training scale. Measured with the demo checkpoint on 100 ModelNet-protocol pairs of
-/// the real meshes (BENCHMARKS.md, "The scale rule"): pairs in the unit sphere come at
+/// as the training scale. Measured with a demo checkpoint on 100 ModelNet-protocol pairs of
+/// the real meshes, each pair scaled by a factor (BENCHMARKS.md, "The scale rule of object
+/// checkpoints", has the rules side by side): pairs in the unit sphere come at
 /// 0.65-1.11 and register best as they are; scaled by 0.7 (ratio ~0.56) still better as given
 /// (57 against 51 pairs), by 0.5 or 2 (~0.4, ~1.6) better scaled (51 against 30 and 40).
 pub const KEEP_SCALE: (f64, f64) = (0.5, std::f64::consts::SQRT_2);
@@ -343,16 +345,8 @@ fn sigmoid_mean(logits: Vec<f32>) -> f64 {
     logits.iter().map(|&z| 1.0 / (1.0 + (-z as f64).exp())).sum::<f64>() / logits.len().max(1) as f64
 }
 
-/// Registers `src` onto `tgt` with `model` (trained with `cfg`) in the frame `opts.scale`
-/// gives; the transform (and the kept points) come back in input units.
-pub fn register(
-    cfg: &Config,
-    model: &RegistrationModel,
-    device: &Device,
-    src: &[[f32; 3]],
-    tgt: &[[f32; 3]],
-    opts: &RegisterOptions,
-) -> Result<Registration> {
+/// Refuses clouds a pose cannot rest on or f32 arithmetic cannot hold.
+fn check_clouds(src: &[[f32; 3]], tgt: &[[f32; 3]]) -> Result<()> {
     if src.len() < 3 || tgt.len() < 3 {
         bail!(
             "each cloud needs at least 3 finite points (source {}, target {})",
@@ -361,8 +355,26 @@ pub fn register(
         );
     }
     check_extent("source", src)?;
-    check_extent("target", tgt)?;
-    let clock = Instant::now();
+    check_extent("target", tgt)
+}
+
+/// A pair presented to the model: moved by the guess, in the frame of the scale rule, and
+/// resampled on the grid the model reads.
+struct Presented {
+    init: Rigid,
+    frame: PairFrame,
+    /// Both clouds in model units, as given.
+    src: Cloud,
+    tgt: Cloud,
+    /// The same on the model's first grid (`voxel`, model units; `None`: as given).
+    s: Cloud,
+    t: Cloud,
+    voxel: Option<f64>,
+    warnings: Vec<String>,
+}
+
+/// The first stage: the guess, the frame (`ScaleRule`), the first grid, density warnings.
+fn present(cfg: &Config, src: &[[f32; 3]], tgt: &[[f32; 3]], opts: &RegisterOptions) -> Result<Presented> {
     let init = opts.init.unwrap_or_else(Rigid::identity);
     let moved: Vec<[f32; 3]>;
     let src = match opts.init {
@@ -393,33 +405,55 @@ pub fn register(
         warnings.extend(density_warnings("source", &s, dl, ts, frame.unit));
         warnings.extend(density_warnings("target", &t, dl, ts, frame.unit));
     }
+    Ok(Presented {
+        init,
+        frame,
+        src,
+        tgt,
+        s,
+        t,
+        voxel,
+        warnings,
+    })
+}
+
+/// The hypotheses the model registers in one batch: the source as given, or turned by each of
+/// the cube's rotations (a model trained on the cube's cell of relative rotations).
+struct Hypotheses {
+    turns: Vec<Rigid>,
+    pyramids: Vec<superreg_data::pyramid::Pyramid>,
+    /// Superpoints of the source and the target.
+    counts: [usize; 2],
+}
+
+/// The second stage: each hypothesis's source voxelized after turning (as the loader
+/// voxelizes a turned view) and the pyramids, within the superpoint limits.
+fn hypotheses(cfg: &Config, p: &mut Presented, opts: &RegisterOptions) -> Result<Hypotheses> {
     let mut pcfg = cfg.pyramid();
     pcfg.voxelize_input = false;
     pcfg.auto_points = None;
-    // The hypotheses: the source as given, or turned by each of the cube's rotations (a model
-    // trained on the cube's cell of relative rotations), voxelized after turning as the loader
-    // voxelizes a turned view.
     let turns = if opts.cube_search {
         cube_rotations()
     } else {
         vec![Rigid::identity()]
     };
-    let turned: Vec<Vec<[f32; 3]>> = turns
+    let turned: Vec<Cloud> = turns
         .iter()
         .map(|g| {
-            let p: Vec<[f32; 3]> = src.iter().map(|p| g.apply_f32(p)).collect();
-            match voxel {
-                Some(v) => voxel_subsample(&p, v as f32),
-                None => p,
+            let q: Cloud = p.src.iter().map(|x| g.apply_f32(x)).collect();
+            match p.voxel {
+                Some(v) => voxel_subsample(&q, v as f32),
+                None => q,
             }
         })
         .collect();
-    let pairs: Vec<crate::pipeline::CloudPair> = turned.iter().map(|c| (c.as_slice(), t.as_slice())).collect();
-    let pyr = pyramids(&pairs, &pcfg)?;
+    let pairs: Vec<crate::pipeline::CloudPair> = turned.iter().map(|c| (c.as_slice(), p.t.as_slice())).collect();
+    let pyramids = pyramids(&pairs, &pcfg)?;
     let counts = [
-        pyr[0].levels.last().map_or(0, |l| l.points.len()),
-        pyr[turns.len()].levels.last().map_or(0, |l| l.points.len()),
+        pyramids[0].levels.last().map_or(0, |l| l.points.len()),
+        pyramids[turns.len()].levels.last().map_or(0, |l| l.points.len()),
     ];
+    let coarsest = cfg.preprocessing.grid_at(cfg.preprocessing.num_levels - 1) * p.frame.unit;
     if counts.iter().any(|&c| c > opts.max_superpoints) {
         bail!(
             "{} and {} superpoints exceed the cap of {} (the cloud is much larger than the checkpoint's scale): \
@@ -431,21 +465,43 @@ pub fn register(
     }
     if counts.iter().any(|&c| c < MIN_SUPERPOINTS) {
         bail!(
-            "{} and {} superpoints: too few to determine a pose (at least {MIN_SUPERPOINTS} a cloud); the clouds are tiny for this checkpoint's grid ({:.3}): give denser clouds, or a finer --voxel",
+            "{} and {} superpoints: too few to determine a pose (at least {MIN_SUPERPOINTS} a cloud); the clouds are tiny for this checkpoint's grid ({coarsest:.3}): give denser clouds, or a finer --voxel",
             counts[0],
             counts[1],
-            cfg.preprocessing.grid_at(cfg.preprocessing.num_levels - 1) * frame.unit
         );
     }
     if counts.iter().any(|&c| c < 8) {
-        warnings.push(format!(
-            "only {counts:?} superpoints: the cloud is small for this checkpoint's grid ({:.3}); expect a poor estimate",
-            cfg.preprocessing.grid_at(cfg.preprocessing.num_levels - 1) * frame.unit
+        p.warnings.push(format!(
+            "only {counts:?} superpoints: the cloud is small for this checkpoint's grid ({coarsest:.3}); expect a poor estimate"
         ));
     }
-    let preprocess = clock.elapsed().as_secs_f64();
-    let mut st = StageTimes::default();
-    let out = model.forward_timed(&batch(&pyr, device), Some(&mut st));
+    Ok(Hypotheses {
+        turns,
+        pyramids,
+        counts,
+    })
+}
+
+/// The hypothesis kept and the pose refinement starts from.
+struct Choice {
+    best: usize,
+    /// The network's estimate of the kept hypothesis, on the source as given.
+    net: Rigid,
+    start: Rigid,
+    /// Every hypothesis's correspondences that agree with its estimate.
+    support: Vec<usize>,
+}
+
+/// The third stage: with ICP and several hypotheses, the orientation search
+/// ([`crate::orientation::verdicts`]); otherwise the estimate most correspondences agree with.
+fn choose(
+    cfg: &Config,
+    out: &ModelOutput,
+    p: &Presented,
+    turns: &[Rigid],
+    plan: IcpPlan,
+    opts: &RegisterOptions,
+) -> Choice {
     let threshold = cfg.head.filters.ransac_threshold;
     let poses = out.head.host_poses();
     let support: Vec<usize> = (0..turns.len())
@@ -455,29 +511,17 @@ pub fn register(
             agreeing(&sp, &tp, &i, &j, &poses[k], threshold)
         })
         .collect();
-    let cell = voxel.unwrap_or(dl);
-    let plan = IcpPlan {
-        cell,
-        reach: opts.icp_threshold.map(|v| v / frame.unit),
-        iterations: opts.icp_iterations,
-    };
-    let clock = Instant::now();
-    // The turn kept and the pose ICP starts from.
     let (best, start) = if opts.refine_icp && turns.len() > 1 {
         let hypotheses: Vec<Hypothesis> = (0..turns.len())
-            .map(|k| {
-                let (sp, tp) = (out.src.host_points(k), out.tgt.host_points(k));
-                let kept = out.head.pairs[k].kept.host_indices();
-                Hypothesis {
-                    estimate: poses[k].compose(&turns[k]),
-                    turn: turns[k],
-                    sp,
-                    tp,
-                    kept,
-                }
+            .map(|k| Hypothesis {
+                estimate: poses[k].compose(&turns[k]),
+                turn: turns[k],
+                sp: out.src.host_points(k),
+                tp: out.tgt.host_points(k),
+                kept: out.head.pairs[k].kept.host_indices(),
             })
             .collect();
-        let verdicts = verdicts(&hypotheses, &s, &t, plan, threshold, opts.vote);
+        let verdicts = verdicts(&hypotheses, &p.s, &p.t, plan, threshold, opts.vote);
         for (k, v) in verdicts.iter().enumerate() {
             tracing::debug!(
                 "orientation {k}: support {}, verdict {:.4} from {:?}",
@@ -492,64 +536,59 @@ pub fn register(
         let best = best_of(&support.iter().map(|&n| n as f64).collect::<Vec<_>>());
         (best, poses[best].compose(&turns[best]))
     };
-    let verify_seconds = clock.elapsed().as_secs_f64();
-    let net = poses[best].compose(&turns[best]);
-    let kept = &out.head.pairs[best].kept;
-    let w = superreg_kernels::host::floats(kept.weights.clone());
-    let sp = out.src.host_points(best);
-    let tp = out.tgt.host_points(best);
-    let back_turn = turns[best].inverse();
-    let kept_targets = kept
-        .host_indices()
-        .1
-        .iter()
-        .map(|&j| frame.tgt_to_input(tp[j as usize]))
-        .collect();
-    let kept_points = kept
-        .host_indices()
-        .0
-        .iter()
-        .zip(&w)
-        .map(|(&i, &wt)| {
-            let p = frame.src_to_input(back_turn.apply_f32(&sp[i as usize]));
-            (init.inverse().apply_f32(&p), wt)
-        })
-        .collect();
-    let logits = |sp: &superreg_model::output::Superpoints| {
-        let n = sp.lengths[best];
-        superreg_kernels::host::floats(sp.overlap_logits.clone().slice([best..best + 1, 0..n]))
-    };
-    let clock = Instant::now();
-    let (pose, fitness) = if opts.refine_icp {
-        let r = refine(&src, &tgt, &s, &t, start, plan);
-        if r.kept_start {
-            warnings.push(format!(
-                "ICP made the fit worse ({:.0} % of the source on the target at its start, {:.0} % after it): the start is kept",
-                100.0 * r.surface[0],
-                100.0 * r.surface[1]
-            ));
-        }
-        (r.pose, Some(r.fitness))
-    } else {
-        (net, None)
-    };
-    let refine_seconds = clock.elapsed().as_secs_f64();
-    // The evidence for the final pose, with the superpoints of the chosen hypothesis.
-    let on_turned = pose.compose(&back_turn);
-    let (ki, kj) = kept.host_indices();
-    let (ai, aj) = out.head.pairs[best].all.host_indices();
-    let (ratio, rms) = surface_fit(&s, &t, &pose, cell);
+    Choice {
+        best,
+        net: poses[best].compose(&turns[best]),
+        start,
+        support,
+    }
+}
+
+/// The fourth stage: ICP from the chosen start where asked (with its fitness), else the
+/// network's estimate.
+fn refine_choice(p: &mut Presented, c: &Choice, plan: IcpPlan, opts: &RegisterOptions) -> (Rigid, Option<f64>) {
+    if !opts.refine_icp {
+        return (c.net, None);
+    }
+    let r = refine(&p.src, &p.tgt, &p.s, &p.t, c.start, plan);
+    if r.kept_start {
+        p.warnings.push(format!(
+            "ICP made the fit worse ({:.0} % of the source on the target at its start, {:.0} % after it): the start is kept",
+            100.0 * r.surface[0],
+            100.0 * r.surface[1]
+        ));
+    }
+    (r.pose, Some(r.fitness))
+}
+
+/// The fifth stage: the evidence for the final `pose` (model units, source as given), with
+/// the superpoints of the chosen hypothesis (turned by `turn`).
+fn evidence(
+    cfg: &Config,
+    out: &ModelOutput,
+    c: &Choice,
+    turn: &Rigid,
+    pose: &Rigid,
+    p: &mut Presented,
+    cell: f64,
+) -> Evidence {
+    let threshold = cfg.head.filters.ransac_threshold;
+    let on_turned = pose.compose(&turn.inverse());
+    let (sp, tp) = (out.src.host_points(c.best), out.tgt.host_points(c.best));
+    let (ki, kj) = out.head.pairs[c.best].kept.host_indices();
+    let (ai, aj) = out.head.pairs[c.best].all.host_indices();
+    let (ratio, rms) = surface_fit(&p.s, &p.t, pose, cell);
     let agreeing_kept = agreeing(&sp, &tp, &ki, &kj, &on_turned, threshold);
     // Kabsch fits any three correspondences exactly: agreement among fewer than
     // `MIN_EVIDENCE` checks nothing, and a pose resting on them is no evidence of itself.
     let checked = ki.len() >= MIN_EVIDENCE;
     if !checked {
-        warnings.push(format!(
+        p.warnings.push(format!(
             "only {} correspondences kept (at least {MIN_EVIDENCE} check a pose): the result cannot be verified",
             ki.len()
         ));
     }
-    let evidence = Evidence {
+    let e = Evidence {
         agreement: if checked {
             agreeing_kept as f64 / ki.len() as f64
         } else {
@@ -558,38 +597,101 @@ pub fn register(
         agreeing: agreeing_kept,
         all_agreement: agreeing(&sp, &tp, &ai, &aj, &on_turned, threshold) as f64 / ai.len().max(1) as f64,
         inlier_ratio: ratio,
-        residual: rms * frame.unit,
-        cell: cell * frame.unit,
+        residual: rms * p.frame.unit,
+        cell: cell * p.frame.unit,
     };
-    if cfg.head.filters.filter == superreg_model::filter::Filter::Ransac && evidence.agreeing < 3 {
-        warnings.push(format!(
+    if cfg.head.filters.filter == superreg_model::filter::Filter::Ransac && e.agreeing < 3 {
+        p.warnings.push(format!(
             "RANSAC found no consensus among the {} kept correspondences (fewer than 3 within matcher.ransac_threshold); the pose is weighted Kabsch's",
             ki.len()
         ));
     }
+    e
+}
+
+/// The kept correspondences of the chosen hypothesis in input units: each source superpoint
+/// (on the source as the user gave it) with its weight, and its target partner.
+type KeptInInput = (Vec<([f32; 3], f32)>, Vec<[f32; 3]>);
+
+fn kept_in_input(out: &ModelOutput, c: &Choice, turn: &Rigid, p: &Presented) -> KeptInInput {
+    let kept = &out.head.pairs[c.best].kept;
+    let (ki, kj) = kept.host_indices();
+    let w = superreg_kernels::host::floats(kept.weights.clone());
+    let (sp, tp) = (out.src.host_points(c.best), out.tgt.host_points(c.best));
+    let (back_turn, back_init) = (turn.inverse(), p.init.inverse());
+    let targets = kj.iter().map(|&j| p.frame.tgt_to_input(tp[j as usize])).collect();
+    let points = ki
+        .iter()
+        .zip(&w)
+        .map(|(&i, &wt)| {
+            let q = p.frame.src_to_input(back_turn.apply_f32(&sp[i as usize]));
+            (back_init.apply_f32(&q), wt)
+        })
+        .collect();
+    (points, targets)
+}
+
+/// Registers `src` onto `tgt` with `model` (trained with `cfg`) in the frame `opts.scale`
+/// gives; the transform (and the kept points) come back in input units. The stages:
+/// [`present`] (frame and first grid), [`hypotheses`] (turns and pyramids), the forward pass,
+/// [`choose`] (the orientation search), [`refine_choice`] (ICP), [`evidence`] and the
+/// confidence.
+pub fn register(
+    cfg: &Config,
+    model: &RegistrationModel,
+    device: &Device,
+    src: &[[f32; 3]],
+    tgt: &[[f32; 3]],
+    opts: &RegisterOptions,
+) -> Result<Registration> {
+    check_clouds(src, tgt)?;
+    let clock = Instant::now();
+    let mut p = present(cfg, src, tgt, opts)?;
+    let h = hypotheses(cfg, &mut p, opts)?;
+    let preprocess = clock.elapsed().as_secs_f64();
+    let mut st = StageTimes::default();
+    let out = model.forward_timed(&batch(&h.pyramids, device), Some(&mut st));
+    let cell = p.voxel.unwrap_or(cfg.preprocessing.grid());
+    let plan = IcpPlan {
+        cell,
+        reach: opts.icp_threshold.map(|v| v / p.frame.unit),
+        iterations: opts.icp_iterations,
+    };
+    let clock = Instant::now();
+    let c = choose(cfg, &out, &p, &h.turns, plan, opts);
+    let (pose, fitness) = refine_choice(&mut p, &c, plan, opts);
+    let refine_seconds = clock.elapsed().as_secs_f64();
+    let turn = h.turns[c.best];
+    let evidence = evidence(cfg, &out, &c, &turn, &pose, &mut p, cell);
     let confidence = opts.calibration.probability(&evidence);
     // A NaN confidence is no evidence either way: likely wrong.
     let likely_wrong = confidence.is_nan() || confidence < opts.calibration.likely_wrong_below;
     if likely_wrong {
-        warnings.push(format!(
+        p.warnings.push(format!(
             "confidence {confidence:.2}: the result is likely wrong (only {:.0} % of the strongest matches agree with it)",
             100.0 * evidence.agreement
         ));
     }
-    let back = |p: &Rigid| frame.to_input(p).compose(&init).to_rows4();
-    if !pose.is_finite() || !frame.to_input(&pose).is_finite() {
+    if !pose.is_finite() || !p.frame.to_input(&pose).is_finite() {
         bail!(
             "the registration gave a non-finite transform (the clouds' coordinates or their spacing are beyond what f32 arithmetic holds)"
         );
     }
+    let back = |q: &Rigid| p.frame.to_input(q).compose(&p.init).to_rows4();
+    let logits = |sp: &superreg_model::output::Superpoints| {
+        let n = sp.lengths[c.best];
+        superreg_kernels::host::floats(sp.overlap_logits.clone().slice([c.best..c.best + 1, 0..n]))
+    };
+    let (kept_points, kept_targets) = kept_in_input(&out, &c, &turn, &p);
+    let kept = kept_points.len();
     Ok(Registration {
         transform: back(&pose),
-        network_transform: back(&net),
-        superpoints: counts,
-        correspondences: kept.len(),
-        inliers: support[best],
-        hypotheses: turns.len(),
-        mean_weight: w.iter().map(|&v| v as f64).sum::<f64>() / w.len().max(1) as f64,
+        network_transform: back(&c.net),
+        superpoints: h.counts,
+        correspondences: kept,
+        inliers: c.support[c.best],
+        hypotheses: h.turns.len(),
+        mean_weight: kept_points.iter().map(|k| k.1 as f64).sum::<f64>() / kept.max(1) as f64,
         predicted_overlap: [sigmoid_mean(logits(&out.src)), sigmoid_mean(logits(&out.tgt))],
         confidence,
         likely_wrong,
@@ -597,22 +699,18 @@ pub fn register(
         icp_fitness: fitness,
         frame: FrameReport {
             rule: opts.scale.name(),
-            src_centre: frame.src_centre,
-            tgt_centre: frame.tgt_centre,
-            unit: frame.unit,
+            src_centre: p.frame.src_centre,
+            tgt_centre: p.frame.tgt_centre,
+            unit: p.frame.unit,
         },
-        warnings,
+        warnings: p.warnings,
         times: RegisterTimes {
             preprocess,
             backbone: st.backbone,
             transformer: st.transformer,
             matching: st.matching,
             solve: st.solve,
-            refine: if opts.refine_icp {
-                verify_seconds + refine_seconds
-            } else {
-                0.0
-            },
+            refine: if opts.refine_icp { refine_seconds } else { 0.0 },
         },
         kept_points,
         kept_targets,
