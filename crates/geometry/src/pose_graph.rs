@@ -147,11 +147,11 @@ fn spanning_poses(n: usize, edges: &[Edge], group: &[usize]) -> Vec<Rigid> {
         }
         placed[start] = true;
         loop {
-            let rank = |e: &Edge| (e.odometry as u8 as f64) * 2.0 + e.weight.min(1.0);
+            // Odometry first, then the heaviest edge.
             let next = edges
                 .iter()
                 .filter(|e| placed[e.from] != placed[e.to])
-                .max_by(|a, b| rank(a).total_cmp(&rank(b)));
+                .max_by(|a, b| a.odometry.cmp(&b.odometry).then(a.weight.total_cmp(&b.weight)));
             let Some(e) = next else { break };
             // T_to^-1 T_from = Z: T_to = T_from Z^-1, T_from = T_to Z.
             if placed[e.from] {

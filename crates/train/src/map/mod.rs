@@ -1,7 +1,8 @@
 //! `map`: one aligned cloud from a folder of scans. Each candidate pair is registered as
 //! `register` registers it (the checkpoint's frame, the orientation search, ICP, the
 //! confidence), and every registered pair goes into a pose graph
-//! ([`superreg_geometry::pose_graph`]) weighted by its confidence, whose robust kernel prunes
+//! ([`superreg_geometry::pose_graph`]) weighted by its confidence's log-odds ([`edge_weight`]),
+//! whose robust kernel prunes
 //! the pairs the others disagree with. Pairs are not dropped by the confidence's "likely
 //! wrong" flag: its threshold is one for every checkpoint, while its ranking holds within a
 //! folder (on the bunny's seven range scans every right registration had a higher confidence
@@ -207,6 +208,19 @@ fn register_edges(
 
 /// The pose graph of the confident edges, solved; scans left with no kept edge are solved
 /// again without the pruned ones, so each group holds only what kept edges join.
+/// The weight of a registered pair in the pose graph: the log-odds of its confidence, the
+/// evidence it carries that it is right, so that the evidence of edges that agree adds up as
+/// independent evidence does. Two pairs at 0.66 and 0.67 that agree on a wrong pose then weigh
+/// 0.67 + 0.71, less than one pair at 0.875 (1.95), where their probabilities (1.33 against
+/// 0.875) outweigh it. A pair at 0.5 or below carries none and keeps [`MIN_WEIGHT`].
+pub fn edge_weight(confidence: f64) -> f64 {
+    let p = confidence.clamp(1e-9, 1.0 - 1e-9);
+    (p / (1.0 - p)).ln().max(MIN_WEIGHT)
+}
+
+/// The weight of a pair with no evidence for it: in the graph, but outweighed by any other.
+pub const MIN_WEIGHT: f64 = 0.01;
+
 fn optimize(n: usize, edges: &mut [EdgeReport], graph: &GraphOptions) -> Solution {
     let in_graph: Vec<usize> = (0..edges.len())
         .filter(|&k| edges[k].status == EdgeStatus::Kept)
@@ -219,7 +233,7 @@ fn optimize(n: usize, edges: &mut [EdgeReport], graph: &GraphOptions) -> Solutio
                     from: e.from,
                     to: e.to,
                     measured: Rigid::from_rows4(&e.transform.expect("a registered edge")),
-                    weight: e.confidence.unwrap_or(0.0).max(0.01),
+                    weight: edge_weight(e.confidence.unwrap_or(0.0)),
                     odometry: e.odometry,
                 }
             })
@@ -462,6 +476,58 @@ mod tests {
             }
         }
         assert_eq!(s.group, vec![0, 0, 0, 0, 0, 1]);
+    }
+
+    /// A scan joined by two pairs that agree on a pose 160 deg off (confidences 0.66 and
+    /// 0.67) and by one right pair (0.875), as the bunny's back scan is: by their evidence the
+    /// right pair outweighs the two, and the scan is placed by it with the two pruned.
+    #[test]
+    fn two_weak_pairs_that_agree_do_not_outweigh_one_confident_pair() {
+        let truth: Vec<Rigid> = (0..5)
+            .map(|k| {
+                let mut r = Rigid::from_axis_angle([0.1, 1.0, 0.0], 0.8 * k as f64);
+                r.translation = nalgebra::Vector3::new(0.2 * k as f64, 0.0, 0.1 * k as f64);
+                r
+            })
+            .collect();
+        let relative = |i: usize, j: usize| truth[j].inverse().compose(&truth[i]);
+        let mut edges = Vec::new();
+        for i in 0..4 {
+            for j in i + 1..4 {
+                edges.push(report(i, j, relative(i, j), 0.99));
+            }
+        }
+        // Scan 4 as the two weak pairs place it: turned by 160 deg about its own centre.
+        let flip = Rigid::from_axis_angle([0.0, 1.0, 0.0], 160f64.to_radians());
+        let wrong_pose = truth[4].compose(&flip);
+        let wrongly = |i: usize| wrong_pose.inverse().compose(&truth[i]);
+        edges.push(report(0, 4, wrongly(0), 0.661));
+        edges.push(report(1, 4, wrongly(1), 0.673));
+        edges.push(report(3, 4, relative(3, 4), 0.875));
+        let graph = GraphOptions {
+            radius: 1.0,
+            prune_distance: 0.05,
+            iterations: 100,
+        };
+        let s = optimize(5, &mut edges, &graph);
+        let status = |from: usize| edges.iter().find(|e| (e.from, e.to) == (from, 4)).unwrap().status;
+        assert_eq!(status(3), EdgeStatus::Kept);
+        assert_eq!(status(0), EdgeStatus::Pruned);
+        assert_eq!(status(1), EdgeStatus::Pruned);
+        let placed = s.poses[4].inverse().compose(&s.poses[0]);
+        let expected = relative(0, 4);
+        let off = superreg_geometry::metrics::pose::rotation_error_deg(&placed, &expected);
+        assert!(off < 0.5, "scan 4 placed {off:.2} deg off");
+    }
+
+    #[test]
+    fn edge_weights_add_up_as_evidence() {
+        assert_eq!(edge_weight(0.5), MIN_WEIGHT);
+        assert_eq!(edge_weight(0.2), MIN_WEIGHT);
+        assert!((edge_weight(0.875) - 7f64.ln()).abs() < 1e-12);
+        assert!(edge_weight(0.661) + edge_weight(0.673) < edge_weight(0.875));
+        assert!(edge_weight(1.0).is_finite() && edge_weight(1.0) > 20.0);
+        assert_eq!(edge_weight(f64::NAN), MIN_WEIGHT);
     }
 
     #[test]
