@@ -18,6 +18,7 @@ use superreg_kernels::precision::Precision;
 use superreg_model::inference_device;
 use superreg_train::checkpoint::{self, Checkpoint};
 use superreg_train::cli::{check_precision, message};
+use superreg_train::config::Refine;
 use superreg_train::interrupt::{self, Interrupted};
 use superreg_train::map::outputs::{OutputOptions, check_output_folder, write_outputs};
 use superreg_train::map::{Candidates, MapOptions, MapResult, build_map, read_scans};
@@ -229,8 +230,8 @@ impl Model {
         let mut opts = RegisterOptions::for_checkpoint(&self.ck);
         match refine {
             None => {}
-            Some("icp") => opts.refine_icp = true,
-            Some("none") => opts.refine_icp = false,
+            Some("icp") => opts.refine = Refine::Icp,
+            Some("none") => opts.refine = Refine::None,
             Some(other) => {
                 return Err(PyValueError::new_err(format!(
                     "refine: expected None, \"icp\" or \"none\", got {other:?}"

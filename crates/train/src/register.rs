@@ -84,8 +84,10 @@ pub struct RegisterOptions {
     /// Resample both clouds on this grid first, in input units (with the automatic grid: the
     /// size of one grid cell, instead of the clouds' own).
     pub voxel: Option<f64>,
-    /// Refine the estimate by ICP (see [`crate::refine::refine`]).
-    pub refine_icp: bool,
+    /// How the network's estimate is refined (`[register] refine`; ICP: see
+    /// [`crate::refine::refine`]); with a refinement, a checkpoint trained for it searches the
+    /// cube's 24 orientations by ICP's verdicts.
+    pub refine: Refine,
     /// ICP's first-stage correspondence distance in input units (the second stage takes a
     /// quarter of it); `None`: two grid cells.
     pub icp_threshold: Option<f64>,
@@ -130,7 +132,7 @@ impl RegisterOptions {
     pub fn for_model(cfg: &Config, trained_on: Option<&TrainedOn>, vote: Option<f64>) -> RegisterOptions {
         RegisterOptions {
             voxel: None,
-            refine_icp: cfg.register.refine == Refine::Icp,
+            refine: cfg.register.refine,
             icp_threshold: None,
             icp_iterations: ICP_ITERATIONS,
             init: None,
@@ -511,7 +513,7 @@ fn choose(
             agreeing(&sp, &tp, &i, &j, &poses[k], threshold)
         })
         .collect();
-    let (best, start) = if opts.refine_icp && turns.len() > 1 {
+    let (best, start) = if opts.refine == Refine::Icp && turns.len() > 1 {
         let hypotheses: Vec<Hypothesis> = (0..turns.len())
             .map(|k| Hypothesis {
                 estimate: poses[k].compose(&turns[k]),
@@ -547,7 +549,7 @@ fn choose(
 /// The fourth stage: ICP from the chosen start where asked (with its fitness), else the
 /// network's estimate.
 fn refine_choice(p: &mut Presented, c: &Choice, plan: IcpPlan, opts: &RegisterOptions) -> (Rigid, Option<f64>) {
-    if !opts.refine_icp {
+    if opts.refine == Refine::None {
         return (c.net, None);
     }
     let r = refine(&p.src, &p.tgt, &p.s, &p.t, c.start, plan);
@@ -710,7 +712,11 @@ pub fn register(
             transformer: st.transformer,
             matching: st.matching,
             solve: st.solve,
-            refine: if opts.refine_icp { refine_seconds } else { 0.0 },
+            refine: if opts.refine == Refine::Icp {
+                refine_seconds
+            } else {
+                0.0
+            },
         },
         kept_points,
         kept_targets,
@@ -769,7 +775,7 @@ mod tests {
         };
         let opts = |scale| RegisterOptions {
             voxel: None,
-            refine_icp: false,
+            refine: Refine::None,
             icp_threshold: None,
             icp_iterations: ICP_ITERATIONS,
             init: None,

@@ -142,7 +142,7 @@ fn run() -> Result<()> {
     let opts = MapOptions {
         register: RegisterOptions {
             voxel: args.voxel,
-            refine_icp: args.refine.unwrap_or(ck.config.register.refine) == Refine::Icp,
+            refine: args.refine.unwrap_or(ck.config.register.refine),
             ..RegisterOptions::for_checkpoint(&ck)
         },
         candidates: Candidates {

@@ -50,7 +50,7 @@ struct Args {
     #[arg(long, value_name = "DISTANCE", value_parser = positive, allow_hyphen_values = true)]
     icp_threshold: Option<f64>,
     /// ICP's iterations at most, for each of its two stages.
-    #[arg(long, value_name = "N", default_value = "60", value_parser = count)]
+    #[arg(long, value_name = "N", default_value_t = superreg_train::refine::ICP_ITERATIONS, value_parser = count)]
     icp_iterations: usize,
     /// A first guess of the transform, source into target: a text file of a 4x4 matrix (16
     /// numbers, row by row). The source is moved by it first; the result includes it.
@@ -245,7 +245,7 @@ fn run() -> Result<()> {
     }
     let opts = RegisterOptions {
         voxel: args.voxel,
-        refine_icp: args.refine.unwrap_or(ck.config.register.refine) == Refine::Icp,
+        refine: args.refine.unwrap_or(ck.config.register.refine),
         icp_threshold: args.icp_threshold,
         icp_iterations: args.icp_iterations,
         init,
