@@ -162,18 +162,6 @@ pub struct PairRecord {
 }
 
 impl PairRecord {
-    /// Takes the pipeline's estimate from `register` (the dataset's units, scored in model
-    /// units), keeping the pair loop's result in `pair_loop`.
-    pub fn through_register(&mut self, r: &crate::through_register::Registered) {
-        self.pair_loop = self.result();
-        self.est = r.est.to_rows4();
-        self.gt = r.gt.to_rows4();
-        self.rre_deg = r.result.rre_deg;
-        self.rte = r.result.rte;
-        self.success = r.result.success;
-        self.net = r.net;
-    }
-
     pub fn result(&self) -> PairResult {
         PairResult {
             index: self.index,

@@ -14,7 +14,7 @@ use crate::config::Config;
 use crate::pipeline::model_frame;
 use crate::progress::Progress;
 use crate::register::{RegisterOptions, register};
-use crate::score::{PairResult, eval_seed, score};
+use crate::score::{PairRecord, PairResult, eval_seed, score};
 
 /// One pair of a split through `register`.
 #[derive(Debug, Clone)]
@@ -31,6 +31,20 @@ pub struct Registered {
     pub net: PairResult,
     /// Why `register` refused the pair (then scored at the identity, with no evidence).
     pub refused: Option<String>,
+}
+
+impl PairRecord {
+    /// Takes the pipeline's estimate from `register` (the dataset's units, scored in model
+    /// units), keeping the pair loop's result in `pair_loop`.
+    pub fn through_register(&mut self, r: &Registered) {
+        self.pair_loop = self.result();
+        self.est = r.est.to_rows4();
+        self.gt = r.gt.to_rows4();
+        self.rre_deg = r.result.rre_deg;
+        self.rte = r.result.rte;
+        self.success = r.result.success;
+        self.net = r.net;
+    }
 }
 
 /// `est` against `gt` (both in the dataset's units) by `cfg`'s success criterion, in the model
