@@ -10,9 +10,9 @@ use std::path::Path;
 use superreg_data::shapes::Shape;
 use superreg_geometry::io::threedmatch::read_log;
 use superreg_model::inference_device;
-use superreg_train::benchmark::{assemble, run_pairs};
 use superreg_train::checkpoint;
 use superreg_train::config::Config;
+use superreg_train::pair_loop::{assemble, run_pairs};
 use superreg_train::threedmatch_protocol::evaluate_3dmatch;
 use superreg_train::trainer::train;
 

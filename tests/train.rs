@@ -186,7 +186,7 @@ fn the_demo_model_overfits_one_pair() {
 /// Without the init checkpoint any more, a resume still scores the run.
 #[test]
 fn a_run_from_training_init_is_scored_against_its_start() {
-    use superreg_train::session::{TrainRequest, train_run};
+    use superreg_train::job::{TrainRequest, train_run};
     let dir = common::temp_dir("init-summary");
     let first = dir.join("first");
     train(&Config::parse(&tiny()).unwrap(), &first, None).unwrap();
@@ -237,14 +237,14 @@ fn a_run_from_training_init_is_scored_against_its_start() {
 #[test]
 fn the_demo_network_registers_on_its_own_after_two_epochs() {
     let dir = common::temp_dir("demo-guard");
-    let req = superreg_train::session::TrainRequest {
+    let req = superreg_train::job::TrainRequest {
         config: Some(Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/demo.toml")),
         sets: vec!["training.epochs=2".into(), "training.validate_every=2".into()],
         out: Some(dir.join("run")),
         overwrite: false,
         resume: None,
     };
-    let (_, summary) = superreg_train::session::train_run(&req).unwrap();
+    let (_, summary) = superreg_train::job::train_run(&req).unwrap();
     let metrics = runs::metrics(&dir.join("run"));
     let val = metrics
         .iter()

@@ -20,10 +20,10 @@ use superreg_train::checkpoint::{self, Checkpoint};
 use superreg_train::cli::{check_precision, message};
 use superreg_train::config::Refine;
 use superreg_train::interrupt::{self, Interrupted};
+use superreg_train::job::{EvalRequest, Split, TrainRequest, eval_run, train_run};
 use superreg_train::map::outputs::{OutputOptions, check_output_folder, write_outputs};
 use superreg_train::map::{Candidates, MapOptions, MapResult, build_map, read_scans};
 use superreg_train::register::{RegisterOptions, Registration as Result_, register};
-use superreg_train::session::{EvalRequest, Split, TrainRequest, eval_run, train_run};
 
 /// A Rust error as the Python exception that fits it: a missing file `FileNotFoundError`, other
 /// I/O `OSError`, a stop on request `KeyboardInterrupt`, anything else (bad data, a config key)

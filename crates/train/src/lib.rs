@@ -32,7 +32,6 @@ fn keep_freed_mimalloc_memory() {
     }
 }
 
-pub mod benchmark;
 pub mod calibration;
 pub mod checkpoint;
 pub mod cli;
@@ -43,10 +42,12 @@ pub mod fit_confidence;
 pub mod fuzz;
 pub mod inspect;
 pub mod interrupt;
+pub mod job;
 pub mod loader;
 pub mod logging;
 pub mod map;
 pub mod orientation;
+pub mod pair_loop;
 pub mod pictures;
 pub mod pipeline;
 pub mod progress;
@@ -54,7 +55,6 @@ pub mod refine;
 pub mod register;
 pub mod run;
 pub mod score;
-pub mod session;
 pub mod threedmatch_protocol;
 pub mod through_register;
 pub mod trainer;

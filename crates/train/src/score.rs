@@ -1,5 +1,5 @@
 //! Scoring, the bottom layer of evaluation: the errors and success of an estimate, the record
-//! of one registered pair, and their summaries. The pair loop (`benchmark`) fills the records;
+//! of one registered pair, and their summaries. The pair loop (`pair_loop`) fills the records;
 //! the datasets' protocol reports (`datasets`) read them; neither is imported here.
 
 use serde::{Deserialize, Serialize};

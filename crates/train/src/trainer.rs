@@ -19,12 +19,12 @@ use superreg_model::head::poses_from_values;
 use superreg_model::loss::{Targets, losses};
 use superreg_model::{RegistrationModel, inference_device, training_device};
 
-use crate::benchmark::evaluate;
 use crate::checkpoint::{self, Position, TrainedOn};
 use crate::config::{Config, FramesKey};
 use crate::datasets::Splits;
 use crate::interrupt::{self, Interrupted};
 use crate::loader::{Prepared, data_scale, prefetch, prepare};
+use crate::pair_loop::evaluate;
 use crate::pipeline::batch;
 use crate::progress::Progress;
 use crate::register::RegisterOptions;

@@ -15,7 +15,7 @@ use clap::{Parser, ValueEnum};
 use superreg_geometry::io::atomic::write_atomic;
 use superreg_kernels::precision::Precision;
 use superreg_train::cli::{FILTERS, MATCHERS, flag_sets};
-use superreg_train::session::{EvalRequest, Split, eval_run};
+use superreg_train::job::{EvalRequest, Split, eval_run};
 use superreg_train::threedmatch_protocol::{Report, evaluate_3dmatch, render};
 
 #[derive(Clone, Copy, ValueEnum)]

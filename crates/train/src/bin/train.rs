@@ -11,7 +11,7 @@ use std::process::ExitCode;
 use anyhow::Result;
 use clap::Parser;
 use superreg_train::interrupt;
-use superreg_train::session::{TrainRequest, train_run};
+use superreg_train::job::{TrainRequest, train_run};
 
 #[derive(Parser)]
 #[command(

@@ -10,12 +10,12 @@ use serde_json::{Value, json};
 use superreg_kernels::precision::Precision;
 use superreg_model::inference_device;
 
-use crate::benchmark::{assemble, export_pairs, pipeline_name, run_pairs, write_outputs};
 use crate::checkpoint;
 use crate::cli::check_precision;
 use crate::config::Config;
 use crate::fit_confidence::fit_and_judge;
 use crate::interrupt::{self, Interrupted};
+use crate::pair_loop::{assemble, export_pairs, pipeline_name, run_pairs, write_outputs};
 use crate::progress::Progress;
 use crate::register::RegisterOptions;
 use crate::run::{RunPaths, claim_new, resume_config};
