@@ -58,7 +58,10 @@ def test_train_and_evaluate_return_the_summary_and_the_report(run):
     assert 0.0 <= summary["trained"]["success_rate"] <= 1.0
     assert json.loads((out / "summary.json").read_text()) == summary
     report = superreg.evaluate(str(out / "config.toml"), str(out / "best.ckpt"), out=str(out / "eval"))
-    assert report["summary"]["success_rate"] == summary["trained"]["success_rate"]
+    # The pipeline's figures are register's, as the end of training scored the test pairs
+    # through register; the pair loop's are the summary's own.
+    assert report["summary"]["success_rate"] == summary["confidence"]["register"]["success_rate"]
+    assert report["pair_loop"]["success_rate"] == summary["trained"]["success_rate"]
     assert json.loads((out / "eval" / "report.json").read_text()) == report
     with pytest.raises(ValueError, match="already holds a run"):
         superreg.train(str(DEMO), overrides=TINY, out=str(out))
