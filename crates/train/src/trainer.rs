@@ -29,8 +29,7 @@ use crate::pipeline::batch;
 use crate::progress::Progress;
 use crate::register::RegisterOptions;
 use crate::run::RunPaths;
-use crate::score::summarise;
-use crate::score::{Scores, score};
+use crate::score::{Scores, score, summarise};
 use crate::through_register::register_split;
 
 /// The shuffled order of the train split in `epoch`.
