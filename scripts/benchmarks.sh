@@ -200,6 +200,172 @@ maps_prepare() {
 }
 
 print_confidence() {
+  python3 -c 'import json, sys; print(json.dumps(json.load(open(sys.argv[1])).get("confidence"), indent=1))' "$1"
+}
+
+# --------------------------------------------------------------------------- sections
+
+network_alone() {
+  local run m f
+  train_demo
+  train_demo_s1
+  train_once "$OUT/runs/bilinear" target/release/train configs/demo.toml --out "$OUT/runs/bilinear" --overwrite \
+    --set 'loss.feature_logits="bilinear"'
+  train_once "$OUT/runs/bilinear-s1" target/release/train configs/demo.toml --out "$OUT/runs/bilinear-s1" --overwrite \
+    --set 'loss.feature_logits="bilinear"' --set seed=1
+  train_once "$OUT/runs/dual-trained" target/release/train configs/demo.toml --out "$OUT/runs/dual-trained" --overwrite \
+    --set 'matcher.train_kind="dual_softmax"'
+  # Loss weights at equal wall time: their last validation line is the table's row.
+  train_once "$OUT/runs/tw3" target/release/train configs/demo.toml --out "$OUT/runs/tw3" --overwrite \
+    --set loss.transform_weight=3.0
+  train_once "$OUT/runs/fw01" target/release/train configs/demo.toml --out "$OUT/runs/fw01" --overwrite \
+    --set loss.feature_weight=0.1
+  for run in demo tw3 fw01; do
+    x tail -n 1 "$OUT/runs/$run/metrics.jsonl"
+  done
+  for run in demo demo-s1 bilinear bilinear-s1 dual-trained; do
+    for m in global_softmax dual_softmax; do
+      for f in top_k ransac; do
+        x target/release/eval configs/demo.toml --checkpoint "$OUT/runs/$run/best.ckpt" --split val \
+          --set 'register.refine="none"' --matcher "$m" --filter "$f" --out "$OUT/network_alone/$run-$m-$f" "${QEVAL[@]}"
+      done
+    done
+  done
+  # With ICP after the network (the demo's pipeline).
+  for run in demo demo-s1; do
+    for m in global_softmax dual_softmax; do
+      x target/release/eval configs/demo.toml --checkpoint "$OUT/runs/$run/best.ckpt" --split val \
+        --matcher "$m" --out "$OUT/network_alone/$run-$m-icp" "${QEVAL[@]}"
+    done
+  done
+}
+
+fuzz() {
+  command -v c++ >/dev/null 2>&1 || command -v clang++ >/dev/null 2>&1 || skip "no C++ compiler (libFuzzer needs one)"
+  x scripts/fuzz.sh --all "${FUZZ[@]}"
+}
+
+# The bench binaries have their repeats built in; --quick runs them as they are.
+geometry() { x cargo bench -p superreg-geometry --bench geometry; }
+reg_head() { x cargo bench -p superreg-model --bench head; }
+
+forward() {
+  local S="$OUT/mn_src.npy" round p
+  need_data
+  if have_torch; then
+    x "$TORCH" "$PEER" --sample "$DESK" "$S"
+  else
+    note "no PyTorch peer (~/.venv-torch, ../shared/peers/README.md): its columns and the ModelNet-size pair (made by its --sample) are left out"
+  fi
+  for round in $(seq "$ROUNDS"); do
+    echo "== round $round"
+    x target/release/bench --config configs/3dmatch.toml "$F" "$F" --repeat "$REP3" --json
+    if have_torch; then
+      x "$TORCH" "$PEER" --config configs/3dmatch.toml "$F" "$F" --repeat "$REP3" --threads 2 --json
+      x target/release/bench --config configs/modelnet.toml "$S" "$S" --repeat "$REP5" --json
+      x "$TORCH" "$PEER" --config configs/modelnet.toml "$S" "$S" --repeat "$REP5" --threads 2 --json
+    fi
+  done
+  x cargo bench -p superreg-kernels --bench kernels
+  x env KERNELS_N=512 cargo bench -p superreg-kernels --bench kernels
+  if grep -qw avx512_bf16 /proc/cpuinfo 2>/dev/null; then
+    echo "== f32 and bf16 (the CPU has AVX-512 BF16)"
+    for round in $(seq "$ROUNDS_SPR"); do
+      for p in f32 bf16; do
+        x target/release/bench --config configs/3dmatch.toml "$F" "$F" --repeat "$REP3" --precision "$p" --json
+        if have_torch; then
+          x target/release/bench --config configs/modelnet.toml "$S" "$S" --repeat "$REP5" --precision "$p" --json
+        fi
+      done
+      if have_torch; then
+        x "$TORCH" "$PEER" --config configs/3dmatch.toml "$F" "$F" --repeat "$REP3" --threads 2 --json
+        x "$TORCH" "$PEER" --config configs/3dmatch.toml "$F" "$F" --repeat "$REP3" --threads 2 --json --bf16
+        x "$TORCH" "$PEER" --config configs/modelnet.toml "$S" "$S" --repeat "$REP5" --threads 2 --json
+        x "$TORCH" "$PEER" --config configs/modelnet.toml "$S" "$S" --repeat "$REP5" --threads 2 --json --bf16
+      fi
+    done
+    train_demo
+    x target/release/eval configs/demo.toml --checkpoint "$OUT/runs/demo/best.ckpt" --set 'register.refine="none"' \
+      --precision f32 --out "$OUT/forward-eval-f32" "${QEVAL[@]}"
+    x target/release/eval configs/demo.toml --checkpoint "$OUT/runs/demo/best.ckpt" --set 'register.refine="none"' \
+      --precision bf16 --out "$OUT/forward-eval-bf16" "${QEVAL[@]}"
+  else
+    note "no AVX-512 BF16 on this CPU: the f32 and bf16 table is not rerun (it needs a Sapphire Rapids or later)"
+  fi
+}
+
+gpu() {
+  local gpu=0 vulkan=0 L S n2 n8
+  if command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi -L >/dev/null 2>&1; then gpu=1; fi
+  if ls /usr/share/vulkan/icd.d/*.json /etc/vulkan/icd.d/*.json >/dev/null 2>&1; then vulkan=1; fi
+  [ "$gpu" = 1 ] || [ "$vulkan" = 1 ] ||
+    skip "no GPU (nvidia-smi) and no Vulkan driver (apt-get install mesa-vulkan-drivers libvulkan1)"
+  x cargo test --profile wgpu-check -p superreg-model -p superreg-kernels -p superreg-train \
+    --features superreg-model/wgpu,superreg-train/wgpu \
+    --test model --test transfers --test gather --test trainer_transfers --test attention_memory \
+    --test reduce -- wgpu_ a_training_step gather_rows reductions_along --nocapture
+  x cargo bench --profile wgpu-check -p superreg-kernels --features wgpu --bench gather
+  x cargo build --profile wgpu-check -p superreg-train --features wgpu --bin bench --bin train --bin eval
+  if [ "$gpu" = 1 ]; then
+    # A GPU: the check at full size, from its own release build (target/release keeps the CPU one).
+    x env CARGO_TARGET_DIR=target/gpu cargo build --release --features wgpu,fusion --bin bench --bin train
+    if [ "$QUICK" = 1 ]; then
+      x env STEPS=5 REPEAT=2 scripts/gpu-check.sh target/gpu/release "$OUT/gpu-check"
+    else
+      x scripts/gpu-check.sh target/gpu/release "$OUT/gpu-check"
+    fi
+  else
+    x env STEPS=1 REPEAT=1 ROOM=1 FRAGMENTS=3 TRAIN_SET=training.batch_size=1 \
+      scripts/gpu-check.sh target/wgpu-check "$OUT/gpu-check"
+  fi
+  # Kernel launches a training step: every launch logged to a file by cubecl.toml.
+  L="$OUT/gpu-launches"
+  mkdir -p "$L"
+  for S in 2 8; do
+    printf '[profiling.logger]\nlevel = "minimal"\nfile = "launches-%s.log"\n' "$S" >"$L/cubecl.toml"
+    rm -f "$L/launches-$S.log"
+    (cd "$L" && x "$ROOT/target/wgpu-check/train" "$ROOT/configs/demo.toml" --out "$L/run-$S" --overwrite \
+      --set training.max_steps=$S --set dataset.val_shapes=2 --set dataset.test_shapes=2)
+  done
+  if [ -f "$L/launches-2.log" ] && [ -f "$L/launches-8.log" ]; then
+    n2=$(wc -l <"$L/launches-2.log")
+    n8=$(wc -l <"$L/launches-8.log")
+    echo "kernel launches a training step: ($n8 - $n2) / 6 = $(((n8 - n2) / 6))"
+  else
+    note "cubecl wrote no launch log under $L"
+  fi
+  # Mixed precision on wgpu (BENCHMARKS.md's CKPT: here the demo run of this invocation).
+  train_demo
+  x target/wgpu-check/eval configs/demo.toml --checkpoint "$OUT/runs/demo/best.ckpt" --out "$OUT/gpu-eval-f32" "${QEVAL[@]}"
+  x target/wgpu-check/eval configs/demo.toml --checkpoint "$OUT/runs/demo/best.ckpt" --set model.precision=\"f16\" \
+    --out "$OUT/gpu-eval-f16" "${QEVAL[@]}"
+}
+
+own_scans() {
+  need_data
+  need_o3d
+  own_rgbd
+  x "$O3D" scripts/own_scans_eval.py "$OUT/own/rgbd" --checkpoint "$OUT/runs/own-rgbd/best.ckpt" --voxel 0.03 0.05
+  if have_stanford; then
+    own_stanford
+    x "$O3D" scripts/own_scans_eval.py "$OUT/own/stanford" --checkpoint "$OUT/runs/own-stanford/best.ckpt" \
+      --voxel 0.02 0.04 --relative
+  else
+    note "STANFORD_SCANS is not set to a folder of the bunny's range scans: the bunny's part is skipped"
+  fi
+}
+
+scale_rule() {
+  need_data
+  python3 -c 'import numpy' 2>/dev/null || skip "python3 has no numpy (scripts/scale_rules.py needs it)"
+  train_demo
+  mesh_folder
+  x target/release/eval configs/modelnet.toml --checkpoint "$OUT/runs/demo/best.ckpt" --set 'dataset.source="off"' \
+    --set "dataset.root=$OUT/mn-meshes" --out "$OUT/mn-scale-eval" --export-pairs "$OUT/mn-scale-pairs"
+  x python3 scripts/scale_rules.py --checkpoint "$OUT/runs/demo/best.ckpt" "$OUT/mn-scale-pairs"
+}
+
+confidence() {
   train_demo
   print_confidence "$OUT/runs/demo/summary.json"
   if have_o3d && [ -d "$DATA" ]; then
@@ -320,6 +486,10 @@ register() {
 }
 
 # --------------------------------------------------------------------------- main
+
+for s in "${SECTIONS[@]}"; do
+  declare -F "$s" >/dev/null || { echo "benchmarks.sh: section $s has no function" >&2; exit 2; }
+done
 
 echo "== cargo build --release"
 cargo build --release
