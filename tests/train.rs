@@ -149,7 +149,7 @@ fn non_finite_steps_are_skipped_then_stop_the_run() {
 #[test]
 fn the_demo_model_overfits_one_pair() {
     use superreg_geometry::metrics::pose::rotation_error_deg;
-    use superreg_train::pipeline::batch;
+    use superreg_pipeline::prepare::batch;
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/demo.toml");
     // Scored with the paper's top-k weighted Kabsch: the demo's RANSAC inference stops at
     // the precision of its 0.1 inlier distance on superpoints.

@@ -13,17 +13,18 @@ use numpy::{AllowTypeChange, IntoPyArray, PyArray1, PyArray2, PyArrayLikeDyn};
 use pyo3::exceptions::{PyFileNotFoundError, PyKeyboardInterrupt, PyOSError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
+use superreg_cli::message;
 use superreg_geometry::io::read_cloud as read_file;
 use superreg_kernels::precision::Precision;
 use superreg_model::inference_device;
+use superreg_pipeline::map::outputs::{OutputOptions, check_output_folder, write_outputs};
+use superreg_pipeline::map::{Candidates, MapOptions, MapResult, build_map, read_scans};
+use superreg_pipeline::refine::Refine;
+use superreg_pipeline::register::{RegisterOptions, Registration as Result_, register};
 use superreg_train::checkpoint::{self, Checkpoint};
-use superreg_train::cli::{check_precision, message};
-use superreg_train::config::Refine;
+use superreg_train::config::flags::check_precision;
 use superreg_train::interrupt::{self, Interrupted};
 use superreg_train::job::{EvalRequest, Split, TrainRequest, eval_run, train_run};
-use superreg_train::map::outputs::{OutputOptions, check_output_folder, write_outputs};
-use superreg_train::map::{Candidates, MapOptions, MapResult, build_map, read_scans};
-use superreg_train::register::{RegisterOptions, Registration as Result_, register};
 
 /// A Rust error as the Python exception that fits it: a missing file `FileNotFoundError`, other
 /// I/O `OSError`, a stop on request `KeyboardInterrupt`, anything else (bad data, a config key)
@@ -227,7 +228,7 @@ impl Model {
     /// The checkpoint's registration options with `refine` ("icp", "none", None: the
     /// checkpoint's) and `voxel` applied, each checked.
     fn options(&self, refine: Option<&str>, voxel: Option<f64>) -> PyResult<RegisterOptions> {
-        let mut opts = RegisterOptions::for_checkpoint(&self.ck);
+        let mut opts = self.ck.register_options();
         match refine {
             None => {}
             Some("icp") => opts.refine = Refine::Icp,
@@ -302,7 +303,7 @@ impl Model {
         let opts = self.options(refine, voxel)?;
         let ck = &self.ck;
         let inner = py
-            .detach(|| register(&ck.config, &ck.model, &inference_device(), &s, &t, &opts))
+            .detach(|| register(&ck.config.model_grid(), &ck.model, &inference_device(), &s, &t, &opts))
             .map_err(to_py)?;
         Ok(Registration { inner })
     }
@@ -347,7 +348,7 @@ impl Model {
                 }
                 let (scans, warnings) = read_scans(&folder)?;
                 let named: Vec<(&str, &[[f32; 3]])> = scans.iter().map(|(n, c)| (n.as_str(), &c.points[..])).collect();
-                let map = build_map(&ck.config, &ck.model, &inference_device(), &named, &opts)?;
+                let map = build_map(&ck.config.model_grid(), &ck.model, &inference_device(), &named, &opts)?;
                 if let Some(o) = &out {
                     let clouds: Vec<&superreg_geometry::PointCloud> = scans.iter().map(|(_, c)| c).collect();
                     let written = OutputOptions {
@@ -485,8 +486,8 @@ fn evaluate(
 
 #[pymodule]
 fn _superreg(m: &Bound<'_, PyModule>) -> PyResult<()> {
-    superreg_train::keep_freed_memory();
-    superreg_train::logging::init();
+    superreg_cli::keep_freed_memory();
+    superreg_cli::logging::init();
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add_function(wrap_pyfunction!(read_cloud, m)?)?;
     m.add_function(wrap_pyfunction!(train, m)?)?;

@@ -17,8 +17,8 @@ use burn::tensor::{Bytes, Device};
 use serde::{Deserialize, Serialize};
 use superreg_geometry::io::atomic::write_atomic;
 use superreg_model::RegistrationModel;
+use superreg_pipeline::calibration::Calibration;
 
-use crate::calibration::Calibration;
 use crate::config::Config;
 use crate::loader::DataScale;
 

@@ -4,6 +4,7 @@
 //! and the transformer's, read in parts by [`split`]; `[matcher]`: the head's; `[loss]`),
 //! so each key is declared once, on its module.
 
+pub mod flags;
 mod optimizer;
 mod preprocessing;
 mod split;
@@ -20,6 +21,8 @@ use superreg_model::backbone::{BackboneConfig, Frames, KernelGeometry};
 use superreg_model::loss::{LossConfig, Radii};
 use superreg_model::transformer::TransformerConfig;
 use superreg_model::{HeadConfig, ModelConfig};
+use superreg_pipeline::prepare::ModelGrid;
+pub use superreg_pipeline::refine::Refine;
 
 pub use crate::datasets::DatasetSection;
 use crate::datasets::SplitContext;
@@ -54,15 +57,6 @@ pub struct Config {
     pub register: RegisterSection,
 }
 
-/// How `register` refines the network's estimate.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, serde::Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "snake_case")]
-pub enum Refine {
-    #[default]
-    None,
-    Icp,
-}
-
 /// How a registration with this config ends: what `register` does with a checkpoint unless
 /// told otherwise, and what the pair loop of `eval`, validation and the `train` summary do
 /// (so a benchmark figure measures what `register` gives a user).
@@ -70,16 +64,8 @@ pub enum Refine {
 #[serde(deny_unknown_fields, default)]
 pub struct RegisterSection {
     /// Refine the network's estimate: `none` or `icp` (point-to-plane, two stages:
-    /// [`crate::refine::refine`]).
+    /// [`superreg_pipeline::refine::icp::refine`]).
     pub refine: Refine,
-}
-
-impl RegisterSection {
-    /// Whether a registration ends with a refinement, so that its records score the network's
-    /// own estimate beside the final one.
-    pub fn refines(&self) -> bool {
-        self.refine != Refine::None
-    }
 }
 
 /// The network (method-notes §1-§2): the backbone's keys, the transformer's, and the
@@ -330,6 +316,14 @@ impl Config {
             num_levels: p.num_levels,
             conv_radius: p.conv_radius as f32,
             neighborhood_limits: p.neighborhood_limits.clone(),
+        }
+    }
+
+    /// The grid a model trained with this config reads, as the pipeline takes it.
+    pub fn model_grid(&self) -> ModelGrid {
+        ModelGrid {
+            pyramid: self.pyramid(),
+            cell: self.preprocessing.grid(),
         }
     }
 

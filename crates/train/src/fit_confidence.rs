@@ -1,7 +1,7 @@
 //! The end of a training run: its checkpoint's own confidence. The run's validation pairs are
 //! registered as `register` registers a user's pair (the checkpoint's scale rule, orientation
 //! search and ICP), the logistic model of their evidence is fit on them
-//! ([`crate::calibration::fit`]) and stored in `best.ckpt`; the test pairs, which neither the
+//! ([`superreg_pipeline::calibration::fit`]) and stored in `best.ckpt`; the test pairs, which neither the
 //! fit nor the checkpoint's choice has seen, are registered the same way to judge it.
 
 use std::path::Path;
@@ -10,11 +10,11 @@ use anyhow::Result;
 use burn::tensor::Device;
 use serde::Serialize;
 use superreg_data::PairDataset;
+use superreg_pipeline::calibration::{Calibration, Judged, fit, judge};
+use superreg_pipeline::confidence::Evidence;
+use superreg_pipeline::register::RegisterOptions;
 
-use crate::calibration::{Calibration, Judged, fit, judge};
 use crate::checkpoint;
-use crate::confidence::Evidence;
-use crate::register::RegisterOptions;
 use crate::score::{PairResult, Summary, summarise};
 use crate::through_register::register_split;
 
@@ -41,7 +41,7 @@ pub fn fit_and_judge(
     let ck = checkpoint::load(path, device)?;
     let opts = RegisterOptions {
         calibration: Calibration::global(),
-        ..RegisterOptions::for_checkpoint(&ck)
+        ..ck.register_options()
     };
     let rows: Vec<(Evidence, bool)> = register_split(&ck.config, &ck.model, &opts, val, device, "confidence")?
         .into_iter()

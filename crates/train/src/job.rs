@@ -9,15 +9,13 @@ use anyhow::{Context, Result, bail};
 use serde_json::{Value, json};
 use superreg_kernels::precision::Precision;
 use superreg_model::inference_device;
+use superreg_pipeline::progress::Progress;
 
 use crate::checkpoint;
-use crate::cli::check_precision;
 use crate::config::Config;
 use crate::fit_confidence::fit_and_judge;
 use crate::interrupt::{self, Interrupted};
 use crate::pair_loop::{assemble, export_pairs, pipeline_name, run_pairs, write_outputs};
-use crate::progress::Progress;
-use crate::register::RegisterOptions;
 use crate::run::{RunPaths, claim_new, resume_config};
 use crate::through_register::register_split;
 use crate::trainer::{train, validate};
@@ -200,9 +198,9 @@ pub struct Evaluation {
 /// Registers every pair of the split with the checkpoint and writes the report files.
 pub fn eval_run(req: &EvalRequest) -> Result<Evaluation> {
     let device = inference_device();
-    check_precision(req.precision, &device)?;
+    crate::config::flags::check_precision(req.precision, &device)?;
     let mut ck = checkpoint::load(&req.checkpoint, &device)?;
-    let mut sets = crate::cli::flag_sets(None, None, req.precision);
+    let mut sets = crate::config::flags::flag_sets(None, None, req.precision);
     sets.extend(req.sets.iter().cloned());
     let given = match &req.config {
         Some(p) => Config::load_with(p, &sets)?,
@@ -237,7 +235,7 @@ pub fn eval_run(req: &EvalRequest) -> Result<Evaluation> {
     // The pipeline's figures are what `register` gives the user for each pair: its scale
     // rule, orientation search and ICP; the network alone stays the pair loop's (the paper's
     // inference on the pairs as given).
-    let opts = RegisterOptions::for_checkpoint(&ck);
+    let opts = ck.register_options();
     let via = register_split(
         &cfg,
         &ck.model,

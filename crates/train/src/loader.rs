@@ -15,7 +15,7 @@ use superreg_geometry::neighbors::median_spacing;
 use superreg_geometry::overlap::overlap_masks;
 use superreg_geometry::transform::Rigid;
 
-use crate::pipeline::{beyond_first_grid, first_grid};
+use superreg_pipeline::prepare::{beyond_first_grid, first_grid};
 
 /// One batch ready for the model (all sources first, then all targets).
 #[derive(Debug, Clone)]

@@ -16,13 +16,13 @@ use superreg_geometry::metrics::correspondence::{INLIER_DISTANCE, inlier_ratio};
 use superreg_geometry::transform::Rigid;
 use superreg_model::RegistrationModel;
 use superreg_model::model::StageTimes;
+use superreg_pipeline::pictures;
+use superreg_pipeline::prepare::batch;
+use superreg_pipeline::refine::{Clouds, ICP_ITERATIONS, IcpPlan};
 
-use crate::config::{Config, Refine};
+use crate::config::Config;
 use crate::datasets::ReportInput;
 use crate::loader::{Prepared, prefetch, prepare};
-use crate::pictures;
-use crate::pipeline::batch;
-use crate::refine::{ICP_ITERATIONS, IcpPlan, refine};
 use crate::score::{PairRecord, PairTimes, Scores, eval_seed, score, summarise};
 
 /// Registers every pair of `dataset` with `model` (an inference model on `device`), in batches
@@ -37,7 +37,7 @@ pub fn evaluate(
     progress: impl FnMut(usize),
 ) -> Result<Scores> {
     let records = run_pairs(cfg, model, dataset, overlap_radius, device, progress)?;
-    Ok(Scores::of(&records, cfg.register.refines()))
+    Ok(Scores::of(&records, cfg.register.refine.refines()))
 }
 
 /// Pair `b`'s pose by the paper's inference from the network's correspondences: the top
@@ -67,9 +67,9 @@ pub fn pipeline_name(cfg: &Config) -> String {
         superreg_model::filter::Filter::None => "weighted Kabsch on every correspondence",
         superreg_model::filter::Filter::Ransac => "RANSAC on the correspondences",
     };
-    match cfg.register.refine {
-        Refine::Icp => format!("{filter}, then ICP"),
-        Refine::None => filter.to_string(),
+    match cfg.register.refine.describe() {
+        Some(method) => format!("{filter}, then {method}"),
+        None => filter.to_string(),
     }
 }
 
@@ -114,12 +114,10 @@ pub fn run_pairs(
                 .iter()
                 .copied()
                 .enumerate()
-                .map(|(b, pose)| match cfg.register.refine {
-                    Refine::None => pose,
-                    Refine::Icp => {
-                        let (s, t) = (&p.pyramids[b].levels[0].points, &p.pyramids[n + b].levels[0].points);
-                        refine(s, t, s, t, pose, plan).pose
-                    }
+                .map(|(b, pose)| {
+                    let (s, t) = (&p.pyramids[b].levels[0].points, &p.pyramids[n + b].levels[0].points);
+                    let clouds = Clouds { src: s, tgt: t, s, t };
+                    cfg.register.refine.run(clouds, pose, plan).map_or(pose, |r| r.pose)
                 })
                 .collect();
             let refine_seconds = clock.elapsed().as_secs_f64();
@@ -283,7 +281,7 @@ pub fn assemble(
         summary,
         network,
         network_top_k,
-    } = Scores::of(records, cfg.register.refines());
+    } = Scores::of(records, cfg.register.refine.refines());
     let times = mean_times(records);
     let mut table = format!(
         "{} pairs, success at RRE < {} deg and RTE < {}:\nthe network alone (the paper's top-{:.0} % weighted Kabsch): success {:.1} %, mean RRE {:.3} deg, mean RTE {:.4}\nthe pipeline ({}): success {:.1} %, mean RRE {:.3} deg, mean RTE {:.4}\n",

@@ -8,12 +8,12 @@ use burn::tensor::Device;
 use superreg_data::PairDataset;
 use superreg_geometry::transform::Rigid;
 use superreg_model::RegistrationModel;
+use superreg_pipeline::confidence::Evidence;
+use superreg_pipeline::prepare::model_frame;
+use superreg_pipeline::progress::Progress;
+use superreg_pipeline::register::{RegisterOptions, register};
 
-use crate::confidence::Evidence;
 use crate::config::Config;
-use crate::pipeline::model_frame;
-use crate::progress::Progress;
-use crate::register::{RegisterOptions, register};
 use crate::score::{PairRecord, PairResult, eval_seed, score};
 
 /// One pair of a split through `register`.
@@ -76,12 +76,13 @@ pub fn register_split(
     label: &str,
 ) -> Result<Vec<Registered>> {
     let progress = Progress::new(dataset.len() as u64, label);
+    let grid = cfg.model_grid();
     let mut rows = Vec::with_capacity(dataset.len());
     for i in 0..dataset.len() {
         let pair = dataset
             .get(i, eval_seed(cfg.seed, i))
             .map_err(|e| anyhow::anyhow!("pair {i}: {e}"))?;
-        let (est, network, evidence, refused) = match register(cfg, model, device, &pair.src, &pair.tgt, opts) {
+        let (est, network, evidence, refused) = match register(&grid, model, device, &pair.src, &pair.tgt, opts) {
             Ok(r) => (
                 Rigid::from_rows4(&r.transform),
                 Rigid::from_rows4(&r.network_transform),

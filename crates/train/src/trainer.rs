@@ -18,6 +18,8 @@ use superreg_data::mix_seed;
 use superreg_model::head::poses_from_values;
 use superreg_model::loss::{Targets, losses};
 use superreg_model::{RegistrationModel, inference_device, training_device};
+use superreg_pipeline::prepare::batch;
+use superreg_pipeline::progress::Progress;
 
 use crate::checkpoint::{self, Position, TrainedOn};
 use crate::config::{Config, FramesKey};
@@ -25,9 +27,6 @@ use crate::datasets::Splits;
 use crate::interrupt::{self, Interrupted};
 use crate::loader::{Prepared, data_scale, prefetch, prepare};
 use crate::pair_loop::evaluate;
-use crate::pipeline::batch;
-use crate::progress::Progress;
-use crate::register::RegisterOptions;
 use crate::run::RunPaths;
 use crate::score::{Scores, score, summarise};
 use crate::through_register::register_split;
@@ -425,7 +424,7 @@ fn validate_epoch(
     // A model whose views turn any way is registered with the orientation search, which the
     // pair loop leaves out: its pipeline's figures, and so the choice of best.ckpt, are then
     // register's (with the vote this epoch's checkpoint would record).
-    let opts = RegisterOptions::for_model(&trainer.cfg, trainer.trained_on.as_ref(), vote);
+    let opts = trainer.cfg.register_options(trainer.trained_on.as_ref(), vote);
     let pair_loop = v.summary;
     if opts.cube_search {
         let via = register_split(

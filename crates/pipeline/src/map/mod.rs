@@ -27,7 +27,7 @@ use superreg_geometry::pose_graph::{Edge, GraphOptions, Solution, solve};
 use superreg_geometry::transform::Rigid;
 use superreg_model::RegistrationModel;
 
-use crate::config::Config;
+use crate::prepare::ModelGrid;
 use crate::progress::Progress;
 use crate::register::{RegisterOptions, register};
 
@@ -155,7 +155,7 @@ pub fn scans_radius(scans: &[&[[f32; 3]]]) -> f64 {
 
 /// Registers every candidate pair, in parallel with nothing (the model's kernels use the cores).
 fn register_edges(
-    cfg: &Config,
+    grid: &ModelGrid,
     model: &RegistrationModel,
     device: &Device,
     scans: &[(&str, &[[f32; 3]])],
@@ -167,7 +167,7 @@ fn register_edges(
     let edges = pairs
         .iter()
         .map(|&(i, j, odometry)| {
-            let r = register(cfg, model, device, scans[i].1, scans[j].1, &opts.register);
+            let r = register(grid, model, device, scans[i].1, scans[j].1, &opts.register);
             progress.inc(1);
             let report = match r {
                 Ok(r) => EdgeReport {
@@ -273,7 +273,7 @@ fn optimize(n: usize, edges: &mut [EdgeReport], graph: &GraphOptions) -> Solutio
 /// Maps `scans` (each a name and its points, input units): candidates, registrations, the pose
 /// graph. Every scan gets a pose; the report says which edges were kept and why not.
 pub fn build_map(
-    cfg: &Config,
+    grid: &ModelGrid,
     model: &RegistrationModel,
     device: &Device,
     scans: &[(&str, &[[f32; 3]])],
@@ -288,7 +288,7 @@ pub fn build_map(
     }
     let radius = scans_radius(&scans.iter().map(|s| s.1).collect::<Vec<_>>());
     let prune_distance = opts.prune_distance.unwrap_or(0.05 * radius);
-    let mut edges = register_edges(cfg, model, device, scans, &pairs, opts);
+    let mut edges = register_edges(grid, model, device, scans, &pairs, opts);
     if edges.iter().all(|e| e.status == EdgeStatus::Failed) {
         bail!(
             "no pair of scans could be registered; first: {}",

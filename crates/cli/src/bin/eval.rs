@@ -14,7 +14,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Parser, ValueEnum};
 use superreg_geometry::io::atomic::write_atomic;
 use superreg_kernels::precision::Precision;
-use superreg_train::cli::{FILTERS, MATCHERS, flag_sets};
+use superreg_train::config::flags::{FILTERS, MATCHERS, flag_sets};
 use superreg_train::job::{EvalRequest, Split, eval_run};
 use superreg_train::threedmatch_protocol::{Report, evaluate_3dmatch, render};
 
@@ -32,7 +32,7 @@ enum Protocol {
 #[command(
     name = "eval",
     about = "Evaluate a checkpoint on a benchmark, or estimates with a benchmark's protocol",
-    version = superreg_train::cli::VERSION
+    version = superreg_cli::VERSION
 )]
 struct Args {
     /// Config naming the dataset and the evaluation settings (the model comes from the
@@ -105,7 +105,7 @@ fn protocol_only(args: &Args) -> Result<()> {
 }
 
 fn main() -> ExitCode {
-    superreg_train::cli::main(run)
+    superreg_cli::main(run)
 }
 
 fn run() -> Result<()> {

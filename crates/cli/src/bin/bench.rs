@@ -23,6 +23,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use clap::Parser;
 use serde_json::json;
+use superreg_cli::count;
 use superreg_data::shapes::Shape;
 use superreg_data::standin;
 use superreg_data::{PairDataset, PairSample};
@@ -32,17 +33,17 @@ use superreg_kernels::device_memory;
 use superreg_kernels::precision::Precision;
 use superreg_model::model::StageTimes;
 use superreg_model::{BACKEND, inference_device};
-use superreg_train::cli::{check_precision, count, flag_sets};
+use superreg_pipeline::prepare::{batch, beyond_first_grid, first_grid, pyramids};
 use superreg_train::config::Config;
+use superreg_train::config::flags::{check_precision, flag_sets};
 use superreg_train::loader::prepare;
-use superreg_train::pipeline::{batch, beyond_first_grid, first_grid, pyramids};
 use superreg_train::trainer::Trainer;
 
 #[derive(Parser)]
 #[command(
     name = "bench",
     about = "Time the stages of one registration with a config's model",
-    version = superreg_train::cli::VERSION
+    version = superreg_cli::VERSION
 )]
 struct Args {
     /// [CONFIG] SRC TGT: the config whose model is timed (or --config), and the pair.
@@ -195,7 +196,7 @@ fn peak_rss_mb() -> Option<f64> {
 }
 
 fn main() -> ExitCode {
-    superreg_train::cli::main(run)
+    superreg_cli::main(run)
 }
 
 /// The stand-in data of `--standin`.

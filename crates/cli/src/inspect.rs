@@ -8,6 +8,7 @@ use superreg_geometry::io::{self, Format};
 use superreg_geometry::neighbors::median_spacing;
 use superreg_geometry::scale::auto_voxel;
 use superreg_geometry::voxel::voxel_subsample;
+use superreg_pipeline::density::density_hint;
 
 /// Spacing is measured on at most this many evenly strided points.
 const SPACING_SAMPLES: usize = 50_000;
@@ -34,42 +35,6 @@ pub struct Inspection {
     pub hint: Option<String>,
 }
 
-/// The advice for a cloud of median spacing `spacing` of which a voxel grid at the config's
-/// size `dl` keeps the fraction `kept` of the points, both in model units; the figures said
-/// and the voxel size suggested are in input units, `unit` of them a model unit.
-///
-/// Spacing alone misleads: barycentres of neighbouring voxels can be much closer than `dl`
-/// (3DMatch fragments voxelized at 2.5 cm have a median spacing of 1.2 cm), so density is
-/// judged by what the config's own voxel grid would remove.
-pub fn density_hint(spacing: f64, kept: f64, dl: f64, unit: f64) -> (Option<f64>, String) {
-    let (spacing, dl) = (spacing * unit, dl * unit);
-    if kept < 0.7 {
-        (
-            Some(dl),
-            format!(
-                "denser than the config: a {dl:.4} voxel grid keeps {:.0}% of the points; resample with it",
-                100.0 * kept
-            ),
-        )
-    } else if spacing > 2.0 * dl {
-        (
-            None,
-            format!(
-                "much sparser than the config (spacing {spacing:.4} vs grid {dl:.4}): voxelizing cannot densify it; \
-                 expect degraded registration, or use a config trained at this density"
-            ),
-        )
-    } else {
-        (
-            None,
-            format!(
-                "at the config's density: a {dl:.4} voxel grid keeps {:.0}% of the points; no resampling needed",
-                100.0 * kept
-            ),
-        )
-    }
-}
-
 /// The density a config asks for: a fixed grid (model units = the file's units), the
 /// automatic grid with its voxels a cloud, or an object-scale config, whose clouds `register`
 /// rescales to the training spacing (its grid is in units of the unit sphere, not the file's).
@@ -81,7 +46,7 @@ pub enum Density {
 }
 
 impl Density {
-    pub fn of(cfg: &crate::config::Config) -> Density {
+    pub fn of(cfg: &superreg_train::config::Config) -> Density {
         match cfg.preprocessing.auto_points() {
             Some(n) => Density::Auto(n),
             None if cfg.object_scale() => Density::Object,
@@ -178,14 +143,14 @@ pub fn is_checkpoint(path: &Path) -> bool {
 pub struct CheckpointInspection {
     pub path: String,
     pub format: &'static str,
-    pub header: crate::checkpoint::Header,
+    pub header: superreg_train::checkpoint::Header,
     /// The last validation line of the run's `metrics.jsonl` beside it, if there is one.
     pub last_validation: Option<serde_json::Value>,
     pub has_optimizer: bool,
 }
 
 pub fn inspect_checkpoint(path: &Path) -> anyhow::Result<CheckpointInspection> {
-    let (header, _, has_optimizer) = crate::checkpoint::read_header(path)?;
+    let (header, _, has_optimizer) = superreg_train::checkpoint::read_header(path)?;
     let metrics = path.with_file_name("metrics.jsonl");
     let last_validation = std::fs::read_to_string(&metrics).ok().and_then(|t| {
         t.lines()
@@ -324,18 +289,4 @@ pub fn render(r: &Inspection) -> String {
         s += &format!("  hint        {h}\n");
     }
     s
-}
-
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn hints_by_density() {
-        assert_eq!(super::density_hint(0.005, 0.3, 0.025, 1.0).0, Some(0.025));
-        assert_eq!(super::density_hint(0.012, 0.95, 0.025, 1.0).0, None);
-        assert!(super::density_hint(0.2, 1.0, 0.025, 1.0).1.contains("sparser"));
-        // In input units: a model at 0.025 of a unit, the file in millimetres of a 400 mm part.
-        let (v, h) = super::density_hint(0.005, 0.3, 0.025, 400.0);
-        assert_eq!(v, Some(10.0));
-        assert!(h.contains("a 10.0000 voxel grid"), "{h}");
-    }
 }

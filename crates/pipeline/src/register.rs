@@ -10,73 +10,21 @@ use std::time::Instant;
 use anyhow::{Result, bail};
 use burn::tensor::Device;
 use serde::Serialize;
-use superreg_geometry::neighbors::median_spacing;
 use superreg_geometry::scale::PairFrame;
 use superreg_geometry::transform::{Rigid, cube_rotations};
 use superreg_geometry::voxel::voxel_subsample;
 use superreg_model::RegistrationModel;
+use superreg_model::filter::FilterConfig;
 use superreg_model::model::StageTimes;
 use superreg_model::output::ModelOutput;
 
 use crate::calibration::Calibration;
-use crate::checkpoint::TrainedOn;
 use crate::confidence::{Evidence, agreeing, surface_fit};
-use crate::config::{Config, Refine};
-use crate::inspect::density_hint;
-use crate::loader::DataScale;
+use crate::density::density_warnings;
+use crate::frame::{Cloud, ScaleRule, frame};
 use crate::orientation::{Hypothesis, best_of, verdicts};
-use crate::pipeline::{batch, pyramids};
-use crate::refine::{ICP_ITERATIONS, IcpPlan, refine};
-
-/// How a pair is mapped into the model's units.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum ScaleRule {
-    /// The clouds as given (metric checkpoints: 3DMatch, KITTI, or `--scale none`).
-    AsGiven,
-    /// The checkpoint's automatic grid: each cloud centred, one unit from both clouds' own
-    /// grids ([`PairFrame::auto`]).
-    Auto { points: usize },
-    /// Object-scale checkpoints (demo, ModelNet: fixed-size samples in the unit sphere): each
-    /// cloud thinned to the training point count if larger; a pair whose median spacing is
-    /// within [`KEEP_SCALE`] of the training clouds' ([`DataScale`]) is taken at its scale,
-    /// another scaled to that spacing; both clouds are moved by one vector, the target's
-    /// bounding-box centre, unless their centres are further apart than [`MAX_OFFSET`]. A crop
-    /// or a translation of the pair moves neither the scale nor the relative pose.
-    Spacing { spacing: f64, points: usize },
-    /// The former object rule, kept to compare with: one centre and scale for both clouds,
-    /// their joint centroid and the largest distance from it (as the ModelNet release
-    /// normalises a whole shape; a crop or a translation between the clouds changes it).
-    Extent,
-}
-
-impl ScaleRule {
-    /// The rule a checkpoint trained with `cfg` at `scale` calls for.
-    pub fn for_checkpoint(cfg: &Config, scale: Option<&DataScale>) -> ScaleRule {
-        if let Some(points) = cfg.preprocessing.auto_points() {
-            return ScaleRule::Auto { points };
-        }
-        if !cfg.object_scale() {
-            return ScaleRule::AsGiven;
-        }
-        match scale {
-            Some(s) if s.spacing > 0.0 => ScaleRule::Spacing {
-                spacing: s.spacing,
-                points: s.points,
-            },
-            // A checkpoint from before the scale was recorded.
-            _ => ScaleRule::Extent,
-        }
-    }
-
-    pub fn name(&self) -> &'static str {
-        match self {
-            ScaleRule::AsGiven => "none",
-            ScaleRule::Auto { .. } => "auto",
-            ScaleRule::Spacing { .. } => "spacing",
-            ScaleRule::Extent => "extent",
-        }
-    }
-}
+use crate::prepare::{CloudPair, ModelGrid, batch, pyramids};
+use crate::refine::{Clouds, IcpPlan, Refine};
 
 /// Options of one registration.
 #[derive(Debug, Clone)]
@@ -84,9 +32,9 @@ pub struct RegisterOptions {
     /// Resample both clouds on this grid first, in input units (with the automatic grid: the
     /// size of one grid cell, instead of the clouds' own).
     pub voxel: Option<f64>,
-    /// How the network's estimate is refined (`[register] refine`; ICP: see
-    /// [`crate::refine::refine`]); with a refinement, a checkpoint trained for it searches the
-    /// cube's 24 orientations by ICP's verdicts.
+    /// How the network's estimate is refined (`[register] refine`, [`crate::refine`]); with a
+    /// refinement, a checkpoint trained for it searches the cube's 24 orientations by ICP's
+    /// verdicts.
     pub refine: Refine,
     /// ICP's first-stage correspondence distance in input units (the second stage takes a
     /// quarter of it); `None`: two grid cells.
@@ -110,40 +58,6 @@ pub struct RegisterOptions {
     pub training_spacing: Option<f64>,
     /// The confidence's fit: the checkpoint's own, else the global one.
     pub calibration: Calibration,
-}
-
-impl RegisterOptions {
-    /// What `register` does with a checkpoint unless told otherwise: its own scale rule, its
-    /// config's `[register] refine`, the cube search it was trained for, ICP's defaults.
-    pub fn for_checkpoint(ck: &crate::checkpoint::Checkpoint) -> RegisterOptions {
-        RegisterOptions {
-            calibration: ck.header.calibration.clone().unwrap_or_else(Calibration::global),
-            ..RegisterOptions::for_model(
-                &ck.config,
-                ck.header.trained_on.as_ref(),
-                ck.header.position.best_network_success,
-            )
-        }
-    }
-
-    /// The same for a model still in training: `cfg` and what it is `trained_on`, `vote` its
-    /// network's own held-out success before ICP (`None`: the vote counts fully); the global
-    /// confidence fit.
-    pub fn for_model(cfg: &Config, trained_on: Option<&TrainedOn>, vote: Option<f64>) -> RegisterOptions {
-        RegisterOptions {
-            voxel: None,
-            refine: cfg.register.refine,
-            icp_threshold: None,
-            icp_iterations: ICP_ITERATIONS,
-            init: None,
-            max_superpoints: 5000,
-            scale: ScaleRule::for_checkpoint(cfg, trained_on.map(|t| &t.scale)),
-            cube_search: trained_on.is_some_and(|t| t.cube_search),
-            vote: vote.unwrap_or(1.0).clamp(0.0, 1.0),
-            training_spacing: trained_on.map(|t| t.scale.spacing),
-            calibration: Calibration::global(),
-        }
-    }
 }
 
 /// How the pair was put in model units: `x -> (x - centre) / unit`, per cloud.
@@ -202,125 +116,6 @@ pub struct Registration {
     pub kept_targets: Vec<[f32; 3]>,
 }
 
-/// Warnings when a cloud's density (model units) is off the checkpoint's, with every figure
-/// and the `--voxel` that fits in input units (`unit` of them a model unit). A checkpoint
-/// trained on clouds as they come (`voxelize_input = false`: the demo's and ModelNet's fixed
-/// point counts) is judged by its training spacing, one that voxelizes by its grid `dl`.
-fn density_warnings(name: &str, points: &[[f32; 3]], dl: f64, training_spacing: Option<f64>, unit: f64) -> Vec<String> {
-    let Some(spacing) = median_spacing(points, 50_000) else {
-        return Vec::new();
-    };
-    if let Some(ts) = training_spacing.filter(|v| *v > 0.0) {
-        let (sp, ts) = (spacing * unit, ts * unit);
-        return if spacing * unit < 0.5 * ts {
-            vec![format!(
-                "{name}: denser than the checkpoint's training clouds (spacing {sp:.4} vs {ts:.4}); resample it (--voxel {ts:.4})"
-            )]
-        } else if sp > 2.0 * ts {
-            vec![format!(
-                "{name}: much sparser than the checkpoint's training clouds (spacing {sp:.4} vs {ts:.4}); expect a poor estimate"
-            )]
-        } else {
-            Vec::new()
-        };
-    }
-    let kept = voxel_subsample(points, dl as f32).len() as f64 / points.len().max(1) as f64;
-    let (suggest, hint) = density_hint(spacing, kept, dl, unit);
-    match suggest {
-        Some(v) => vec![format!("{name}: {hint} (--voxel {v:.4})")],
-        None if spacing > 2.0 * dl => vec![format!("{name}: {hint}")],
-        None => Vec::new(),
-    }
-}
-
-/// Every `len / points`-th point (the first `points` of a regular stride), or all of them.
-fn thin(cloud: &[[f32; 3]], points: usize) -> Vec<[f32; 3]> {
-    if cloud.len() <= points || points == 0 {
-        return cloud.to_vec();
-    }
-    (0..points).map(|i| cloud[i * cloud.len() / points]).collect()
-}
-
-/// The joint centroid of two clouds and the largest distance from it.
-fn extent_frame(src: &[[f32; 3]], tgt: &[[f32; 3]]) -> PairFrame {
-    let all = || src.iter().chain(tgt);
-    let n = (src.len() + tgt.len()).max(1) as f64;
-    let centre: [f64; 3] = std::array::from_fn(|k| all().map(|p| p[k] as f64).sum::<f64>() / n);
-    let scale = all()
-        .map(|p| (0..3).map(|k| (p[k] as f64 - centre[k]).powi(2)).sum::<f64>().sqrt())
-        .fold(0.0, f64::max);
-    PairFrame {
-        src_centre: centre,
-        tgt_centre: centre,
-        unit: if scale > 0.0 { scale } else { 1.0 },
-    }
-}
-
-type Cloud = Vec<[f32; 3]>;
-
-/// The spacing ratios (the pair's to the training clouds') that [`ScaleRule::Spacing`] takes
-/// as the training scale. Measured with a demo checkpoint on 100 ModelNet-protocol pairs of
-/// the real meshes, each pair scaled by a factor (BENCHMARKS.md, "The scale rule of object
-/// checkpoints", has the rules side by side): pairs in the unit sphere come at
-/// 0.65-1.11 and register best as they are; scaled by 0.7 (ratio ~0.56) still better as given
-/// (57 against 51 pairs), by 0.5 or 2 (~0.4, ~1.6) better scaled (51 against 30 and 40).
-pub const KEEP_SCALE: (f64, f64) = (0.5, std::f64::consts::SQRT_2);
-
-/// Model units between the two clouds' bounding-box centres beyond which
-/// [`ScaleRule::Spacing`] brings the source's onto the target's: the object protocols move the
-/// source by at most 0.5 a coordinate (0.87) and their crops move the centres by a little more
-/// (at most 0.97 over 200 pairs), so a pair further apart than the unit sphere's radius is no
-/// pose the model has seen.
-pub const MAX_OFFSET: f64 = 1.0;
-
-/// The centre of a cloud's axis-aligned bounding box (finite points).
-fn box_centre(points: &[[f32; 3]]) -> [f64; 3] {
-    superreg_geometry::cloud::Bounds::of(points).map_or([0.0; 3], |b| b.centre())
-}
-
-/// The frame of a pair under `rule` (`voxel` in input units overrides the automatic grid), and
-/// the clouds to register in it (thinned for [`ScaleRule::Spacing`]).
-fn frame(rule: ScaleRule, src: &[[f32; 3]], tgt: &[[f32; 3]], voxel: Option<f64>) -> Result<(PairFrame, Cloud, Cloud)> {
-    let origin = PairFrame {
-        src_centre: [0.0; 3],
-        tgt_centre: [0.0; 3],
-        unit: 1.0,
-    };
-    Ok(match rule {
-        ScaleRule::AsGiven => (origin, src.to_vec(), tgt.to_vec()),
-        ScaleRule::Auto { points } => {
-            let f = match voxel {
-                Some(v) => PairFrame::with_unit(src, tgt, v),
-                None => PairFrame::auto(src, tgt, points).map_err(anyhow::Error::msg)?,
-            };
-            (f, src.to_vec(), tgt.to_vec())
-        }
-        ScaleRule::Spacing { spacing, points } => {
-            let (s, t) = (thin(src, points), thin(tgt, points));
-            let sp = |c: &[[f32; 3]], which: &str| {
-                median_spacing(c, 50_000)
-                    .filter(|v| *v > 0.0)
-                    .ok_or_else(|| anyhow::anyhow!("the {which} cloud has no two distinct points"))
-            };
-            let ratio = (sp(&s, "source")? * sp(&t, "target")?).sqrt() / spacing;
-            let unit = if (KEEP_SCALE.0..=KEEP_SCALE.1).contains(&ratio) {
-                1.0
-            } else {
-                ratio
-            };
-            let (bs, bt) = (box_centre(&s), box_centre(&t));
-            let apart = (0..3).map(|k| (bs[k] - bt[k]).powi(2)).sum::<f64>().sqrt() / unit;
-            let frame = PairFrame {
-                src_centre: if apart > MAX_OFFSET { bs } else { bt },
-                tgt_centre: bt,
-                unit,
-            };
-            (frame, s, t)
-        }
-        ScaleRule::Extent => (extent_frame(src, tgt), src.to_vec(), tgt.to_vec()),
-    })
-}
-
 /// Kept correspondences below which their agreement with the pose checks nothing: twice the
 /// three that determine it.
 pub const MIN_EVIDENCE: usize = 6;
@@ -376,7 +171,7 @@ struct Presented {
 }
 
 /// The first stage: the guess, the frame (`ScaleRule`), the first grid, density warnings.
-fn present(cfg: &Config, src: &[[f32; 3]], tgt: &[[f32; 3]], opts: &RegisterOptions) -> Result<Presented> {
+fn present(grid: &ModelGrid, src: &[[f32; 3]], tgt: &[[f32; 3]], opts: &RegisterOptions) -> Result<Presented> {
     let init = opts.init.unwrap_or_else(Rigid::identity);
     let moved: Vec<[f32; 3]>;
     let src = match opts.init {
@@ -388,13 +183,13 @@ fn present(cfg: &Config, src: &[[f32; 3]], tgt: &[[f32; 3]], opts: &RegisterOpti
     };
     let (frame, src, tgt) = frame(opts.scale, src, tgt, opts.voxel)?;
     let (src, tgt) = (frame.src(&src), frame.tgt(&tgt));
-    let dl = cfg.preprocessing.grid();
+    let dl = grid.cell;
     let voxel = match opts.scale {
         ScaleRule::Auto { .. } => Some(dl),
         _ => opts
             .voxel
             .map(|v| v / frame.unit)
-            .or(cfg.preprocessing.voxelize_input.then_some(dl)),
+            .or(grid.pyramid.voxelize_input.then_some(dl)),
     };
     let (s, t) = match voxel {
         Some(v) => (voxel_subsample(&src, v as f32), voxel_subsample(&tgt, v as f32)),
@@ -403,7 +198,7 @@ fn present(cfg: &Config, src: &[[f32; 3]], tgt: &[[f32; 3]], opts: &RegisterOpti
     let mut warnings = Vec::new();
     // The automatic grid and the spacing rule set the density themselves.
     if matches!(opts.scale, ScaleRule::AsGiven | ScaleRule::Extent) {
-        let ts = opts.training_spacing.filter(|_| !cfg.preprocessing.voxelize_input);
+        let ts = opts.training_spacing.filter(|_| !grid.pyramid.voxelize_input);
         warnings.extend(density_warnings("source", &s, dl, ts, frame.unit));
         warnings.extend(density_warnings("target", &t, dl, ts, frame.unit));
     }
@@ -430,10 +225,8 @@ struct Hypotheses {
 
 /// The second stage: each hypothesis's source voxelized after turning (as the loader
 /// voxelizes a turned view) and the pyramids, within the superpoint limits.
-fn hypotheses(cfg: &Config, p: &mut Presented, opts: &RegisterOptions) -> Result<Hypotheses> {
-    let mut pcfg = cfg.pyramid();
-    pcfg.voxelize_input = false;
-    pcfg.auto_points = None;
+fn hypotheses(grid: &ModelGrid, p: &mut Presented, opts: &RegisterOptions) -> Result<Hypotheses> {
+    let pcfg = crate::prepare::beyond_first_grid(&grid.pyramid);
     let turns = if opts.cube_search {
         cube_rotations()
     } else {
@@ -449,13 +242,13 @@ fn hypotheses(cfg: &Config, p: &mut Presented, opts: &RegisterOptions) -> Result
             }
         })
         .collect();
-    let pairs: Vec<crate::pipeline::CloudPair> = turned.iter().map(|c| (c.as_slice(), p.t.as_slice())).collect();
+    let pairs: Vec<CloudPair> = turned.iter().map(|c| (c.as_slice(), p.t.as_slice())).collect();
     let pyramids = pyramids(&pairs, &pcfg)?;
     let counts = [
         pyramids[0].levels.last().map_or(0, |l| l.points.len()),
         pyramids[turns.len()].levels.last().map_or(0, |l| l.points.len()),
     ];
-    let coarsest = cfg.preprocessing.grid_at(cfg.preprocessing.num_levels - 1) * p.frame.unit;
+    let coarsest = grid.coarsest() * p.frame.unit;
     if counts.iter().any(|&c| c > opts.max_superpoints) {
         bail!(
             "{} and {} superpoints exceed the cap of {} (the cloud is much larger than the checkpoint's scale): \
@@ -497,14 +290,14 @@ struct Choice {
 /// The third stage: with ICP and several hypotheses, the orientation search
 /// ([`crate::orientation::verdicts`]); otherwise the estimate most correspondences agree with.
 fn choose(
-    cfg: &Config,
+    filters: &FilterConfig,
     out: &ModelOutput,
     p: &Presented,
     turns: &[Rigid],
     plan: IcpPlan,
     opts: &RegisterOptions,
 ) -> Choice {
-    let threshold = cfg.head.filters.ransac_threshold;
+    let threshold = filters.ransac_threshold;
     let poses = out.head.host_poses();
     let support: Vec<usize> = (0..turns.len())
         .map(|k| {
@@ -513,7 +306,7 @@ fn choose(
             agreeing(&sp, &tp, &i, &j, &poses[k], threshold)
         })
         .collect();
-    let (best, start) = if opts.refine == Refine::Icp && turns.len() > 1 {
+    let (best, start) = if opts.refine.refines() && turns.len() > 1 {
         let hypotheses: Vec<Hypothesis> = (0..turns.len())
             .map(|k| Hypothesis {
                 estimate: poses[k].compose(&turns[k]),
@@ -546,16 +339,22 @@ fn choose(
     }
 }
 
-/// The fourth stage: ICP from the chosen start where asked (with its fitness), else the
-/// network's estimate.
+/// The fourth stage: the refinement from the chosen start where asked (with its fitness),
+/// else the network's estimate.
 fn refine_choice(p: &mut Presented, c: &Choice, plan: IcpPlan, opts: &RegisterOptions) -> (Rigid, Option<f64>) {
-    if opts.refine == Refine::None {
+    let clouds = Clouds {
+        src: &p.src,
+        tgt: &p.tgt,
+        s: &p.s,
+        t: &p.t,
+    };
+    let Some(r) = opts.refine.run(clouds, c.start, plan) else {
         return (c.net, None);
-    }
-    let r = refine(&p.src, &p.tgt, &p.s, &p.t, c.start, plan);
+    };
     if r.kept_start {
+        let method = opts.refine.describe().unwrap_or("the refinement");
         p.warnings.push(format!(
-            "ICP made the fit worse ({:.0} % of the source on the target at its start, {:.0} % after it): the start is kept",
+            "{method} made the fit worse ({:.0} % of the source on the target at its start, {:.0} % after it): the start is kept",
             100.0 * r.surface[0],
             100.0 * r.surface[1]
         ));
@@ -566,7 +365,7 @@ fn refine_choice(p: &mut Presented, c: &Choice, plan: IcpPlan, opts: &RegisterOp
 /// The fifth stage: the evidence for the final `pose` (model units, source as given), with
 /// the superpoints of the chosen hypothesis (turned by `turn`).
 fn evidence(
-    cfg: &Config,
+    filters: &FilterConfig,
     out: &ModelOutput,
     c: &Choice,
     turn: &Rigid,
@@ -574,7 +373,7 @@ fn evidence(
     p: &mut Presented,
     cell: f64,
 ) -> Evidence {
-    let threshold = cfg.head.filters.ransac_threshold;
+    let threshold = filters.ransac_threshold;
     let on_turned = pose.compose(&turn.inverse());
     let (sp, tp) = (out.src.host_points(c.best), out.tgt.host_points(c.best));
     let (ki, kj) = out.head.pairs[c.best].kept.host_indices();
@@ -602,7 +401,7 @@ fn evidence(
         residual: rms * p.frame.unit,
         cell: cell * p.frame.unit,
     };
-    if cfg.head.filters.filter == superreg_model::filter::Filter::Ransac && e.agreeing < 3 {
+    if filters.filter == superreg_model::filter::Filter::Ransac && e.agreeing < 3 {
         p.warnings.push(format!(
             "RANSAC found no consensus among the {} kept correspondences (fewer than 3 within matcher.ransac_threshold); the pose is weighted Kabsch's",
             ki.len()
@@ -633,13 +432,12 @@ fn kept_in_input(out: &ModelOutput, c: &Choice, turn: &Rigid, p: &Presented) -> 
     (points, targets)
 }
 
-/// Registers `src` onto `tgt` with `model` (trained with `cfg`) in the frame `opts.scale`
-/// gives; the transform (and the kept points) come back in input units. The stages:
+/// Registers `src` onto `tgt` with `model` (reading `grid`) in the frame `opts.scale` gives; the transform (and the kept points) come back in input units. The stages:
 /// [`present`] (frame and first grid), [`hypotheses`] (turns and pyramids), the forward pass,
 /// [`choose`] (the orientation search), [`refine_choice`] (ICP), [`evidence`] and the
 /// confidence.
 pub fn register(
-    cfg: &Config,
+    grid: &ModelGrid,
     model: &RegistrationModel,
     device: &Device,
     src: &[[f32; 3]],
@@ -648,23 +446,24 @@ pub fn register(
 ) -> Result<Registration> {
     check_clouds(src, tgt)?;
     let clock = Instant::now();
-    let mut p = present(cfg, src, tgt, opts)?;
-    let h = hypotheses(cfg, &mut p, opts)?;
+    let mut p = present(grid, src, tgt, opts)?;
+    let h = hypotheses(grid, &mut p, opts)?;
     let preprocess = clock.elapsed().as_secs_f64();
     let mut st = StageTimes::default();
     let out = model.forward_timed(&batch(&h.pyramids, device), Some(&mut st));
-    let cell = p.voxel.unwrap_or(cfg.preprocessing.grid());
+    let cell = p.voxel.unwrap_or(grid.cell);
+    let filters = &model.head.config.filters;
     let plan = IcpPlan {
         cell,
         reach: opts.icp_threshold.map(|v| v / p.frame.unit),
         iterations: opts.icp_iterations,
     };
     let clock = Instant::now();
-    let c = choose(cfg, &out, &p, &h.turns, plan, opts);
+    let c = choose(filters, &out, &p, &h.turns, plan, opts);
     let (pose, fitness) = refine_choice(&mut p, &c, plan, opts);
     let refine_seconds = clock.elapsed().as_secs_f64();
     let turn = h.turns[c.best];
-    let evidence = evidence(cfg, &out, &c, &turn, &pose, &mut p, cell);
+    let evidence = evidence(filters, &out, &c, &turn, &pose, &mut p, cell);
     let confidence = opts.calibration.probability(&evidence);
     // A NaN confidence is no evidence either way: likely wrong.
     let likely_wrong = confidence.is_nan() || confidence < opts.calibration.likely_wrong_below;
@@ -712,99 +511,9 @@ pub fn register(
             transformer: st.transformer,
             matching: st.matching,
             solve: st.solve,
-            refine: if opts.refine == Refine::Icp {
-                refine_seconds
-            } else {
-                0.0
-            },
+            refine: if opts.refine.refines() { refine_seconds } else { 0.0 },
         },
         kept_points,
         kept_targets,
     })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use superreg_data::PairDataset;
-    use superreg_data::demo::{DemoDataset, Split};
-
-    /// `t' = s t + d - R d`: the translation of a pair scaled by `s` and shifted by `d`.
-    fn assert_same_up_to(a: &Registration, b: &Registration, s: f64, d: [f64; 3], tol: f64) {
-        let (ra, rb) = (a.transform, b.transform);
-        for i in 0..3 {
-            for k in 0..3 {
-                assert!(
-                    (ra[i][k] - rb[i][k]).abs() < 1e-4,
-                    "R[{i}][{k}]: {} vs {}",
-                    ra[i][k],
-                    rb[i][k]
-                );
-            }
-            let rd: f64 = (0..3).map(|k| ra[i][k] * d[k]).sum();
-            let want = s * ra[i][3] + d[i] - rd;
-            assert!((rb[i][3] - want).abs() < tol * s, "t[{i}]: {} vs {want}", rb[i][3]);
-        }
-    }
-
-    /// Under the object rules a pair registers to the same rotation, with the translation in
-    /// its own units, whatever its units and position: in micrometres and in kilometres, both
-    /// rescaled to the training spacing (the former extent rule: at any scale); and a pair at
-    /// the training scale is taken as it is, moved as a whole.
-    #[test]
-    fn object_registration_is_invariant_to_units_and_position() {
-        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/demo.toml");
-        let mut cfg = Config::load(std::path::Path::new(path)).unwrap();
-        assert!(cfg.object_scale());
-        // The untrained network's weights are near-ties that the dual softmax's product of two
-        // normalisations breaks by rounding; the global softmax's argmax is the scores' own, so
-        // the frames' invariance is checked where the matcher adds no rounding of its own.
-        cfg.head.matcher.kind = superreg_model::matching::MatcherKind::GlobalSoftmax;
-        let device = superreg_model::inference_device();
-        let model = cfg.model().init(&device);
-        let pair = DemoDataset::new(Split::Test, 4, cfg.seed, 0.7).get(2, 7).unwrap();
-        let d = [120.0, -35.5, 980.25];
-        let moved = |c: &[[f32; 3]], s: f64, d: [f64; 3]| -> Vec<[f32; 3]> {
-            c.iter()
-                .map(|p| std::array::from_fn(|k| (p[k] as f64 * s + d[k]) as f32))
-                .collect()
-        };
-        let spacing = ScaleRule::Spacing {
-            spacing: 0.04,
-            points: 717,
-        };
-        let opts = |scale| RegisterOptions {
-            voxel: None,
-            refine: Refine::None,
-            icp_threshold: None,
-            icp_iterations: ICP_ITERATIONS,
-            init: None,
-            max_superpoints: 10_000,
-            scale,
-            cube_search: false,
-            vote: 1.0,
-            training_spacing: None,
-            calibration: Calibration::global(),
-        };
-        for (scale, small, large) in [(ScaleRule::Extent, 1.0, 1e3), (spacing, 1e-3, 1e3)] {
-            let opts = opts(scale);
-            let run = |s: f64, d: [f64; 3]| {
-                let (src, tgt) = (moved(&pair.src, s, d), moved(&pair.tgt, s, d));
-                register(&cfg, &model, &device, &src, &tgt, &opts).unwrap()
-            };
-            let a = run(small, [0.0; 3]);
-            let s = large / small;
-            let b = run(large, d);
-            assert_same_up_to(&a, &b, s, d, 2e-4);
-            assert!((b.frame.unit / a.frame.unit - s).abs() < 1e-2 * s);
-        }
-        // At the training scale the spacing rule keeps the unit, and moves both clouds alike.
-        let kept = register(&cfg, &model, &device, &pair.src, &pair.tgt, &opts(spacing)).unwrap();
-        assert_eq!(kept.frame.unit, 1.0);
-        assert_eq!(kept.frame.src_centre, kept.frame.tgt_centre);
-        // The target moved far from the source: the source's centre is brought to it.
-        let far = moved(&pair.tgt, 1.0, [5.0, 0.0, 0.0]);
-        let apart = register(&cfg, &model, &device, &pair.src, &far, &opts(spacing)).unwrap();
-        assert!((apart.frame.tgt_centre[0] - apart.frame.src_centre[0] - 5.0).abs() < 1.0);
-    }
 }

@@ -10,21 +10,23 @@ use std::process::ExitCode;
 
 use anyhow::{Context, Result, bail};
 use clap::Parser;
+use superreg_cli::{count, positive};
 use superreg_geometry::io::atomic::{check_can_write, write_atomic};
 use superreg_geometry::io::{Format, check_writable, read_cloud, write_cloud};
 use superreg_geometry::transform::Rigid;
 use superreg_kernels::precision::Precision;
 use superreg_model::inference_device;
+use superreg_pipeline::frame::ScaleRule;
+use superreg_pipeline::pictures::{SOURCE_RGB, TARGET_RGB, colored_pair, pair_picture};
+use superreg_pipeline::register::{RegisterOptions, register};
 use superreg_train::checkpoint;
-use superreg_train::cli::{FILTERS, MATCHERS, check_precision, count, flag_sets, positive};
+use superreg_train::config::flags::{FILTERS, MATCHERS, check_precision, flag_sets};
 use superreg_train::config::{Config, Refine};
-use superreg_train::pictures::{SOURCE_RGB, TARGET_RGB, colored_pair, pair_picture};
-use superreg_train::register::{RegisterOptions, ScaleRule, register};
 
 #[derive(Parser)]
 #[command(
     name = "register",
-    about = "Register two point clouds with a trained checkpoint", version = superreg_train::cli::VERSION)]
+    about = "Register two point clouds with a trained checkpoint", version = superreg_cli::VERSION)]
 struct Args {
     /// The cloud to move (PLY, PCD, XYZ / CSV / TXT, KITTI .bin, NPY, .pth, OFF).
     #[arg(value_name = "SRC")]
@@ -50,7 +52,7 @@ struct Args {
     #[arg(long, value_name = "DISTANCE", value_parser = positive, allow_hyphen_values = true)]
     icp_threshold: Option<f64>,
     /// ICP's iterations at most, for each of its two stages.
-    #[arg(long, value_name = "N", default_value_t = superreg_train::refine::ICP_ITERATIONS, value_parser = count)]
+    #[arg(long, value_name = "N", default_value_t = superreg_pipeline::refine::ICP_ITERATIONS, value_parser = count)]
     icp_iterations: usize,
     /// A first guess of the transform, source into target: a text file of a 4x4 matrix (16
     /// numbers, row by row). The source is moved by it first; the result includes it.
@@ -188,7 +190,7 @@ fn check_extension(path: &Path, flag: &str, allowed: &[&str]) -> Result<()> {
 }
 
 fn main() -> ExitCode {
-    superreg_train::cli::main(run)
+    superreg_cli::main(run)
 }
 
 fn run() -> Result<()> {
@@ -218,7 +220,7 @@ fn run() -> Result<()> {
     let src = finite(read_cloud(&args.src, args.format)?, &args.src);
     let tgt = finite(read_cloud(&args.tgt, args.format)?, &args.tgt);
     let trained_on = ck.header.trained_on;
-    let own = ScaleRule::for_checkpoint(&ck.config, trained_on.as_ref().map(|t| &t.scale));
+    let own = ck.config.scale_rule(trained_on.as_ref().map(|t| &t.scale));
     let scale = match (args.scale, own) {
         (ScaleChoice::Checkpoint, rule) => rule,
         (_, ScaleRule::Auto { .. }) => bail!(
@@ -251,9 +253,16 @@ fn run() -> Result<()> {
         init,
         max_superpoints: args.max_superpoints,
         scale,
-        ..RegisterOptions::for_checkpoint(&ck)
+        ..ck.register_options()
     };
-    let r = register(&ck.config, &ck.model, &device, &src.points, &tgt.points, &opts)?;
+    let r = register(
+        &ck.config.model_grid(),
+        &ck.model,
+        &device,
+        &src.points,
+        &tgt.points,
+        &opts,
+    )?;
     for w in &r.warnings {
         tracing::warn!("{w}");
     }
@@ -316,7 +325,7 @@ fn run() -> Result<()> {
     Ok(())
 }
 
-fn print_text(r: &superreg_train::register::Registration) {
+fn print_text(r: &superreg_pipeline::register::Registration) {
     let e = &r.evidence;
     println!("transform (source into target):");
     for row in &r.transform {

@@ -9,15 +9,15 @@ use std::process::ExitCode;
 use anyhow::{Result, bail};
 use clap::Parser;
 use serde_json::json;
+use superreg_cli::inspect::{Density, expand, inspect, inspect_checkpoint, is_checkpoint, render, render_checkpoint};
 use superreg_geometry::io::Format;
 use superreg_train::config::Config;
-use superreg_train::inspect::{Density, expand, inspect, inspect_checkpoint, is_checkpoint, render, render_checkpoint};
 
 #[derive(Parser)]
 #[command(
     name = "inspect",
     about = "Report point cloud files' format, size, extent and density, and checkpoints' runs",
-    version = superreg_train::cli::VERSION
+    version = superreg_cli::VERSION
 )]
 struct Args {
     /// Point cloud files (ply, pcd, xyz/csv/txt, bin, npy, pth, off), checkpoints (.ckpt), or
@@ -37,7 +37,7 @@ struct Args {
 }
 
 fn main() -> ExitCode {
-    superreg_train::cli::main(run)
+    superreg_cli::main(run)
 }
 
 fn run() -> Result<()> {
@@ -64,7 +64,7 @@ fn run() -> Result<()> {
             }
             Err(e) => {
                 failed += 1;
-                let message = superreg_train::cli::message(&e);
+                let message = superreg_cli::message(&e);
                 eprintln!("error: {message}");
                 reports.push(json!({"path": f.display().to_string(), "error": message}));
             }

@@ -8,18 +8,18 @@ use std::process::ExitCode;
 
 use anyhow::{Context, Result, bail};
 use clap::Parser;
+use superreg_cli::{count, positive};
 use superreg_model::inference_device;
+use superreg_pipeline::map::outputs::{OutputOptions, check_output_folder, write_outputs};
+use superreg_pipeline::map::{Candidates, EdgeStatus, MapOptions, MapResult, build_map, read_scans};
+use superreg_pipeline::register::RegisterOptions;
 use superreg_train::checkpoint;
-use superreg_train::cli::{count, positive};
 use superreg_train::config::{Config, Refine};
-use superreg_train::map::outputs::{OutputOptions, check_output_folder, write_outputs};
-use superreg_train::map::{Candidates, EdgeStatus, MapOptions, MapResult, build_map, read_scans};
-use superreg_train::register::RegisterOptions;
 
 #[derive(Parser)]
 #[command(
     name = "map",
-    about = "Map a folder of scans into one cloud with a trained checkpoint", version = superreg_train::cli::VERSION)]
+    about = "Map a folder of scans into one cloud with a trained checkpoint", version = superreg_cli::VERSION)]
 struct Args {
     /// The folder of scans (every cloud file under it: PLY, PCD, XYZ / CSV / TXT, KITTI .bin,
     /// NPY, .pth, OFF, and 16-bit depth PNGs beside their `intrinsic.json` or
@@ -122,7 +122,7 @@ fn print_table(map: &MapResult) {
 }
 
 fn main() -> ExitCode {
-    superreg_train::cli::main(run)
+    superreg_cli::main(run)
 }
 
 fn run() -> Result<()> {
@@ -143,7 +143,7 @@ fn run() -> Result<()> {
         register: RegisterOptions {
             voxel: args.voxel,
             refine: args.refine.unwrap_or(ck.config.register.refine),
-            ..RegisterOptions::for_checkpoint(&ck)
+            ..ck.register_options()
         },
         candidates: Candidates {
             sequential: args.sequential,
@@ -153,7 +153,7 @@ fn run() -> Result<()> {
         prune_distance: args.prune_distance,
     };
     let named: Vec<(&str, &[[f32; 3]])> = scans.iter().map(|(n, c)| (n.as_str(), &c.points[..])).collect();
-    let map = build_map(&ck.config, &ck.model, &device, &named, &opts)?;
+    let map = build_map(&ck.config.model_grid(), &ck.model, &device, &named, &opts)?;
     for e in map.edges.iter().filter_map(|e| e.error.as_deref()) {
         tracing::warn!("{e}");
     }

@@ -1,5 +1,7 @@
-//! From point clouds to a model batch: preprocessing pyramids (in parallel) and stacking,
-//! all sources first, then all targets.
+//! The first stage of every registration, in training, `eval`, `register` and `bench` alike:
+//! a pair put in its model frame and on its first grid (the one rule, [`first_grid`]), its
+//! preprocessing pyramids (in parallel), and those stacked into a model batch, all sources
+//! first, then all targets.
 
 use anyhow::{Result, anyhow};
 use burn::tensor::Device;
@@ -9,6 +11,27 @@ use superreg_geometry::scale::PairFrame;
 use superreg_geometry::voxel::voxel_subsample;
 use superreg_model::Batch;
 use superreg_model::backbone::LevelInput;
+
+/// The grid a trained model reads, as its config set it: the pyramid, and its level-0 cell in
+/// model units (1 with the automatic grid; kept as the config's f64, where the pyramid holds
+/// an f32).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelGrid {
+    pub pyramid: PyramidConfig,
+    pub cell: f64,
+}
+
+impl ModelGrid {
+    /// The cell of level `level` in model units.
+    pub fn cell_at(&self, level: usize) -> f64 {
+        superreg_geometry::voxel::level_grid(self.cell, level)
+    }
+
+    /// The coarsest level's cell, the superpoints' spacing.
+    pub fn coarsest(&self) -> f64 {
+        self.cell_at(self.pyramid.num_levels.saturating_sub(1))
+    }
+}
 
 /// A source and a target cloud.
 pub type CloudPair<'a> = (&'a [[f32; 3]], &'a [[f32; 3]]);
@@ -20,8 +43,8 @@ pub type FirstGrid = (Option<PairFrame>, Vec<[f32; 3]>, Vec<[f32; 3]>);
 /// (`auto_points`) each cloud is first put in the pair's own frame ([`PairFrame::auto`]), in
 /// which a grid cell is one unit; then both are voxelized at `first_subsampling_dl` where
 /// the config asks (`voxelize_input`). The pyramids above it are built with
-/// [`beyond_first_grid`]. (`register` frames by its checkpoint's scale rule and voxelizes each
-/// turned source on the same grid.)
+/// [`beyond_first_grid`]. (`register` frames by its checkpoint's scale rule,
+/// [`crate::frame::ScaleRule`], and voxelizes each turned source on the same grid.)
 pub fn first_grid(cfg: &PyramidConfig, src: &[[f32; 3]], tgt: &[[f32; 3]]) -> Result<FirstGrid> {
     let frame = model_frame(cfg, src, tgt)?;
     let (src, tgt) = match &frame {

@@ -2,11 +2,46 @@
 //! reaches the user. A user error (a missing file, a bad value) is one line, each cause said
 //! once, and never a backtrace, whatever `RUST_BACKTRACE` says: anyhow would print one from
 //! `main`'s `Result`, which reads as a crash. Bugs still panic, and the panic hook keeps its
-//! backtrace. A run stopped by Ctrl-C exits with 130 after its message.
+//! backtrace. A run stopped by Ctrl-C exits with 130 after its message. The binaries themselves
+//! (`src/bin`) parse their arguments and hand over to the training crate or the pipeline.
 
 use std::process::ExitCode;
 
-use crate::interrupt::{EXIT_STATUS, Interrupted};
+use superreg_train::interrupt::{EXIT_STATUS, Interrupted};
+
+pub mod inspect;
+pub mod logging;
+
+/// mimalloc, not the system allocator: the model's large temporaries (attention blocks,
+/// gathered neighbourhoods) are freed and allocated again on every layer. glibc returns them to
+/// the system and maps fresh zero pages for the next one; the first write to such a page is a
+/// copy-on-write fault with a TLB shoot-down on every core, which was a third of a 3DMatch
+/// pair's time (`BENCHMARKS.md`, "Whole network forward, one pair"). mimalloc keeps and reuses the memory.
+#[cfg(feature = "mimalloc")]
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// Tells mimalloc to keep freed memory instead of returning it to the system after 10 ms
+/// (its default), for the same reason as above: a forward pass frees and reallocates tens of
+/// MiB per layer, and every page handed back comes back as a zeroed page fault (`perf` gave
+/// the kernel's page clearing ~16 % of a 3DMatch pair). The resident size stays at the
+/// process's peak instead of shrinking between passes. `MIMALLOC_PURGE_DELAY` in the
+/// environment still overrides it. Every binary calls it first; without the `mimalloc`
+/// feature (the Python module) it does nothing.
+pub fn keep_freed_memory() {
+    #[cfg(feature = "mimalloc")]
+    keep_freed_mimalloc_memory();
+}
+
+#[cfg(feature = "mimalloc")]
+fn keep_freed_mimalloc_memory() {
+    /// `mi_option_purge_delay` in mimalloc's `mi_option_t` (v2 and v3).
+    const PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
+        // SAFETY: sets one of mimalloc's options; -1 means "never purge".
+        unsafe { libmimalloc_sys::mi_option_set(PURGE_DELAY, -1) };
+    }
+}
 
 /// The error's chain as one line, a cause left out when the message before already says it
 /// (an I/O error quoted by its context, for one).
@@ -61,42 +96,8 @@ pub fn count(s: &str) -> Result<usize, String> {
     }
 }
 
-/// The values `--matcher` and `--filter` take (the config's `matcher.kind`, `matcher.filter`).
-pub const MATCHERS: [&str; 3] = ["global_softmax", "dual_softmax", "sinkhorn"];
-pub const FILTERS: [&str; 3] = ["top_k", "none", "ransac"];
-
-/// `--set` values for the flags that stand for config keys.
-pub fn flag_sets(
-    matcher: Option<&str>,
-    filter: Option<&str>,
-    precision: Option<superreg_kernels::precision::Precision>,
-) -> Vec<String> {
-    let mut sets = Vec::new();
-    sets.extend(matcher.map(|m| format!("matcher.kind=\"{m}\"")));
-    sets.extend(filter.map(|f| format!("matcher.filter=\"{f}\"")));
-    sets.extend(precision.map(|p| format!("model.precision=\"{}\"", p.name())));
-    sets
-}
-
-/// Refuses a `--precision` this build cannot run on `device`, naming the flag.
-pub fn check_precision(
-    precision: Option<superreg_kernels::precision::Precision>,
-    device: &burn::tensor::Device,
-) -> anyhow::Result<()> {
-    if let Some(p) = precision
-        && !p.supported_on(device)
-    {
-        anyhow::bail!(
-            "--precision {}: this build's `{}` backend has no such arithmetic on this machine; use f32 (on the CPU, bf16 needs AVX-512 BF16; f16 runs on GPU backends)",
-            p.name(),
-            superreg_model::BACKEND
-        );
-    }
-    Ok(())
-}
-
 /// The version line of every binary: the package version and the commit it was built from.
-pub const VERSION: &str = concat!(env!("CARGO_PKG_VERSION"), " (", env!("SUPERREG_COMMIT"), ")");
+pub use superreg_train::VERSION;
 
 #[cfg(test)]
 mod tests {

@@ -22,7 +22,8 @@ use superreg_geometry::icp::estimate_normals;
 use superreg_geometry::transform::Rigid;
 
 use crate::confidence::{agreeing, surface_fit};
-use crate::refine::{IcpPlan, first_stage};
+use crate::refine::IcpPlan;
+use crate::refine::icp::first_stage;
 
 /// One orientation of the source as the network saw it.
 pub struct Hypothesis {
@@ -152,7 +153,7 @@ mod tests {
     #[test]
     fn the_truth_beats_a_self_consistent_flip_and_an_unlearned_vote() {
         let data = DemoDataset::new(Split::Test, 12, 0, 0.7);
-        let plan = crate::refine::DEMO_PLAN;
+        let plan = crate::refine::icp::DEMO_PLAN;
         let mut truth_won = 0;
         for i in 0..data.len() {
             let p = data.get(i, 3 + i as u64).unwrap();
@@ -237,7 +238,7 @@ mod tests {
     #[test]
     fn the_bare_turn_starts_icp_where_the_network_estimate_is_wrong() {
         let data = DemoDataset::new(Split::Test, 4, 0, 0.7);
-        let plan = crate::refine::DEMO_PLAN;
+        let plan = crate::refine::icp::DEMO_PLAN;
         for i in 0..data.len() {
             let p = data.get(i, 11 + i as u64).unwrap();
             let n = p.src.len() as f64;

@@ -16,7 +16,7 @@ use superreg_train::job::{TrainRequest, train_run};
 #[derive(Parser)]
 #[command(
     name = "train",
-    about = "Train a registration model from a TOML config", version = superreg_train::cli::VERSION)]
+    about = "Train a registration model from a TOML config", version = superreg_cli::VERSION)]
 struct Args {
     /// The config (e.g. configs/demo.toml); with --resume, left out: the run's own config.toml.
     #[arg(value_name = "CONFIG")]
@@ -41,7 +41,7 @@ struct Args {
 }
 
 fn main() -> ExitCode {
-    superreg_train::cli::main(run)
+    superreg_cli::main(run)
 }
 
 fn run() -> Result<()> {

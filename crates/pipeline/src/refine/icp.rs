@@ -1,7 +1,6 @@
-//! The pose refinement that ends a registration when the config's `[register] refine` asks
-//! for it: point-to-plane ICP from the network's estimate, in model units. One function for
-//! `register` (the user's clouds) and the pair loop of `eval` and validation (a dataset's), so
-//! that a benchmark figure measures what `register` does. The pair loop has only the clouds
+//! Point-to-plane ICP from the network's estimate, in model units (`[register] refine =
+//! "icp"`). One function for `register` (the user's clouds) and the pair loop of `eval` and
+//! validation (a dataset's), so that a benchmark figure measures what `register` does. The pair loop has only the clouds
 //! the model sees (a dataset's level 0), so its second stage runs on those, where `register`
 //! takes the user's clouds at a third of the grid.
 
@@ -9,6 +8,7 @@ use superreg_geometry::icp::{IcpConfig, IcpResult, estimate_normals, icp_point_t
 use superreg_geometry::transform::Rigid;
 use superreg_geometry::voxel::voxel_subsample;
 
+use super::Refined;
 use crate::confidence::surface_fit;
 
 /// ICP's settings in model units: the grid `cell`, the first stage's reach (`None`: two cells)
@@ -22,19 +22,6 @@ pub struct IcpPlan {
 
 /// The iterations a stage unless told otherwise.
 pub const ICP_ITERATIONS: usize = 60;
-
-/// What [`refine`] gives: ICP's result, or its start when ICP made the fit worse.
-#[derive(Debug, Clone, Copy)]
-pub struct Refined {
-    pub pose: Rigid,
-    /// ICP's fitness at `pose` (the share of the source within its last correspondence distance).
-    pub fitness: f64,
-    /// ICP ran away: it left clearly fewer source points on the target surface (within a cell)
-    /// than its start did ([`RUNAWAY`]), so the start is kept.
-    pub kept_start: bool,
-    /// The share of `s` within a cell of `t` at the start and at ICP's own result.
-    pub surface: [f64; 2],
-}
 
 /// ICP from `init`: point-to-plane on the registered clouds `s`, `t` (grid `plan.cell`) within
 /// the plan's reach (two cells by default), then on `src`, `tgt` at a third of the grid within
