@@ -305,7 +305,7 @@ gpu() {
     --test model --test transfers --test gather --test trainer_transfers --test attention_memory \
     --test reduce -- wgpu_ a_training_step gather_rows reductions_along --nocapture
   x cargo bench --profile wgpu-check -p superreg-kernels --features wgpu --bench gather
-  x cargo build --profile wgpu-check -p superreg-train --features wgpu --bin bench --bin train --bin eval
+  x cargo build --profile wgpu-check -p superreg-cli --features wgpu --bin bench --bin train --bin eval
   if [ "$gpu" = 1 ]; then
     # A GPU: the check at full size, from its own release build (target/release keeps the CPU one).
     x env CARGO_TARGET_DIR=target/gpu cargo build --release --features wgpu,fusion --bin bench --bin train

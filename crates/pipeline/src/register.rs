@@ -432,10 +432,10 @@ fn kept_in_input(out: &ModelOutput, c: &Choice, turn: &Rigid, p: &Presented) -> 
     (points, targets)
 }
 
-/// Registers `src` onto `tgt` with `model` (reading `grid`) in the frame `opts.scale` gives; the transform (and the kept points) come back in input units. The stages:
-/// [`present`] (frame and first grid), [`hypotheses`] (turns and pyramids), the forward pass,
-/// [`choose`] (the orientation search), [`refine_choice`] (ICP), [`evidence`] and the
-/// confidence.
+/// Registers `src` onto `tgt` with `model` (reading `grid`) in the frame `opts.scale` gives;
+/// the transform (and the kept points) come back in input units. The stages: [`present`] (frame and first grid), [`hypotheses`] (turns and pyramids), the forward pass,
+/// [`choose`] (the orientation search), [`refine_choice`] (the refinement), [`evidence`],
+/// [`judge`] (the confidence) and [`report`].
 pub fn register(
     grid: &ModelGrid,
     model: &RegistrationModel,
@@ -462,9 +462,36 @@ pub fn register(
     let c = choose(filters, &out, &p, &h.turns, plan, opts);
     let (pose, fitness) = refine_choice(&mut p, &c, plan, opts);
     let refine_seconds = clock.elapsed().as_secs_f64();
-    let turn = h.turns[c.best];
-    let evidence = evidence(filters, &out, &c, &turn, &pose, &mut p, cell);
-    let confidence = opts.calibration.probability(&evidence);
+    let evidence = evidence(filters, &out, &c, &h.turns[c.best], &pose, &mut p, cell);
+    let (confidence, likely_wrong) = judge(&evidence, &mut p, opts);
+    if !pose.is_finite() || !p.frame.to_input(&pose).is_finite() {
+        bail!(
+            "the registration gave a non-finite transform (the clouds' coordinates or their spacing are beyond what f32 arithmetic holds)"
+        );
+    }
+    let times = RegisterTimes {
+        preprocess,
+        backbone: st.backbone,
+        transformer: st.transformer,
+        matching: st.matching,
+        solve: st.solve,
+        refine: if opts.refine.refines() { refine_seconds } else { 0.0 },
+    };
+    let outcome = Outcome {
+        pose,
+        fitness,
+        evidence,
+        confidence,
+        likely_wrong,
+        times,
+    };
+    Ok(report(&out, p, &h, &c, outcome, opts))
+}
+
+/// The sixth stage: the confidence the calibration gives the evidence, and whether the result
+/// is likely wrong (with its warning).
+fn judge(evidence: &Evidence, p: &mut Presented, opts: &RegisterOptions) -> (f64, bool) {
+    let confidence = opts.calibration.probability(evidence);
     // A NaN confidence is no evidence either way: likely wrong.
     let likely_wrong = confidence.is_nan() || confidence < opts.calibration.likely_wrong_below;
     if likely_wrong {
@@ -473,20 +500,39 @@ pub fn register(
             100.0 * evidence.agreement
         ));
     }
-    if !pose.is_finite() || !p.frame.to_input(&pose).is_finite() {
-        bail!(
-            "the registration gave a non-finite transform (the clouds' coordinates or their spacing are beyond what f32 arithmetic holds)"
-        );
-    }
+    (confidence, likely_wrong)
+}
+
+/// What the stages after the forward pass found: the final pose (model units, the source as
+/// given), ICP's fitness, the evidence and its confidence, the times.
+struct Outcome {
+    pose: Rigid,
+    fitness: Option<f64>,
+    evidence: Evidence,
+    confidence: f64,
+    likely_wrong: bool,
+    times: RegisterTimes,
+}
+
+/// The last stage: the result in input units, with the figures behind it.
+fn report(
+    out: &ModelOutput,
+    p: Presented,
+    h: &Hypotheses,
+    c: &Choice,
+    o: Outcome,
+    opts: &RegisterOptions,
+) -> Registration {
+    let turn = h.turns[c.best];
     let back = |q: &Rigid| p.frame.to_input(q).compose(&p.init).to_rows4();
     let logits = |sp: &superreg_model::output::Superpoints| {
         let n = sp.lengths[c.best];
         superreg_kernels::host::floats(sp.overlap_logits.clone().slice([c.best..c.best + 1, 0..n]))
     };
-    let (kept_points, kept_targets) = kept_in_input(&out, &c, &turn, &p);
+    let (kept_points, kept_targets) = kept_in_input(out, c, &turn, &p);
     let kept = kept_points.len();
-    Ok(Registration {
-        transform: back(&pose),
+    Registration {
+        transform: back(&o.pose),
         network_transform: back(&c.net),
         superpoints: h.counts,
         correspondences: kept,
@@ -494,10 +540,10 @@ pub fn register(
         hypotheses: h.turns.len(),
         mean_weight: kept_points.iter().map(|k| k.1 as f64).sum::<f64>() / kept.max(1) as f64,
         predicted_overlap: [sigmoid_mean(logits(&out.src)), sigmoid_mean(logits(&out.tgt))],
-        confidence,
-        likely_wrong,
-        evidence,
-        icp_fitness: fitness,
+        confidence: o.confidence,
+        likely_wrong: o.likely_wrong,
+        evidence: o.evidence,
+        icp_fitness: o.fitness,
         frame: FrameReport {
             rule: opts.scale.name(),
             src_centre: p.frame.src_centre,
@@ -505,15 +551,8 @@ pub fn register(
             unit: p.frame.unit,
         },
         warnings: p.warnings,
-        times: RegisterTimes {
-            preprocess,
-            backbone: st.backbone,
-            transformer: st.transformer,
-            matching: st.matching,
-            solve: st.solve,
-            refine: if opts.refine.refines() { refine_seconds } else { 0.0 },
-        },
+        times: o.times,
         kept_points,
         kept_targets,
-    })
+    }
 }

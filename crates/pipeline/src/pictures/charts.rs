@@ -102,6 +102,15 @@ fn bar_chart(
             );
         }
     }
+    svg += &axes([h, left, top, pw, ph], (x_label, x_step), (y_label, y_step));
+    svg += &legend(series, left + pw - 150.0, top);
+    svg + "</svg>\n"
+}
+
+/// A chart's axes, ticks, grid lines and labels around the plot area at (`left`, `top`) of
+/// `pw` by `ph` in a picture `h` high, five ticks an axis.
+fn axes([h, left, top, pw, ph]: [f64; 5], (x_label, x_step): (&str, f64), (y_label, y_step): (&str, f64)) -> String {
+    let mut svg = String::new();
     svg += &format!(
         "<line x1=\"{left}\" y1=\"{0}\" x2=\"{1}\" y2=\"{0}\" stroke=\"black\"/>\n<line x1=\"{left}\" y1=\"{top}\" x2=\"{left}\" y2=\"{0}\" stroke=\"black\"/>\n",
         top + ph,
@@ -130,18 +139,24 @@ fn bar_chart(
         top + ph / 2.0,
         esc(y_label)
     );
+    svg
+}
+
+/// The series' colour keys, one a line from (`x`, `top`).
+fn legend(series: &[Series<'_>], x: f64, top: f64) -> String {
+    let mut svg = String::new();
     for (i, s) in series.iter().enumerate() {
         let y = top + 8.0 + 18.0 * i as f64;
         svg += &format!(
             "<rect x=\"{:.1}\" y=\"{y:.1}\" width=\"12\" height=\"12\" fill=\"{}\"/><text x=\"{:.1}\" y=\"{:.1}\">{}</text>\n",
-            left + pw - 150.0,
+            x,
             s.colour,
-            left + pw - 132.0,
+            x + 18.0,
             y + 11.0,
             esc(s.name)
         );
     }
-    svg + "</svg>\n"
+    svg
 }
 
 /// The histogram of correspondence weights, inliers (within the radius under the ground
