@@ -73,6 +73,48 @@ pub struct Batch {
     pub pairs: usize,
 }
 
+/// The backbone's superpoint features of clouds, each computed on its own
+/// ([`RegistrationModel::features`]).
+#[derive(Debug, Clone)]
+pub struct CloudFeatures {
+    /// `[superpoints of all the clouds, d_model]`, the clouds one after another.
+    pub feats: Tensor<2>,
+    /// Each cloud's superpoints (the coarsest level's points), in the same order.
+    pub points: Vec<Vec<[f32; 3]>>,
+}
+
+impl CloudFeatures {
+    /// Where each cloud's rows start.
+    fn starts(&self) -> Vec<usize> {
+        let mut acc = 0;
+        self.points
+            .iter()
+            .map(|p| {
+                acc += p.len();
+                acc - p.len()
+            })
+            .collect()
+    }
+
+    /// The clouds at `indices`, in that order; an index may repeat (one target for many
+    /// sources).
+    pub fn select(&self, indices: &[usize]) -> CloudFeatures {
+        let (starts, c) = (self.starts(), self.feats.dims()[1]);
+        let rows = indices
+            .iter()
+            .map(|&i| {
+                self.feats
+                    .clone()
+                    .slice([starts[i]..starts[i] + self.points[i].len(), 0..c])
+            })
+            .collect();
+        CloudFeatures {
+            feats: Tensor::cat(rows, 0),
+            points: indices.iter().map(|&i| self.points[i].clone()).collect(),
+        }
+    }
+}
+
 /// Rows `[start, start + len)` of each segment, zero-padded to `max_len`, stacked.
 fn pad_segments(x: &Tensor<2>, starts: &[usize], lengths: &[usize]) -> Tensor<3> {
     let c = x.dims()[1];
@@ -125,6 +167,84 @@ impl RegistrationModel {
     }
 
     fn forward_stages(&self, batch: &Batch, mut times: Option<&mut StageTimes>) -> ModelOutput {
+        let clock = std::time::Instant::now();
+        let all = self.cloud_features(&batch.levels);
+        if let Some(st) = times.as_deref_mut() {
+            superreg_kernels::host::sync(&all.feats);
+            st.backbone = clock.elapsed().as_secs_f64();
+        }
+        let b = batch.pairs;
+        let src = all.select(&(0..b).collect::<Vec<_>>());
+        let tgt = all.select(&(b..2 * b).collect::<Vec<_>>());
+        self.match_stages(&src, &tgt, times)
+    }
+
+    /// The first stage of a forward pass on its own: the backbone's superpoint features of
+    /// every cloud of `levels` (stacked clouds, any number, unpaired). Each cloud's features
+    /// depend on that cloud alone, so a cloud in many pairs (the target of every turned
+    /// source, a scan of a map) is computed once and [`CloudFeatures::select`]ed.
+    pub fn features(&self, levels: &[LevelInput]) -> CloudFeatures {
+        superreg_kernels::host::on_pool(|| self.cloud_features(levels))
+    }
+
+    /// The rest of a forward pass from [`features`](Self::features): the pairs
+    /// `(src[k], tgt[k])` through the transformer, the overlap head and the registration
+    /// head. With `times`, the transformer and the head are synchronised and timed.
+    pub fn match_features(
+        &self,
+        src: &CloudFeatures,
+        tgt: &CloudFeatures,
+        times: Option<&mut StageTimes>,
+    ) -> ModelOutput {
+        superreg_kernels::host::on_pool(|| self.match_stages(src, tgt, times))
+    }
+
+    fn cloud_features(&self, levels: &[LevelInput]) -> CloudFeatures {
+        let last = levels.last().expect("a batch has at least one level");
+        let feats = self.feat_proj.forward(self.backbone.forward(levels));
+        let mut start = 0;
+        let points = last
+            .lengths
+            .iter()
+            .map(|&n| {
+                start += n;
+                last.host_points[start - n..start].to_vec()
+            })
+            .collect();
+        CloudFeatures { feats, points }
+    }
+
+    /// One side of the pairs, padded: its transformer input, positions and lengths.
+    fn side(&self, c: &CloudFeatures) -> (Side, Tensor<3>, Vec<usize>) {
+        let lengths: Vec<usize> = c.points.iter().map(Vec::len).collect();
+        let starts = c.starts();
+        let device = c.feats.device();
+        let flat: Vec<f32> = c.points.iter().flatten().flatten().copied().collect();
+        let total = lengths.iter().sum();
+        let points = Tensor::<2>::from_data(TensorData::new(flat, [total, 3]), &device);
+        let p = pad_segments(&points, &starts, &lengths);
+        let side = Side {
+            // Absolute coordinates turn with the cloud: invariant features go without.
+            pos: match self.backbone.frames {
+                Frames::Global => sine_encoding(p.clone(), self.d_model),
+                Frames::Local => {
+                    let [bb, n, _] = p.dims();
+                    Tensor::zeros([bb, n, self.d_model], &p.device())
+                }
+            },
+            feats: pad_segments(&c.feats, &starts, &lengths),
+            lengths: lengths.clone(),
+        };
+        (side, p, lengths)
+    }
+
+    fn match_stages(
+        &self,
+        src: &CloudFeatures,
+        tgt: &CloudFeatures,
+        mut times: Option<&mut StageTimes>,
+    ) -> ModelOutput {
+        assert_eq!(src.points.len(), tgt.points.len(), "as many sources as targets");
         let mut clock = std::time::Instant::now();
         let mut lap = |t: &mut Option<&mut StageTimes>, f: fn(&mut StageTimes) -> &mut f64| {
             if let Some(st) = t.as_deref_mut() {
@@ -132,55 +252,9 @@ impl RegistrationModel {
                 clock = std::time::Instant::now();
             }
         };
-        let last = batch.levels.last().expect("a batch has at least one level");
-        let feats = self.feat_proj.forward(self.backbone.forward(&batch.levels));
-        if times.is_some() {
-            superreg_kernels::host::sync(&feats);
-        }
-        lap(&mut times, |t| &mut t.backbone);
-        let points = Tensor::<2>::from_data(
-            TensorData::new(
-                last.host_points.iter().flatten().copied().collect::<Vec<f32>>(),
-                [last.host_points.len(), 3],
-            ),
-            &last.device,
-        );
-        let b = batch.pairs;
-        let mut starts = Vec::with_capacity(2 * b);
-        let mut acc = 0;
-        for &l in &last.lengths {
-            starts.push(acc);
-            acc += l;
-        }
-        let side = |range: std::ops::Range<usize>| {
-            let (st, ln) = (&starts[range.clone()], &last.lengths[range]);
-            let p = pad_segments(&points, st, ln);
-            let f = pad_segments(&feats, st, ln);
-            let host: Vec<Vec<[f32; 3]>> = st
-                .iter()
-                .zip(ln)
-                .map(|(&s, &n)| last.host_points[s..s + n].to_vec())
-                .collect();
-            (
-                Side {
-                    // Absolute coordinates turn with the cloud: invariant features go without.
-                    pos: match self.backbone.frames {
-                        Frames::Global => sine_encoding(p.clone(), self.d_model),
-                        Frames::Local => {
-                            let [bb, n, _] = p.dims();
-                            Tensor::zeros([bb, n, self.d_model], &p.device())
-                        }
-                    },
-                    feats: f,
-                    lengths: ln.to_vec(),
-                },
-                p,
-                ln.to_vec(),
-                host,
-            )
-        };
-        let (s, sp, sl, sh) = side(0..b);
-        let (t, tp, tl, th) = side(b..2 * b);
+        let (s, sp, sl) = self.side(src);
+        let (t, tp, tl) = self.side(tgt);
+        let (sh, th) = (src.points.clone(), tgt.points.clone());
         let (fs, ft) = self.transformer.forward(s, t);
         if times.is_some() {
             superreg_kernels::host::sync(&ft);

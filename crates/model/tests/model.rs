@@ -187,6 +187,34 @@ fn inference_paths_match_the_training_paths() {
     }
 }
 
+/// A forward pass in two stages, each cloud's features computed on its own and one target's
+/// shared by two sources (`features`, `CloudFeatures::select`, `match_features`), gives what
+/// the batched forward of the same two pairs gives: the backbone reads each cloud alone.
+#[test]
+fn features_of_each_cloud_once_give_the_batched_forward() {
+    use superreg_kernels::host::floats;
+    let (cfg, pcfg) = configs();
+    let (pyr, _) = two_pairs(&pcfg);
+    let device = superreg_model::inference_device();
+    let model = cfg.init(&device);
+    // Both sources against the first target, batched as two pairs.
+    let batched = model.forward(&to_batch(&[&pyr[0], &pyr[1], &pyr[2], &pyr[2]], 2, &device));
+    let sources = model.features(&to_batch(&[&pyr[0], &pyr[1]], 1, &device).levels);
+    let target = model.features(&to_batch(&[&pyr[2]], 1, &device).levels);
+    let staged = model.match_features(&sources, &target.select(&[0, 0]), None);
+    for (what, a, b) in [
+        ("source features", floats(batched.src.feats), floats(staged.src.feats)),
+        ("target features", floats(batched.tgt.feats), floats(staged.tgt.feats)),
+        ("rotations", floats(batched.head.rotation), floats(staged.head.rotation)),
+    ] {
+        assert_eq!(a.len(), b.len(), "{what}");
+        let d = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        assert!(d < 1e-5, "{what} differ by {d}");
+    }
+    assert_eq!(batched.src.host, staged.src.host);
+    assert_eq!(batched.tgt.host, staged.tgt.host);
+}
+
 /// The lavapipe (wgpu) side of the comparisons; `inference_device()` may be CUDA when that
 /// feature is built too.
 #[cfg(all(feature = "ndarray", feature = "wgpu"))]

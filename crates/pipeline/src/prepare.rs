@@ -78,6 +78,16 @@ pub fn beyond_first_grid(cfg: &PyramidConfig) -> PyramidConfig {
     }
 }
 
+/// Pyramids of `clouds`, in parallel, in order; an error names the cloud as `what` and its
+/// index.
+pub fn cloud_pyramids(clouds: &[&[[f32; 3]]], cfg: &PyramidConfig, what: &str) -> Result<Vec<Pyramid>> {
+    clouds
+        .par_iter()
+        .enumerate()
+        .map(|(i, c)| build_pyramid(c, cfg).map_err(|e| anyhow!("{what} cloud {i}: {e}")))
+        .collect()
+}
+
 /// Pyramids of the sources then the targets of `pairs`, in that order.
 pub fn pyramids(pairs: &[CloudPair<'_>], cfg: &PyramidConfig) -> Result<Vec<Pyramid>> {
     let clouds: Vec<&[[f32; 3]]> = pairs.iter().map(|p| p.0).chain(pairs.iter().map(|p| p.1)).collect();
@@ -93,9 +103,18 @@ pub fn pyramids(pairs: &[CloudPair<'_>], cfg: &PyramidConfig) -> Result<Vec<Pyra
 
 /// Stacks pyramids (sources then targets) into a batch on `device`.
 pub fn batch(pyramids: &[Pyramid], device: &Device) -> Batch {
+    Batch {
+        levels: levels(pyramids, device),
+        pairs: pyramids.len() / 2,
+    }
+}
+
+/// Stacks pyramids of clouds (any number, unpaired) into the model's level inputs on `device`,
+/// for [`superreg_model::RegistrationModel::features`].
+pub fn levels(pyramids: &[Pyramid], device: &Device) -> Vec<LevelInput> {
     let refs: Vec<&Pyramid> = pyramids.iter().collect();
     let stacked = stack(&refs);
-    let levels = stacked
+    stacked
         .iter()
         .enumerate()
         .map(|(l, s)| {
@@ -110,9 +129,5 @@ pub fn batch(pyramids: &[Pyramid], device: &Device) -> Batch {
                 device,
             )
         })
-        .collect();
-    Batch {
-        levels,
-        pairs: pyramids.len() / 2,
-    }
+        .collect()
 }

@@ -10,6 +10,7 @@ use std::time::Instant;
 use anyhow::{Result, bail};
 use burn::tensor::Device;
 use serde::Serialize;
+use superreg_data::pyramid::Pyramid;
 use superreg_geometry::scale::PairFrame;
 use superreg_geometry::transform::{Rigid, cube_rotations};
 use superreg_geometry::voxel::voxel_subsample;
@@ -23,7 +24,7 @@ use crate::confidence::{Evidence, agreeing, surface_fit};
 use crate::density::density_warnings;
 use crate::frame::{Cloud, ScaleRule, frame};
 use crate::orientation::{Hypothesis, best_of, verdicts};
-use crate::prepare::{CloudPair, ModelGrid, batch, pyramids};
+use crate::prepare::{ModelGrid, cloud_pyramids, levels};
 use crate::refine::{Clouds, IcpPlan, Refine};
 
 /// Options of one registration.
@@ -215,10 +216,13 @@ fn present(grid: &ModelGrid, src: &[[f32; 3]], tgt: &[[f32; 3]], opts: &Register
 }
 
 /// The hypotheses the model registers in one batch: the source as given, or turned by each of
-/// the cube's rotations (a model trained on the cube's cell of relative rotations).
+/// the cube's rotations (a model trained on the cube's cell of relative rotations), each against
+/// the one target.
 struct Hypotheses {
     turns: Vec<Rigid>,
-    pyramids: Vec<superreg_data::pyramid::Pyramid>,
+    /// A pyramid per turn of the source.
+    sources: Vec<Pyramid>,
+    target: Pyramid,
     /// Superpoints of the source and the target.
     counts: [usize; 2],
 }
@@ -242,12 +246,11 @@ fn hypotheses(grid: &ModelGrid, p: &mut Presented, opts: &RegisterOptions) -> Re
             }
         })
         .collect();
-    let pairs: Vec<CloudPair> = turned.iter().map(|c| (c.as_slice(), p.t.as_slice())).collect();
-    let pyramids = pyramids(&pairs, &pcfg)?;
-    let counts = [
-        pyramids[0].levels.last().map_or(0, |l| l.points.len()),
-        pyramids[turns.len()].levels.last().map_or(0, |l| l.points.len()),
-    ];
+    let clouds: Vec<&[[f32; 3]]> = turned.iter().map(|c| c.as_slice()).collect();
+    let sources = cloud_pyramids(&clouds, &pcfg, "source")?;
+    let target = cloud_pyramids(&[&p.t], &pcfg, "target")?.remove(0);
+    let superpoints = |q: &Pyramid| q.levels.last().map_or(0, |l| l.points.len());
+    let counts = [superpoints(&sources[0]), superpoints(&target)];
     let coarsest = grid.coarsest() * p.frame.unit;
     if counts.iter().any(|&c| c > opts.max_superpoints) {
         bail!(
@@ -272,9 +275,22 @@ fn hypotheses(grid: &ModelGrid, p: &mut Presented, opts: &RegisterOptions) -> Re
     }
     Ok(Hypotheses {
         turns,
-        pyramids,
+        sources,
+        target,
         counts,
     })
+}
+
+/// The third stage, the forward pass: the backbone's features of each turned source and of the
+/// target, the target's computed once for every turn ([`RegistrationModel::features`]), then
+/// the pairs through the transformer and the head.
+fn forward(model: &RegistrationModel, h: &Hypotheses, device: &Device, st: &mut StageTimes) -> ModelOutput {
+    let clock = Instant::now();
+    let sources = model.features(&levels(&h.sources, device));
+    let target = model.features(&levels(std::slice::from_ref(&h.target), device));
+    superreg_kernels::host::sync(&target.feats);
+    st.backbone = clock.elapsed().as_secs_f64();
+    model.match_features(&sources, &target.select(&vec![0; h.turns.len()]), Some(st))
 }
 
 /// The hypothesis kept and the pose refinement starts from.
@@ -287,7 +303,7 @@ struct Choice {
     support: Vec<usize>,
 }
 
-/// The third stage: with ICP and several hypotheses, the orientation search
+/// The fourth stage: with ICP and several hypotheses, the orientation search
 /// ([`crate::orientation::verdicts`]); otherwise the estimate most correspondences agree with.
 fn choose(
     filters: &FilterConfig,
@@ -339,7 +355,7 @@ fn choose(
     }
 }
 
-/// The fourth stage: the refinement from the chosen start where asked (with its fitness),
+/// The fifth stage: the refinement from the chosen start where asked (with its fitness),
 /// else the network's estimate.
 fn refine_choice(p: &mut Presented, c: &Choice, plan: IcpPlan, opts: &RegisterOptions) -> (Rigid, Option<f64>) {
     let clouds = Clouds {
@@ -362,7 +378,7 @@ fn refine_choice(p: &mut Presented, c: &Choice, plan: IcpPlan, opts: &RegisterOp
     (r.pose, Some(r.fitness))
 }
 
-/// The fifth stage: the evidence for the final `pose` (model units, source as given), with
+/// The sixth stage: the evidence for the final `pose` (model units, source as given), with
 /// the superpoints of the chosen hypothesis (turned by `turn`).
 fn evidence(
     filters: &FilterConfig,
@@ -433,9 +449,10 @@ fn kept_in_input(out: &ModelOutput, c: &Choice, turn: &Rigid, p: &Presented) -> 
 }
 
 /// Registers `src` onto `tgt` with `model` (reading `grid`) in the frame `opts.scale` gives;
-/// the transform (and the kept points) come back in input units. The stages: [`present`] (frame and first grid), [`hypotheses`] (turns and pyramids), the forward pass,
-/// [`choose`] (the orientation search), [`refine_choice`] (the refinement), [`evidence`],
-/// [`judge`] (the confidence) and [`report`].
+/// the transform (and the kept points) come back in input units. The stages: [`present`]
+/// (frame and first grid), [`hypotheses`] (turns and pyramids), [`forward`] (the target's
+/// features once for every turn), [`choose`] (the orientation search), [`refine_choice`] (the
+/// refinement), [`evidence`], [`judge`] (the confidence) and [`report`].
 pub fn register(
     grid: &ModelGrid,
     model: &RegistrationModel,
@@ -450,7 +467,7 @@ pub fn register(
     let h = hypotheses(grid, &mut p, opts)?;
     let preprocess = clock.elapsed().as_secs_f64();
     let mut st = StageTimes::default();
-    let out = model.forward_timed(&batch(&h.pyramids, device), Some(&mut st));
+    let out = forward(model, &h, device, &mut st);
     let cell = p.voxel.unwrap_or(grid.cell);
     let filters = &model.head.config.filters;
     let plan = IcpPlan {
@@ -488,7 +505,7 @@ pub fn register(
     Ok(report(&out, p, &h, &c, outcome, opts))
 }
 
-/// The sixth stage: the confidence the calibration gives the evidence, and whether the result
+/// The seventh stage: the confidence the calibration gives the evidence, and whether the result
 /// is likely wrong (with its warning).
 fn judge(evidence: &Evidence, p: &mut Presented, opts: &RegisterOptions) -> (f64, bool) {
     let confidence = opts.calibration.probability(evidence);
