@@ -1,7 +1,8 @@
 //! The house rules that the compiler does not check, read from the sources: no module of any
 //! crate reaches, through `crate::` or `super::` paths, back to a module that reaches it (no
-//! circles between files), and ISA-specific code lives in the kernels crate only, with the CPU
-//! detected in one place (`crates/kernels/src/cpu.rs`).
+//! circles between files), ISA-specific code lives in the kernels crate only, with the CPU
+//! detected in one place (`crates/kernels/src/cpu.rs`), and no function of the registration
+//! pipeline runs over 80 lines.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -201,4 +202,63 @@ fn isa_specific_code_lives_in_the_kernels_crate_and_detection_in_cpu_rs() {
     }
     assert!(offenders.is_empty(), "{}", offenders.join("\n"));
     assert!(arch_files >= 5, "the kernels' ISA files were not found ({arch_files})");
+}
+
+/// The functions of rustfmt-formatted `text` (its code before `#[cfg(test)]`), each as its
+/// name and its length in lines, from `fn` to the closing brace at the same indentation.
+fn function_lengths(text: &str) -> Vec<(String, usize)> {
+    let lines: Vec<&str> = text.lines().take_while(|l| !l.starts_with("#[cfg(test)]")).collect();
+    let mut out = Vec::new();
+    let mut i = 0;
+    while i < lines.len() {
+        let line = lines[i];
+        let indent = line.len() - line.trim_start().len();
+        let head = line.trim_start();
+        let head = ["pub(crate) ", "pub(super) ", "pub "]
+            .iter()
+            .find_map(|p| head.strip_prefix(p))
+            .unwrap_or(head);
+        if let Some(rest) = head.strip_prefix("fn ") {
+            let name: String = rest.chars().take_while(|c| c.is_alphanumeric() || *c == '_').collect();
+            let close = format!("{}}}", " ".repeat(indent));
+            // A declaration without a body (a trait's), or a body on the same line.
+            let end = if line.trim_end().ends_with(';') || line.trim_end().ends_with('}') {
+                Some(i)
+            } else {
+                (i..lines.len()).find(|&j| lines[j].trim_end() == close)
+            };
+            if let Some(end) = end {
+                out.push((name, end - i + 1));
+                i = end;
+            }
+        }
+        i += 1;
+    }
+    out
+}
+
+/// No function of the registration pipeline runs over 80 lines: each is a stage with one job.
+#[test]
+fn no_pipeline_function_is_over_80_lines() {
+    let mut files = Vec::new();
+    rust_files(&root().join("crates/pipeline/src"), &mut files);
+    let mut long = Vec::new();
+    let mut seen = 0;
+    for f in files {
+        for (name, n) in function_lengths(&std::fs::read_to_string(&f).unwrap()) {
+            seen += 1;
+            if n > 80 {
+                long.push(format!("{}: {name}, {n} lines", f.display()));
+            }
+        }
+    }
+    assert!(seen > 50, "only {seen} functions read");
+    assert!(long.is_empty(), "functions over 80 lines:\n{}", long.join("\n"));
+    // The count sees a long function where there is one.
+    let body: String = (0..90).map(|k| format!("    let x{k} = {k};\n")).collect();
+    let text = format!("pub fn long() {{\n{body}}}\n\nfn short() {{}}\n");
+    assert_eq!(
+        function_lengths(&text),
+        vec![("long".to_string(), 92), ("short".to_string(), 1)]
+    );
 }
