@@ -20,6 +20,7 @@ fn run(bin: &str, args: &[&str]) -> Output {
         "register" => env!("CARGO_BIN_EXE_register"),
         "bench" => env!("CARGO_BIN_EXE_bench"),
         "eval" => env!("CARGO_BIN_EXE_eval"),
+        "map" => env!("CARGO_BIN_EXE_map"),
         other => panic!("unknown binary {other}"),
     };
     Command::new(exe).args(args).env_remove("RUST_LOG").output().unwrap()
@@ -218,6 +219,60 @@ fn a_folder_of_real_scans_in_several_formats_trains_and_registers_in_its_own_uni
         let u = r["frame"]["unit"].as_f64().unwrap() / base["frame"]["unit"].as_f64().unwrap();
         assert!((u / scale - 1.0).abs() < 1e-3, "unit ratio {u} at scale {scale}");
     }
+    map_prepares_each_scan_once_as_register_would(&dir, &frame, &ckpt);
+}
+
+/// `map` with a checkpoint of the automatic grid prepares each scan once, in one frame for the
+/// whole folder (poses.json says its unit), and registers every pair from those features:
+/// each edge is what `register --voxel UNIT` gives for that pair, to the last bit.
+fn map_prepares_each_scan_once_as_register_would(dir: &Path, depth_frame: &Path, ckpt: &Path) {
+    let scans = dir.join("map-scans");
+    std::fs::create_dir_all(&scans).unwrap();
+    std::fs::copy(dir.join("a1.ply"), scans.join("a.ply")).unwrap();
+    std::fs::copy(dir.join("b1.ply"), scans.join("b.ply")).unwrap();
+    std::fs::copy(depth_frame, scans.join("c.png")).unwrap();
+    std::fs::copy(
+        depth_frame.parent().unwrap().parent().unwrap().join("camera_intrinsic.json"),
+        scans.join("camera_intrinsic.json"),
+    )
+    .unwrap();
+    let out_dir = dir.join("map-out");
+    let out = run("map", &[s(&scans), "--checkpoint", s(ckpt), "--out", s(&out_dir)]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let poses: Value = serde_json::from_str(&std::fs::read_to_string(out_dir.join("poses.json")).unwrap()).unwrap();
+    assert_eq!(poses["frame"]["centred"], true, "{}", poses["frame"]);
+    let unit = poses["frame"]["unit"].as_f64().unwrap();
+    let files: Vec<&str> = poses["scans"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["file"].as_str().unwrap())
+        .collect();
+    let mut compared = 0;
+    for e in poses["edges"].as_array().unwrap() {
+        let (from, to) = (e["from"].as_u64().unwrap() as usize, e["to"].as_u64().unwrap() as usize);
+        let voxel = format!("{unit:?}");
+        let (a, b) = (scans.join(files[from]), scans.join(files[to]));
+        let args = [
+            s(&a),
+            s(&b),
+            "--checkpoint",
+            s(ckpt),
+            "--voxel",
+            &voxel,
+            "--json",
+        ];
+        let out = run("register", &args);
+        if e["status"] == "failed" {
+            assert!(!out.status.success(), "{e}");
+            continue;
+        }
+        let r: Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(r["transform"], e["transform"], "{} -> {}", files[from], files[to]);
+        assert_eq!(r["confidence"], e["confidence"]);
+        compared += 1;
+    }
+    assert!(compared >= 2, "{compared} edges compared");
 }
 
 #[test]

@@ -10,10 +10,8 @@ use std::time::Instant;
 use anyhow::{Result, bail};
 use burn::tensor::Device;
 use serde::Serialize;
-use superreg_data::pyramid::Pyramid;
 use superreg_geometry::scale::PairFrame;
 use superreg_geometry::transform::{Rigid, cube_rotations};
-use superreg_geometry::voxel::voxel_subsample;
 use superreg_model::RegistrationModel;
 use superreg_model::filter::FilterConfig;
 use superreg_model::model::StageTimes;
@@ -21,10 +19,10 @@ use superreg_model::output::ModelOutput;
 
 use crate::calibration::Calibration;
 use crate::confidence::{Evidence, agreeing, surface_fit};
-use crate::density::density_warnings;
+use crate::features::{Preparation, PreparedCloud, prepare_cloud};
 use crate::frame::{Cloud, ScaleRule, frame};
 use crate::orientation::{Hypothesis, best_of, verdicts};
-use crate::prepare::{ModelGrid, cloud_pyramids, levels};
+use crate::prepare::ModelGrid;
 use crate::refine::{Clouds, IcpPlan, Refine};
 
 /// Options of one registration.
@@ -121,9 +119,6 @@ pub struct Registration {
 /// three that determine it.
 pub const MIN_EVIDENCE: usize = 6;
 
-/// Superpoints a cloud needs: the three correspondences a pose rests on.
-pub const MIN_SUPERPOINTS: usize = 3;
-
 /// Coordinates beyond which f32 arithmetic fails: squared distances overflow past 1.8e19, and
 /// differences of coordinates double them.
 pub const MAX_COORDINATE: f64 = 1e18;
@@ -156,23 +151,70 @@ fn check_clouds(src: &[[f32; 3]], tgt: &[[f32; 3]]) -> Result<()> {
     check_extent("target", tgt)
 }
 
-/// A pair presented to the model: moved by the guess, in the frame of the scale rule, and
-/// resampled on the grid the model reads.
-struct Presented {
-    init: Rigid,
-    frame: PairFrame,
-    /// Both clouds in model units, as given.
-    src: Cloud,
-    tgt: Cloud,
-    /// The same on the model's first grid (`voxel`, model units; `None`: as given).
-    s: Cloud,
-    t: Cloud,
-    voxel: Option<f64>,
-    warnings: Vec<String>,
+/// How a pair is framed, decided before its clouds are prepared: the guess the source is moved
+/// by, the frame of the scale rule, the first grid (model units; `None`: as given), whether the
+/// clouds' density is checked, and the seconds it took.
+#[derive(Debug, Clone)]
+pub struct Framing {
+    pub init: Rigid,
+    pub frame: PairFrame,
+    pub voxel: Option<f64>,
+    pub check_density: bool,
+    pub seconds: f64,
 }
 
-/// The first stage: the guess, the frame (`ScaleRule`), the first grid, density warnings.
-fn present(grid: &ModelGrid, src: &[[f32; 3]], tgt: &[[f32; 3]], opts: &RegisterOptions) -> Result<Presented> {
+impl Framing {
+    /// How a cloud of the pair is prepared, named `name`, tried in `turns`.
+    pub fn preparation<'a>(
+        &self,
+        name: &'a str,
+        turns: &'a [Rigid],
+        opts: &RegisterOptions,
+        grid: &ModelGrid,
+    ) -> Preparation<'a> {
+        Preparation {
+            name,
+            voxel: self.voxel,
+            turns,
+            max_superpoints: opts.max_superpoints,
+            unit: self.frame.unit,
+            density: self
+                .check_density
+                .then(|| opts.training_spacing.filter(|_| !grid.pyramid.voxelize_input)),
+        }
+    }
+
+    /// The first grid of a frame of `unit` under `opts` (model units).
+    pub fn first_grid(grid: &ModelGrid, opts: &RegisterOptions, unit: f64) -> Option<f64> {
+        match opts.scale {
+            ScaleRule::Auto { .. } => Some(grid.cell),
+            _ => opts
+                .voxel
+                .map(|v| v / unit)
+                .or(grid.pyramid.voxelize_input.then_some(grid.cell)),
+        }
+    }
+}
+
+/// The orientations a registration tries: the cube's 24 for a checkpoint trained on its cell
+/// of relative rotations, else the identity alone.
+pub fn turns(opts: &RegisterOptions) -> Vec<Rigid> {
+    if opts.cube_search {
+        cube_rotations()
+    } else {
+        vec![Rigid::identity()]
+    }
+}
+
+/// The first stage: the guess, the frame (`ScaleRule`), the first grid; both clouds in model
+/// units.
+fn present(
+    grid: &ModelGrid,
+    src: &[[f32; 3]],
+    tgt: &[[f32; 3]],
+    opts: &RegisterOptions,
+) -> Result<(Framing, Cloud, Cloud)> {
+    let clock = Instant::now();
     let init = opts.init.unwrap_or_else(Rigid::identity);
     let moved: Vec<[f32; 3]>;
     let src = match opts.init {
@@ -184,113 +226,28 @@ fn present(grid: &ModelGrid, src: &[[f32; 3]], tgt: &[[f32; 3]], opts: &Register
     };
     let (frame, src, tgt) = frame(opts.scale, src, tgt, opts.voxel)?;
     let (src, tgt) = (frame.src(&src), frame.tgt(&tgt));
-    let dl = grid.cell;
-    let voxel = match opts.scale {
-        ScaleRule::Auto { .. } => Some(dl),
-        _ => opts
-            .voxel
-            .map(|v| v / frame.unit)
-            .or(grid.pyramid.voxelize_input.then_some(dl)),
-    };
-    let (s, t) = match voxel {
-        Some(v) => (voxel_subsample(&src, v as f32), voxel_subsample(&tgt, v as f32)),
-        None => (src.clone(), tgt.clone()),
-    };
-    let mut warnings = Vec::new();
-    // The automatic grid and the spacing rule set the density themselves.
-    if matches!(opts.scale, ScaleRule::AsGiven | ScaleRule::Extent) {
-        let ts = opts.training_spacing.filter(|_| !grid.pyramid.voxelize_input);
-        warnings.extend(density_warnings("source", &s, dl, ts, frame.unit));
-        warnings.extend(density_warnings("target", &t, dl, ts, frame.unit));
-    }
-    Ok(Presented {
+    let framing = Framing {
         init,
         frame,
-        src,
-        tgt,
-        s,
-        t,
-        voxel,
-        warnings,
-    })
-}
-
-/// The hypotheses the model registers in one batch: the source as given, or turned by each of
-/// the cube's rotations (a model trained on the cube's cell of relative rotations), each against
-/// the one target.
-struct Hypotheses {
-    turns: Vec<Rigid>,
-    /// A pyramid per turn of the source.
-    sources: Vec<Pyramid>,
-    target: Pyramid,
-    /// Superpoints of the source and the target.
-    counts: [usize; 2],
-}
-
-/// The second stage: each hypothesis's source voxelized after turning (as the loader
-/// voxelizes a turned view) and the pyramids, within the superpoint limits.
-fn hypotheses(grid: &ModelGrid, p: &mut Presented, opts: &RegisterOptions) -> Result<Hypotheses> {
-    let pcfg = crate::prepare::beyond_first_grid(&grid.pyramid);
-    let turns = if opts.cube_search {
-        cube_rotations()
-    } else {
-        vec![Rigid::identity()]
+        voxel: Framing::first_grid(grid, opts, frame.unit),
+        // The automatic grid and the spacing rule set the density themselves.
+        check_density: matches!(opts.scale, ScaleRule::AsGiven | ScaleRule::Extent),
+        seconds: clock.elapsed().as_secs_f64(),
     };
-    let turned: Vec<Cloud> = turns
-        .iter()
-        .map(|g| {
-            let q: Cloud = p.src.iter().map(|x| g.apply_f32(x)).collect();
-            match p.voxel {
-                Some(v) => voxel_subsample(&q, v as f32),
-                None => q,
-            }
-        })
-        .collect();
-    let clouds: Vec<&[[f32; 3]]> = turned.iter().map(|c| c.as_slice()).collect();
-    let sources = cloud_pyramids(&clouds, &pcfg, "source")?;
-    let target = cloud_pyramids(&[&p.t], &pcfg, "target")?.remove(0);
-    let superpoints = |q: &Pyramid| q.levels.last().map_or(0, |l| l.points.len());
-    let counts = [superpoints(&sources[0]), superpoints(&target)];
-    let coarsest = grid.coarsest() * p.frame.unit;
-    if counts.iter().any(|&c| c > opts.max_superpoints) {
-        bail!(
-            "{} and {} superpoints exceed the cap of {} (the cloud is much larger than the checkpoint's scale): \
-             crop it, or resample it with a larger --voxel, or raise --max-superpoints",
-            counts[0],
-            counts[1],
-            opts.max_superpoints
-        );
-    }
-    if counts.iter().any(|&c| c < MIN_SUPERPOINTS) {
-        bail!(
-            "{} and {} superpoints: too few to determine a pose (at least {MIN_SUPERPOINTS} a cloud); the clouds are tiny for this checkpoint's grid ({coarsest:.3}): give denser clouds, or a finer --voxel",
-            counts[0],
-            counts[1],
-        );
-    }
-    if counts.iter().any(|&c| c < 8) {
-        p.warnings.push(format!(
-            "only {counts:?} superpoints: the cloud is small for this checkpoint's grid ({coarsest:.3}); expect a poor estimate"
-        ));
-    }
-    Ok(Hypotheses {
-        turns,
-        sources,
-        target,
-        counts,
-    })
+    Ok((framing, src, tgt))
 }
 
-/// The third stage, the forward pass: the backbone's features of each turned source and of the
-/// target, the target's computed once for every turn ([`RegistrationModel::features`]), then
-/// the pairs through the transformer and the head.
-fn forward(model: &RegistrationModel, h: &Hypotheses, device: &Device, st: &mut StageTimes) -> ModelOutput {
-    let clock = Instant::now();
-    let sources = model.features(&levels(&h.sources, device));
-    let target = model.features(&levels(std::slice::from_ref(&h.target), device));
-    superreg_kernels::host::sync(&target.feats);
-    st.backbone = clock.elapsed().as_secs_f64();
-    model.match_features(&sources, &target.select(&vec![0; h.turns.len()]), Some(st))
+/// A pair presented to the model: its framing, and both clouds in model units, as given and
+/// on the model's first grid.
+struct Presented<'a> {
+    init: Rigid,
+    frame: PairFrame,
+    src: &'a [[f32; 3]],
+    tgt: &'a [[f32; 3]],
+    s: &'a [[f32; 3]],
+    t: &'a [[f32; 3]],
+    voxel: Option<f64>,
+    warnings: Vec<String>,
 }
 
 /// The hypothesis kept and the pose refinement starts from.
@@ -450,9 +407,9 @@ fn kept_in_input(out: &ModelOutput, c: &Choice, turn: &Rigid, p: &Presented) -> 
 
 /// Registers `src` onto `tgt` with `model` (reading `grid`) in the frame `opts.scale` gives;
 /// the transform (and the kept points) come back in input units. The stages: [`present`]
-/// (frame and first grid), [`hypotheses`] (turns and pyramids), [`forward`] (the target's
-/// features once for every turn), [`choose`] (the orientation search), [`refine_choice`] (the
-/// refinement), [`evidence`], [`judge`] (the confidence) and [`report`].
+/// (the frame), the features of both clouds ([`prepare_cloud`]: the first grid, the source's
+/// turns, the pyramids, the backbone; the target's once for every turn), then
+/// [`register_prepared`].
 pub fn register(
     grid: &ModelGrid,
     model: &RegistrationModel,
@@ -462,12 +419,46 @@ pub fn register(
     opts: &RegisterOptions,
 ) -> Result<Registration> {
     check_clouds(src, tgt)?;
-    let clock = Instant::now();
-    let mut p = present(grid, src, tgt, opts)?;
-    let h = hypotheses(grid, &mut p, opts)?;
-    let preprocess = clock.elapsed().as_secs_f64();
-    let mut st = StageTimes::default();
-    let out = forward(model, &h, device, &mut st);
+    let (framing, src, tgt) = present(grid, src, tgt, opts)?;
+    let turns = turns(opts);
+    let how = |name, turns| framing.preparation(name, turns, opts, grid);
+    let s = prepare_cloud(grid, model, device, src, &how("source", &turns))?;
+    let t = prepare_cloud(grid, model, device, tgt, &how("target", &[Rigid::identity()]))?;
+    register_prepared(grid, model, &s, &t, &framing, opts)
+}
+
+/// Registers the prepared `src` onto `tgt` (each prepared once, perhaps for many pairs) in
+/// `framing`. The stages: the pairs of every turn of the source with the target through the
+/// transformer and the head, [`choose`] (the orientation search), [`refine_choice`] (the
+/// refinement), [`evidence`], [`judge`] (the confidence) and [`report`].
+pub fn register_prepared(
+    grid: &ModelGrid,
+    model: &RegistrationModel,
+    src: &PreparedCloud,
+    tgt: &PreparedCloud,
+    framing: &Framing,
+    opts: &RegisterOptions,
+) -> Result<Registration> {
+    let turns = &src.turns;
+    let mut st = StageTimes {
+        backbone: src.seconds[1] + tgt.seconds[1],
+        ..StageTimes::default()
+    };
+    let out = model.match_features(
+        &src.features,
+        &tgt.features.select(&vec![0; turns.len()]),
+        Some(&mut st),
+    );
+    let mut p = Presented {
+        init: framing.init,
+        frame: framing.frame,
+        src: &src.points,
+        tgt: &tgt.points,
+        s: &src.on_grid,
+        t: &tgt.on_grid,
+        voxel: framing.voxel,
+        warnings: src.warnings.iter().chain(&tgt.warnings).cloned().collect(),
+    };
     let cell = p.voxel.unwrap_or(grid.cell);
     let filters = &model.head.config.filters;
     let plan = IcpPlan {
@@ -476,10 +467,10 @@ pub fn register(
         iterations: opts.icp_iterations,
     };
     let clock = Instant::now();
-    let c = choose(filters, &out, &p, &h.turns, plan, opts);
+    let c = choose(filters, &out, &p, turns, plan, opts);
     let (pose, fitness) = refine_choice(&mut p, &c, plan, opts);
     let refine_seconds = clock.elapsed().as_secs_f64();
-    let evidence = evidence(filters, &out, &c, &h.turns[c.best], &pose, &mut p, cell);
+    let evidence = evidence(filters, &out, &c, &turns[c.best], &pose, &mut p, cell);
     let (confidence, likely_wrong) = judge(&evidence, &mut p, opts);
     if !pose.is_finite() || !p.frame.to_input(&pose).is_finite() {
         bail!(
@@ -487,7 +478,7 @@ pub fn register(
         );
     }
     let times = RegisterTimes {
-        preprocess,
+        preprocess: framing.seconds + src.seconds[0] + tgt.seconds[0],
         backbone: st.backbone,
         transformer: st.transformer,
         matching: st.matching,
@@ -502,7 +493,15 @@ pub fn register(
         likely_wrong,
         times,
     };
-    Ok(report(&out, p, &h, &c, outcome, opts))
+    Ok(report(
+        &out,
+        p,
+        turns,
+        [src.superpoints, tgt.superpoints],
+        &c,
+        outcome,
+        opts,
+    ))
 }
 
 /// The seventh stage: the confidence the calibration gives the evidence, and whether the result
@@ -535,12 +534,13 @@ struct Outcome {
 fn report(
     out: &ModelOutput,
     p: Presented,
-    h: &Hypotheses,
+    turns: &[Rigid],
+    counts: [usize; 2],
     c: &Choice,
     o: Outcome,
     opts: &RegisterOptions,
 ) -> Registration {
-    let turn = h.turns[c.best];
+    let turn = turns[c.best];
     let back = |q: &Rigid| p.frame.to_input(q).compose(&p.init).to_rows4();
     let logits = |sp: &superreg_model::output::Superpoints| {
         let n = sp.lengths[c.best];
@@ -551,10 +551,10 @@ fn report(
     Registration {
         transform: back(&o.pose),
         network_transform: back(&c.net),
-        superpoints: h.counts,
+        superpoints: counts,
         correspondences: kept,
         inliers: c.support[c.best],
-        hypotheses: h.turns.len(),
+        hypotheses: turns.len(),
         mean_weight: kept_points.iter().map(|k| k.1 as f64).sum::<f64>() / kept.max(1) as f64,
         predicted_overlap: [sigmoid_mean(logits(&out.src)), sigmoid_mean(logits(&out.tgt))],
         confidence: o.confidence,

@@ -14,6 +14,7 @@
 //! `sequential` (an ordered sequence) the neighbours are odometry edges, trusted, and beyond
 //! that size only pairs within `window` scans of each other are tried.
 
+mod edges;
 pub mod outputs;
 
 use std::path::Path;
@@ -28,8 +29,9 @@ use superreg_geometry::transform::Rigid;
 use superreg_model::RegistrationModel;
 
 use crate::prepare::ModelGrid;
-use crate::progress::Progress;
-use crate::register::{RegisterOptions, register};
+use crate::register::RegisterOptions;
+
+pub use edges::{SharedFrame, shared_frame};
 
 /// Which pairs are registered.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -107,6 +109,9 @@ pub struct MapResult {
     pub isolated: Vec<String>,
     /// The scans' radius (input units): a rotation's residual counts at this arm.
     pub radius: f64,
+    /// The frame every scan shares, each prepared once for all its pairs (`None`: the
+    /// checkpoint's scale rule frames each pair by both its clouds).
+    pub frame: Option<SharedFrame>,
     pub prune_distance: f64,
     pub seconds: f64,
 }
@@ -151,59 +156,6 @@ pub fn scans_radius(scans: &[&[[f32; 3]]]) -> f64 {
         .collect();
     radii.sort_by(f64::total_cmp);
     radii.get(radii.len() / 2).copied().filter(|r| *r > 0.0).unwrap_or(1.0)
-}
-
-/// Registers every candidate pair, in parallel with nothing (the model's kernels use the cores).
-fn register_edges(
-    grid: &ModelGrid,
-    model: &RegistrationModel,
-    device: &Device,
-    scans: &[(&str, &[[f32; 3]])],
-    pairs: &[(usize, usize, bool)],
-    opts: &MapOptions,
-) -> Vec<EdgeReport> {
-    let progress = Progress::new(pairs.len() as u64, "map");
-    let mut kept = 0;
-    let edges = pairs
-        .iter()
-        .map(|&(i, j, odometry)| {
-            let r = register(grid, model, device, scans[i].1, scans[j].1, &opts.register);
-            progress.inc(1);
-            let report = match r {
-                Ok(r) => EdgeReport {
-                    from: i,
-                    to: j,
-                    odometry,
-                    status: EdgeStatus::Kept,
-                    likely_wrong: Some(r.likely_wrong),
-                    transform: Some(r.transform),
-                    confidence: Some(r.confidence),
-                    line: None,
-                    residual_deg: None,
-                    residual_translation: None,
-                    error: None,
-                },
-                Err(e) => EdgeReport {
-                    from: i,
-                    to: j,
-                    odometry,
-                    status: EdgeStatus::Failed,
-                    transform: None,
-                    confidence: None,
-                    likely_wrong: None,
-                    line: None,
-                    residual_deg: None,
-                    residual_translation: None,
-                    error: Some(format!("{} -> {}: {e:#}", scans[i].0, scans[j].0)),
-                },
-            };
-            kept += (report.likely_wrong == Some(false)) as usize;
-            progress.set_message(format!("{kept} confident"));
-            report
-        })
-        .collect();
-    progress.finish_and_clear();
-    edges
 }
 
 /// The pose graph of the confident edges, solved; scans left with no kept edge are solved
@@ -288,7 +240,7 @@ pub fn build_map(
     }
     let radius = scans_radius(&scans.iter().map(|s| s.1).collect::<Vec<_>>());
     let prune_distance = opts.prune_distance.unwrap_or(0.05 * radius);
-    let mut edges = register_edges(grid, model, device, scans, &pairs, opts);
+    let (mut edges, frame) = edges::register_edges(grid, model, device, scans, &pairs, opts)?;
     if edges.iter().all(|e| e.status == EdgeStatus::Failed) {
         bail!(
             "no pair of scans could be registered; first: {}",
@@ -328,6 +280,7 @@ pub fn build_map(
             .map(|(s, _)| s.0.to_string())
             .collect(),
         radius,
+        frame,
         prune_distance,
         seconds: clock.elapsed().as_secs_f64(),
     })
