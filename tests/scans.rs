@@ -232,7 +232,12 @@ fn map_prepares_each_scan_once_as_register_would(dir: &Path, depth_frame: &Path,
     std::fs::copy(dir.join("b1.ply"), scans.join("b.ply")).unwrap();
     std::fs::copy(depth_frame, scans.join("c.png")).unwrap();
     std::fs::copy(
-        depth_frame.parent().unwrap().parent().unwrap().join("camera_intrinsic.json"),
+        depth_frame
+            .parent()
+            .unwrap()
+            .parent()
+            .unwrap()
+            .join("camera_intrinsic.json"),
         scans.join("camera_intrinsic.json"),
     )
     .unwrap();
@@ -253,15 +258,7 @@ fn map_prepares_each_scan_once_as_register_would(dir: &Path, depth_frame: &Path,
         let (from, to) = (e["from"].as_u64().unwrap() as usize, e["to"].as_u64().unwrap() as usize);
         let voxel = format!("{unit:?}");
         let (a, b) = (scans.join(files[from]), scans.join(files[to]));
-        let args = [
-            s(&a),
-            s(&b),
-            "--checkpoint",
-            s(ckpt),
-            "--voxel",
-            &voxel,
-            "--json",
-        ];
+        let args = [s(&a), s(&b), "--checkpoint", s(ckpt), "--voxel", &voxel, "--json"];
         let out = run("register", &args);
         if e["status"] == "failed" {
             assert!(!out.status.success(), "{e}");

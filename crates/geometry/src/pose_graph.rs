@@ -13,7 +13,9 @@
 //! Open3D's fixed kernel from the first guess, the kernel is reached by graduated
 //! non-convexity (Yang et al., GNC): nearly quadratic at first, so the first poses are a
 //! compromise of every edge and one confident wrong edge in the spanning tree cannot pin
-//! them, then narrowed step by step to `c`. Odometry edges (neighbours of an ordered
+//! them, then narrowed step by step to `c`. A compromise can still fall into the basin of wrong
+//! edges that agree with each other, so each scan is then also tried where each of its
+//! disagreeing edges puts it, and moved there when that lowers the robust objective. Odometry edges (neighbours of an ordered
 //! sequence) are trusted and never pruned. After pruning the kept edges are solved once more
 //! by plain weighted least squares. The solver is Levenberg-Marquardt on dense normal
 //! equations (six unknowns a scan, the first scan of each group fixed): quick up to a few
@@ -289,6 +291,79 @@ fn line_process(r2: f64, mu: f64) -> f64 {
     (mu / (mu + r2)).powi(2)
 }
 
+/// The Geman-McClure objective the robust solve lowers, at kernel width squared `c2`:
+/// `w c2 r^2 / (c2 + r^2)` a loop closure, `w r^2` an odometry edge.
+fn robust_cost(edges: &[Edge], poses: &[Rigid], opts: &GraphOptions, c2: f64) -> f64 {
+    edges
+        .iter()
+        .map(|e| {
+            let r2 = norm2(&residual(e, &poses[e.from], &poses[e.to], opts.radius));
+            e.weight * if e.odometry { r2 } else { c2 * r2 / (c2 + r2) }
+        })
+        .sum()
+}
+
+/// Iteratively reweighted least squares at the final kernel: the robust solve from `poses`.
+fn robust_solve(edges: &[Edge], poses: &mut [Rigid], unknowns: &Unknowns, opts: &GraphOptions, c2: f64) {
+    for _ in 0..5 {
+        let factor: Vec<f64> = edges
+            .iter()
+            .map(|e| {
+                if e.odometry {
+                    1.0
+                } else {
+                    line_process(norm2(&residual(e, &poses[e.from], &poses[e.to], opts.radius)), c2)
+                }
+            })
+            .collect();
+        least_squares(edges, &factor, poses, unknowns, opts);
+    }
+}
+
+/// GNC's convex start is a compromise of every edge: where a scan's wrong loop closures carry
+/// nearly the evidence of its right ones and agree with each other (the Stanford bunny's back
+/// scan: two wrong pairs at log-odds 0.69 and 0.96, one right pair at 1.88), the compromise
+/// can fall into their basin and the narrowing kernel keeps it there. So each scan is also
+/// tried where each of its disagreeing loop closures puts it, refined alone against its own
+/// edges; the placement with the lowest robust objective replaces it when it is lower than
+/// the map's, and the whole graph is solved robustly again, until no scan moves.
+fn replace_scans(edges: &[Edge], poses: &mut Vec<Rigid>, unknowns: &Unknowns, opts: &GraphOptions, c2: f64) {
+    for _ in 0..poses.len() {
+        let disagreeing = |p: &[Rigid], e: &Edge| {
+            !e.odometry && line_process(norm2(&residual(e, &p[e.from], &p[e.to], opts.radius)), c2) < 0.25
+        };
+        let mut best: Option<(f64, usize, Rigid)> = None;
+        for e in edges.iter().filter(|e| disagreeing(poses, e)) {
+            // T_to^-1 T_from = Z: the scan moved to where the edge puts it from the other.
+            for (moved, pose) in [
+                (e.to, poses[e.from].compose(&e.measured.inverse())),
+                (e.from, poses[e.to].compose(&e.measured)),
+            ] {
+                let Some(_) = unknowns.column[moved] else { continue };
+                let own: Vec<Edge> = edges
+                    .iter()
+                    .filter(|x| x.from == moved || x.to == moved)
+                    .copied()
+                    .collect();
+                let alone = Unknowns {
+                    column: (0..poses.len()).map(|k| (k == moved).then_some(0)).collect(),
+                    count: 6,
+                };
+                let mut trial = poses.clone();
+                trial[moved] = pose;
+                robust_solve(&own, &mut trial, &alone, opts, c2);
+                let gain = robust_cost(&own, poses, opts, c2) - robust_cost(&own, &trial, opts, c2);
+                if gain > 1e-9 * robust_cost(edges, poses, opts, c2) && best.as_ref().is_none_or(|b| gain > b.0) {
+                    best = Some((gain, moved, trial[moved]));
+                }
+            }
+        }
+        let Some((_, moved, pose)) = best else { break };
+        poses[moved] = pose;
+        robust_solve(edges, poses, unknowns, opts, c2);
+    }
+}
+
 /// Optimizes the graph of `n` scans: groups, first poses, the graduated robust solve, pruning
 /// and the final solve of the kept edges. Edges naming a scan past `n`, or with a weight that
 /// is not positive and finite, are a caller's bug.
@@ -324,6 +399,7 @@ pub fn solve(n: usize, edges: &[Edge], opts: &GraphOptions) -> Solution {
         }
         mu = (mu / 1.4).max(c2);
     }
+    replace_scans(edges, &mut poses, &unknowns, opts, c2);
     let line: Vec<f64> = edges
         .iter()
         .map(|e| {
@@ -498,5 +574,51 @@ mod tests {
             s.poses[1].translation.x
         );
         assert!(s.poses[1].rotation_angle() < 1e-12);
+    }
+
+    /// The Stanford bunny's back scan, as `map` met it: scan 3 joined by two wrong pairs that
+    /// agree with each other (turned 160 deg, evidence 0.69 and 0.96), by one right pair of
+    /// more evidence (1.88) and one right pair of almost none, among confident right pairs
+    /// of the other scans. GNC's convex start is a compromise of them all; the scan is placed
+    /// where its right pairs say, the two wrong ones pruned.
+    #[test]
+    fn a_scan_goes_where_more_evidence_puts_it_though_two_wrong_pairs_agree() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let n = 7;
+        let truth: Vec<Rigid> = (0..n).map(|_| random_pose(&mut rng, 3.0, 0.5)).collect();
+        let mut edges = Vec::new();
+        for i in 0..n {
+            for j in i + 1..n {
+                if i != 3 && j != 3 {
+                    let noise = random_pose(&mut rng, 0.2f64.to_radians(), 0.002);
+                    edges.push(edge(&truth, i, j, noise, rng.random_range(2.0..6.0)));
+                }
+            }
+        }
+        let mut turned = Rigid::from_axis_angle([0.3, 1.0, 0.2], 160f64.to_radians());
+        turned.translation = Vector3::new(0.02, -0.05, 0.01);
+        // The wrong placement of scan 3 both wrong pairs agree on.
+        let wrong: Vec<Rigid> = (0..n)
+            .map(|k| if k == 3 { truth[3].compose(&turned) } else { truth[k] })
+            .collect();
+        edges.push(edge(&wrong, 0, 3, Rigid::identity(), 0.69));
+        edges.push(edge(&wrong, 1, 3, Rigid::identity(), 0.96));
+        edges.push(edge(&truth, 3, 4, Rigid::identity(), 1.88));
+        edges.push(edge(&truth, 2, 3, Rigid::identity(), 0.01));
+        let opts = GraphOptions {
+            radius: 0.05,
+            prune_distance: 0.01,
+            iterations: 50,
+        };
+        let s = solve(n, &edges, &opts);
+        let (deg, t) = worst(&truth, &s);
+        assert!(deg < 0.5 && t < 0.01, "{deg} deg, {t}; lines {:?}", s.line);
+        let pruned: Vec<(usize, usize)> = edges
+            .iter()
+            .zip(&s.kept)
+            .filter(|(_, k)| !**k)
+            .map(|(e, _)| (e.from, e.to))
+            .collect();
+        assert_eq!(pruned, [(0, 3), (1, 3)]);
     }
 }
