@@ -327,7 +327,7 @@ fn robust_solve(edges: &[Edge], poses: &mut [Rigid], unknowns: &Unknowns, opts: 
 /// tried where each of its disagreeing loop closures puts it, refined alone against its own
 /// edges; the placement with the lowest robust objective replaces it when it is lower than
 /// the map's, and the whole graph is solved robustly again, until no scan moves.
-fn replace_scans(edges: &[Edge], poses: &mut Vec<Rigid>, unknowns: &Unknowns, opts: &GraphOptions, c2: f64) {
+fn replace_scans(edges: &[Edge], poses: &mut [Rigid], unknowns: &Unknowns, opts: &GraphOptions, c2: f64) {
     for _ in 0..poses.len() {
         let disagreeing = |p: &[Rigid], e: &Edge| {
             !e.odometry && line_process(norm2(&residual(e, &p[e.from], &p[e.to], opts.radius)), c2) < 0.25
@@ -349,7 +349,7 @@ fn replace_scans(edges: &[Edge], poses: &mut Vec<Rigid>, unknowns: &Unknowns, op
                     column: (0..poses.len()).map(|k| (k == moved).then_some(0)).collect(),
                     count: 6,
                 };
-                let mut trial = poses.clone();
+                let mut trial = poses.to_vec();
                 trial[moved] = pose;
                 robust_solve(&own, &mut trial, &alone, opts, c2);
                 let gain = robust_cost(&own, poses, opts, c2) - robust_cost(&own, &trial, opts, c2);
