@@ -289,7 +289,7 @@ fn choose(
                 kept: out.head.pairs[k].kept.host_indices(),
             })
             .collect();
-        let verdicts = verdicts(&hypotheses, &p.s, &p.t, plan, threshold, opts.vote);
+        let verdicts = verdicts(&hypotheses, p.s, p.t, plan, threshold, opts.vote);
         for (k, v) in verdicts.iter().enumerate() {
             tracing::debug!(
                 "orientation {k}: support {}, verdict {:.4} from {:?}",
@@ -316,10 +316,10 @@ fn choose(
 /// else the network's estimate.
 fn refine_choice(p: &mut Presented, c: &Choice, plan: IcpPlan, opts: &RegisterOptions) -> (Rigid, Option<f64>) {
     let clouds = Clouds {
-        src: &p.src,
-        tgt: &p.tgt,
-        s: &p.s,
-        t: &p.t,
+        src: p.src,
+        tgt: p.tgt,
+        s: p.s,
+        t: p.t,
     };
     let Some(r) = opts.refine.run(clouds, c.start, plan) else {
         return (c.net, None);
@@ -351,7 +351,7 @@ fn evidence(
     let (sp, tp) = (out.src.host_points(c.best), out.tgt.host_points(c.best));
     let (ki, kj) = out.head.pairs[c.best].kept.host_indices();
     let (ai, aj) = out.head.pairs[c.best].all.host_indices();
-    let (ratio, rms) = surface_fit(&p.s, &p.t, pose, cell);
+    let (ratio, rms) = surface_fit(p.s, p.t, pose, cell);
     let agreeing_kept = agreeing(&sp, &tp, &ki, &kj, &on_turned, threshold);
     // Kabsch fits any three correspondences exactly: agreement among fewer than
     // `MIN_EVIDENCE` checks nothing, and a pose resting on them is no evidence of itself.

@@ -56,6 +56,9 @@ pub fn shared_frame(scans: &[(&str, &[[f32; 3]])], opts: &RegisterOptions) -> Re
     })
 }
 
+/// A scan's centre (input units) and its preparation, or why it failed.
+type PreparedScan = ([f64; 3], Result<PreparedCloud, String>);
+
 /// The scans prepared once each, on demand, and let go once no later pair needs them.
 struct Prepared<'a> {
     grid: &'a ModelGrid,
@@ -65,13 +68,12 @@ struct Prepared<'a> {
     opts: &'a RegisterOptions,
     shared: SharedFrame,
     turns: Vec<Rigid>,
-    /// Each scan's centre (input units) and its preparation, or why it failed.
-    done: Vec<Option<([f64; 3], Result<PreparedCloud, String>)>>,
+    done: Vec<Option<PreparedScan>>,
 }
 
 impl Prepared<'_> {
     /// The `k`-th scan's centre and preparation.
-    fn get(&mut self, k: usize) -> &([f64; 3], Result<PreparedCloud, String>) {
+    fn get(&mut self, k: usize) -> &PreparedScan {
         if self.done[k].is_none() {
             let (name, points) = self.scans[k];
             let centre = if self.shared.centred {
