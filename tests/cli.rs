@@ -600,6 +600,19 @@ fn map_writes_every_output_and_refuses_bad_folders(ckpt: &Path, src: &Path, tgt:
             vec!["/nonexistent/scans", "--checkpoint", s(ckpt)],
             "/nonexistent/scans",
         ),
+        // An object-scale checkpoint frames each pair by both its clouds: no partners by score.
+        (
+            vec![
+                s(&scans),
+                "--checkpoint",
+                s(ckpt),
+                "--out",
+                s(&dir.join("map-partners")),
+                "--all-pairs-up-to",
+                "2",
+            ],
+            "pass --sequential",
+        ),
     ] {
         let out = run("map", &args);
         let err = String::from_utf8_lossy(&out.stderr);

@@ -270,6 +270,33 @@ fn map_prepares_each_scan_once_as_register_would(dir: &Path, depth_frame: &Path,
         compared += 1;
     }
     assert!(compared >= 2, "{compared} edges compared");
+    // Past --all-pairs-up-to the folder is paired by the network's overlap score: each scan
+    // with its best partner, every scan in a pair, fewer pairs than all of them.
+    let out_dir = dir.join("map-partners");
+    let args = [
+        s(&scans),
+        "--checkpoint",
+        s(ckpt),
+        "--out",
+        s(&out_dir),
+        "--all-pairs-up-to",
+        "2",
+        "--partners",
+        "1",
+    ];
+    let out = run("map", &args);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("best partners by the network's overlap score"), "{err}");
+    let poses: Value = serde_json::from_str(&std::fs::read_to_string(out_dir.join("poses.json")).unwrap()).unwrap();
+    let edges = poses["edges"].as_array().unwrap();
+    assert!((2..=3).contains(&edges.len()), "{} pairs", edges.len());
+    for k in 0..3u64 {
+        assert!(
+            edges.iter().any(|e| e["from"] == k || e["to"] == k),
+            "scan {k} in no pair"
+        );
+    }
 }
 
 #[test]

@@ -312,8 +312,9 @@ impl Model {
     /// (`poses.json`'s content: each scan's `file`, `pose` (4x4, scan into map) and `group`,
     /// each pair's fate) as a dict; with `out`, also writes the binary's outputs there.
     /// `sequential` treats the file order as a sequence (neighbours are odometry edges);
-    /// `refine` as in `register`.
-    #[pyo3(signature = (folder, out = None, sequential = false, window = 5, all_pairs_up_to = 40, prune_distance = None, refine = None))]
+    /// past `all_pairs_up_to` scans an unordered folder pairs each scan with its `partners`
+    /// best by the network's overlap score; `refine` as in `register`.
+    #[pyo3(signature = (folder, out = None, sequential = false, window = 5, all_pairs_up_to = 40, partners = 5, prune_distance = None, refine = None))]
     #[allow(clippy::too_many_arguments)]
     fn map(
         &self,
@@ -323,6 +324,7 @@ impl Model {
         sequential: bool,
         window: usize,
         all_pairs_up_to: usize,
+        partners: usize,
         prune_distance: Option<f64>,
         refine: Option<&str>,
     ) -> PyResult<Py<PyAny>> {
@@ -337,6 +339,7 @@ impl Model {
                 sequential,
                 all_pairs_up_to,
                 window,
+                partners,
             },
             prune_distance,
         };

@@ -82,6 +82,7 @@ class Model:
         sequential: bool = False,
         window: int = 5,
         all_pairs_up_to: int = 40,
+        partners: int = 5,
         prune_distance: Optional[float] = None,
         refine: Optional[str] = None,
     ) -> Dict[str, Any]:

@@ -39,9 +39,14 @@ struct Args {
     /// With --sequential on a long folder: the furthest apart two registered scans are.
     #[arg(long, value_name = "N", default_value = "5", value_parser = count)]
     window: usize,
-    /// Register every pair of scans up to this many.
+    /// Register every pair of scans up to this many; past it, a folder that is no --sequential
+    /// one pairs each scan with its --partners best partners by the network's overlap score.
     #[arg(long, value_name = "N", default_value = "40", value_parser = count)]
     all_pairs_up_to: usize,
+    /// Past --all-pairs-up-to (without --sequential): each scan's partners, the scans the
+    /// network scores as overlapping it most.
+    #[arg(long, value_name = "K", default_value = "5", value_parser = count)]
+    partners: usize,
     /// A loop closure further than this from the map is pruned, in input units (default: 5 %
     /// of the scans' radius).
     #[arg(long, value_name = "DISTANCE", value_parser = positive, allow_hyphen_values = true)]
@@ -149,6 +154,7 @@ fn run() -> Result<()> {
             sequential: args.sequential,
             all_pairs_up_to: args.all_pairs_up_to,
             window: args.window,
+            partners: args.partners,
         },
         prune_distance: args.prune_distance,
     };

@@ -10,7 +10,8 @@ use superreg_geometry::scale::{PairFrame, auto_voxel};
 use superreg_geometry::transform::Rigid;
 use superreg_model::RegistrationModel;
 
-use super::{EdgeReport, EdgeStatus, MapOptions};
+use super::partners::partner_pairs;
+use super::{EdgeReport, EdgeStatus, MapOptions, Plan};
 use crate::features::{PreparedCloud, prepare_cloud};
 use crate::frame::ScaleRule;
 use crate::prepare::ModelGrid;
@@ -60,11 +61,11 @@ pub fn shared_frame(scans: &[(&str, &[[f32; 3]])], opts: &RegisterOptions) -> Re
 type PreparedScan = ([f64; 3], Result<PreparedCloud, String>);
 
 /// The scans prepared once each, on demand, and let go once no later pair needs them.
-struct Prepared<'a> {
+pub(super) struct Prepared<'a> {
     grid: &'a ModelGrid,
-    model: &'a RegistrationModel,
+    pub(super) model: &'a RegistrationModel,
     device: &'a Device,
-    scans: &'a [(&'a str, &'a [[f32; 3]])],
+    pub(super) scans: &'a [(&'a str, &'a [[f32; 3]])],
     opts: &'a RegisterOptions,
     shared: SharedFrame,
     turns: Vec<Rigid>,
@@ -110,6 +111,16 @@ impl Prepared<'_> {
         }
     }
 
+    /// Both scans' preparations, when both succeeded.
+    pub(super) fn both(&mut self, i: usize, j: usize) -> Option<(&PreparedCloud, &PreparedCloud)> {
+        self.get(i);
+        self.get(j);
+        match (&self.done[i], &self.done[j]) {
+            (Some((_, Ok(a))), Some((_, Ok(b)))) => Some((a, b)),
+            _ => None,
+        }
+    }
+
     /// Scan `i` onto scan `j` from their preparations.
     fn register(&mut self, i: usize, j: usize) -> Result<Registration> {
         // Pairs come in order of their first scan: the scans before it are done with.
@@ -137,7 +148,7 @@ pub(super) fn register_edges(
     model: &RegistrationModel,
     device: &Device,
     scans: &[(&str, &[[f32; 3]])],
-    pairs: &[(usize, usize, bool)],
+    plan: Plan,
     opts: &MapOptions,
 ) -> Result<(Vec<EdgeReport>, Option<SharedFrame>)> {
     let shared = shared_frame(scans, &opts.register)?;
@@ -161,6 +172,15 @@ pub(super) fn register_edges(
         turns: turns(&opts.register),
         done: scans.iter().map(|_| None).collect(),
     });
+    let pairs = match (plan, prepared.as_mut()) {
+        (Plan::Pairs(p), _) => p,
+        (Plan::Partners(k), Some(p)) => partner_pairs(p, k),
+        (Plan::Partners(_), None) => bail!(
+            "{} scans: past --all-pairs-up-to an unordered folder is paired by the network's overlap score, which needs scans framed on their own; this checkpoint's scale rule ({}) frames each pair by both its clouds: pass --sequential for an ordered sequence, or raise --all-pairs-up-to",
+            scans.len(),
+            opts.register.scale.name()
+        ),
+    };
     let progress = Progress::new(pairs.len() as u64, "map");
     let mut kept = 0;
     let edges = pairs

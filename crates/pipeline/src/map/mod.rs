@@ -16,6 +16,7 @@
 
 mod edges;
 pub mod outputs;
+mod partners;
 
 use std::path::Path;
 use std::time::Instant;
@@ -42,6 +43,18 @@ pub struct Candidates {
     pub all_pairs_up_to: usize,
     /// With `sequential`, past `all_pairs_up_to`: pairs at most this many scans apart.
     pub window: usize,
+    /// Without `sequential`, past `all_pairs_up_to`: each scan's partners, the scans the
+    /// network scores as overlapping it most.
+    pub partners: usize,
+}
+
+/// Which pairs a map registers.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Plan {
+    /// These pairs, `(from, to, odometry)` with `from < to`.
+    Pairs(Vec<(usize, usize, bool)>),
+    /// Each scan with its this many best partners by the network's overlap score.
+    Partners(usize),
 }
 
 /// How the map is made.
@@ -116,26 +129,25 @@ pub struct MapResult {
     pub seconds: f64,
 }
 
-/// The candidate pairs of `n` scans, `(from, to, odometry)` with `from < to`.
-pub fn candidates(n: usize, opts: &Candidates) -> Result<Vec<(usize, usize, bool)>> {
+/// The pairs of `n` scans a map registers: every pair up to `all_pairs_up_to` scans; past
+/// that, a sequence's pairs within its window, else each scan's best partners.
+pub fn candidates(n: usize, opts: &Candidates) -> Result<Plan> {
     if n < 2 {
         bail!("a map needs at least two scans, found {n}");
     }
     if n > opts.all_pairs_up_to && !opts.sequential {
-        bail!(
-            "{n} scans: every pair would be {} registrations; pass --sequential for an ordered \
-             sequence (pairs within --window scans), or raise --all-pairs-up-to",
-            n * (n - 1) / 2
-        );
+        return Ok(Plan::Partners(opts.partners.clamp(1, n - 1)));
     }
     let reach = if n <= opts.all_pairs_up_to {
         n
     } else {
         opts.window.max(1)
     };
-    Ok((0..n)
-        .flat_map(|i| (i + 1..n.min(i + reach + 1)).map(move |j| (i, j, opts.sequential && j == i + 1)))
-        .collect())
+    Ok(Plan::Pairs(
+        (0..n)
+            .flat_map(|i| (i + 1..n.min(i + reach + 1)).map(move |j| (i, j, opts.sequential && j == i + 1)))
+            .collect(),
+    ))
 }
 
 /// The median over scans of the root-mean-square distance of their points from their centroid.
@@ -232,7 +244,7 @@ pub fn build_map(
     opts: &MapOptions,
 ) -> Result<MapResult> {
     let clock = Instant::now();
-    let pairs = candidates(scans.len(), &opts.candidates)?;
+    let plan = candidates(scans.len(), &opts.candidates)?;
     for (name, points) in scans {
         if points.len() < 3 {
             bail!("{name}: {} finite points, too few to register", points.len());
@@ -240,7 +252,7 @@ pub fn build_map(
     }
     let radius = scans_radius(&scans.iter().map(|s| s.1).collect::<Vec<_>>());
     let prune_distance = opts.prune_distance.unwrap_or(0.05 * radius);
-    let (mut edges, frame) = edges::register_edges(grid, model, device, scans, &pairs, opts)?;
+    let (mut edges, frame) = edges::register_edges(grid, model, device, scans, plan, opts)?;
     if edges.iter().all(|e| e.status == EdgeStatus::Failed) {
         bail!(
             "no pair of scans could be registered; first: {}",
@@ -331,15 +343,23 @@ mod tests {
             sequential,
             all_pairs_up_to,
             window,
+            partners: 4,
+        }
+    }
+
+    fn listed(plan: Plan) -> Vec<(usize, usize, bool)> {
+        match plan {
+            Plan::Pairs(p) => p,
+            Plan::Partners(k) => panic!("partners ({k}), not pairs"),
         }
     }
 
     #[test]
-    fn candidates_are_every_pair_or_a_window_of_a_sequence() {
-        let all = candidates(4, &opts(false, 40, 3)).unwrap();
+    fn candidates_are_every_pair_a_window_of_a_sequence_or_partners() {
+        let all = listed(candidates(4, &opts(false, 40, 3)).unwrap());
         assert_eq!(all.len(), 6);
         assert!(all.iter().all(|e| !e.2));
-        let seq = candidates(5, &opts(true, 3, 2)).unwrap();
+        let seq = listed(candidates(5, &opts(true, 3, 2)).unwrap());
         let pairs: Vec<(usize, usize, bool)> = vec![
             (0, 1, true),
             (0, 2, false),
@@ -350,8 +370,9 @@ mod tests {
             (3, 4, true),
         ];
         assert_eq!(seq, pairs);
-        let e = candidates(50, &opts(false, 40, 3)).unwrap_err().to_string();
-        assert!(e.contains("50 scans") && e.contains("--sequential"), "{e}");
+        // Past the all-pairs size an unordered folder goes by partners, at most every other scan.
+        assert_eq!(candidates(50, &opts(false, 40, 3)).unwrap(), Plan::Partners(4));
+        assert_eq!(candidates(3, &opts(false, 2, 3)).unwrap(), Plan::Partners(2));
         assert!(
             candidates(1, &opts(false, 40, 3))
                 .unwrap_err()
