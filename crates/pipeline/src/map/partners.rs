@@ -36,15 +36,16 @@ pub(super) fn overlap_score(out: &ModelOutput, turns: usize) -> f64 {
 pub(super) fn partner_pairs(prepared: &mut Prepared<'_>, k: usize) -> Vec<(usize, usize, bool)> {
     let n = prepared.scans.len();
     let progress = Progress::new((n * (n - 1) / 2) as u64, "scoring pairs");
-    let mut score = vec![vec![f64::NEG_INFINITY; n]; n];
+    // Row-major, `n` by `n`.
+    let mut score = vec![f64::NEG_INFINITY; n * n];
     for i in 0..n {
         for j in i + 1..n {
             let model = prepared.model;
             if let Some((a, b)) = prepared.both(i, j) {
                 let out = model.match_features(&a.features, &b.features.select(&vec![0; a.turns.len()]), None);
                 let s = overlap_score(&out, a.turns.len());
-                score[i][j] = s;
-                score[j][i] = s;
+                score[i * n + j] = s;
+                score[j * n + i] = s;
             }
             progress.inc(1);
         }
@@ -52,8 +53,8 @@ pub(super) fn partner_pairs(prepared: &mut Prepared<'_>, k: usize) -> Vec<(usize
     progress.finish_and_clear();
     let mut pairs = BTreeSet::new();
     for i in 0..n {
-        let mut others: Vec<usize> = (0..n).filter(|&j| j != i && score[i][j].is_finite()).collect();
-        others.sort_by(|&a, &b| score[i][b].total_cmp(&score[i][a]).then(a.cmp(&b)));
+        let mut others: Vec<usize> = (0..n).filter(|&j| j != i && score[i * n + j].is_finite()).collect();
+        others.sort_by(|&a, &b| score[i * n + b].total_cmp(&score[i * n + a]).then(a.cmp(&b)));
         for &j in others.iter().take(k) {
             pairs.insert((i.min(j), i.max(j)));
         }
