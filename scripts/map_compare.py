@@ -32,6 +32,7 @@ import glob
 import json
 import math
 import os
+import shlex
 import shutil
 import subprocess
 import sys
@@ -252,7 +253,7 @@ def compare(args):
         o3d_runs.append((seed, open3d_multiway(scans, names, args.voxel), time.time() - clock))
     out = os.path.join(args.dir, "map-out")
     clock = time.time()
-    subprocess.run([args.map, scans, "--checkpoint", args.checkpoint, "--out", out, "--json"] + args.extra,
+    subprocess.run([args.map, scans, "--checkpoint", args.checkpoint, "--out", out, "--json"] + shlex.split(args.map_args),
                    check=True, stdout=subprocess.DEVNULL)
     ours_seconds = time.time() - clock
     ours = json.load(open(os.path.join(out, "poses.json")))
@@ -286,8 +287,9 @@ def main():
     c.add_argument("--map", default=os.path.join(os.environ.get("CARGO_TARGET_DIR", "target"), "release", "map"))
     c.add_argument("--rre", type=float, default=10.0)
     c.add_argument("--rte", type=float, default=0.1)
-    c.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="Open3D's RANSAC seeds, a row each")
-    c.add_argument("extra", nargs="*", help="further arguments for map (after --)")
+    c.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2],
+                   help="Open3D's RANSAC seeds, a row each (none: map alone)")
+    c.add_argument("--map-args", default="", help="further arguments for map, one string")
     args = ap.parse_args()
     if args.cmd == "prepare":
         rng = np.random.default_rng(args.seed)
