@@ -10,7 +10,7 @@ use superreg_geometry::scale::{PairFrame, auto_voxel};
 use superreg_geometry::transform::Rigid;
 use superreg_model::RegistrationModel;
 
-use super::partners::partner_pairs;
+use super::partners::{overlap_score, partner_pairs};
 use super::{EdgeReport, EdgeStatus, MapOptions, Plan};
 use crate::features::{PreparedCloud, prepare_cloud};
 use crate::frame::ScaleRule;
@@ -61,11 +61,11 @@ pub fn shared_frame(scans: &[(&str, &[[f32; 3]])], opts: &RegisterOptions) -> Re
 type PreparedScan = ([f64; 3], Result<PreparedCloud, String>);
 
 /// The scans prepared once each, on demand, and let go once no later pair needs them.
-pub(super) struct Prepared<'a> {
+struct Prepared<'a> {
     grid: &'a ModelGrid,
-    pub(super) model: &'a RegistrationModel,
+    model: &'a RegistrationModel,
     device: &'a Device,
-    pub(super) scans: &'a [(&'a str, &'a [[f32; 3]])],
+    scans: &'a [(&'a str, &'a [[f32; 3]])],
     opts: &'a RegisterOptions,
     shared: SharedFrame,
     turns: Vec<Rigid>,
@@ -111,14 +111,19 @@ impl Prepared<'_> {
         }
     }
 
-    /// Both scans' preparations, when both succeeded.
-    pub(super) fn both(&mut self, i: usize, j: usize) -> Option<(&PreparedCloud, &PreparedCloud)> {
+    /// The network's overlap score of scans `i` and `j` (`None` when either failed to
+    /// prepare): the transformer and heads only, from their features.
+    fn score(&mut self, i: usize, j: usize) -> Option<f64> {
         self.get(i);
         self.get(j);
-        match (&self.done[i], &self.done[j]) {
-            (Some((_, Ok(a))), Some((_, Ok(b)))) => Some((a, b)),
-            _ => None,
-        }
+        let (Some((_, Ok(a))), Some((_, Ok(b)))) = (&self.done[i], &self.done[j]) else {
+            return None;
+        };
+        let n = a.turns.len();
+        let out = self
+            .model
+            .match_features(&a.features, &b.features.select(&vec![0; n]), None);
+        Some(overlap_score(&out, n))
     }
 
     /// Scan `i` onto scan `j` from their preparations.
@@ -174,7 +179,7 @@ pub(super) fn register_edges(
     });
     let pairs = match (plan, prepared.as_mut()) {
         (Plan::Pairs(p), _) => p,
-        (Plan::Partners(k), Some(p)) => partner_pairs(p, k),
+        (Plan::Partners(k), Some(p)) => partner_pairs(scans.len(), k, |i, j| p.score(i, j)),
         (Plan::Partners(_), None) => bail!(
             "{} scans: past --all-pairs-up-to an unordered folder is paired by the network's overlap score, which needs scans framed on their own; this checkpoint's scale rule ({}) frames each pair by both its clouds: pass --sequential for an ordered sequence, or raise --all-pairs-up-to",
             scans.len(),
@@ -191,34 +196,7 @@ pub(super) fn register_edges(
                 None => register(grid, model, device, scans[i].1, scans[j].1, &opts.register),
             };
             progress.inc(1);
-            let report = match r {
-                Ok(r) => EdgeReport {
-                    from: i,
-                    to: j,
-                    odometry,
-                    status: EdgeStatus::Kept,
-                    likely_wrong: Some(r.likely_wrong),
-                    transform: Some(r.transform),
-                    confidence: Some(r.confidence),
-                    line: None,
-                    residual_deg: None,
-                    residual_translation: None,
-                    error: None,
-                },
-                Err(e) => EdgeReport {
-                    from: i,
-                    to: j,
-                    odometry,
-                    status: EdgeStatus::Failed,
-                    transform: None,
-                    confidence: None,
-                    likely_wrong: None,
-                    line: None,
-                    residual_deg: None,
-                    residual_translation: None,
-                    error: Some(format!("{} -> {}: {e:#}", scans[i].0, scans[j].0)),
-                },
-            };
+            let report = edge_report(i, j, odometry, r, scans);
             kept += (report.likely_wrong == Some(false)) as usize;
             progress.set_message(format!("{kept} confident"));
             report
@@ -226,4 +204,42 @@ pub(super) fn register_edges(
         .collect();
     progress.finish_and_clear();
     Ok((edges, shared))
+}
+
+/// What became of pair `i` -> `j`: its registration, or why it failed.
+fn edge_report(
+    i: usize,
+    j: usize,
+    odometry: bool,
+    r: Result<Registration>,
+    scans: &[(&str, &[[f32; 3]])],
+) -> EdgeReport {
+    match r {
+        Ok(r) => EdgeReport {
+            from: i,
+            to: j,
+            odometry,
+            status: EdgeStatus::Kept,
+            likely_wrong: Some(r.likely_wrong),
+            transform: Some(r.transform),
+            confidence: Some(r.confidence),
+            line: None,
+            residual_deg: None,
+            residual_translation: None,
+            error: None,
+        },
+        Err(e) => EdgeReport {
+            from: i,
+            to: j,
+            odometry,
+            status: EdgeStatus::Failed,
+            transform: None,
+            confidence: None,
+            likely_wrong: None,
+            line: None,
+            residual_deg: None,
+            residual_translation: None,
+            error: Some(format!("{} -> {}: {e:#}", scans[i].0, scans[j].0)),
+        },
+    }
 }

@@ -8,7 +8,6 @@ use std::collections::BTreeSet;
 
 use superreg_model::output::ModelOutput;
 
-use super::edges::Prepared;
 use crate::progress::Progress;
 
 /// The network's overlap score of a pair from its forward pass over the source's `turns`:
@@ -30,20 +29,20 @@ pub(super) fn overlap_score(out: &ModelOutput, turns: usize) -> f64 {
         .fold(f64::NEG_INFINITY, f64::max)
 }
 
-/// Each scan's `k` best partners by [`overlap_score`], as pairs `(from, to, false)` with
-/// `from < to`, each once. A scan that could not be prepared is paired with one other, so that
-/// its pair reports why.
-pub(super) fn partner_pairs(prepared: &mut Prepared<'_>, k: usize) -> Vec<(usize, usize, bool)> {
-    let n = prepared.scans.len();
+/// Each of `n` scans' `k` best partners by `score` (the [`overlap_score`] of a pair, `None`
+/// where a scan could not be prepared), as pairs `(from, to, false)` with `from < to`, each
+/// once. A scan without scores is paired with one other, so that its pair reports why.
+pub(super) fn partner_pairs(
+    n: usize,
+    k: usize,
+    mut score_of: impl FnMut(usize, usize) -> Option<f64>,
+) -> Vec<(usize, usize, bool)> {
     let progress = Progress::new((n * (n - 1) / 2) as u64, "scoring pairs");
     // Row-major, `n` by `n`.
     let mut score = vec![f64::NEG_INFINITY; n * n];
     for i in 0..n {
         for j in i + 1..n {
-            let model = prepared.model;
-            if let Some((a, b)) = prepared.both(i, j) {
-                let out = model.match_features(&a.features, &b.features.select(&vec![0; a.turns.len()]), None);
-                let s = overlap_score(&out, a.turns.len());
+            if let Some(s) = score_of(i, j) {
                 score[i * n + j] = s;
                 score[j * n + i] = s;
             }
