@@ -263,6 +263,7 @@ pub fn build_map(
         radius,
         prune_distance,
         iterations: 100,
+        dense_up_to: superreg_geometry::pose_graph::DENSE_UP_TO,
     };
     let solution = optimize(scans.len(), &mut edges, &graph);
     let joined: Vec<bool> = (0..scans.len())
@@ -435,6 +436,7 @@ mod tests {
             radius: 1.0,
             prune_distance: 0.05,
             iterations: 100,
+            dense_up_to: superreg_geometry::pose_graph::DENSE_UP_TO,
         };
         let s = optimize(6, &mut edges, &graph);
         assert_eq!(edges[wrong].status, EdgeStatus::Pruned);
@@ -482,6 +484,7 @@ mod tests {
             radius: 1.0,
             prune_distance: 0.05,
             iterations: 100,
+            dense_up_to: superreg_geometry::pose_graph::DENSE_UP_TO,
         };
         let s = optimize(5, &mut edges, &graph);
         let status = |from: usize| edges.iter().find(|e| (e.from, e.to) == (from, 4)).unwrap().status;

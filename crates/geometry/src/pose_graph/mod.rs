@@ -17,13 +17,18 @@
 //! edges that agree with each other, so each scan is then also tried where each of its
 //! disagreeing edges puts it, and moved there when that lowers the robust objective. Odometry edges (neighbours of an ordered
 //! sequence) are trusted and never pruned. After pruning the kept edges are solved once more
-//! by plain weighted least squares. The solver is Levenberg-Marquardt on dense normal
-//! equations (six unknowns a scan, the first scan of each group fixed): quick up to a few
-//! hundred scans.
+//! by plain weighted least squares. The solver is Levenberg-Marquardt (six unknowns a scan, the
+//! first scan of each group fixed) on dense normal equations up to 41 scans and on block-sparse
+//! ones, solved by preconditioned conjugate gradients, past that (`normal`).
 
-use nalgebra::{DMatrix, DVector, Matrix3, Rotation3, Vector3};
+use nalgebra::{Matrix3, Rotation3, Vector3};
 
 use crate::transform::Rigid;
+
+pub mod normal;
+
+pub use normal::DENSE_UP_TO;
+use normal::Normal;
 
 /// One pairwise registration.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -58,6 +63,9 @@ pub struct GraphOptions {
     pub prune_distance: f64,
     /// Levenberg-Marquardt iterations at most, a stage.
     pub iterations: usize,
+    /// Unknowns (six a scan) up to which the normal equations are dense; past it by blocks,
+    /// solved by conjugate gradients ([`normal`]; [`DENSE_UP_TO`] by default).
+    pub dense_up_to: usize,
 }
 
 /// The optimized graph.
@@ -201,7 +209,40 @@ fn cost(edges: &[Edge], factor: &[f64], poses: &[Rigid], radius: f64) -> f64 {
         .sum()
 }
 
-/// Levenberg-Marquardt on the weighted least squares with fixed per-edge factors.
+/// Edge `e`'s residual and the columns of its Jacobian (an unknown, the derivative of the six
+/// residuals by it), by central differences in f64 (step 1e-6: the residual is smooth and of
+/// order 1).
+fn jacobian(e: &Edge, poses: &[Rigid], unknowns: &Unknowns, radius: f64) -> ([f64; 6], Vec<(usize, [f64; 6])>) {
+    let r = residual(e, &poses[e.from], &poses[e.to], radius);
+    let mut jac: Vec<(usize, [f64; 6])> = Vec::with_capacity(12);
+    for (node, is_from) in [(e.from, true), (e.to, false)] {
+        let Some(col) = unknowns.column[node] else { continue };
+        for k in 0..6 {
+            let mut d = [0.0; 6];
+            let h_step = 1e-6;
+            d[k] = h_step;
+            let plus = perturbed(&poses[node], &d);
+            d[k] = -h_step;
+            let minus = perturbed(&poses[node], &d);
+            let (rp, rm) = if is_from {
+                (
+                    residual(e, &plus, &poses[e.to], radius),
+                    residual(e, &minus, &poses[e.to], radius),
+                )
+            } else {
+                (
+                    residual(e, &poses[e.from], &plus, radius),
+                    residual(e, &poses[e.from], &minus, radius),
+                )
+            };
+            jac.push((col + k, std::array::from_fn(|m| (rp[m] - rm[m]) / (2.0 * h_step))));
+        }
+    }
+    (r, jac)
+}
+
+/// Levenberg-Marquardt on the weighted least squares with fixed per-edge factors; the normal
+/// equations dense up to `opts.dense_up_to` unknowns, by blocks past it ([`normal`]).
 fn least_squares(edges: &[Edge], factor: &[f64], poses: &mut [Rigid], unknowns: &Unknowns, opts: &GraphOptions) {
     if unknowns.count == 0 {
         return;
@@ -209,61 +250,20 @@ fn least_squares(edges: &[Edge], factor: &[f64], poses: &mut [Rigid], unknowns: 
     let mut lambda = 1e-4;
     let mut current = cost(edges, factor, poses, opts.radius);
     for _ in 0..opts.iterations {
-        let mut h = DMatrix::<f64>::zeros(unknowns.count, unknowns.count);
-        let mut g = DVector::<f64>::zeros(unknowns.count);
+        let mut eq = Normal::new(unknowns.count, unknowns.count <= opts.dense_up_to);
         for (e, &f) in edges.iter().zip(factor) {
             let s = f * e.weight;
-            if s == 0.0 {
-                continue;
-            }
-            let r = residual(e, &poses[e.from], &poses[e.to], opts.radius);
-            // Central differences in f64 (step 1e-6: the residual is smooth and of order 1).
-            let mut jac: Vec<(usize, [f64; 6])> = Vec::with_capacity(12);
-            for (node, is_from) in [(e.from, true), (e.to, false)] {
-                let Some(col) = unknowns.column[node] else { continue };
-                for k in 0..6 {
-                    let mut d = [0.0; 6];
-                    let h_step = 1e-6;
-                    d[k] = h_step;
-                    let plus = perturbed(&poses[node], &d);
-                    d[k] = -h_step;
-                    let minus = perturbed(&poses[node], &d);
-                    let (rp, rm) = if is_from {
-                        (
-                            residual(e, &plus, &poses[e.to], opts.radius),
-                            residual(e, &minus, &poses[e.to], opts.radius),
-                        )
-                    } else {
-                        (
-                            residual(e, &poses[e.from], &plus, opts.radius),
-                            residual(e, &poses[e.from], &minus, opts.radius),
-                        )
-                    };
-                    let mut column = [0.0; 6];
-                    for m in 0..6 {
-                        column[m] = (rp[m] - rm[m]) / (2.0 * h_step);
-                    }
-                    jac.push((col + k, column));
-                }
-            }
-            for (a, ja) in &jac {
-                g[*a] += s * (0..6).map(|m| ja[m] * r[m]).sum::<f64>();
-                for (b, jb) in &jac {
-                    h[(*a, *b)] += s * (0..6).map(|m| ja[m] * jb[m]).sum::<f64>();
-                }
+            if s != 0.0 {
+                let (r, jac) = jacobian(e, poses, unknowns, opts.radius);
+                eq.add(s, &r, &jac);
             }
         }
         let mut improved = false;
         for _ in 0..10 {
-            let mut damped = h.clone();
-            for i in 0..unknowns.count {
-                damped[(i, i)] += lambda * (h[(i, i)] + 1e-9);
-            }
-            let Some(chol) = damped.cholesky() else {
+            let Some(step) = eq.step(lambda) else {
                 lambda *= 10.0;
                 continue;
             };
-            let step = chol.solve(&(-&g));
             let trial: Vec<Rigid> = poses
                 .iter()
                 .zip(&unknowns.column)
@@ -481,6 +481,7 @@ mod tests {
         radius: 1.0,
         prune_distance: 0.1,
         iterations: 50,
+        dense_up_to: DENSE_UP_TO,
     };
 
     #[test]
@@ -609,6 +610,7 @@ mod tests {
             radius: 0.05,
             prune_distance: 0.01,
             iterations: 50,
+            dense_up_to: DENSE_UP_TO,
         };
         let s = solve(n, &edges, &opts);
         let (deg, t) = worst(&truth, &s);
@@ -620,5 +622,53 @@ mod tests {
             .map(|(e, _)| (e.from, e.to))
             .collect();
         assert_eq!(pruned, [(0, 3), (1, 3)]);
+    }
+
+    /// A graph past the dense size solved by blocks: a ring of 60 scans with every scan joined
+    /// to its next three and one wrong loop closure gives, by conjugate gradients on the
+    /// block-sparse normal equations, the map the dense Cholesky gives.
+    #[test]
+    fn block_sparse_normal_equations_give_the_dense_map() {
+        let mut rng = ChaCha8Rng::seed_from_u64(17);
+        let n = 60;
+        let truth: Vec<Rigid> = (0..n)
+            .map(|k| {
+                let a = k as f64 / n as f64 * std::f64::consts::TAU;
+                let mut p = Rigid::from_axis_angle([0.0, 0.0, 1.0], a);
+                p.translation = Vector3::new(5.0 * a.cos(), 5.0 * a.sin(), 0.1 * (3.0 * a).sin());
+                p
+            })
+            .collect();
+        let mut edges = Vec::new();
+        for i in 0..n {
+            for d in 1..=3 {
+                let j = (i + d) % n;
+                let noise = random_pose(&mut rng, 0.3f64.to_radians(), 0.01);
+                edges.push(edge(&truth, i.min(j), i.max(j), noise, rng.random_range(0.5..3.0)));
+            }
+        }
+        let bad = edges.len() / 2;
+        edges[bad].measured = Rigid::from_axis_angle([1.0, 0.0, 0.0], 1.0).compose(&edges[bad].measured);
+        let opts = GraphOptions {
+            radius: 5.0,
+            prune_distance: 0.2,
+            iterations: 50,
+            dense_up_to: DENSE_UP_TO,
+        };
+        let dense = solve(n, &edges, &opts);
+        let sparse = solve(n, &edges, &GraphOptions { dense_up_to: 0, ..opts });
+        assert_eq!(dense.kept, sparse.kept);
+        assert!(!sparse.kept[bad]);
+        for (a, b) in dense.poses.iter().zip(&sparse.poses) {
+            let d = a.inverse().compose(b);
+            assert!(
+                d.rotation_angle() < 1e-7 && d.translation.norm() < 1e-7,
+                "{} rad, {}",
+                d.rotation_angle(),
+                d.translation.norm()
+            );
+        }
+        let (deg, t) = worst(&truth, &sparse);
+        assert!(deg < 2.0 && t < 0.2, "{deg} deg, {t}");
     }
 }
