@@ -9,7 +9,7 @@ how many of each fall below the `likely wrong` line.
     python3 scripts/confidence.py report OUT.jsonl [OUT.jsonl ...] [--line 0.5]
     python3 scripts/confidence.py fit OUT.jsonl [OUT.jsonl ...] --sets demo_val objects rgbd kitti
 
-`fit` fits the logistic model of `crates/train/src/confidence.rs` (success on the agreement,
+`fit` fits the logistic model of `crates/pipeline/src/calibration.rs` (success on the agreement,
 the inlier ratio and the residual in grid cells), each named set weighted equally, prints its
 weights, and the AUROC of each fitted set when it is left out of the fit.
 

@@ -206,8 +206,9 @@ pub fn turns(opts: &RegisterOptions) -> Vec<Rigid> {
     }
 }
 
-/// The first stage: the guess, the frame (`ScaleRule`), the first grid; both clouds in model
-/// units.
+/// The first stage: the guess and the frame (`ScaleRule`), both clouds in model units, and
+/// the first grid they are to be put on. (The second is [`prepare_cloud`] for each cloud, the
+/// third the transformer and heads over the pairs of turns.)
 fn present(
     grid: &ModelGrid,
     src: &[[f32; 3]],
