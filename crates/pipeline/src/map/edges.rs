@@ -82,14 +82,9 @@ impl Prepared<'_> {
             } else {
                 [0.0; 3]
             };
-            let frame = PairFrame {
-                src_centre: centre,
-                tgt_centre: centre,
-                unit: self.shared.unit,
-            };
             let framing = self.framing(centre, centre);
             let how = framing.preparation(name, &self.turns, self.opts, self.grid);
-            let prepared = prepare_cloud(self.grid, self.model, self.device, frame.src(points), &how);
+            let prepared = prepare_cloud(self.grid, self.model, self.device, framing.frame.src(points), &how);
             self.done[k] = Some((centre, prepared.map_err(|e| format!("{e:#}"))));
         }
         self.done[k].as_ref().expect("prepared above")

@@ -348,6 +348,14 @@ mod tests {
         }
     }
 
+    /// The tests' graphs: scans about a unit across, loop closures pruned past 0.05.
+    const GRAPH: GraphOptions = GraphOptions {
+        radius: 1.0,
+        prune_distance: 0.05,
+        iterations: 100,
+        dense_up_to: superreg_geometry::pose_graph::DENSE_UP_TO,
+    };
+
     fn listed(plan: Plan) -> Vec<(usize, usize, bool)> {
         match plan {
             Plan::Pairs(p) => p,
@@ -432,13 +440,7 @@ mod tests {
             error: Some("failed".into()),
             ..report(4, 5, Rigid::identity(), 0.9)
         });
-        let graph = GraphOptions {
-            radius: 1.0,
-            prune_distance: 0.05,
-            iterations: 100,
-            dense_up_to: superreg_geometry::pose_graph::DENSE_UP_TO,
-        };
-        let s = optimize(6, &mut edges, &graph);
+        let s = optimize(6, &mut edges, &GRAPH);
         assert_eq!(edges[wrong].status, EdgeStatus::Pruned);
         assert_eq!(edges[doubtful].status, EdgeStatus::Pruned);
         assert_eq!(edges.iter().filter(|e| e.status == EdgeStatus::Kept).count(), 8);
@@ -480,13 +482,7 @@ mod tests {
         edges.push(report(0, 4, wrongly(0), 0.661));
         edges.push(report(1, 4, wrongly(1), 0.673));
         edges.push(report(3, 4, relative(3, 4), 0.875));
-        let graph = GraphOptions {
-            radius: 1.0,
-            prune_distance: 0.05,
-            iterations: 100,
-            dense_up_to: superreg_geometry::pose_graph::DENSE_UP_TO,
-        };
-        let s = optimize(5, &mut edges, &graph);
+        let s = optimize(5, &mut edges, &GRAPH);
         let status = |from: usize| edges.iter().find(|e| (e.from, e.to) == (from, 4)).unwrap().status;
         assert_eq!(status(3), EdgeStatus::Kept);
         assert_eq!(status(0), EdgeStatus::Pruned);
