@@ -29,8 +29,17 @@ fn main() {
         let px = Tensor::<3>::random([b, m, 3], Distribution::Uniform(-1.0, 1.0), &device);
         let py = Tensor::<3>::random([b, n, 3], Distribution::Uniform(-1.0, 1.0), &device);
         let fx = if train { fx.require_grad() } else { fx };
+        let (ox, oy) = (Tensor::<2>::ones([b, m], &device), Tensor::<2>::ones([b, n], &device));
         median_ms(repeats, || {
-            let out = head.forward(fx.clone(), fy.clone(), &px, &py, [&lengths, &lengths], false);
+            let out = head.forward(
+                fx.clone(),
+                fy.clone(),
+                &px,
+                &py,
+                [&lengths, &lengths],
+                [&ox, &oy],
+                false,
+            );
             if train {
                 let grads = (out.rotation.sum() + out.translation.sum()).backward();
                 black_box(fx.grad(&grads));

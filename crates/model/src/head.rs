@@ -12,7 +12,7 @@ use superreg_kernels::host::floats_f64;
 use crate::filter::{Filter, FilterConfig, host_weights, keep_top};
 use crate::kabsch::weighted_kabsch;
 use crate::matching::{
-    Correspondences, MatcherConfig, MatcherKind, SinkhornParams, correlation, correspondences,
+    Correspondences, MatchWeight, MatcherConfig, MatcherKind, SinkhornParams, correlation, correspondences,
     global_softmax_from_features,
 };
 use superreg_kernels::precision::Precision;
@@ -130,8 +130,11 @@ fn host_rows(points: &Tensor<3>, b: usize, idx: &Tensor<1, Int>) -> Vec<[f64; 3]
 
 impl RegistrationHead {
     /// `fx [B, M, D]`, `fy [B, N, D]` features and `px [B, M, 3]`, `py [B, N, 3]` positions,
-    /// padded; `[lengths_x, lengths_y]` give each pair's true sizes. With `sync` the matching
-    /// is waited for before it is timed (`matching_seconds`; a synchronisation with the device).
+    /// padded; `[lengths_x, lengths_y]` give each pair's true sizes; `overlap`, each side's
+    /// overlap probabilities `[B, M]`, `[B, N]`, weigh the matches where the config says so
+    /// ([`MatchWeight`]). With `sync` the matching is waited for before it is timed
+    /// (`matching_seconds`; a synchronisation with the device).
+    #[allow(clippy::too_many_arguments)]
     pub fn forward(
         &self,
         fx: Tensor<3>,
@@ -139,6 +142,7 @@ impl RegistrationHead {
         px: &Tensor<3>,
         py: &Tensor<3>,
         [lengths_x, lengths_y]: [&[usize]; 2],
+        overlap: [&Tensor<2>; 2],
         sync: bool,
     ) -> HeadOutput {
         let cfg = &self.config;
@@ -171,7 +175,21 @@ impl RegistrationHead {
         };
         let pairs: Vec<PairMatches> = all
             .into_iter()
-            .map(|a| {
+            .enumerate()
+            .map(|(b, a)| {
+                // Training keeps the paper's weight (BENCHMARKS.md, "The network alone on the demo").
+                let weight = if training {
+                    MatchWeight::Correlation
+                } else {
+                    matcher.weight
+                };
+                let a = match weight {
+                    MatchWeight::Correlation => a,
+                    MatchWeight::CorrelationAndOverlap => {
+                        let row = |o: &Tensor<2>, n: usize| o.clone().slice([b..b + 1, 0..n]).reshape([n]);
+                        a.times_overlap(row(overlap[0], lengths_x[b]), row(overlap[1], lengths_y[b]))
+                    }
+                };
                 let kept = match cfg.filters.kept(filter, a.len()) {
                     Some(count) => keep_top(&a, count),
                     None => a.clone(),

@@ -59,6 +59,8 @@ pub struct LossConfig {
     pub negative_radius: Option<f64>,
     /// The similarity InfoNCE trains: `bilinear` (the paper's) or `matcher`.
     pub feature_logits: FeatureLogits,
+    /// `source_to_target` (the paper's) or `both`.
+    pub feature_directions: FeatureDirections,
 }
 
 impl Default for LossConfig {
@@ -71,6 +73,7 @@ impl Default for LossConfig {
             positive_radius: None,
             negative_radius: None,
             feature_logits: FeatureLogits::Bilinear,
+            feature_directions: FeatureDirections::SourceToTarget,
         }
     }
 }
@@ -206,9 +209,79 @@ pub enum Similarity<'a> {
     Scaled(f64),
 }
 
-/// InfoNCE from source anchors to target superpoints under the ground-truth pose, averaged
-/// over anchors then over pairs (pairs without a valid anchor are skipped).
-pub fn feature_loss(similarity: Similarity, out: &ModelOutput, poses: &[Rigid], radii: Radii) -> Tensor<1> {
+/// Which way InfoNCE's anchors look (`[loss] feature_directions`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FeatureDirections {
+    /// The paper: source anchors, target candidates (the global softmax's rows).
+    #[default]
+    SourceToTarget,
+    /// Both ways, the two averaged: the target anchors train the columns the dual softmax
+    /// multiplies in at inference.
+    Both,
+}
+
+/// One pair's InfoNCE, one way: `anchors [M, D]` whose positions under the ground truth are
+/// `moved`, against `candidates [N, D]` at `positions`; `None` when no anchor has a candidate
+/// within the positive radius.
+fn info_nce_one_way(
+    similarity: Similarity,
+    w: Option<&Tensor<2>>,
+    (anchors, moved): (Tensor<2>, &[[f32; 3]]),
+    (candidates, positions): (Tensor<2>, &[[f32; 3]]),
+    radii: Radii,
+) -> Option<Tensor<1>> {
+    let device = anchors.device();
+    let (m, n) = (moved.len(), positions.len());
+    let index = KdIndex::new(positions);
+    let (rp2, rn) = ((radii.positive.powi(2)) as f32, radii.negative as f32);
+    let mut rows = Vec::new();
+    let mut positives = Vec::new();
+    let mut excluded = vec![false; m * n];
+    for (i, p) in moved.iter().enumerate() {
+        let Some((j, d2)) = index.nearest_one(p) else { continue };
+        if d2 >= rp2 {
+            continue;
+        }
+        let row = rows.len();
+        rows.push(i as u32);
+        positives.push(j as i64);
+        for (k, _) in index.radius_one(p, rn, n) {
+            if k != j {
+                excluded[row * n + k as usize] = true;
+            }
+        }
+    }
+    if rows.is_empty() {
+        return None;
+    }
+    let a = rows.len();
+    excluded.truncate(a * n);
+    // A gather whose backward is parallel over the rows on every backend (burn-cubecl's
+    // `select` backward is one thread a channel looping over the anchors).
+    let fa = gather_rows(anchors, &RowGather::new(&rows, m, &device));
+    let logits = match (w, similarity) {
+        (Some(w), _) => fa.matmul(w.clone()).matmul(candidates.transpose()),
+        (None, Similarity::Scaled(scale)) => (fa * scale).matmul(candidates.transpose()),
+        (None, Similarity::Bilinear(_)) => unreachable!("the bilinear form is taken by the caller"),
+    }; // [A, N]
+    let pos_idx = Tensor::<1, burn::tensor::Int>::from_data(TensorData::new(positives, [a]), &device).reshape([a, 1]);
+    let pos = logits.clone().gather(1, pos_idx);
+    let mask = Tensor::<2, Bool>::from_bool(TensorData::new(excluded, [a, n]), &device);
+    let logits = logits.mask_fill(mask, -1e9);
+    Some(reduce::mean(reduce::logsumexp(logits, 1) - pos))
+}
+
+/// InfoNCE from source anchors to target superpoints under the ground-truth pose (and back,
+/// with [`FeatureDirections::Both`]), averaged over anchors, then over the directions, then
+/// over pairs (a direction or a pair without a valid anchor is skipped, with a warning).
+pub fn feature_loss(
+    similarity: Similarity,
+    out: &ModelOutput,
+    poses: &[Rigid],
+    radii: Radii,
+    directions: FeatureDirections,
+) -> Tensor<1> {
     let device = out.src.feats.device();
     let d = out.src.feats.dims()[2];
     let w = match similarity {
@@ -218,55 +291,29 @@ pub fn feature_loss(similarity: Similarity, out: &ModelOutput, poses: &[Rigid], 
     let mut parts = Vec::new();
     for (b, pose) in poses.iter().enumerate() {
         let (m, n) = (out.src.lengths[b], out.tgt.lengths[b]);
-        let moved: Vec<[f32; 3]> = out.src.host_points(b).iter().map(|p| pose.apply_f32(p)).collect();
-        let tgt = out.tgt.host_points(b);
-        let index = KdIndex::new(&tgt);
-        let (rp2, rn2) = ((radii.positive.powi(2)) as f32, (radii.negative.powi(2)) as f32);
-        let mut anchors = Vec::new();
-        let mut positives = Vec::new();
-        let mut excluded = vec![false; m * n];
-        for (i, p) in moved.iter().enumerate() {
-            let Some((j, d2)) = index.nearest_one(p) else { continue };
-            if d2 >= rp2 {
-                continue;
-            }
-            let row = anchors.len();
-            anchors.push(i as i64);
-            positives.push(j as i64);
-            for (k, _) in index.radius_one(p, rn2.sqrt(), n) {
-                if k != j {
-                    excluded[row * n + k as usize] = true;
-                }
-            }
-        }
-        if anchors.is_empty() {
-            tracing::warn!(
-                "InfoNCE: pair {b} has no source superpoint within the positive radius {} of a target one under the ground truth; it adds no feature loss",
-                radii.positive
-            );
-            continue;
-        }
-        let a = anchors.len();
-        excluded.truncate(a * n);
-        let idx = |v: Vec<i64>| Tensor::<1, burn::tensor::Int>::from_data(TensorData::new(v, [a]), &device);
-        // A gather whose backward is parallel over the rows on every backend (burn-cubecl's
-        // `select` backward is one thread a channel looping over the anchors).
-        let rows: Vec<u32> = anchors.iter().map(|&i| i as u32).collect();
-        let fs = gather_rows(
-            out.src.feats.clone().slice([b..b + 1, 0..m, 0..d]).squeeze_dim::<2>(0),
-            &RowGather::new(&rows, m, &device),
-        );
+        let (src, tgt) = (out.src.host_points(b), out.tgt.host_points(b));
+        let fs: Tensor<2> = out.src.feats.clone().slice([b..b + 1, 0..m, 0..d]).squeeze_dim(0);
         let ft: Tensor<2> = out.tgt.feats.clone().slice([b..b + 1, 0..n, 0..d]).squeeze_dim(0);
-        let logits = match (&w, similarity) {
-            (Some(w), _) => fs.matmul(w.clone()).matmul(ft.transpose()),
-            (None, Similarity::Scaled(scale)) => (fs * scale).matmul(ft.transpose()),
-            (None, Similarity::Bilinear(_)) => unreachable!("the bilinear form was taken above"),
-        }; // [A, N]
-        let pos_idx = idx(positives).reshape([a, 1]);
-        let pos = logits.clone().gather(1, pos_idx);
-        let mask = Tensor::<2, Bool>::from_bool(TensorData::new(excluded, [a, n]), &device);
-        let logits = logits.mask_fill(mask, -1e9);
-        parts.push(reduce::mean(reduce::logsumexp(logits, 1) - pos));
+        let moved: Vec<[f32; 3]> = src.iter().map(|p| pose.apply_f32(p)).collect();
+        let mut ways = vec![("source", (fs.clone(), moved, ft.clone(), tgt.clone()))];
+        if directions == FeatureDirections::Both {
+            let back = pose.inverse();
+            let moved: Vec<[f32; 3]> = tgt.iter().map(|p| back.apply_f32(p)).collect();
+            ways.push(("target", (ft, moved, fs, src)));
+        }
+        let mut terms = Vec::new();
+        for (name, (fa, moved, fc, at)) in ways {
+            match info_nce_one_way(similarity, w.as_ref(), (fa, &moved), (fc, &at), radii) {
+                Some(t) => terms.push(t),
+                None => tracing::warn!(
+                    "InfoNCE: pair {b} has no {name} superpoint within the positive radius {} of one of the other cloud under the ground truth; that way adds no feature loss",
+                    radii.positive
+                ),
+            }
+        }
+        if !terms.is_empty() {
+            parts.push(Tensor::cat(terms, 0).mean());
+        }
     }
     if parts.is_empty() {
         // Warned per pair above; the other losses still train the step.
@@ -290,7 +337,7 @@ pub fn losses(
         FeatureLogits::Bilinear => Similarity::Bilinear(nce),
         FeatureLogits::Matcher => Similarity::Scaled(matcher_scale),
     };
-    let feature = feature_loss(similarity, out, &targets.poses, radii);
+    let feature = feature_loss(similarity, out, &targets.poses, radii, cfg.feature_directions);
     let overlap_src = overlap_loss(&out.src, &targets.src_overlap);
     let overlap_tgt = overlap_loss(&out.tgt, &targets.tgt_overlap);
     let total = transform.clone() * cfg.transform_weight

@@ -29,6 +29,20 @@ pub enum MatcherKind {
     Sinkhorn,
 }
 
+/// What weighs a correspondence at inference (`[matcher] weight`), in the top-k ranking and
+/// the Kabsch; training keeps the paper's.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MatchWeight {
+    /// `C(x_i, y_i)`: the paper's.
+    #[default]
+    Correlation,
+    /// `C(x_i, y_i) o(x_i) o(y_i)`, with `o` the overlap head's probability that a superpoint
+    /// lies in the other cloud: a match between superpoints the head places outside the
+    /// overlap weighs less.
+    CorrelationAndOverlap,
+}
+
 /// The matcher's keys of a config's `[matcher]` section; keys left out take the paper's
 /// global softmax.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -45,6 +59,7 @@ pub struct MatcherConfig {
     /// Reproduce the released code's affinity `-(S - softplus(alpha))`, which ranks *lower*
     /// similarity higher; superreg's default uses `+(S - softplus(alpha))`.
     pub sinkhorn_released_sign: bool,
+    pub weight: MatchWeight,
 }
 
 impl Default for MatcherConfig {
@@ -55,6 +70,7 @@ impl Default for MatcherConfig {
             scale: None,
             sinkhorn_iterations: 3,
             sinkhorn_released_sign: false,
+            weight: MatchWeight::Correlation,
         }
     }
 }
@@ -286,6 +302,13 @@ impl Correspondences {
             superreg_kernels::host::indices(self.src.clone()),
             superreg_kernels::host::indices(self.tgt.clone()),
         )
+    }
+
+    /// The weights times each end's overlap probability, `ox [M]` of the source superpoints
+    /// and `oy [N]` of the target's ([`MatchWeight::CorrelationAndOverlap`]).
+    pub fn times_overlap(self, ox: Tensor<1>, oy: Tensor<1>) -> Correspondences {
+        let weights = self.weights * ox.select(0, self.src.clone()) * oy.select(0, self.tgt.clone());
+        Correspondences { weights, ..self }
     }
 
     /// The correspondences at `positions` (an index tensor into these), in that order.

@@ -13,7 +13,7 @@ use crate::backbone::{Backbone, BackboneConfig, Frames, KernelGeometry, LevelInp
 use crate::head::{HeadConfig, RegistrationHead};
 use crate::info_nce::InfoNce;
 use crate::output::{ModelOutput, Superpoints};
-use crate::transformer::{Side, Transformer, TransformerConfig, sine_encoding};
+use crate::transformer::{PositionEncoding, Side, Transformer, TransformerConfig, sine_encoding};
 use superreg_kernels::init::Seeder;
 use superreg_kernels::precision::Precision;
 
@@ -225,9 +225,11 @@ impl RegistrationModel {
         let p = pad_segments(&points, &starts, &lengths);
         let side = Side {
             // Absolute coordinates turn with the cloud: invariant features go without.
-            pos: match self.backbone.frames {
-                Frames::Global => sine_encoding(p.clone(), self.d_model),
-                Frames::Local => {
+            pos: match (self.backbone.frames, self.transformer.encoding) {
+                (Frames::Global, PositionEncoding::Sine) => {
+                    sine_encoding(p.clone() * self.transformer.encoding_scale, self.d_model)
+                }
+                (Frames::Local, _) | (_, PositionEncoding::None) => {
                     let [bb, n, _] = p.dims();
                     Tensor::zeros([bb, n, self.d_model], &p.device())
                 }
@@ -264,9 +266,17 @@ impl RegistrationModel {
             let [bb, m, _] = f.dims();
             self.overlap.forward(f.clone()).reshape([bb, m])
         };
-        let head = self
-            .head
-            .forward(fs.clone(), ft.clone(), &sp, &tp, [&sl, &tl], times.is_some());
+        let (ls, lt) = (logits(&fs), logits(&ft));
+        let probability = |l: &Tensor<2>| burn::tensor::activation::sigmoid(l.clone());
+        let head = self.head.forward(
+            fs.clone(),
+            ft.clone(),
+            &sp,
+            &tp,
+            [&sl, &tl],
+            [&probability(&ls), &probability(&lt)],
+            times.is_some(),
+        );
         if times.is_some() {
             superreg_kernels::host::sync(&head.rotation);
         }
@@ -277,14 +287,14 @@ impl RegistrationModel {
         }
         ModelOutput {
             src: Superpoints {
-                overlap_logits: logits(&fs),
+                overlap_logits: ls,
                 points: sp,
                 feats: fs,
                 lengths: sl,
                 host: sh,
             },
             tgt: Superpoints {
-                overlap_logits: logits(&ft),
+                overlap_logits: lt,
                 points: tp,
                 feats: ft,
                 lengths: tl,

@@ -41,8 +41,20 @@ pub fn sine_encoding(xyz: Tensor<3>, d_model: usize) -> Tensor<3> {
     }
 }
 
+/// What the transformer adds to its queries, keys and values (`model.position_encoding`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PositionEncoding {
+    /// The paper's [`sine_encoding`] of each superpoint's coordinates in its cloud's frame.
+    #[default]
+    Sine,
+    /// Nothing: the features alone (what local frames imply, since absolute coordinates turn
+    /// with the cloud).
+    None,
+}
+
 /// The transformer's keys of a config's `[model]` section; keys left out take the paper's
-/// values (d = 256, 8 heads, 1024 hidden, 6 layers).
+/// values (d = 256, 8 heads, 1024 hidden, 6 layers, the sine encoding).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default)]
 pub struct TransformerConfig {
@@ -52,6 +64,10 @@ pub struct TransformerConfig {
     pub d_ff: usize,
     #[serde(rename = "transformer_layers")]
     pub layers: usize,
+    pub position_encoding: PositionEncoding,
+    /// Multiplies the coordinates before the sine encoding (the reference's `scale` over its
+    /// 2 pi): above 1 the encoding's shortest wavelength, one model unit, shrinks by it.
+    pub position_scale: f64,
 }
 
 impl Default for TransformerConfig {
@@ -61,6 +77,8 @@ impl Default for TransformerConfig {
             heads: 8,
             d_ff: 1024,
             layers: 6,
+            position_encoding: PositionEncoding::Sine,
+            position_scale: 1.0,
         }
     }
 }
@@ -68,6 +86,12 @@ impl Default for TransformerConfig {
 impl TransformerConfig {
     /// Whole heads; the error names the key (`model.<key>`).
     pub fn validate(&self) -> Result<(), String> {
+        if !(self.position_scale.is_finite() && self.position_scale > 0.0) {
+            return Err(format!(
+                "model.position_scale: must be a positive number, got {}",
+                self.position_scale
+            ));
+        }
         if self.d_model == 0 || self.heads == 0 || !self.d_model.is_multiple_of(self.heads) {
             return Err(format!(
                 "model.d_model: {} must be a positive multiple of model.heads ({})",
@@ -101,6 +125,8 @@ impl TransformerConfig {
             layers,
             norm: norm(),
             precision: Precision::F32,
+            encoding: self.position_encoding,
+            encoding_scale: self.position_scale,
         }
     }
 }
@@ -150,6 +176,10 @@ pub struct Transformer {
     /// Of the linear layers' and the attention's matmuls.
     #[module(skip)]
     pub precision: Precision,
+    #[module(skip)]
+    pub encoding: PositionEncoding,
+    #[module(skip)]
+    pub encoding_scale: f64,
 }
 
 impl Transformer {
@@ -185,5 +215,19 @@ mod tests {
             }
         }
         assert!(e[252..].iter().all(|&v| v == 0.0));
+    }
+
+    /// The encoding's keys are checked by name.
+    #[test]
+    fn a_position_scale_must_be_positive() {
+        for bad in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+            let cfg = TransformerConfig {
+                position_scale: bad,
+                ..Default::default()
+            };
+            let e = cfg.validate().unwrap_err();
+            assert!(e.starts_with("model.position_scale:"), "{e}");
+        }
+        assert!(TransformerConfig::default().validate().is_ok());
     }
 }

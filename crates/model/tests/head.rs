@@ -9,8 +9,8 @@ use superreg_geometry::transform::Rigid;
 use superreg_kernels::precision::Precision;
 use superreg_model::filter::{Filter, FilterConfig};
 use superreg_model::matching::{
-    MatcherConfig, MatcherKind, SinkhornParams, correlation, correspondences, global_softmax_correspondences,
-    global_softmax_from_features, scores,
+    MatchWeight, MatcherConfig, MatcherKind, SinkhornParams, correlation, correspondences,
+    global_softmax_correspondences, global_softmax_from_features, scores,
 };
 use superreg_model::{HeadConfig, inference_device, training_device};
 
@@ -249,10 +249,20 @@ fn filtered(filters: FilterConfig) -> HeadConfig {
     }
 }
 
+/// Overlap probabilities of one for every superpoint of a pair of 100 each.
+fn full_overlap(device: &Device) -> Tensor<2> {
+    Tensor::ones([1, 100], device)
+}
+
 fn estimate(cfg: HeadConfig, device: &Device) -> (Rigid, superreg_model::HeadOutput) {
+    let o = full_overlap(device);
+    estimate_with(cfg, [&o, &o], device)
+}
+
+fn estimate_with(cfg: HeadConfig, overlap: [&Tensor<2>; 2], device: &Device) -> (Rigid, superreg_model::HeadOutput) {
     let (fx, fy, px, py, _) = outlier_problem(device);
     let head = cfg.init(3, device);
-    let out = head.forward(fx, fy, &px, &py, [&[100], &[100]], false);
+    let out = head.forward(fx, fy, &px, &py, [&[100], &[100]], overlap, false);
     let r = values(out.rotation.clone());
     let t = values(out.translation.clone());
     let rows = [
@@ -297,6 +307,52 @@ fn head_recovers_the_pose_through_70_percent_outliers() {
     assert!(rotation_error_deg(&est, &truth) < 0.01 && translation_error(&est, &truth) < 1e-4);
 }
 
+/// With `weight = "correlation_and_overlap"` each weight is `C(x_i, y_i)` times both ends'
+/// overlap probabilities, exactly; where the overlap head tells the 70 outlier sources apart,
+/// the weighted Kabsch over every correspondence becomes exact, where the correlation alone
+/// leaves it degrees off.
+#[test]
+fn overlap_probabilities_weigh_the_matches() {
+    let device = inference_device();
+    let (.., truth) = outlier_problem(&device);
+    let all = FilterConfig {
+        filter: Filter::None,
+        ..Default::default()
+    };
+    let weighted = |weight| HeadConfig {
+        matcher: MatcherConfig {
+            weight,
+            ..Default::default()
+        },
+        filters: all,
+    };
+    let (plain, out) = estimate(weighted(MatchWeight::Correlation), &device);
+    let (c_src, c_tgt) = out.pairs[0].all.host_indices();
+    let c = values(out.pairs[0].all.weights.clone());
+    // The first 30 sources are the inliers; the targets keep a probability of 0.8.
+    let ox: Vec<f32> = (0..100).map(|i| if i < 30 { 0.9 } else { 0.01 }).collect();
+    let ox = Tensor::<2>::from_data(TensorData::new(ox.clone(), [1, 100]), &device);
+    let oy = full_overlap(&device).mul_scalar(0.8);
+    let (est, out) = estimate_with(weighted(MatchWeight::CorrelationAndOverlap), [&ox, &oy], &device);
+    let (src, tgt) = out.pairs[0].all.host_indices();
+    assert_eq!((&src, &tgt), (&c_src, &c_tgt), "the same correspondences");
+    let w = values(out.pairs[0].all.weights.clone());
+    for (k, (&i, (&wk, &ck))) in src.iter().zip(w.iter().zip(&c)).enumerate() {
+        let want = ck * if i < 30 { 0.9 } else { 0.01 } * 0.8;
+        assert!(
+            (wk - want).abs() <= 1e-6 * want.abs().max(1e-6),
+            "{k}: {wk} against {want}"
+        );
+    }
+    let plain_rre = rotation_error_deg(&plain, &truth);
+    let rre = rotation_error_deg(&est, &truth);
+    assert!(plain_rre > 0.5, "the correlation alone: {plain_rre} deg");
+    assert!(
+        rre < 0.1 * plain_rre,
+        "with the overlap: {rre} deg against {plain_rre} deg"
+    );
+}
+
 /// Training and inference filter separately: the autodiff device takes `train_filter`.
 #[test]
 fn training_and_inference_have_their_own_filter() {
@@ -306,7 +362,10 @@ fn training_and_inference_have_their_own_filter() {
     });
     for (device, kept) in [(inference_device(), 100), (training_device(), 15)] {
         let (fx, fy, px, py, _) = outlier_problem(&device);
-        let out = cfg.init(0, &device).forward(fx, fy, &px, &py, [&[100], &[100]], false);
+        let o = full_overlap(&device);
+        let out = cfg
+            .init(0, &device)
+            .forward(fx, fy, &px, &py, [&[100], &[100]], [&o, &o], false);
         assert_eq!(out.pairs[0].kept.len(), kept, "autodiff: {}", device.is_autodiff());
     }
 }
@@ -328,7 +387,10 @@ fn training_and_inference_have_their_own_matcher() {
     let split = matcher(MatcherKind::DualSoftmax, Some(MatcherKind::GlobalSoftmax));
     let weights = |cfg: &HeadConfig, device: &Device| {
         let (fx, fy, px, py, _) = outlier_problem(device);
-        let out = cfg.init(0, device).forward(fx, fy, &px, &py, [&[100], &[100]], false);
+        let o = full_overlap(device);
+        let out = cfg
+            .init(0, device)
+            .forward(fx, fy, &px, &py, [&[100], &[100]], [&o, &o], false);
         let mut w = values(out.pairs[0].all.weights.clone());
         w.sort_by(f32::total_cmp);
         w
@@ -367,7 +429,8 @@ fn the_pose_is_differentiable_in_the_features() {
             ..Default::default()
         }
         .init(0, &device);
-        let out = head.forward(fx.clone(), fy.clone(), &px, &py, [&[100], &[100]], false);
+        let o = full_overlap(&device);
+        let out = head.forward(fx.clone(), fy.clone(), &px, &py, [&[100], &[100]], [&o, &o], false);
         let grads = (out.rotation.sum() + out.translation.sum()).backward();
         let g = values(fx.grad(&grads).unwrap());
         assert!(

@@ -117,11 +117,13 @@ fn the_transformation_loss_is_the_papers_l1_norm() {
 /// InfoNCE on the matcher's own similarity (`loss.feature_logits = "matcher"`) is, anchor by
 /// anchor, `-log` of the global softmax's row at the partner over the targets not excluded:
 /// checked against an f64 computation from the features, with radii that exclude nothing but
-/// the partner's neighbours beyond reach.
+/// the partner's neighbours beyond reach. Both ways (`loss.feature_directions = "both"`), it
+/// is the mean of that and the same from the target's anchors to the source's superpoints
+/// under the inverse pose.
 #[test]
 fn infonce_on_the_matcher_scores_is_the_softmax_cross_entropy_at_the_partner() {
     use superreg_geometry::neighbors::KdIndex;
-    use superreg_model::loss::{Radii, Similarity, feature_loss};
+    use superreg_model::loss::{FeatureDirections, Radii, Similarity, feature_loss};
     let (out, poses) = untrained_forward();
     let radii = Radii {
         positive: 0.3,
@@ -133,33 +135,51 @@ fn infonce_on_the_matcher_scores_is_the_softmax_cross_entropy_at_the_partner() {
         let v = superreg_kernels::host::floats(f.clone().slice([b..b + 1, 0..n, 0..d]).flatten::<1>(0, 2));
         v.chunks(d).map(|r| r.iter().map(|&x| x as f64).collect()).collect()
     };
-    let mut per_pair = Vec::new();
-    for (b, pose) in poses.iter().enumerate() {
-        let (m, n) = (out.src.lengths[b], out.tgt.lengths[b]);
-        let (fs, ft) = (feats(&out.src.feats, b, m), feats(&out.tgt.feats, b, n));
-        let index = KdIndex::new(&out.tgt.host_points(b));
+    // Mean over anchors of -log softmax at the partner, anchors `fa` at `moved`.
+    let one_way = |fa: &[Vec<f64>], moved: &[[f32; 3]], fc: &[Vec<f64>], at: &[[f32; 3]]| {
+        let index = KdIndex::new(at);
         let mut terms = Vec::new();
-        for (i, p) in out.src.host_points(b).iter().enumerate() {
-            let Some((j, d2)) = index.nearest_one(&pose.apply_f32(p)) else {
+        for (i, p) in moved.iter().enumerate() {
+            let Some((j, d2)) = index.nearest_one(p) else {
                 continue;
             };
             if (d2 as f64) >= radii.positive.powi(2) {
                 continue;
             }
-            let s: Vec<f64> = ft
+            let s: Vec<f64> = fc
                 .iter()
-                .map(|t| scale * fs[i].iter().zip(t).map(|(a, b)| a * b).sum::<f64>())
+                .map(|t| scale * fa[i].iter().zip(t).map(|(a, b)| a * b).sum::<f64>())
                 .collect();
             let top = s.iter().cloned().fold(f64::MIN, f64::max);
             let lse = top + s.iter().map(|v| (v - top).exp()).sum::<f64>().ln();
             terms.push(lse - s[j as usize]);
         }
-        assert!(!terms.is_empty(), "pair {b} has anchors");
-        per_pair.push(terms.iter().sum::<f64>() / terms.len() as f64);
+        assert!(!terms.is_empty(), "a pair has anchors both ways");
+        terms.iter().sum::<f64>() / terms.len() as f64
+    };
+    let (mut forward, mut both) = (Vec::new(), Vec::new());
+    for (b, pose) in poses.iter().enumerate() {
+        let (m, n) = (out.src.lengths[b], out.tgt.lengths[b]);
+        let (fs, ft) = (feats(&out.src.feats, b, m), feats(&out.tgt.feats, b, n));
+        let (src, tgt) = (out.src.host_points(b), out.tgt.host_points(b));
+        let moved: Vec<[f32; 3]> = src.iter().map(|p| pose.apply_f32(p)).collect();
+        let back: Vec<[f32; 3]> = tgt.iter().map(|p| pose.inverse().apply_f32(p)).collect();
+        let there = one_way(&fs, &moved, &ft, &tgt);
+        forward.push(there);
+        both.push(0.5 * (there + one_way(&ft, &back, &fs, &src)));
     }
-    let want = per_pair.iter().sum::<f64>() / per_pair.len() as f64;
-    let got = superreg_kernels::host::floats(feature_loss(Similarity::Scaled(scale), &out, &poses, radii))[0] as f64;
-    assert!((got - want).abs() < 1e-4 * want.abs().max(1.0), "{got} against {want}");
+    for (directions, per_pair) in [
+        (FeatureDirections::SourceToTarget, forward),
+        (FeatureDirections::Both, both),
+    ] {
+        let want = per_pair.iter().sum::<f64>() / per_pair.len() as f64;
+        let got = feature_loss(Similarity::Scaled(scale), &out, &poses, radii, directions);
+        let got = superreg_kernels::host::floats(got)[0] as f64;
+        assert!(
+            (got - want).abs() < 1e-4 * want.abs().max(1.0),
+            "{directions:?}: {got} against {want}"
+        );
+    }
 }
 
 /// The fused inference paths (no autodiff: one-op instance norms, KPConv with its influences
@@ -463,4 +483,47 @@ fn host_bf16_forward_is_close_to_f32() {
         "features differ by {rs} / {rt} of their mean magnitude"
     );
     assert!(wr < 0.03, "rotations differ by {wr}");
+}
+
+/// `model.position_encoding = "none"`: the transformer sees the backbone's features alone, so
+/// where the superpoints of a pair sit does not change its enhanced features (the backbone's
+/// features kept, every superpoint moved by the same vector); with the paper's sine encoding
+/// of the coordinates it does.
+#[test]
+fn without_the_position_encoding_features_ignore_where_the_pair_sits() {
+    use superreg_kernels::host::floats;
+    use superreg_model::transformer::PositionEncoding;
+    let (cfg, pcfg) = configs();
+    let (pyr, _) = two_pairs(&pcfg);
+    let device = superreg_model::inference_device();
+    let moved = |c: &superreg_model::model::CloudFeatures| superreg_model::model::CloudFeatures {
+        points: c
+            .points
+            .iter()
+            .map(|cloud| cloud.iter().map(|p| [p[0] + 0.37, p[1] - 1.5, p[2] + 0.8]).collect())
+            .collect(),
+        ..c.clone()
+    };
+    let change = |encoding| {
+        let mut c = cfg.clone();
+        c.transformer.position_encoding = encoding;
+        let model = c.init(&device);
+        let src = model.features(&to_batch(&[&pyr[0]], 1, &device).levels);
+        let tgt = model.features(&to_batch(&[&pyr[2]], 1, &device).levels);
+        let (here, there) = (
+            model.match_features(&src, &tgt, None),
+            model.match_features(&moved(&src), &moved(&tgt), None),
+        );
+        [(here.src.feats, there.src.feats), (here.tgt.feats, there.tgt.feats)]
+            .into_iter()
+            .flat_map(|(a, b)| {
+                let (a, b) = (floats(a), floats(b));
+                a.iter().zip(&b).map(|(x, y)| (x - y).abs()).collect::<Vec<_>>()
+            })
+            .fold(0.0f32, f32::max)
+    };
+    let none = change(PositionEncoding::None);
+    assert_eq!(none, 0.0, "without the encoding the features move by {none}");
+    let sine = change(PositionEncoding::Sine);
+    assert!(sine > 0.1, "with the sine encoding the features move by {sine}");
 }

@@ -38,6 +38,7 @@ pub fn configs() -> (ModelConfig, PyramidConfig) {
         heads: 4,
         d_ff: 64,
         layers: 2,
+        ..TransformerConfig::default()
     };
     (
         ModelConfig {
