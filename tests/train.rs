@@ -229,9 +229,9 @@ fn a_run_from_training_init_is_scored_against_its_start() {
 
 /// The guard on the network's own registering: the demo recipe, two of its eight epochs,
 /// validated on its 256 pairs. The network alone with the paper's inference (the top-15 %
-/// weighted Kabsch, no RANSAC, no ICP) registered 37.1 % of them with seed 0 and 33.2 % with
+/// weighted Kabsch, no RANSAC, no ICP) registered 42.2 % of them with seed 0 and 41.0 % with
 /// seed 1 on an AMD EPYC Zen 5, where the untrained network registers 0-0.5 %; the floor of
-/// 25 % leaves room for other CPUs' rounding, not for a change that stops the network
+/// 30 % leaves room for other CPUs' rounding, not for a change that stops the network
 /// learning to register on its own. The run's confidence fit is judged on the test pairs too
 /// (AUROC, Brier score, reliability). An accuracy test: nothing in it is timed.
 #[test]
@@ -254,7 +254,7 @@ fn the_demo_network_registers_on_its_own_after_two_epochs() {
     let alone = val["network_top_k"]["success_rate"].as_f64().unwrap();
     assert_eq!(val["network_top_k"]["pairs"], 256);
     assert!(
-        alone >= 0.25,
+        alone >= 0.30,
         "the network alone registers {:.1} % of the validation pairs",
         100.0 * alone
     );
