@@ -207,34 +207,54 @@ print_confidence() {
 
 network_alone() {
   local run m f
+  # The demo before the negative radius moved to 0.14 and the matches took the overlap's
+  # weight: the matcher ablation and the upper half of the trials table ran on it.
+  local OLD=(--set loss.negative_radius=0.24)
+  local OLD_EVAL=(--set 'matcher.weight="correlation"')
   train_demo
   train_demo_s1
+  x cargo run --release -p superreg-train --example kept_matches -- "$OUT/runs/demo/best.ckpt" configs/demo.toml val
+  train_once "$OUT/runs/old" target/release/train configs/demo.toml --out "$OUT/runs/old" --overwrite "${OLD[@]}"
+  train_once "$OUT/runs/old-s1" target/release/train configs/demo.toml --out "$OUT/runs/old-s1" --overwrite \
+    "${OLD[@]}" --set seed=1
   train_once "$OUT/runs/bilinear" target/release/train configs/demo.toml --out "$OUT/runs/bilinear" --overwrite \
-    --set 'loss.feature_logits="bilinear"'
+    "${OLD[@]}" --set 'loss.feature_logits="bilinear"'
   train_once "$OUT/runs/bilinear-s1" target/release/train configs/demo.toml --out "$OUT/runs/bilinear-s1" --overwrite \
-    --set 'loss.feature_logits="bilinear"' --set seed=1
+    "${OLD[@]}" --set 'loss.feature_logits="bilinear"' --set seed=1
   train_once "$OUT/runs/dual-trained" target/release/train configs/demo.toml --out "$OUT/runs/dual-trained" --overwrite \
-    --set 'matcher.train_kind="dual_softmax"'
-  # Loss weights at equal wall time: their last validation line is the table's row.
+    "${OLD[@]}" --set 'matcher.train_kind="dual_softmax"'
+  # Recipe trials: their last validation line (epoch 4's for those stopped there) is the
+  # table's row; kept_matches gives the correlation's and the overlap's weights side by side.
   train_once "$OUT/runs/tw3" target/release/train configs/demo.toml --out "$OUT/runs/tw3" --overwrite \
-    --set loss.transform_weight=3.0
+    "${OLD[@]}" --set loss.transform_weight=3.0
   train_once "$OUT/runs/fw01" target/release/train configs/demo.toml --out "$OUT/runs/fw01" --overwrite \
-    --set loss.feature_weight=0.1
-  for run in demo tw3 fw01; do
-    x tail -n 1 "$OUT/runs/$run/metrics.jsonl"
+    "${OLD[@]}" --set loss.feature_weight=0.1
+  train_once "$OUT/runs/e12" target/release/train configs/demo.toml --out "$OUT/runs/e12" --overwrite \
+    --set training.epochs=12
+  train_once "$OUT/runs/both" target/release/train configs/demo.toml --out "$OUT/runs/both" --overwrite \
+    --set 'loss.feature_directions="both"'
+  train_once "$OUT/runs/grid006" target/release/train configs/demo.toml --out "$OUT/runs/grid006" --overwrite \
+    --set preprocessing.first_subsampling_dl=0.06
+  train_once "$OUT/runs/nope" target/release/train configs/demo.toml --out "$OUT/runs/nope" --overwrite \
+    --set 'model.position_encoding="none"'
+  for run in old tw3 fw01 demo e12 both grid006 nope; do
+    x grep '"val"' "$OUT/runs/$run/metrics.jsonl"
   done
-  for run in demo demo-s1 bilinear bilinear-s1 dual-trained; do
+  for run in e12 both grid006; do
+    x cargo run --release -p superreg-train --example kept_matches -- "$OUT/runs/$run/best.ckpt" configs/demo.toml val
+  done
+  for run in old old-s1 bilinear bilinear-s1 dual-trained; do
     for m in global_softmax dual_softmax; do
       for f in top_k ransac; do
-        x target/release/eval configs/demo.toml --checkpoint "$OUT/runs/$run/best.ckpt" --split val \
+        x target/release/eval configs/demo.toml --checkpoint "$OUT/runs/$run/best.ckpt" --split val "${OLD_EVAL[@]}" \
           --set 'register.refine="none"' --matcher "$m" --filter "$f" --out "$OUT/network_alone/$run-$m-$f" "${QEVAL[@]}"
       done
     done
   done
   # With ICP after the network (the demo's pipeline).
-  for run in demo demo-s1; do
+  for run in old old-s1; do
     for m in global_softmax dual_softmax; do
-      x target/release/eval configs/demo.toml --checkpoint "$OUT/runs/$run/best.ckpt" --split val \
+      x target/release/eval configs/demo.toml --checkpoint "$OUT/runs/$run/best.ckpt" --split val "${OLD_EVAL[@]}" \
         --matcher "$m" --out "$OUT/network_alone/$run-$m-icp" "${QEVAL[@]}"
     done
   done
