@@ -231,13 +231,15 @@ network_alone() {
     "${OLD[@]}" --set loss.feature_weight=0.1
   train_once "$OUT/runs/e12" target/release/train configs/demo.toml --out "$OUT/runs/e12" --overwrite \
     --set training.epochs=12
+  train_once "$OUT/runs/e24" target/release/train configs/demo.toml --out "$OUT/runs/e24" --overwrite \
+    --set training.epochs=24
   train_once "$OUT/runs/both" target/release/train configs/demo.toml --out "$OUT/runs/both" --overwrite \
     --set 'loss.feature_directions="both"'
   train_once "$OUT/runs/grid006" target/release/train configs/demo.toml --out "$OUT/runs/grid006" --overwrite \
     --set preprocessing.first_subsampling_dl=0.06
   train_once "$OUT/runs/nope" target/release/train configs/demo.toml --out "$OUT/runs/nope" --overwrite \
     --set 'model.position_encoding="none"'
-  for run in old tw3 fw01 demo e12 both grid006 nope; do
+  for run in old tw3 fw01 demo e12 e24 both grid006 nope; do
     x grep '"val"' "$OUT/runs/$run/metrics.jsonl"
   done
   for run in e12 both grid006; do
